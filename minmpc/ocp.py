@@ -1,0 +1,466 @@
+"""Real-time iteration (RTI) for a linear-least-squares multiple-shooting OCP.
+
+Both NMPCs of the paper share this machinery: the mixed-initiative controller
+(Problem 1, eq 2) and the pilot emulator (eq 12).  They differ only in their
+cost (which outputs are weighted, with what weights and references).
+
+Transcription (paper IV.A.5 and IV.B.1)
+---------------------------------------
+* direct multiple shooting on N intervals of Δt, one explicit RK4 step each;
+* decision variables in *scaled* units (:class:`minmpc.model.Scaling`), ordered
+  ``w = [x̃0, ũ0, x̃1, ũ1, ..., x̃N]`` (length N (nx + nu) + nx: 1016 for N = 50,
+  as in the paper);
+* cost ``½ Σ ‖C_x x̃ᵢ + C_u ũᵢ − yʳᵢ‖²_Wᵢ + ½ ‖C_N x̃N − yʳN‖²_WN``: the residual is
+  linear, so the Gauss-Newton Hessian is the exact Hessian of the cost and does
+  not depend on the linearization point;
+* RTI: one QP per sample.  The **preparation phase** linearizes the dynamics at
+  the shifted previous solution (Jacobians Aᵢ, Bᵢ and the affine terms), which
+  needs neither the newest state nor the newest references; the **feedback
+  phase** fixes ``x̃0`` to the measured state (initial-value embedding), writes
+  the references and weights into the QP gradient/Hessian and solves the QP;
+* the QP is solved by HPIPM through CasADi's ``conic`` plugin with the OCP
+  structure (options N, nx, nu, ng); the QP is posed in absolute variables, so
+  its primal solution is the next iterate.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import logging
+import math
+import time
+from dataclasses import dataclass
+from typing import Protocol
+
+import casadi as ca
+import numpy as np
+
+from .model import NU, NX, QuadrotorModel, Scaling, StateIndex
+
+log = logging.getLogger(__name__)
+
+
+class SolveStatus(enum.Enum):
+    """Outcome of one RTI step."""
+
+    OK = "ok"
+    QP_FAILED = "qp_failed"
+    NAN = "nan"
+    OVERRUN = "overrun"
+
+
+class SettingsLocked(RuntimeError):
+    """A setting was changed after :meth:`RtiOcp.build`."""
+
+
+@dataclass(frozen=True)
+class OcpSettings:
+    """Horizon, integrator and QP settings shared by both NMPCs.
+
+    ``horizon_steps`` N; ``dt_s`` Δt (s, t_N = N Δt); ``qp_max_iter`` and
+    ``qp_tol`` go to HPIPM (interior-point iterations and the stationarity /
+    equality / inequality / complementarity tolerances, scaled units);
+    ``jit`` compiles the linearization with the system C compiler;
+    ``deadline_s`` an RTI step slower than this counts as an overrun and its
+    result is replaced by the previous solution's stage-1 input (paper IV.D;
+    ``math.inf`` disables the check for reproducible offline runs);
+    ``max_consecutive_failures`` failures in a row re-initialize the guess.
+    """
+
+    horizon_steps: int = 50
+    dt_s: float = 0.015
+    qp_max_iter: int = 50
+    qp_tol: float = 1e-6
+    qp_mode: str = "speed"
+    jit: bool = True
+    deadline_s: float = 0.015
+    max_consecutive_failures: int = 3
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.horizon_steps, int) and self.horizon_steps >= 1):
+            raise ValueError(f"OcpSettings.horizon_steps must be an integer >= 1, got {self.horizon_steps!r}")
+        if not (math.isfinite(self.dt_s) and self.dt_s > 0):
+            raise ValueError(f"OcpSettings.dt_s must be positive, got {self.dt_s!r}")
+        if not (isinstance(self.qp_max_iter, int) and self.qp_max_iter >= 1):
+            raise ValueError(f"OcpSettings.qp_max_iter must be an integer >= 1, got {self.qp_max_iter!r}")
+        if not (self.qp_tol > 0):
+            raise ValueError(f"OcpSettings.qp_tol must be positive, got {self.qp_tol!r}")
+        if self.qp_mode not in ("speed_abs", "speed", "balance", "robust"):
+            raise ValueError(f"OcpSettings.qp_mode must be speed_abs, speed, balance or robust, got {self.qp_mode!r}")
+        if not (self.deadline_s > 0):
+            raise ValueError(f"OcpSettings.deadline_s must be positive (math.inf disables), got {self.deadline_s!r}")
+        if not (isinstance(self.max_consecutive_failures, int) and self.max_consecutive_failures >= 1):
+            raise ValueError("OcpSettings.max_consecutive_failures must be an integer >= 1")
+
+
+@dataclass(frozen=True)
+class LsqCost:
+    """Linear least-squares cost in scaled variables.
+
+    ``cx`` (ny, nx), ``cu`` (ny, nu): stage residual ``cx x̃ + cu ũ − yʳ``;
+    ``cx_terminal`` (nyN, nx): terminal residual.  Weights are diagonal and
+    given per step (see :meth:`RtiOcp.feedback`).
+    """
+
+    cx: np.ndarray
+    cu: np.ndarray
+    cx_terminal: np.ndarray
+    names: tuple[str, ...] = ()
+    names_terminal: tuple[str, ...] = ()
+
+    @property
+    def ny(self) -> int:
+        return self.cx.shape[0]
+
+    @property
+    def ny_terminal(self) -> int:
+        return self.cx_terminal.shape[0]
+
+
+@dataclass
+class RtiResult:
+    """One RTI step: the command and what it cost.
+
+    ``tau_nm`` (4,) applied torques (never NaN); ``status``; ``qp_iter``;
+    ``prep_s``/``feedback_s`` wall times of the two phases; ``x_pred`` (N+1, 16)
+    and ``u_pred`` (N, 4) the predicted trajectory in physical units (the
+    previous one when the step failed).
+    """
+
+    tau_nm: np.ndarray
+    status: SolveStatus
+    qp_iter: int
+    prep_s: float
+    feedback_s: float
+    x_pred: np.ndarray
+    u_pred: np.ndarray
+    qp_status_code: int = 0
+
+    @property
+    def total_s(self) -> float:
+        return self.prep_s + self.feedback_s
+
+
+@dataclass
+class FailureCounters:
+    qp_failures: int = 0
+    nan_solutions: int = 0
+    overruns: int = 0
+    reinitializations: int = 0
+    consecutive: int = 0
+
+    @property
+    def solver_failures(self) -> int:
+        return self.qp_failures + self.nan_solutions
+
+
+class Controller(Protocol):
+    """The controller role as the closed loop sees it."""
+
+    def prepare(self) -> float: ...
+
+    def feedback(self, xi: np.ndarray, *args: object, **kwargs: object) -> RtiResult: ...
+
+
+class RtiOcp:
+    """Configure -> :meth:`build` -> (:meth:`prepare`, :meth:`feedback`) per sample.
+
+    Sizes: nx = 16, nu = 4, N = ``settings.horizon_steps``.
+    """
+
+    def __init__(self, model: QuadrotorModel, cost: LsqCost, settings: OcpSettings = OcpSettings()) -> None:
+        self.model = model
+        self.cost = cost
+        self.settings = settings
+        self.scaling = Scaling.for_params(model.params)
+        self._built = False
+        self.counters = FailureCounters()
+
+    def __setattr__(self, name: str, value: object) -> None:
+        if name in ("model", "cost", "settings") and getattr(self, "_built", False):
+            raise SettingsLocked(f"cannot change {name} after build(); create a new controller")
+        super().__setattr__(name, value)
+
+    # ------------------------------------------------------------------ build
+    def build(self) -> "RtiOcp":
+        s = self.settings
+        N, nx, nu = s.horizon_steps, NX, NU
+        p = self.model.params
+        xs, us = self.scaling.x, self.scaling.u
+        self._nw = N * (nx + nu) + nx
+        # index arrays of x_i and u_i inside w
+        self._ix = np.array([[i * (nx + nu) + j for j in range(nx)] for i in range(N + 1)])
+        self._iu = np.array([[i * (nx + nu) + nx + j for j in range(nu)] for i in range(N)])
+
+        # scaled discrete dynamics x̃+ = F̃(x̃, ũ)
+        F = self.model.discrete(s.dt_s, 1)
+        xt = ca.SX.sym("xt", nx)
+        ut = ca.SX.sym("ut", nu)
+        Ft = ca.Function("Ft", [xt, ut], [F(xt * ca.DM(xs), ut * ca.DM(us)) / ca.DM(xs)])
+        self._F_scaled = Ft
+
+        # Per-stage linearization (F̃, ∂F̃/∂x̃, ∂F̃/∂ũ), mapped over the horizon.
+        # Only this small function is compiled; the QP constraint matrix
+        # [A0 B0 −I; A1 B1 −I; ...] (HPIPM's block order) is assembled from its
+        # outputs with precomputed index arrays.
+        z = ca.vertcat(xt, ut)
+        Fz = Ft(xt, ut)
+        Jz = ca.jacobian(Fz, z)
+        opts: dict = {}
+        if s.jit:
+            opts = {"jit": True, "compiler": "shell", "jit_options": {"flags": ["-O2"], "verbose": False},
+                    "jit_temp_suffix": True, "jit_cleanup": True}
+        lin = ca.Function("rti_lin", [xt, ut], [Fz, ca.densify(Jz)], opts)
+        lin_map = lin.map(N, "serial")
+
+        # A sparsity: dense A_i, B_i blocks and −I on x_{i+1}
+        rows, cols = [], []
+        for i in range(N):
+            for r in range(nx):
+                for cidx in range(nx + nu):
+                    rows.append(i * nx + r)
+                    cols.append(i * (nx + nu) + cidx)
+                rows.append(i * nx + r)
+                cols.append((i + 1) * (nx + nu) + r)
+        self._A_sp = ca.Sparsity.triplet(N * nx, self._nw, rows, cols)
+        # CasADi's column-major nonzero order of A -> entries of the stacked Jacobians
+        A_rows = np.array(self._A_sp.row())
+        A_cols = np.array(self._A_sp.get_col())
+        st = A_rows // nx
+        rr = A_rows % nx
+        lc = A_cols - st * (nx + nu)
+        is_eye = lc >= nx + nu
+        # the mapped Jacobian is (nx, N*(nx+nu)); its column-major element (r, i*(nx+nu)+c)
+        src = (st * (nx + nu) + np.where(is_eye, 0, lc)) * nx + rr
+        # Everything from w̄ to the QP data stays inside CasADi: converting a
+        # 16,800-element DM to or from NumPy costs more than the linearization.
+        wm = ca.MX.sym("w", self._nw)
+        Xm = ca.horzcat(*[wm[self._ix[i].tolist()] for i in range(N)])
+        Um = ca.horzcat(*[wm[self._iu[i].tolist()] for i in range(N)])
+        Fv, J = lin_map(Xm, Um)
+        keep = ca.DM((~is_eye).astype(float))
+        a_nz = ca.vec(J)[src.tolist()] * keep - ca.DM(is_eye.astype(float))
+        A_expr = ca.MX(self._A_sp, a_nz)
+        Zm = ca.vertcat(Xm, Um)
+        lin_part = ca.horzcat(*[J[:, i * (nx + nu):(i + 1) * (nx + nu)] @ Zm[:, i] for i in range(N)])
+        lba = -ca.vec(Fv - lin_part)
+        self._prep_fn = ca.Function("rti_prep", [wm], [A_expr, lba], ["w"], ["a", "lba"])
+
+        # Hessian and gradient of the least-squares cost: Hᵢ = Cᵀ diag(W) C and
+        # gᵢ = −Cᵀ (W ∘ yʳᵢ); one small CasADi function so that the 1016-variable
+        # Hessian never crosses the NumPy boundary.
+        c = self.cost
+        self._cx, self._cu, self._cxN = (np.asarray(c.cx, float), np.asarray(c.cu, float),
+                                         np.asarray(c.cx_terminal, float))
+        C = ca.DM(np.hstack([self._cx, self._cu]))
+        CN = ca.DM(self._cxN)
+        Wsym = ca.SX.sym("W", c.ny)
+        WNsym = ca.SX.sym("WN", c.ny_terminal)
+        Ysym = ca.SX.sym("yref", c.ny, N)
+        yNsym = ca.SX.sym("yref_N", c.ny_terminal)
+        H_st = ca.mtimes([C.T, ca.diag(Wsym), C])
+        H_N = ca.mtimes([CN.T, ca.diag(WNsym), CN])
+        H = ca.diagcat(*([H_st] * N), H_N)
+        g = ca.vertcat(*[-ca.mtimes(C.T, Wsym * Ysym[:, i]) for i in range(N)], -ca.mtimes(CN.T, WNsym * yNsym))
+        self._hg_fn = ca.Function("rti_hg", [Wsym, WNsym, Ysym, yNsym], [H, g], ["W", "WN", "yref", "yref_N"],
+                                  ["h", "g"])
+        self._H_sp = H.sparsity()
+
+        hpipm_opts = {"iter_max": s.qp_max_iter, "res_g_max": s.qp_tol, "res_b_max": s.qp_tol,
+                      "res_d_max": s.qp_tol, "res_m_max": s.qp_tol, "mode": s.qp_mode, "warm_start": 1}
+        qp_opts = {"N": N, "nx": [nx] * (N + 1), "nu": [nu] * N + [0], "ng": [0] * (N + 1),
+                   "hpipm": hpipm_opts, "error_on_fail": False, "print_problem": False}
+        self._qp = ca.conic("mi_qp", "hpipm", {"h": self._H_sp, "a": self._A_sp}, qp_opts)
+
+        # bounds (scaled): Ω̃ in [Ω_min/Ω̄, 1] at stages 1..N, ũ in [−1, 1]
+        lbw = np.full(self._nw, -np.inf)
+        ubw = np.full(self._nw, np.inf)
+        om = np.arange(StateIndex.OMEGA.start, StateIndex.OMEGA.stop)
+        for i in range(1, N + 1):
+            lbw[self._ix[i][om]] = p.omega_min_khz / p.omega_max_khz
+            ubw[self._ix[i][om]] = 1.0
+        for i in range(N):
+            lbw[self._iu[i]] = -1.0
+            ubw[self._iu[i]] = 1.0
+        self._lbw, self._ubw = lbw, ubw
+
+        self._w = np.zeros(self._nw)
+        self._A: ca.DM | None = None
+        self._lba: np.ndarray | None = None
+        self._prepared = False
+        self._have_guess = False
+        self._built = True
+        return self
+
+    # --------------------------------------------------------------- helpers
+    @property
+    def horizon_steps(self) -> int:
+        return self.settings.horizon_steps
+
+    def _scale_x(self, xi: np.ndarray) -> np.ndarray:
+        return np.asarray(xi, float) / self.scaling.x
+
+    def initialize(self, xi: np.ndarray, tau_nm: np.ndarray | None = None) -> None:
+        """Guess: every stage at ``xi`` (16,), every input ``tau_nm`` (default hover torque)."""
+        self._require_built()
+        if tau_nm is None:
+            tau_nm = np.full(NU, self.model.params.tau_hover_nm)
+        xt = self._scale_x(xi)
+        ut = np.asarray(tau_nm, float) / self.scaling.u
+        for i in range(self.horizon_steps + 1):
+            self._w[self._ix[i]] = xt
+        for i in range(self.horizon_steps):
+            self._w[self._iu[i]] = ut
+        self._have_guess = True
+        self._prepared = False
+
+    def _require_built(self) -> None:
+        if not self._built:
+            raise RuntimeError("call build() before using the OCP")
+
+    def predicted_states(self) -> np.ndarray:
+        """Current iterate's states, physical units, shape (N+1, 16)."""
+        return self._w[self._ix] * self.scaling.x
+
+    def predicted_inputs(self) -> np.ndarray:
+        """Current iterate's inputs τ N·m, shape (N, 4)."""
+        return self._w[self._iu] * self.scaling.u
+
+    def shift(self) -> None:
+        """Shift the iterate one stage forward (last stage duplicated)."""
+        N = self.horizon_steps
+        X = self._w[self._ix].copy()
+        U = self._w[self._iu].copy()
+        X[:-1] = X[1:]
+        U[:-1] = U[1:]
+        self._w[self._ix] = X
+        self._w[self._iu] = U
+        self._prepared = False
+
+    # ----------------------------------------------------------------- phases
+    def prepare(self) -> float:
+        """Preparation phase: linearize at the current iterate.  Returns seconds spent."""
+        self._require_built()
+        if not self._have_guess:
+            raise RuntimeError("initialize() the OCP before the first prepare()")
+        t0 = time.perf_counter()
+        self._A, lba = self._prep_fn(self._w)
+        self._lba = lba
+        self._prepared = True
+        return time.perf_counter() - t0
+
+    def feedback(self, xi: np.ndarray, yref: np.ndarray, yref_terminal: np.ndarray,
+                 weights: np.ndarray, weights_terminal: np.ndarray, prep_s: float = 0.0) -> RtiResult:
+        """Feedback phase: embed the measured state ``xi`` (16,), solve the QP.
+
+        ``yref`` (N, ny) and ``yref_terminal`` (nyN,) are references in scaled
+        units; ``weights`` (ny,) and ``weights_terminal`` (nyN,) the diagonal
+        weights, the same at every stage.  Returns the command to apply (the previous
+        solution's stage-1 input on any failure, paper IV.D).
+        """
+        if not self._prepared:
+            prep_s += self.prepare()
+        t0 = time.perf_counter()
+        N = self.horizon_steps
+        xi = np.asarray(xi, float)
+        status = SolveStatus.OK
+        qp_iter = 0
+        code = 0
+        fallback_u = self._w[self._iu[0]].copy()  # the shifted guess' stage 0 = previous stage 1
+        if not np.all(np.isfinite(xi)):
+            raise ValueError("feedback(): the measured state contains NaN or Inf")
+        x0 = self._scale_x(xi)
+        lbw = self._lbw.copy()
+        ubw = self._ubw.copy()
+        lbw[self._ix[0]] = x0
+        ubw[self._ix[0]] = x0
+        H, g = self._hessian_gradient(yref, yref_terminal, weights, weights_terminal)
+        try:
+            sol = self._qp(h=H, g=g, a=self._A, lba=self._lba, uba=self._lba,
+                           lbx=lbw, ubx=ubw, x0=self._w)
+            stats = self._qp.stats()
+            qp_iter = int(stats.get("iter_count", 0))
+            code = int(stats.get("return_status", 0)) if isinstance(stats.get("return_status", 0), (int, float)) else 0
+            w_new = np.asarray(sol["x"]).ravel()
+            if not stats.get("success", False):
+                status = SolveStatus.QP_FAILED
+            elif not np.all(np.isfinite(w_new)):
+                status = SolveStatus.NAN
+        except RuntimeError as exc:  # CasADi raises RuntimeError on solver errors
+            log.warning("QP solver raised: %s", exc)
+            status = SolveStatus.QP_FAILED
+            w_new = self._w
+        fb_s = time.perf_counter() - t0
+        if status is SolveStatus.OK and prep_s + fb_s > self.settings.deadline_s:
+            status = SolveStatus.OVERRUN
+        if status is SolveStatus.OK:
+            self._w = w_new
+            self.counters.consecutive = 0
+            u_apply = self._w[self._iu[0]]
+        else:
+            self._record_failure(status)
+            u_apply = fallback_u
+            if status is SolveStatus.OVERRUN:
+                # the late solution is still the best guess we have for the next sample
+                self._w = w_new
+            if self.counters.consecutive >= self.settings.max_consecutive_failures:
+                log.warning("%d consecutive RTI failures: re-initializing from the current state",
+                            self.counters.consecutive)
+                self.initialize(xi)
+                self.counters.reinitializations += 1
+                self.counters.consecutive = 0
+        tau = np.clip(u_apply * self.scaling.u, -self.model.params.tau_max_nm, self.model.params.tau_max_nm)
+        if not np.all(np.isfinite(tau)):
+            tau = np.full(NU, self.model.params.tau_hover_nm)
+        x_pred = self.predicted_states()
+        u_pred = self.predicted_inputs()
+        self._prepared = False
+        return RtiResult(tau_nm=tau, status=status, qp_iter=qp_iter, prep_s=prep_s, feedback_s=fb_s,
+                         x_pred=x_pred, u_pred=u_pred, qp_status_code=code)
+
+    def _record_failure(self, status: SolveStatus) -> None:
+        c = self.counters
+        c.consecutive += 1
+        if status is SolveStatus.QP_FAILED:
+            c.qp_failures += 1
+        elif status is SolveStatus.NAN:
+            c.nan_solutions += 1
+        elif status is SolveStatus.OVERRUN:
+            c.overruns += 1
+
+    def _hessian_gradient(self, yref: np.ndarray, yref_terminal: np.ndarray, weights: np.ndarray,
+                          weights_terminal: np.ndarray) -> tuple[ca.DM, ca.DM]:
+        N = self.horizon_steps
+        yref = np.asarray(yref, float).reshape(N, self.cost.ny)
+        return self._hg_fn(np.asarray(weights, float), np.asarray(weights_terminal, float), yref.T,
+                           np.asarray(yref_terminal, float))
+
+    def objective(self, yref: np.ndarray, yref_terminal: np.ndarray, weights: np.ndarray,
+                  weights_terminal: np.ndarray, w: np.ndarray | None = None) -> float:
+        """Cost of ``w`` (default the current iterate), for tests and diagnostics."""
+        w = self._w if w is None else w
+        N = self.horizon_steps
+        X = w[self._ix]
+        U = w[self._iu]
+        R = X[:N] @ self._cx.T + U @ self._cu.T - np.asarray(yref).reshape(N, -1)
+        Wst = np.asarray(weights, float)[None, :]
+        RN = self._cxN @ X[N] - np.asarray(yref_terminal)
+        return 0.5 * float(np.sum(Wst * R * R) + np.sum(np.asarray(weights_terminal) * RN * RN))
+
+    def replace_settings(self, **changes: object) -> OcpSettings:
+        """The settings a rebuilt OCP would use; this OCP stays as built."""
+        return dataclasses.replace(self.settings, **changes)
+
+
+def selection(names_all: tuple[str, ...], picked: tuple[str, ...]) -> np.ndarray:
+    """Rows of the identity picking ``picked`` out of ``names_all``."""
+    m = np.zeros((len(picked), len(names_all)))
+    for r, n in enumerate(picked):
+        m[r, names_all.index(n)] = 1.0
+    return m
+
+
+STATE_NAMES: tuple[str, ...] = ("x", "y", "z", "phi", "theta", "psi", "vx", "vy", "vz", "wx", "wy", "wz",
+                                "omega1", "omega2", "omega3", "omega4")
+INPUT_NAMES: tuple[str, ...] = ("tau1", "tau2", "tau3", "tau4")

@@ -1,0 +1,1 @@
+"""minmpc.proto"""

@@ -1,0 +1,163 @@
+"""The mixed-initiative NMPC (Problem 1, eq 2) on top of the shared RTI machinery.
+
+Cost (eq 2a) with the convex combination driven by λ_k:
+
+* task variables η = p (3): weight (1 − λ) Q_η, reference ηʳ over the horizon;
+* human-input variables ν = (φ, θ, Ω₁..Ω₄) (6): weight λ Q_ν, reference νʳ held
+  constant over the horizon (Assumption 1);
+* additional outputs h = (ψ, v_b, ω) (7, eq 14): weight (1 − λ) Q_e, eʳ = 0 (eq 15);
+* inputs: weight (1 − λ) R on ``ũ − ũ_hov`` (see docs/controller.md: the paper
+  writes ``uᵀ R u``; penalizing torques around the hover torque instead keeps
+  the R term from fighting gravity; ``input_reference="zero"`` restores the
+  literal form);
+* terminal cost M: the same without the input term.
+
+Weights apply to scaled variables (Ω / Ω̄, τ / τ̄; see :class:`minmpc.model.Scaling`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from minmpc.model import NU, NX, QuadrotorModel, Scaling, StateIndex
+from minmpc.ocp import INPUT_NAMES, STATE_NAMES, LsqCost, OcpSettings, RtiOcp, RtiResult, selection
+
+ETA_NAMES = ("x", "y", "z")
+NU_NAMES = ("phi", "theta", "omega1", "omega2", "omega3", "omega4")
+H_NAMES = ("psi", "vx", "vy", "vz", "wx", "wy", "wz")
+N_ETA, N_NU, N_H = len(ETA_NAMES), len(NU_NAMES), len(H_NAMES)
+SLICE_ETA = slice(0, N_ETA)
+SLICE_NU = slice(N_ETA, N_ETA + N_NU)
+SLICE_H = slice(N_ETA + N_NU, N_ETA + N_NU + N_H)
+SLICE_U = slice(N_ETA + N_NU + N_H, N_ETA + N_NU + N_H + NU)
+
+
+@dataclass(frozen=True)
+class MiWeights:
+    """Table II weights (diagonals, scaled variables)."""
+
+    q_eta: tuple[float, ...] = (100.0, 100.0, 200.0)
+    q_nu: tuple[float, ...] = (800.0,) * 6
+    q_e: tuple[float, ...] = (10.0, 3.0, 3.0, 3.0, 3.0, 3.0, 10.0)
+    r: tuple[float, ...] = (70.0,) * 4
+    q_eta_terminal: tuple[float, ...] = (100.0, 100.0, 200.0)
+    q_nu_terminal: tuple[float, ...] = (800.0,) * 6
+    q_e_terminal: tuple[float, ...] = (10.0, 3.0, 3.0, 3.0, 3.0, 3.0, 10.0)
+
+    def __post_init__(self) -> None:
+        sizes = {"q_eta": N_ETA, "q_nu": N_NU, "q_e": N_H, "r": NU, "q_eta_terminal": N_ETA,
+                 "q_nu_terminal": N_NU, "q_e_terminal": N_H}
+        for name, n in sizes.items():
+            v = getattr(self, name)
+            if len(v) != n or any(not (math.isfinite(x) and x > 0) for x in v):
+                raise ValueError(f"MiWeights.{name} must be {n} positive finite numbers, got {v!r}")
+
+
+@dataclass(frozen=True)
+class MiSettings:
+    """Mixed-initiative controller settings: OCP, weights, input reference."""
+
+    ocp: OcpSettings = OcpSettings()
+    weights: MiWeights = MiWeights()
+    input_reference: str = "hover"
+
+    def __post_init__(self) -> None:
+        if self.input_reference not in ("hover", "zero"):
+            raise ValueError(f"MiSettings.input_reference must be 'hover' or 'zero', got {self.input_reference!r}")
+
+
+def mi_cost() -> LsqCost:
+    """Selection matrices of eq (2a): stage (η, ν, h, u), terminal (η, ν, h)."""
+    stage_x = ETA_NAMES + NU_NAMES + H_NAMES
+    cx_st = np.vstack([selection(STATE_NAMES, stage_x), np.zeros((NU, NX))])
+    cu_st = np.vstack([np.zeros((len(stage_x), NU)), np.eye(NU)])
+    cx_n = selection(STATE_NAMES, stage_x)
+    return LsqCost(cx=cx_st, cu=cu_st, cx_terminal=cx_n, names=stage_x + INPUT_NAMES, names_terminal=stage_x)
+
+
+class MixedInitiativeController:
+    """Problem 1 solved by RTI.  Rates: one :meth:`prepare` + :meth:`feedback` per Δt.
+
+    The controller sees the pilot only as νʳ = (φ_h, θ_h, Ω_h[4]) (rad, kHz).
+    """
+
+    def __init__(self, model: QuadrotorModel, settings: MiSettings = MiSettings()) -> None:
+        self.model = model
+        self.settings = settings
+        self.ocp = RtiOcp(model, mi_cost(), settings.ocp)
+        self.scaling = Scaling.for_params(model.params)
+        w = settings.weights
+        self._w_blend_stage = (np.array(w.q_eta), np.array(w.q_nu), np.array(w.q_e), np.array(w.r))
+        self._w_blend_term = (np.array(w.q_eta_terminal), np.array(w.q_nu_terminal), np.array(w.q_e_terminal))
+        p = model.params
+        u_ref = p.tau_hover_nm / p.tau_max_nm if settings.input_reference == "hover" else 0.0
+        self._u_ref = np.full(NU, u_ref)
+
+    def build(self) -> "MixedInitiativeController":
+        self.ocp.build()
+        return self
+
+    @property
+    def horizon_steps(self) -> int:
+        return self.settings.ocp.horizon_steps
+
+    @property
+    def counters(self):
+        return self.ocp.counters
+
+    def initialize(self, xi: np.ndarray) -> None:
+        self.ocp.initialize(xi)
+
+    def prepare(self) -> float:
+        return self.ocp.prepare()
+
+    def shift(self) -> None:
+        self.ocp.shift()
+
+    def predicted_positions(self) -> np.ndarray:
+        """Predicted p over the horizon of the current iterate, (N+1, 3) m."""
+        return self.ocp.predicted_states()[:, StateIndex.POS]
+
+    def weights(self, lam: float) -> tuple[np.ndarray, np.ndarray]:
+        """Diagonal stage (20,) and terminal (16,) weights of eq (2a) for λ."""
+        qe, qn, qh, r = self._w_blend_stage
+        qeN, qnN, qhN = self._w_blend_term
+        stage = np.concatenate([(1 - lam) * qe, lam * qn, (1 - lam) * qh, (1 - lam) * r])
+        term = np.concatenate([(1 - lam) * qeN, lam * qnN, (1 - lam) * qhN])
+        return stage, term
+
+    def references(self, eta_ref_m: np.ndarray, nu_ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Scaled references: ``eta_ref_m`` (N+1, 3) m, ``nu_ref`` (6,) = (φ, θ rad, Ω kHz ×4)."""
+        N = self.horizon_steps
+        eta_ref_m = np.asarray(eta_ref_m, float)
+        if eta_ref_m.shape != (N + 1, 3):
+            raise ValueError(f"eta_ref_m must have shape {(N + 1, 3)}, got {eta_ref_m.shape}")
+        nu = np.asarray(nu_ref, float)
+        if nu.shape != (N_NU,):
+            raise ValueError(f"nu_ref must have shape (6,), got {nu.shape}")
+        nu_scaled = nu.copy()
+        nu_scaled[2:] = nu[2:] / self.model.params.omega_max_khz
+        yref = np.zeros((N, N_ETA + N_NU + N_H + NU))
+        yref[:, SLICE_ETA] = eta_ref_m[:N]
+        yref[:, SLICE_NU] = nu_scaled
+        yref[:, SLICE_U] = self._u_ref
+        yterm = np.zeros(N_ETA + N_NU + N_H)
+        yterm[SLICE_ETA] = eta_ref_m[N]
+        yterm[SLICE_NU] = nu_scaled
+        return yref, yterm
+
+    def feedback(self, xi: np.ndarray, lam: float, eta_ref_m: np.ndarray, nu_ref: np.ndarray,
+                 prep_s: float = 0.0) -> RtiResult:
+        """Feedback phase with the newest state ``xi`` (16,), λ ∈ (0, 1) and references."""
+        if not (0.0 < lam < 1.0):
+            raise ValueError(f"lambda must lie strictly inside (0, 1), got {lam!r}")
+        yref, yterm = self.references(eta_ref_m, nu_ref)
+        ws, wt = self.weights(lam)
+        return self.ocp.feedback(xi, yref, yterm, ws, wt, prep_s=prep_s)
+
+    def with_settings(self, **changes: object) -> MiSettings:
+        return dataclasses.replace(self.settings, **changes)
