@@ -25,10 +25,14 @@ Transcription (paper IV.A.5 and IV.B.1)
 
 from __future__ import annotations
 
+import atexit
 import dataclasses
 import enum
+import functools
 import logging
 import math
+import shutil
+import tempfile
 import time
 from dataclasses import dataclass
 from typing import Protocol
@@ -39,6 +43,14 @@ import numpy as np
 from .model import NU, NX, QuadrotorModel, Scaling, StateIndex
 
 log = logging.getLogger(__name__)
+
+
+@functools.cache
+def jit_directory() -> str:
+    """Per-process scratch folder for CasADi's JIT (never the working tree), removed at exit."""
+    d = tempfile.mkdtemp(prefix="minmpc-jit-")
+    atexit.register(shutil.rmtree, d, True)
+    return d
 
 
 class SolveStatus(enum.Enum):
@@ -209,7 +221,8 @@ class RtiOcp:
         Jz = ca.jacobian(Fz, z)
         opts: dict = {}
         if s.jit:
-            opts = {"jit": True, "compiler": "shell", "jit_options": {"flags": ["-O2"], "verbose": False},
+            opts = {"jit": True, "compiler": "shell",
+                    "jit_options": {"flags": ["-O2"], "verbose": False, "directory": jit_directory()},
                     "jit_temp_suffix": True, "jit_cleanup": True}
         lin = ca.Function("rti_lin", [xt, ut], [Fz, ca.densify(Jz)], opts)
         lin_map = lin.map(N, "serial")

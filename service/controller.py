@@ -59,15 +59,32 @@ class MiWeights:
 
 @dataclass(frozen=True)
 class MiSettings:
-    """Mixed-initiative controller settings: OCP, weights, input reference."""
+    """Mixed-initiative controller settings: OCP, weights, input reference, output normalization.
+
+    The cost is evaluated on normalized outputs (paper IV.A.1: weights should
+    express priorities, not signal scales): positions errors are divided by
+    ``eta_scale_m`` (default r = 0.175 m: a unit error is the tube boundary),
+    the human attitude errors by ``attitude_scale_rad`` (default 25°, the full
+    stick tilt), rotor speeds by Ω̄ and torques by τ̄ (the decision-variable
+    scaling), h = (ψ, v_b, ω) by ``h_scale`` (rad, m/s, rad/s).
+    """
 
     ocp: OcpSettings = OcpSettings()
     weights: MiWeights = MiWeights()
     input_reference: str = "hover"
+    eta_scale_m: float = 0.175
+    attitude_scale_rad: float = math.radians(25.0)
+    h_scale: tuple[float, ...] = (1.0,) * 7
 
     def __post_init__(self) -> None:
         if self.input_reference not in ("hover", "zero"):
             raise ValueError(f"MiSettings.input_reference must be 'hover' or 'zero', got {self.input_reference!r}")
+        for name in ("eta_scale_m", "attitude_scale_rad"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"MiSettings.{name} must be positive, got {v!r}")
+        if len(self.h_scale) != N_H or any(not (math.isfinite(v) and v > 0) for v in self.h_scale):
+            raise ValueError(f"MiSettings.h_scale must be {N_H} positive numbers, got {self.h_scale!r}")
 
 
 def mi_cost() -> LsqCost:
@@ -91,8 +108,13 @@ class MixedInitiativeController:
         self.ocp = RtiOcp(model, mi_cost(), settings.ocp)
         self.scaling = Scaling.for_params(model.params)
         w = settings.weights
-        self._w_blend_stage = (np.array(w.q_eta), np.array(w.q_nu), np.array(w.q_e), np.array(w.r))
-        self._w_blend_term = (np.array(w.q_eta_terminal), np.array(w.q_nu_terminal), np.array(w.q_e_terminal))
+        inv2 = lambda a: 1.0 / np.asarray(a, float) ** 2  # noqa: E731
+        se = inv2([settings.eta_scale_m] * 3)
+        sn = inv2([settings.attitude_scale_rad] * 2 + [1.0] * 4)
+        sh = inv2(settings.h_scale)
+        self._w_blend_stage = (np.array(w.q_eta) * se, np.array(w.q_nu) * sn, np.array(w.q_e) * sh, np.array(w.r))
+        self._w_blend_term = (np.array(w.q_eta_terminal) * se, np.array(w.q_nu_terminal) * sn,
+                              np.array(w.q_e_terminal) * sh)
         p = model.params
         u_ref = p.tau_hover_nm / p.tau_max_nm if settings.input_reference == "hover" else 0.0
         self._u_ref = np.full(NU, u_ref)
@@ -122,12 +144,17 @@ class MixedInitiativeController:
         """Predicted p over the horizon of the current iterate, (N+1, 3) m."""
         return self.ocp.predicted_states()[:, StateIndex.POS]
 
-    def weights(self, lam: float) -> tuple[np.ndarray, np.ndarray]:
-        """Diagonal stage (20,) and terminal (16,) weights of eq (2a) for λ."""
+    def weights(self, lam: float, one_minus_lam: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Diagonal stage (20,) and terminal (16,) weights of eq (2a) for λ.
+
+        ``one_minus_lam`` lets the blender pass 1 − λ computed without
+        cancellation (λ close to 1); by default it is ``1 - lam``.
+        """
+        oml = 1.0 - lam if one_minus_lam is None else one_minus_lam
         qe, qn, qh, r = self._w_blend_stage
         qeN, qnN, qhN = self._w_blend_term
-        stage = np.concatenate([(1 - lam) * qe, lam * qn, (1 - lam) * qh, (1 - lam) * r])
-        term = np.concatenate([(1 - lam) * qeN, lam * qnN, (1 - lam) * qhN])
+        stage = np.concatenate([oml * qe, lam * qn, oml * qh, oml * r])
+        term = np.concatenate([oml * qeN, lam * qnN, oml * qhN])
         return stage, term
 
     def references(self, eta_ref_m: np.ndarray, nu_ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -151,12 +178,18 @@ class MixedInitiativeController:
         return yref, yterm
 
     def feedback(self, xi: np.ndarray, lam: float, eta_ref_m: np.ndarray, nu_ref: np.ndarray,
-                 prep_s: float = 0.0) -> RtiResult:
-        """Feedback phase with the newest state ``xi`` (16,), λ ∈ (0, 1) and references."""
+                 prep_s: float = 0.0, one_minus_lam: float | None = None) -> RtiResult:
+        """Feedback phase with the newest state ``xi`` (16,), λ ∈ (0, 1) and references.
+
+        ``eta_ref_m`` (N+1, 3) reference positions at t_k .. t_k+N (m, z-up);
+        ``nu_ref`` (6,) the pilot's νʳ (rad, rad, kHz ×4).
+        """
         if not (0.0 < lam < 1.0):
             raise ValueError(f"lambda must lie strictly inside (0, 1), got {lam!r}")
+        if one_minus_lam is not None and not (0.0 < one_minus_lam < 1.0):
+            raise ValueError(f"one_minus_lam must lie strictly inside (0, 1), got {one_minus_lam!r}")
         yref, yterm = self.references(eta_ref_m, nu_ref)
-        ws, wt = self.weights(lam)
+        ws, wt = self.weights(lam, one_minus_lam)
         return self.ocp.feedback(xi, yref, yterm, ws, wt, prep_s=prep_s)
 
     def with_settings(self, **changes: object) -> MiSettings:
