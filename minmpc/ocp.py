@@ -222,8 +222,8 @@ class RtiOcp:
         opts: dict = {}
         if s.jit:
             opts = {"jit": True, "compiler": "shell",
-                    "jit_options": {"flags": ["-O2"], "verbose": False, "directory": jit_directory()},
-                    "jit_temp_suffix": True, "jit_cleanup": True}
+                    "jit_options": {"flags": ["-O2"], "verbose": False, "directory": jit_directory(), "cleanup": False},
+                    "jit_temp_suffix": True, "jit_cleanup": False}
         lin = ca.Function("rti_lin", [xt, ut], [Fz, ca.densify(Jz)], opts)
         lin_map = lin.map(N, "serial")
 

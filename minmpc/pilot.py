@@ -303,7 +303,8 @@ def write_stick_file(path: Path, samples: list[StickSample]) -> None:
         w = csv.writer(f)
         w.writerow(["t_s", "roll", "pitch", "thrust"])
         for s in samples:
-            w.writerow([repr(s.t_s), repr(s.sticks.roll), repr(s.sticks.pitch), repr(s.sticks.thrust)])
+            # float() first: NumPy 2 reprs np.float64 as 'np.float64(0.1)', which is not a number
+            w.writerow([repr(float(v)) for v in (s.t_s, s.sticks.roll, s.sticks.pitch, s.sticks.thrust)])
 
 
 class ReplayPilot:

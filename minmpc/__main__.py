@@ -1,0 +1,5 @@
+import sys
+
+from minmpc.cli import main
+
+sys.exit(main())

@@ -1,0 +1,211 @@
+"""``minmpc`` command line: scenario runs, benchmark, log export.
+
+Every subcommand has ``--help`` stating units and defaults.  Exit codes: 0 on
+success, 1 when a run ends in a collision or is interrupted, 2 on bad input
+(unreadable scenario, bad option).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import platform
+import sys
+from pathlib import Path
+
+log = logging.getLogger("minmpc")
+
+EXIT_OK = 0
+EXIT_RUN_FAILED = 1
+EXIT_BAD_INPUT = 2
+
+
+def _resolve_scenario(arg: str) -> Path:
+    from minmpc.sim.scenario import builtin_scenario, list_builtin_scenarios
+
+    p = Path(arg)
+    if p.suffix == ".toml" and p.exists():
+        return p
+    if arg in list_builtin_scenarios() or arg.removesuffix(".toml") in list_builtin_scenarios():
+        return builtin_scenario(arg)
+    return p  # load_scenario reports the missing file by name
+
+
+def cpu_name() -> str:
+    """The CPU model as /proc/cpuinfo names it (platform.processor() elsewhere)."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def _cmd_scenario_run(args: argparse.Namespace) -> int:
+    from minmpc.inproc import RunOptions, RunOutcome, run_scenario_inproc
+    from minmpc.sim.scenario import ScenarioError, load_scenario
+
+    try:
+        sc = load_scenario(_resolve_scenario(args.path))
+    except ScenarioError as exc:
+        print(f"minmpc: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    deadline = math.inf if args.no_deadline else None
+    opts = RunOptions(blend=not args.no_blend, steps=args.steps, deadline_s=deadline,
+                      stop_on_collision=not args.continue_after_collision)
+    out = Path(args.out)
+    result = run_scenario_inproc(sc, out, opts)
+    if args.json:
+        print(json.dumps(result.summary, indent=2))
+    else:
+        s = result.summary
+        print(f"{sc.name} ({s['pilot']}, {'blend' if s['blend'] else 'no blend'}): {result.outcome.value}; "
+              f"{s['steps']} steps, max deviation {s['max_deviation_m']:.3f} m (r = {s['tube_radius_m']} m), "
+              f"outside tube {100 * s['fraction_outside_tube']:.1f} %, lambda mean {s['lambda_mean']:.3f}, "
+              f"RTI median {s['rti_ms']['median']:.2f} ms, p99 {s['rti_ms']['p99']:.2f} ms; "
+              f"wrote {out / 'summary.json'}")
+    return EXIT_OK if result.outcome is RunOutcome.COMPLETED else EXIT_RUN_FAILED
+
+
+def _cmd_scenario_list(args: argparse.Namespace) -> int:
+    from minmpc.sim.scenario import builtin_scenario, list_builtin_scenarios
+
+    for name in list_builtin_scenarios():
+        print(f"{name}\t{builtin_scenario(name)}")
+    return EXIT_OK
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    from minmpc.bench import run_bench
+
+    result = run_bench(steps=args.steps, scenario=_resolve_scenario(args.scenario))
+    if args.json:
+        print(json.dumps(result, indent=2))
+    else:
+        r = result
+        print(f"CPU: {r['cpu']}  (N={r['N']}, nx={r['nx']}, nu={r['nu']}, {r['steps']} RTI steps)")
+        for key in ("rti_ms", "prep_ms", "feedback_ms"):
+            v = r[key]
+            print(f"  {key:12s} median {v['median']:.3f}  p90 {v['p90']:.3f}  p99 {v['p99']:.3f}  max {v['max']:.3f}")
+        print(f"  qp_iter      mean {r['qp_iter']['mean']:.2f}  max {r['qp_iter']['max']}")
+    return EXIT_OK
+
+
+def _cmd_log_export(args: argparse.Namespace) -> int:
+    from minmpc.service.runlog import export_csv
+
+    src = Path(args.log)
+    if src.is_dir():
+        src = src / "log.mcap"
+    if not src.is_file():
+        print(f"minmpc: no log at {src}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    out = Path(args.out) if args.out else src.parent
+    for p in export_csv(src, out):
+        print(p)
+    return EXIT_OK
+
+
+def _cmd_log_sticks(args: argparse.Namespace) -> int:
+    import math as _m
+
+    from minmpc.model import QuadrotorParams
+    from minmpc.pilot import StickMapping, StickSample, write_stick_file
+    from minmpc.service.runlog import read_steps
+
+    src = Path(args.log)
+    if src.is_dir():
+        src = src / "log.mcap"
+    if not src.is_file():
+        print(f"minmpc: no log at {src}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    mapping = StickMapping(QuadrotorParams(), _m.radians(args.max_tilt_deg))
+    params = mapping.params
+    samples = []
+    for msg in read_steps(src):
+        pil = msg["pilot"]
+        thrust_n = 4.0 * params.c_t * float(pil["omega_khz"][0]) ** 2
+        samples.append(StickSample(float(msg["t_s"]), mapping.to_sticks(pil["roll_rad"], pil["pitch_rad"], thrust_n)))
+    write_stick_file(Path(args.out), samples)
+    print(f"wrote {len(samples)} stick samples to {args.out}")
+    return EXIT_OK
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="minmpc",
+        description="Mixed-initiative real-time NMPC for a human-piloted quadrotor (Carlos, Franchi, Oriolo, "
+                    "RA-L 2021). Frames: z-up inertial, FLU body; rotor speeds in kHz, torques in N·m.")
+    parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    sc = sub.add_parser("scenario", help="run or list scenarios")
+    scs = sc.add_subparsers(dest="scenario_command", required=True)
+    run = scs.add_parser(
+        "run", help="run one scenario",
+        description="Run a scenario's closed loop (Δt = 15 ms controller, 1 ms RK4 plant) and write "
+                    "DIR/summary.json and DIR/log.mcap (per-step log, JSON-schema'd MCAP).")
+    run.add_argument("path", help="scenario TOML file, or a built-in name (see 'minmpc scenario list')")
+    mode = run.add_mutually_exclusive_group()
+    mode.add_argument("--inproc", action="store_true", default=True,
+                      help="plant, pilot, controller and blender in this one process (default)")
+    run.add_argument("--out", required=True, help="output directory (created if missing)")
+    run.add_argument("--json", action="store_true", help="print summary.json to stdout")
+    run.add_argument("--no-blend", action="store_true",
+                     help="fix λ = 1 − 1e-4: the pilot alone through the same controller")
+    run.add_argument("--steps", type=int, default=None,
+                     help="number of 15 ms controller steps (default: duration_s / 0.015)")
+    run.add_argument("--no-deadline", action="store_true",
+                     help="never treat a slow RTI step as an overrun (reproducible offline runs; default: "
+                          "steps slower than Δt = 15 ms apply the previous stage-1 input, paper IV.D)")
+    run.add_argument("--continue-after-collision", action="store_true",
+                     help="keep flying after a collision (default: stop the run there)")
+    run.set_defaults(func=_cmd_scenario_run)
+    lst = scs.add_parser("list", help="list the built-in scenarios")
+    lst.set_defaults(func=_cmd_scenario_list)
+
+    bench = sub.add_parser(
+        "bench", help="time the RTI step on the helix-novice closed loop",
+        description="Run the helix-novice closed loop in process (no log) and report RTI step times in ms "
+                    "(median, p90, p99, max of prep + feedback as seen from Python) and QP iterations.")
+    bench.add_argument("--steps", type=int, default=1333, help="RTI steps (default 1333 = 20 s; minimum 1)")
+    bench.add_argument("--scenario", default="helix-novice", help="scenario to fly (default helix-novice)")
+    bench.add_argument("--json", action="store_true", help="print the figures as JSON")
+    bench.set_defaults(func=_cmd_bench)
+
+    lg = sub.add_parser("log", help="run logs")
+    lgs = lg.add_subparsers(dest="log_command", required=True)
+    exp = lgs.add_parser("export", help="export a run's MCAP log as CSV (steps.csv, summary.csv)")
+    exp.add_argument("log", help="a run directory (containing log.mcap) or an .mcap file")
+    exp.add_argument("--csv", action="store_true", default=True, help="CSV output (the only format; default)")
+    exp.add_argument("--out", default=None, help="output directory (default: next to the log)")
+    exp.set_defaults(func=_cmd_log_export)
+    stk = lgs.add_parser("sticks", help="turn a run's pilot inputs into a replayable stick CSV",
+                         description="Write the pilot's νʳ of a run as normalized sticks (t_s, roll, pitch, thrust; "
+                                     "roll/pitch in [-1, 1] = ±max tilt, thrust in [0, 1] of 4 C_T Ω̄²).")
+    stk.add_argument("log", help="a run directory (containing log.mcap) or an .mcap file")
+    stk.add_argument("--out", required=True, help="CSV file to write")
+    stk.add_argument("--max-tilt-deg", type=float, default=25.0, help="full-stick tilt, degrees (default 25)")
+    stk.set_defaults(func=_cmd_log_sticks)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    level = logging.WARNING - 10 * min(args.verbose, 2)
+    logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    if getattr(args, "steps", None) is not None and args.steps < 1:
+        parser.error("--steps must be >= 1")
+    try:
+        return int(args.func(args))
+    except KeyboardInterrupt:
+        print("minmpc: interrupted", file=sys.stderr)
+        return EXIT_RUN_FAILED
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,84 @@
+"""The ``minmpc`` command line, run as a real process."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from minmpc.cli import build_parser, main
+
+
+def _minmpc(*args: str, cwd: Path) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "minmpc", *args], cwd=cwd, capture_output=True, text=True,
+                          timeout=300)
+
+
+def test_help_explains_units_and_defaults(capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["scenario", "run", "--help"])
+    assert e.value.code == 0
+    out = capsys.readouterr().out
+    assert "15 ms" in out and "--no-blend" in out and "λ = 1 − 1e-4" in out
+    with pytest.raises(SystemExit):
+        main(["bench", "--help"])
+    out = capsys.readouterr().out
+    assert "default 1333" in out and "ms" in out
+
+
+def test_scenario_run_json_summary(tmp_path):
+    out = tmp_path / "run"
+    p = _minmpc("scenario", "run", "helix-novice", "--inproc", "--out", str(out), "--json", "--steps", "40",
+                "--no-deadline", cwd=tmp_path)
+    assert p.returncode == 0, p.stderr
+    s = json.loads(p.stdout)
+    assert s["steps"] == 40 and s["pilot"] == "novice" and s["outcome"] == "completed"
+    assert json.loads((out / "summary.json").read_text()) == s
+    assert (out / "log.mcap").stat().st_size > 0
+    # CSV export of the same run
+    e = _minmpc("log", "export", str(out), "--csv", cwd=tmp_path)
+    assert e.returncode == 0, e.stderr
+    assert len((out / "steps.csv").read_text().splitlines()) == 41
+
+
+def test_bad_scenario_file_names_the_field(tmp_path):
+    bad = tmp_path / "bad.toml"
+    src = (Path(__file__).parents[1] / "sim" / "scenarios" / "helix-novice.toml").read_text()
+    bad.write_text(src.replace("radius_m = 1.0", "radius_m = -1.0", 1))
+    p = _minmpc("scenario", "run", str(bad), "--out", str(tmp_path / "o"), cwd=tmp_path)
+    assert p.returncode == 2
+    assert "[reference].radius_m must be > 0" in p.stderr
+    assert not (tmp_path / "o" / "summary.json").exists()
+
+
+def test_missing_scenario_is_reported(tmp_path):
+    p = _minmpc("scenario", "run", str(tmp_path / "nope.toml"), "--out", str(tmp_path / "o"), cwd=tmp_path)
+    assert p.returncode == 2 and "not found" in p.stderr
+
+
+def test_bench_reports_the_figures(tmp_path):
+    p = _minmpc("bench", "--steps", "30", "--json", cwd=tmp_path)
+    assert p.returncode == 0, p.stderr
+    r = json.loads(p.stdout)
+    assert (r["N"], r["nx"], r["nu"], r["steps"]) == (50, 16, 4, 30)
+    for key in ("rti_ms", "prep_ms", "feedback_ms"):
+        assert set(r[key]) == {"median", "p90", "p99", "max"}
+        assert 0 < r[key]["median"] <= r[key]["p90"] <= r[key]["p99"] <= r[key]["max"]
+    assert r["qp_iter"]["mean"] >= 1 and r["cpu"]
+
+
+def test_scenario_list_names_the_shipped_files(capsys):
+    assert main(["scenario", "list"]) == 0
+    out = capsys.readouterr().out
+    for name in ("helix-novice", "helix-experienced", "helix-replay"):
+        assert name in out
+
+
+def test_steps_must_be_positive():
+    with pytest.raises(SystemExit) as e:
+        main(["bench", "--steps", "0"])
+    assert e.value.code == 2
+    assert build_parser().prog == "minmpc"

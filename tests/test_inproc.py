@@ -1,0 +1,153 @@
+"""The paper's claims measured on the shipped scenarios (in-process closed loop).
+
+Runs use ``deadline_s = inf`` so that the figures do not depend on how busy
+the machine is (a slow step would otherwise be replaced by the previous
+stage-1 input, paper IV.D); timing is `minmpc bench`'s job, not a test's.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from minmpc.inproc import ClosedLoop, RunOptions, RunOutcome, run_scenario_inproc
+from minmpc.proto.logschema import validate_summary
+from minmpc.service.runlog import export_csv, read_steps, read_summary
+from minmpc.sim.scenario import builtin_scenario, load_scenario
+
+R = 0.175
+OMEGA_MAX, TAU_MAX = 0.09, 0.1285
+# Bounds are hard constraints of an interior-point QP at the shooting nodes
+# (tolerance 1e-6 in scaled units) and the plant integrates 1 ms sub-steps in
+# between: 1e-6 of the scaled range is the honest slack.
+BOUND_TOL = 1e-6
+
+
+def _run(tmp_path_factory, name: str, blend: bool):
+    out = tmp_path_factory.mktemp(f"{name}-{'blend' if blend else 'noblend'}")
+    res = run_scenario_inproc(load_scenario(builtin_scenario(name)), out,
+                              RunOptions(blend=blend, deadline_s=math.inf))
+    return res, out
+
+
+@pytest.fixture(scope="module")
+def novice(tmp_path_factory):
+    return _run(tmp_path_factory, "helix-novice", True)
+
+
+@pytest.fixture(scope="module")
+def experienced(tmp_path_factory):
+    return _run(tmp_path_factory, "helix-experienced", True)
+
+
+@pytest.fixture(scope="module")
+def novice_alone(tmp_path_factory):
+    return _run(tmp_path_factory, "helix-novice", False)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("which", ["novice", "experienced"])
+def test_mi_keeps_both_pilots_inside_the_tube(which, request):
+    res, out = request.getfixturevalue(which)
+    s = res.summary
+    print(f"{which}: max dev {s['max_deviation_m']:.4f} m, outside {s['fraction_outside_tube']:.4f}, "
+          f"clearance {s['min_obstacle_clearance_m']:.3f} m, lambda mean {s['lambda_mean']:.3f}")
+    assert res.outcome is RunOutcome.COMPLETED
+    assert s["steps"] == 1333
+    assert s["max_deviation_m"] <= 1.05 * R
+    assert s["fraction_outside_tube"] <= 0.02
+    assert not s["collided"]
+    assert s["min_obstacle_clearance_m"] > 0.0
+    assert 0.0 - BOUND_TOL <= s["rotor_speed_min_khz"] and s["rotor_speed_max_khz"] <= OMEGA_MAX + BOUND_TOL
+    assert s["torque_abs_max_nm"] <= TAU_MAX + 1e-12  # commands are clipped before they leave the controller
+    assert s["solver_failures"] == 0
+
+
+@pytest.mark.slow
+def test_novice_gets_clearly_less_authority(novice, experienced):
+    ln, le = novice[0].summary["lambda_mean"], experienced[0].summary["lambda_mean"]
+    print(f"lambda mean: novice {ln:.3f}, experienced {le:.3f}")
+    # "clearly below": measured 0.84 vs 0.99; a 0.05 margin is far above run-to-run noise (runs are deterministic)
+    assert ln < le - 0.05
+
+
+@pytest.mark.slow
+def test_novice_alone_leaves_the_tube(novice_alone, novice):
+    s = novice_alone[0].summary
+    print(f"novice alone: max dev {s['max_deviation_m']:.3f} m, outside {s['fraction_outside_tube']:.3f}")
+    assert not s["blend"]
+    assert s["lambda_mean"] == pytest.approx(1 - 1e-4)
+    assert s["max_deviation_m"] > R
+    assert s["fraction_outside_tube"] > 0.02
+    # and the assistance is what keeps it in: the same pilot with blending stays inside
+    assert novice[0].summary["max_deviation_m"] < s["max_deviation_m"]
+
+
+@pytest.mark.slow
+def test_mi_commands_follow_the_pilot_where_the_tube_is_far(experienced, novice):
+    # Figure used: over the steps with d_max <= r/2, the RMS difference between
+    # the MI controller's predicted stage-1 attitude and the pilot's (phi_h,
+    # theta_h), relative to the RMS of the pilot's attitude input itself.
+    for res, _ in (experienced, novice):
+        f = res.summary["follow"]
+        print(f"{res.summary['pilot']}: follow {f}")
+        assert f["steps"] > 0.5 * res.summary["steps"]
+        assert f["relative_attitude_diff"] < 0.25
+
+
+@pytest.mark.slow
+def test_outputs_are_complete_and_consistent(novice):
+    res, out = novice
+    s = json.loads((out / "summary.json").read_text())
+    validate_summary(s)
+    for key in ("pilot", "duration_s", "steps", "max_deviation_m", "fraction_outside_tube",
+                "min_obstacle_clearance_m", "collided", "lambda_mean", "lambda_min", "rotor_speed_max_khz",
+                "rotor_speed_min_khz", "torque_abs_max_nm", "rti_ms", "solver_failures", "overruns"):
+        assert key in s
+    assert set(s["rti_ms"]) == {"median", "p90", "p99", "max"}
+    steps = list(read_steps(out / "log.mcap"))
+    assert len(steps) == s["steps"]
+    assert read_summary(out / "log.mcap") == s
+    dev = np.array([m["deviation_m"] for m in steps])
+    assert dev.max() == pytest.approx(s["max_deviation_m"], rel=1e-12)
+    lam = np.array([m["blend"]["lambda"] for m in steps])
+    assert lam[0] == 0.5  # lambda = 0.5 at start (Table II text)
+    assert lam.mean() == pytest.approx(s["lambda_mean"], rel=1e-12)
+    files = export_csv(out / "log.mcap", out / "csv")
+    assert (out / "csv" / "steps.csv") in files
+    assert len((out / "csv" / "steps.csv").read_text().splitlines()) == s["steps"] + 1
+
+
+@pytest.mark.slow
+def test_replayed_sticks_reproduce_the_emulated_run(experienced, tmp_path):
+    """A second implementation of the pilot: the shipped stick file (recorded from
+    the experienced emulator) replayed through the same closed loop."""
+    res, out = experienced
+    rep = run_scenario_inproc(load_scenario(builtin_scenario("helix-replay")), tmp_path,
+                              RunOptions(deadline_s=math.inf))
+    a = np.array([r.xi[:3] for r in res.records])
+    b = np.array([r.xi[:3] for r in rep.records])
+    diff = float(np.abs(a - b).max())
+    print(f"replay vs emulator: max position difference {diff:.3e} m")
+    # The CSV stores repr() floats (exact) but sticks <-> attitude/thrust
+    # conversions round at 1 ulp; a stable closed loop keeps that at ~1e-14 m.
+    assert diff < 1e-9
+
+
+def test_first_steps_start_at_hover_and_lambda_initial(tmp_path):
+    sc = load_scenario(builtin_scenario("helix-experienced"))
+    res = ClosedLoop(sc, RunOptions(steps=5, deadline_s=math.inf)).run(tmp_path)
+    assert res.summary["steps"] == 5
+    assert res.records[0].lam == 0.5
+    np.testing.assert_allclose(res.records[0].xi[:3], sc.start_pos_m, atol=0)
+    assert all(r.qp_status == "ok" for r in res.records)
+
+
+def test_run_options_are_validated():
+    with pytest.raises(ValueError, match="RunOptions.no_blend_lambda"):
+        RunOptions(no_blend_lambda=1.0)
+    with pytest.raises(ValueError, match="RunOptions.steps"):
+        RunOptions(steps=0)
