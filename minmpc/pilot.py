@@ -5,8 +5,13 @@ through :class:`PilotCommand`.  Three pilots implement the :class:`Pilot`
 protocol:
 
 * :class:`EmulatedPilot` — a second NMPC (eq 12) with the same constraints
-  tracks the same reference; its predicted stage-1 φ, θ and Ω (eq 13) become
-  the stick inputs.  The thrust those Ω imply (eq 11a) maps back to
+  tracks the same reference; its predicted φ, θ and Ω (eq 13) become the stick
+  inputs.  Eq 13 takes stage 1; :attr:`PilotProfile.lead_stage` lets a profile
+  look further ahead, and both shipped profiles do (5 and 7 stages, 75 and
+  105 ms): with eq 9's rotor dynamics (time constant ≈ 0.57 s) the stage-1
+  attitude differs from the current one by < 1e-3 rad, so a stage-1 pilot
+  only ever asks for the attitude the vehicle already has and the MI
+  controller, tracking it, freezes the vehicle (docs/pilots.md has the figures).  The thrust those Ω imply (eq 11a) maps back to
   ``Ω_ss·1₄`` through Remark 1, exactly as a real thrust stick would, and the
   attitude goes through the same stick limits (maximum tilt).
 * profiles ``novice`` and ``experienced`` (:data:`PILOT_PROFILES`) differ in the
