@@ -90,7 +90,7 @@ class OcpSettings:
     max_consecutive_failures: int = 3
 
     def __post_init__(self) -> None:
-        if not (isinstance(self.horizon_steps, int) and self.horizon_steps >= 1):
+        if isinstance(self.horizon_steps, bool) or not (isinstance(self.horizon_steps, int) and self.horizon_steps >= 1):
             raise ValueError(f"OcpSettings.horizon_steps must be an integer >= 1, got {self.horizon_steps!r}")
         if not (math.isfinite(self.dt_s) and self.dt_s > 0):
             raise ValueError(f"OcpSettings.dt_s must be positive, got {self.dt_s!r}")
