@@ -94,14 +94,22 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-def _cmd_log_export(args: argparse.Namespace) -> int:
-    from minmpc.service.runlog import export_csv
-
-    src = Path(args.log)
+def _run_log(arg: str) -> Path | None:
+    """A run directory's ``log.mcap`` or the given .mcap file; None (reported) if missing."""
+    src = Path(arg)
     if src.is_dir():
         src = src / "log.mcap"
     if not src.is_file():
         print(f"minmpc: no log at {src}", file=sys.stderr)
+        return None
+    return src
+
+
+def _cmd_log_export(args: argparse.Namespace) -> int:
+    from minmpc.service.runlog import export_csv
+
+    src = _run_log(args.log)
+    if src is None:
         return EXIT_BAD_INPUT
     out = Path(args.out) if args.out else src.parent
     for p in export_csv(src, out):
@@ -116,11 +124,8 @@ def _cmd_log_sticks(args: argparse.Namespace) -> int:
     from minmpc.pilot import StickMapping, StickSample, write_stick_file
     from minmpc.service.runlog import read_steps
 
-    src = Path(args.log)
-    if src.is_dir():
-        src = src / "log.mcap"
-    if not src.is_file():
-        print(f"minmpc: no log at {src}", file=sys.stderr)
+    src = _run_log(args.log)
+    if src is None:
         return EXIT_BAD_INPUT
     mapping = StickMapping(QuadrotorParams(), _m.radians(args.max_tilt_deg))
     params = mapping.params

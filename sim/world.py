@@ -94,6 +94,16 @@ class Cylinder:
         return _out(outside + inside)
 
 
+def _set_corners(obj: object, owner: str) -> None:
+    """Validate and normalize ``obj.min_m < obj.max_m`` (frozen dataclass fields)."""
+    lo = _vec(owner, "min_m", obj.min_m, 3)  # type: ignore[attr-defined]
+    hi = _vec(owner, "max_m", obj.max_m, 3)  # type: ignore[attr-defined]
+    if not all(a < b for a, b in zip(lo, hi)):
+        raise ValueError(f"{owner}.min_m must be < {owner}.max_m component-wise, got {lo} and {hi}")
+    object.__setattr__(obj, "min_m", lo)
+    object.__setattr__(obj, "max_m", hi)
+
+
 @dataclass(frozen=True)
 class Box:
     """Solid axis-aligned box with corners ``min_m < max_m`` (component-wise, m, frame {I})."""
@@ -102,12 +112,7 @@ class Box:
     max_m: tuple[float, float, float]
 
     def __post_init__(self) -> None:
-        lo = _vec("Box", "min_m", self.min_m, 3)
-        hi = _vec("Box", "max_m", self.max_m, 3)
-        if not all(a < b for a, b in zip(lo, hi)):
-            raise ValueError(f"Box.min_m must be < Box.max_m component-wise, got {lo} and {hi}")
-        object.__setattr__(self, "min_m", lo)
-        object.__setattr__(self, "max_m", hi)
+        _set_corners(self, "Box")
 
     def signed_distance_m(self, p: np.ndarray) -> float | np.ndarray:
         """Exact Euclidean signed distance (m) of points (..., 3) to the solid; < 0 inside."""
@@ -128,12 +133,7 @@ class Arena:
     max_m: tuple[float, float, float]
 
     def __post_init__(self) -> None:
-        lo = _vec("Arena", "min_m", self.min_m, 3)
-        hi = _vec("Arena", "max_m", self.max_m, 3)
-        if not all(a < b for a, b in zip(lo, hi)):
-            raise ValueError(f"Arena.min_m must be < Arena.max_m component-wise, got {lo} and {hi}")
-        object.__setattr__(self, "min_m", lo)
-        object.__setattr__(self, "max_m", hi)
+        _set_corners(self, "Arena")
 
     def inner_distance_m(self, p: np.ndarray) -> float | np.ndarray:
         """Exact distance (m) of points (..., 3) to the nearest wall/floor/ceiling,
