@@ -1,1 +1,1 @@
-"""minmpc.proto"""
+"""minmpc.proto: MAVLink dialect (generated module), link, frame conversions, log/telemetry schemas."""
