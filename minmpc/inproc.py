@@ -30,11 +30,12 @@ from pathlib import Path
 import numpy as np
 
 from minmpc import __version__
-from minmpc.model import QuadrotorModel, StateIndex, hover_state
+from minmpc.model import QuadrotorModel, hover_state
 from minmpc.ocp import OcpSettings
 from minmpc.pilot import PILOT_PROFILES, EmulatedPilot, Pilot, ReplayPilot, StickMapping
 from minmpc.service.blender import BlenderSettings, PhBlender
 from minmpc.service.controller import MiSettings, MixedInitiativeController
+from minmpc.service.mistep import BlendMode, MiStep
 from minmpc.service.runlog import RunLogWriter
 from minmpc.sim.plant import QuadrotorPlant
 from minmpc.sim.scenario import Scenario
@@ -115,6 +116,8 @@ class ClosedLoop:
         self.controller = MixedInitiativeController(self.model, self.mi_settings).build()
         self.pilot = make_pilot(scenario, self.model, self.mi_settings.ocp)
         self.blender = PhBlender(self.blender_settings)
+        self.stepper = MiStep(self.controller, self.blender, scenario.reference, scenario.world,
+                              BlendMode(options.blend, options.no_blend_lambda))
 
     @property
     def dt_s(self) -> float:
@@ -126,9 +129,8 @@ class ClosedLoop:
         steps = opt.steps or int(round(sc.duration_s / dt))
         xi0 = hover_state(self.model.params, np.array(sc.start_pos_m))
         plant = QuadrotorPlant(self.model, xi0, dt, opt.plant_dt_s)
-        self.controller.initialize(xi0)
+        self.stepper.reset(xi0)
         self.pilot.reset(0.0, xi0)
-        self.blender.reset()
         writer = None
         log_path = None
         if out_dir is not None and opt.write_log:
@@ -143,37 +145,20 @@ class ClosedLoop:
         try:
             for k in range(steps):
                 t = k * dt
-                prep_s = self.controller.prepare()
-                ref_h = sc.reference.horizon(t, N + 1, dt)
-                if k == 0:
-                    b = self.blender.initial()
-                else:
-                    b = self.blender.step(self.controller.predicted_positions(), ref_h)
-                lam, oml = (b.lam, b.one_minus_lam) if opt.blend else (opt.no_blend_lambda, 1 - opt.no_blend_lambda)
+                self.stepper.prepare(t)
                 xi = plant.state
-                cmd = self.pilot.command(t, xi)
-                nu = cmd.nu_ref()
-                res = self.controller.feedback(xi, lam, ref_h, nu, prep_s=prep_s, one_minus_lam=oml)
-                x1 = res.x_pred[1]
-                mi1 = np.concatenate([x1[[StateIndex.ROLL, StateIndex.PITCH]], x1[StateIndex.OMEGA]])
-                check = sc.world.check(xi[StateIndex.POS])
-                c = self.controller.counters
-                rec = StepRecord(t_s=t, xi=xi, ref_pos_m=ref_h[0], pilot_nu=nu, tau_nm=res.tau_nm.copy(),
-                                 mi_stage1=mi1, lam=lam, d_res_m=b.d_res_m, d_max_m=b.d_max_m, d_sat_m=b.d_sat_m,
-                                 prep_s=res.prep_s, feedback_s=res.feedback_s, qp_status=res.status.value,
-                                 qp_iter=res.qp_iter, failures=c.solver_failures, overruns=c.overruns,
-                                 clearance_m=check.clearance_m, collided=check.collided)
+                nu = self.pilot.command(t, xi).nu_ref()
+                res, rec = self.stepper.feedback(t, xi, nu)
                 records.append(rec)
                 if writer is not None:
                     writer.write_step(step_message(k, rec))
-                if check.collided:
-                    log.warning("collision at t=%.3f s (obstacle %d, clearance %.3f m)", t,
-                                check.obstacle_index, check.clearance_m)
+                if rec.collided:
+                    log.warning("collision at t=%.3f s (clearance %.3f m)", t, rec.clearance_m)
                     if opt.stop_on_collision:
                         outcome = RunOutcome.COLLISION
                         break
                 plant.advance(res.tau_nm)
-                self.controller.shift()
+                self.stepper.advance()
         except KeyboardInterrupt:
             outcome = RunOutcome.INTERRUPTED
             log.warning("interrupted after %d steps", len(records))

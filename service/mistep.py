@@ -1,0 +1,118 @@
+"""One mixed-initiative step, the same in process and in the SITL service.
+
+The order is the paper's (Fig. 1) and the RTI scheme's:
+
+1. :meth:`MiStep.prepare` — preparation phase of the MI NMPC (linearize at the
+   shifted previous solution) and the PH blender (eqs 5-8 on that shifted
+   prediction against the reference at t_k .. t_k+N_b).  Needs neither the
+   newest state nor the newest pilot input, so it runs *before* they arrive.
+2. :meth:`MiStep.feedback` — the newest state ξ_k and the pilot's νʳ go into
+   the QP; returns the command and the step's :class:`StepRecord`.
+3. :meth:`MiStep.advance` — shift the iterate for the next sample.
+
+Settings that the service may change live (blender parameters, "no blend")
+are applied at the next :meth:`prepare`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from minmpc.model import StateIndex
+from minmpc.ocp import RtiResult
+from minmpc.service.blender import BlenderSettings, BlendResult, PhBlender
+from minmpc.service.controller import MixedInitiativeController
+from minmpc.sim.reference import Reference
+from minmpc.sim.world import World
+from minmpc.summary import StepRecord
+
+
+@dataclass(frozen=True)
+class BlendMode:
+    """``blend`` False fixes λ = ``no_blend_lambda`` (the pilot alone through the controller)."""
+
+    blend: bool = True
+    no_blend_lambda: float = 1.0 - 1e-4
+
+    def __post_init__(self) -> None:
+        if not (0.0 < self.no_blend_lambda < 1.0):
+            raise ValueError("BlendMode.no_blend_lambda must lie strictly inside (0, 1)")
+
+
+class MiStep:
+    """Controller + blender + reference + world, stepped at Δt."""
+
+    def __init__(self, controller: MixedInitiativeController, blender: PhBlender, reference: Reference,
+                 world: World, mode: BlendMode = BlendMode()) -> None:
+        self.controller = controller
+        self.blender = blender
+        self.reference = reference
+        self.world = world
+        self.mode = mode
+        self._k = 0
+        self._prep_s = 0.0
+        self._blend: BlendResult | None = None
+        self._ref_h: np.ndarray | None = None
+
+    @property
+    def dt_s(self) -> float:
+        return self.controller.settings.ocp.dt_s
+
+    @property
+    def horizon_steps(self) -> int:
+        return self.controller.horizon_steps
+
+    def reset(self, xi0: np.ndarray, k0: int = 0) -> None:
+        """Start (or restart) at state ``xi0`` (16,), step ``k0``."""
+        self.controller.initialize(xi0)
+        self.blender.reset()
+        self._k = k0
+        self._blend = None
+
+    def set_blender(self, settings: BlenderSettings) -> None:
+        settings.validate_horizon(self.horizon_steps)
+        self.blender.settings = settings
+
+    def prepare(self, t_s: float) -> None:
+        """Preparation phase for the sample at ``t_s``."""
+        self._prep_s = self.controller.prepare()
+        self._ref_h = self.reference.horizon(t_s, self.horizon_steps + 1, self.dt_s)
+        if self._k == 0:  # no previous solution yet: λ = λ_initial (Table II text)
+            self._blend = self.blender.initial()
+        else:
+            self._blend = self.blender.step(self.controller.predicted_positions(), self._ref_h)
+
+    def feedback(self, t_s: float, xi: np.ndarray, nu_ref: np.ndarray) -> tuple[RtiResult, StepRecord]:
+        """Feedback phase with the newest state ``xi`` (16,) and pilot νʳ (6,)."""
+        if self._ref_h is None or self._blend is None:
+            raise RuntimeError("MiStep.feedback() before prepare()")
+        b = self._blend
+        if self.mode.blend:
+            lam, oml = b.lam, b.one_minus_lam
+        else:
+            lam, oml = self.mode.no_blend_lambda, 1.0 - self.mode.no_blend_lambda
+        res = self.controller.feedback(xi, lam, self._ref_h, nu_ref, prep_s=self._prep_s, one_minus_lam=oml)
+        x1 = res.x_pred[1]
+        mi1 = np.concatenate([x1[[StateIndex.ROLL, StateIndex.PITCH]], x1[StateIndex.OMEGA]])
+        check = self.world.check(np.asarray(xi)[StateIndex.POS])
+        c = self.controller.counters
+        rec = StepRecord(t_s=t_s, xi=np.array(xi, float), ref_pos_m=self._ref_h[0].copy(),
+                         pilot_nu=np.array(nu_ref, float), tau_nm=res.tau_nm.copy(), mi_stage1=mi1, lam=lam,
+                         d_res_m=b.d_res_m, d_max_m=b.d_max_m, d_sat_m=b.d_sat_m, prep_s=res.prep_s,
+                         feedback_s=res.feedback_s, qp_status=res.status.value, qp_iter=res.qp_iter,
+                         failures=c.solver_failures, overruns=c.overruns, clearance_m=check.clearance_m,
+                         collided=check.collided)
+        return res, rec
+
+    def advance(self) -> None:
+        """Shift the iterate; the next :meth:`prepare` is for step k + 1."""
+        self.controller.shift()
+        self._k += 1
+        self._ref_h = None
+
+    @property
+    def reference_horizon(self) -> np.ndarray | None:
+        """ηʳ over the horizon of the prepared step, (N+1, 3) m."""
+        return self._ref_h
