@@ -52,6 +52,10 @@ def rotation_zyx(roll: float, pitch: float, yaw: float) -> np.ndarray:
 def euler_zyx(R: np.ndarray) -> tuple[float, float, float]:
     """(roll, pitch, yaw) of a rotation matrix, ZYX, pitch in [−π/2, π/2]."""
     pitch = -math.asin(max(-1.0, min(1.0, float(R[2, 0]))))
+    if math.hypot(float(R[0, 0]), float(R[1, 0])) < 1e-8:
+        # gimbal lock (cos pitch ~ 0): only roll -/+ yaw is defined; put it all in roll, yaw = 0
+        sp = 1.0 if R[2, 0] < 0 else -1.0
+        return math.atan2(sp * float(R[0, 1]), float(R[1, 1])), pitch, 0.0
     roll = math.atan2(float(R[2, 1]), float(R[2, 2]))
     yaw = math.atan2(float(R[1, 0]), float(R[0, 0]))
     return roll, pitch, yaw
@@ -180,6 +184,24 @@ def ned_to_state(s: NedState) -> np.ndarray:
 __all__ = [
     "NedState", "T_ENU_NED", "T_FLU_FRD", "T_FRD_FLU", "T_NED_ENU", "euler_enu_flu_to_ned_frd",
     "euler_ned_frd_to_enu_flu", "euler_zyx", "ned_to_state", "pos_enu_to_ned", "pos_ned_to_enu",
-    "quat_from_rotation", "rotation_from_quat", "rotation_zyx", "state_to_ned", "vec_flu_to_frd",
+    "quat_from_rotation", "rotation_from_quat", "rotation_zyx", "state_from_telemetry", "state_to_ned", "vec_flu_to_frd",
     "vec_frd_to_flu",
 ]
+
+
+def state_from_telemetry(pos_ned_m: np.ndarray, vel_ned_mps: np.ndarray, euler_ned_rad: np.ndarray,
+                         rate_frd_radps: np.ndarray, omega_khz: np.ndarray) -> np.ndarray:
+    """ξ (16,) ENU/FLU from what a ground station receives (LOCAL_POSITION_NED, ATTITUDE, rotor speeds).
+
+    The body velocity is the NED velocity rotated into the body: v_frd = R_ned_frdᵀ v_ned.
+    """
+    R = rotation_zyx(*(float(a) for a in euler_ned_rad))
+    v_frd = R.T @ np.asarray(vel_ned_mps, float)
+    R_enu_flu = T_ENU_NED @ R @ T_FRD_FLU
+    xi = np.zeros(NX)
+    xi[StateIndex.POS] = pos_ned_to_enu(pos_ned_m)
+    xi[StateIndex.EULER] = euler_zyx(R_enu_flu)
+    xi[StateIndex.VEL_BODY] = vec_frd_to_flu(v_frd)
+    xi[StateIndex.RATE_BODY] = vec_frd_to_flu(rate_frd_radps)
+    xi[StateIndex.OMEGA] = np.asarray(omega_khz, float)
+    return xi

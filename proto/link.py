@@ -152,11 +152,23 @@ class MavlinkUdp:
                 self.counters.bad_frames += 1
                 self.counters.reject("parse")
                 log.debug("bad frame from %s: %s", addr, exc)
-                continue
+                msgs = []
+            # A frame never spans datagrams: drop a truncated tail so that it
+            # cannot swallow the start of the next datagram.
+            if self.mav.buf_len() > 0:
+                self.counters.bad_frames += 1
+                self.counters.reject("truncated")
+            self.mav.buf, self.mav.buf_index = bytearray(), 0
+            self.mav.expected_length = mavlink.HEADER_LEN_V1 + 2
             for m in msgs:
                 if m.get_type() == "BAD_DATA":
                     self.counters.bad_frames += 1
                     self.counters.reject("bad_data")
+                    continue
+                if isinstance(m, mavlink.MAVLink_unknown):
+                    # no CRC extra for an unknown id: the bytes are unverified
+                    self.counters.bad_frames += 1
+                    self.counters.reject("unknown_msgid")
                     continue
                 self.counters.frames_ok += 1
                 if self.url.mode == "udpin":
