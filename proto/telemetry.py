@@ -14,7 +14,7 @@ Payloads are compact UTF-8 JSON objects (Zenoh encoding
 time [s]) and ``"step"`` (controller step index), followed by the topic's fields,
 units in the names. Positions are in the model frame (ENU, z up).
 
-The source of truth is ``proto/zenoh/telemetry.schema.json`` (JSON Schema draft
+The source of truth is ``proto/schemas/telemetry.schema.json`` (JSON Schema draft
 2020-12): one definition per topic under ``$defs`` and a top-level ``oneOf`` over
 them (the ``schema`` constant picks the branch). :func:`encode` and
 :func:`decode` validate against it; JSON has no NaN/inf, and both reject them.
@@ -126,8 +126,8 @@ def schema_name(topic: str) -> str:
 
 @cache
 def schema_bytes() -> bytes:
-    """The raw bytes of ``proto/zenoh/telemetry.schema.json``."""
-    return (files("minmpc.proto") / "zenoh" / SCHEMA_RESOURCE).read_bytes()
+    """The raw bytes of ``proto/schemas/telemetry.schema.json``."""
+    return (files("minmpc.proto.schemas") / SCHEMA_RESOURCE).read_bytes()
 
 
 def load_schema() -> dict[str, Any]:
