@@ -53,6 +53,19 @@ def _cmd_scenario_run(args: argparse.Namespace) -> int:
     except ScenarioError as exc:
         print(f"minmpc: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    if args.sitl:
+        from minmpc.sitl import SitlError, SitlOptions, run_scenario_sitl
+
+        try:
+            summary = run_scenario_sitl(sc.path, Path(args.out), SitlOptions(
+                realtime=args.realtime, blend=not args.no_blend, steps=args.steps))
+        except SitlError as exc:
+            print(f"minmpc: SITL run failed: {exc}", file=sys.stderr)
+            return EXIT_RUN_FAILED
+        print(json.dumps(summary, indent=2) if args.json else
+              f"{sc.name} (SITL): {summary['outcome']}; {summary['steps']} steps, max deviation "
+              f"{summary['max_deviation_m']:.3f} m, lambda mean {summary['lambda_mean']:.3f}; wrote {args.out}")
+        return EXIT_OK if summary["outcome"] == "completed" else EXIT_RUN_FAILED
     deadline = math.inf if args.no_deadline else None
     opts = RunOptions(blend=not args.no_blend, steps=args.steps, deadline_s=deadline,
                       stop_on_collision=not args.continue_after_collision)
@@ -147,6 +160,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)")
     sub = parser.add_subparsers(dest="command", required=True)
 
+    for name, what in (("sim", "the quadrotor simulator process (MAVLink, lockstep or real time)"),
+                       ("service", "the controller daemon (ground-station link, simulator link, Zenoh)"),
+                       ("pilot", "the joystick-bridge pilot process (emulator or replay -> MANUAL_CONTROL)")):
+        sub.add_parser(name, help=f"{what}; see 'minmpc {name} --help'", add_help=False)
     sc = sub.add_parser("scenario", help="run or list scenarios")
     scs = sc.add_subparsers(dest="scenario_command", required=True)
     run = scs.add_parser(
@@ -157,6 +174,11 @@ def build_parser() -> argparse.ArgumentParser:
     mode = run.add_mutually_exclusive_group()
     mode.add_argument("--inproc", action="store_true", default=True,
                       help="plant, pilot, controller and blender in this one process (default)")
+    mode.add_argument("--sitl", action="store_true",
+                      help="simulator, service and pilot as three processes talking MAVLink 2 on 127.0.0.1 "
+                           "(lockstep unless --realtime)")
+    run.add_argument("--realtime", action="store_true",
+                     help="with --sitl: wall-clock simulator and 50 Hz pilot instead of lockstep")
     run.add_argument("--out", required=True, help="output directory (created if missing)")
     run.add_argument("--json", action="store_true", help="print summary.json to stdout")
     run.add_argument("--no-blend", action="store_true",
@@ -198,7 +220,20 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+# Process subcommands own their full argument parsers (and --help).
+PROCESS_COMMANDS = {
+    "sim": "minmpc.sim.simproc",
+    "service": "minmpc.service.daemon",
+    "pilot": "minmpc.pilotproc",
+}
+
+
 def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] in PROCESS_COMMANDS:
+        import importlib
+
+        return int(importlib.import_module(PROCESS_COMMANDS[argv[0]]).main(argv[1:]))
     parser = build_parser()
     args = parser.parse_args(argv)
     level = logging.WARNING - 10 * min(args.verbose, 2)

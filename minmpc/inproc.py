@@ -32,7 +32,8 @@ import numpy as np
 from minmpc import __version__
 from minmpc.model import QuadrotorModel, hover_state
 from minmpc.ocp import OcpSettings
-from minmpc.pilot import PILOT_PROFILES, EmulatedPilot, Pilot, ReplayPilot, StickMapping
+from minmpc.pilot import PILOT_PROFILES, EmulatedPilot, Pilot, PilotCommand, ReplayPilot, StickMapping
+from minmpc.proto.manual import decode_manual_control, encode_manual_control
 from minmpc.service.blender import BlenderSettings, PhBlender
 from minmpc.service.controller import MiSettings, MixedInitiativeController
 from minmpc.service.mistep import BlendMode, MiStep
@@ -59,7 +60,10 @@ class RunOptions:
     the number of controller steps (default duration / Δt); ``deadline_s``:
     RTI overrun deadline (default: the scenario's, else Δt; ``math.inf`` for
     runs that must not depend on the machine's speed); ``stop_on_collision``;
-    ``write_log``: the MCAP step log (off for benchmarks that only need times).
+    ``write_log``: the MCAP step log (off for benchmarks that only need times);
+    ``wire_sticks``: pass the pilot's sticks through MANUAL_CONTROL's integer
+    encoding (1/1000 of full stick), as a SITL run does, so the two can be
+    compared to the precision of the rest of the wire (float32).
     """
 
     blend: bool = True
@@ -70,6 +74,7 @@ class RunOptions:
     stop_on_collision: bool = True
     write_log: bool = True
     validate_log: bool = False
+    wire_sticks: bool = False
 
     def __post_init__(self) -> None:
         if not (0.0 < self.no_blend_lambda < 1.0):
@@ -115,6 +120,7 @@ class ClosedLoop:
         self.blender_settings.validate_horizon(self.mi_settings.ocp.horizon_steps)
         self.controller = MixedInitiativeController(self.model, self.mi_settings).build()
         self.pilot = make_pilot(scenario, self.model, self.mi_settings.ocp)
+        self.sticks = StickMapping(self.model.params, math.radians(scenario.pilot.max_tilt_deg))
         self.blender = PhBlender(self.blender_settings)
         self.stepper = MiStep(self.controller, self.blender, scenario.reference, scenario.world,
                               BlendMode(options.blend, options.no_blend_lambda))
@@ -122,6 +128,12 @@ class ClosedLoop:
     @property
     def dt_s(self) -> float:
         return self.mi_settings.ocp.dt_s
+
+    def _through_wire(self, cmd: PilotCommand) -> PilotCommand:
+        m = self.sticks
+        st = m.to_sticks(cmd.roll_rad, cmd.pitch_rad, cmd.thrust_n_for(m.params))
+        x, y, z, r = encode_manual_control(st)
+        return m.to_command(decode_manual_control(x, y, z, r, st).sticks)
 
     def run(self, out_dir: Path | None = None) -> RunResult:
         sc, opt = self.scenario, self.options
@@ -147,7 +159,10 @@ class ClosedLoop:
                 t = k * dt
                 self.stepper.prepare(t)
                 xi = plant.state
-                nu = self.pilot.command(t, xi).nu_ref()
+                cmd = self.pilot.command(t, xi)
+                if opt.wire_sticks:
+                    cmd = self._through_wire(cmd)
+                nu = cmd.nu_ref()
                 res, rec = self.stepper.feedback(t, xi, nu)
                 records.append(rec)
                 if writer is not None:

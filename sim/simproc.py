@@ -57,7 +57,7 @@ Sent (once a peer is known):
   obstacle_index (-1 = arena), clearance (m, negative = penetration), x, y, z
   NED)`` once, then ``MINMPC_SIM_STATUS`` COLLIDED 3 times 10 ms apart; exit 3.
 * at the end (``steps`` = round(duration / period), ``--steps`` overrides):
-  the final state (ODOMETRY, ROTOR_SPEED), then ``MINMPC_SIM_STATUS`` FINISHED
+  ``MINMPC_SIM_STATUS`` FINISHED (the state at t = duration is not published)
   3 times 10 ms apart; exit 0.
 
 Sim time is ``step * round(period_s * 1e6)`` µs exactly (no accumulated
@@ -496,8 +496,8 @@ class Simulator:
                         np.round(self.plant.state[StateIndex.POS], 3).tolist())
             return SimOutcome.COLLIDED
         if self.step >= self.n_steps:
-            self._send(self.state_messages(None))
-            self.counters.states_published += 1
+            # The state at t = duration is not published: no command is wanted for
+            # it, and an in-process run of n steps records states 0..n-1 too.
             self._terminal(mavlink.MINMPC_SIM_STATE_FINISHED)
             log.info("finished: %d steps, sim time %.3f s", self.step, self.time_usec * 1e-6)
             return SimOutcome.FINISHED

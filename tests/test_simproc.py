@@ -335,12 +335,17 @@ def test_lockstep_finishes_after_steps(run_sim):
     st, peer = run_sim(steps=5)
     peer.heartbeat()
     odo, _, _ = peer.recv_state()
-    for _ in range(5):
+    for _ in range(4):
         peer.command(odo.time_usec, [hover_c()] * 4)
         odo, rot, status = peer.recv_state()
-    assert odo.time_usec == 5 * PERIOD_US and status.state == S.MINMPC_SIM_STATE_FINISHED and status.step == 5
-    rest = [m for m in peer.drain(0.2) if m.get_type() == "MINMPC_SIM_STATUS"]
-    assert [m.state for m in rest] == [S.MINMPC_SIM_STATE_FINISHED] * 2  # 3 in total
+    assert odo.time_usec == 4 * PERIOD_US and status.state == S.MINMPC_SIM_STATE_RUNNING
+    peer.command(odo.time_usec, [hover_c()] * 4)
+    # after the last step no state is published (no command is wanted for t = duration): only FINISHED
+    rest = peer.drain(0.3)
+    assert not [m for m in rest if m.get_type() == "ODOMETRY"]
+    fin = [m for m in rest if m.get_type() == "MINMPC_SIM_STATUS"]
+    assert [m.state for m in fin] == [S.MINMPC_SIM_STATE_FINISHED] * 3
+    assert fin[0].step == 5 and fin[0].time_usec == 5 * PERIOD_US
     assert st.join() is SimOutcome.FINISHED
 
 
@@ -423,10 +428,13 @@ def test_process_runs_to_finished(tmp_path):
     try:
         peer.heartbeat()
         odo, _, _ = peer.recv_state(5.0)
-        for _ in range(10):
+        for _ in range(9):
             peer.command(odo.time_usec, [hover_c()] * 4)
             odo, _, status = peer.recv_state()
-        assert status.state == S.MINMPC_SIM_STATE_FINISHED and odo.time_usec == 10 * PERIOD_US
+        assert status.state == S.MINMPC_SIM_STATE_RUNNING and odo.time_usec == 9 * PERIOD_US
+        peer.command(odo.time_usec, [hover_c()] * 4)
+        fin = [m for m in peer.drain(0.5) if m.get_type() == "MINMPC_SIM_STATUS"]
+        assert fin and fin[0].state == S.MINMPC_SIM_STATE_FINISHED and fin[0].step == 10
         assert proc.wait(5.0) == EXIT_OK
         assert "finished: 10 steps" in err.read_text()
     finally:

@@ -1,0 +1,146 @@
+"""SITL scenario runs: simulator, service and pilot as three processes on loopback.
+
+``minmpc scenario run PATH --sitl --out DIR`` starts
+
+* ``minmpc sim PATH --link udpin:127.0.0.1:<sim>`` (lockstep by default),
+* ``minmpc service --scenario PATH --gcs udpin:127.0.0.1:<gcs> --sim udpout:127.0.0.1:<sim>
+  --lockstep-pilot --exit-with-sim --arm --out DIR --zenoh-listen tcp/127.0.0.1:<zenoh>``,
+* ``minmpc pilot --gcs udpout:127.0.0.1:<gcs> --scenario PATH --lockstep``,
+
+on free ports, waits for the service to finish (it exits when the simulator
+reports FINISHED or COLLIDED), then stops the others with SIGINT.  A child
+that exits early fails the run with a message naming it; nothing waits
+without a timeout.  The service writes the same ``summary.json`` and
+``log.mcap`` as an in-process run.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+log = logging.getLogger(__name__)
+
+
+class SitlError(RuntimeError):
+    """A SITL process failed or the run timed out."""
+
+
+def free_port(kind: int = socket.SOCK_DGRAM) -> int:
+    """A currently free 127.0.0.1 port for UDP (default) or TCP."""
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@dataclass(frozen=True)
+class SitlOptions:
+    realtime: bool = False
+    blend: bool = True
+    timeout_s: float = 900.0
+    zenoh: bool = True
+    vehicle: str = "quad1"
+    steps: int | None = None
+
+
+@dataclass
+class _Child:
+    name: str
+    proc: subprocess.Popen
+    log_path: Path
+
+
+def _spawn(name: str, args: list[str], out_dir: Path) -> _Child:
+    log_path = out_dir / f"{name}.log"
+    f = log_path.open("w")
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen([sys.executable, "-m", "minmpc", *args], stdout=f, stderr=subprocess.STDOUT,
+                            stdin=subprocess.DEVNULL, env=env)
+    f.close()
+    return _Child(name, proc, log_path)
+
+
+def _tail(path: Path, n: int = 15) -> str:
+    try:
+        return "\n".join(path.read_text(errors="replace").splitlines()[-n:])
+    except OSError:
+        return ""
+
+
+def _stop(children: list[_Child], grace_s: float = 10.0) -> None:
+    for c in children:
+        if c.proc.poll() is None:
+            c.proc.send_signal(signal.SIGINT)
+    deadline = time.monotonic() + grace_s
+    for c in children:
+        try:
+            c.proc.wait(max(0.1, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            log.warning("%s did not stop on SIGINT; killing it", c.name)
+            c.proc.kill()
+            c.proc.wait(5)
+
+
+def run_scenario_sitl(scenario: Path, out_dir: Path, options: SitlOptions = SitlOptions()) -> dict:
+    """Run one scenario as three processes; returns the service's summary dict."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    sim_port, gcs_port = free_port(), free_port()
+    zenoh_port = free_port(socket.SOCK_STREAM)
+    sc = str(scenario)
+    sim_args = ["sim", sc, "--link", f"udpin:127.0.0.1:{sim_port}"] + (["--realtime"] if options.realtime else [])
+    if options.steps is not None:
+        sim_args += ["--steps", str(options.steps)]
+    svc_args = ["service", "--scenario", sc, "--gcs", f"udpin:127.0.0.1:{gcs_port}",
+                "--sim", f"udpout:127.0.0.1:{sim_port}", "--exit-with-sim", "--arm", "--out", str(out_dir),
+                "--vehicle", options.vehicle]
+    if not options.realtime:
+        svc_args.append("--lockstep-pilot")
+    if not options.blend:
+        svc_args.append("--no-blend")
+    if options.zenoh:
+        svc_args += ["--zenoh-listen", f"tcp/127.0.0.1:{zenoh_port}"]
+    else:
+        svc_args.append("--no-zenoh")
+    pilot_args = ["pilot", "--gcs", f"udpout:127.0.0.1:{gcs_port}", "--scenario", sc]
+    if not options.realtime:
+        pilot_args.append("--lockstep")
+    children: list[_Child] = []
+    t0 = time.monotonic()
+    try:
+        children.append(_spawn("sim", sim_args, out_dir))
+        children.append(_spawn("service", svc_args, out_dir))
+        children.append(_spawn("pilot", pilot_args, out_dir))
+        service = children[1]
+        while True:
+            rc = service.proc.poll()
+            if rc is not None:
+                break
+            for c in (children[0], children[2]):
+                crc = c.proc.poll()
+                # the simulator exits by itself at the end of the scenario; anything else is a failure
+                if crc is not None and not (c.name == "sim" and crc in (0, 3)):
+                    raise SitlError(f"{c.name} exited with status {crc} before the service finished; "
+                                    f"last lines of {c.log_path}:\n{_tail(c.log_path)}")
+            if time.monotonic() - t0 > options.timeout_s:
+                raise SitlError(f"SITL run did not finish within {options.timeout_s:.0f} s")
+            time.sleep(0.05)
+        if rc not in (0, 3):
+            raise SitlError(f"service exited with status {rc}; last lines of {service.log_path}:\n"
+                            f"{_tail(service.log_path)}")
+    finally:
+        _stop(children)
+    summary_path = out_dir / "summary.json"
+    if not summary_path.exists():
+        raise SitlError(f"the service wrote no {summary_path}")
+    summary = json.loads(summary_path.read_text())
+    summary["realtime_factor"] = summary["duration_s"] / (time.monotonic() - t0)
+    summary_path.write_text(json.dumps(summary, indent=2) + "\n")
+    return summary

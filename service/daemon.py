@@ -1,0 +1,466 @@
+"""``minmpc service`` — the mixed-initiative controller daemon.
+
+Two MAVLink 2 endpoints (UDP, 127.0.0.1 by default):
+
+* the **ground-station link** (``--gcs``, default ``udpin:127.0.0.1:14550``, the
+  port QGroundControl and MAVProxy use): the service is a vehicle there —
+  HEARTBEAT, commands, parameters, TIMESYNC, telemetry streams — and takes
+  pilot input as MANUAL_CONTROL or RC_CHANNELS_OVERRIDE (:mod:`service.gcs`);
+* the **simulator link** (``--sim``, default ``udpout:127.0.0.1:14560``): ODOMETRY
+  and MINMPC_ROTOR_SPEED in, HIL_ACTUATOR_CONTROLS out (:mod:`sim.simproc`).
+
+Every controller period the loop runs the shared :class:`~minmpc.service.mistep.MiStep`:
+preparation (and the PH blender) *before* the newest state arrives, feedback
+when it does, then the command goes out.  A command is only ever computed from
+a state that just arrived; if the state is older than one period when the
+command leaves (real time), the command is still sent but flagged
+``stale_state`` in telemetry and counted.
+
+With ``--lockstep-pilot`` the service waits, after publishing the state of
+step k on the ground-station link, for the pilot's MANUAL_CONTROL before the
+feedback phase: this is how a SITL scenario run keeps the pilot process in
+step with simulated time (see docs/sitl.md).
+
+Telemetry goes to Zenoh (:mod:`service.telemetry`) and, with ``--out DIR``, to
+the same MCAP step log and summary.json as an in-process run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import math
+import signal
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from minmpc import __version__
+from minmpc.model import QuadrotorModel
+from minmpc.pilot import StickMapping
+from minmpc.proto import mavlink_minmpc as mav
+from minmpc.proto.frames import NedState, ned_to_state
+from minmpc.proto.link import MavlinkUdp
+from minmpc.service.blender import PhBlender
+from minmpc.service.controller import MiSettings, MixedInitiativeController
+from minmpc.service.gcs import ArmEvent, GroundStationLink, ManualInputEvent, ParamChangedEvent
+from minmpc.service.mistep import BlendMode, MiStep
+from minmpc.service.params import ParamTable
+from minmpc.service.runlog import RunLogWriter
+from minmpc.sim.scenario import Scenario, ScenarioError, builtin_scenario, list_builtin_scenarios, load_scenario
+from minmpc.summary import StepRecord, step_message, summarize
+
+log = logging.getLogger("minmpc.service")
+
+QP_STATUS_CODES = {"ok": 0, "qp_failed": 1, "nan": 2, "overrun": 3}
+EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_COLLIDED = 0, 1, 2, 3
+
+
+@dataclass(frozen=True)
+class ServiceSettings:
+    """How the daemon runs (see ``minmpc service --help`` for units and defaults)."""
+
+    gcs_url: str = "udpin:127.0.0.1:14550"
+    sim_url: str = "udpout:127.0.0.1:14560"
+    vehicle: str = "quad1"
+    sysid: int = 1
+    lockstep_pilot: bool = False
+    pilot_timeout_s: float = 5.0
+    exit_with_sim: bool = False
+    arm_on_start: bool = False
+    out_dir: Path | None = None
+    zenoh: bool = True
+    zenoh_config: Path | None = None
+    zenoh_listen: str | None = None
+    zenoh_connect: tuple[str, ...] = ()
+    sim_timeout_s: float = 30.0
+
+    def __post_init__(self) -> None:
+        if not (1 <= self.sysid <= 255):
+            raise ValueError(f"ServiceSettings.sysid must be 1..255, got {self.sysid}")
+        if not (self.pilot_timeout_s > 0):
+            raise ValueError("ServiceSettings.pilot_timeout_s must be positive")
+        if not (self.sim_timeout_s > 0):
+            raise ValueError("ServiceSettings.sim_timeout_s must be positive")
+
+
+class _StateAssembler:
+    """Pairs ODOMETRY and MINMPC_ROTOR_SPEED of the same ``time_usec`` into one ξ."""
+
+    def __init__(self) -> None:
+        self._odo: dict[int, object] = {}
+        self._rot: dict[int, object] = {}
+        self.rejected = 0
+
+    def add(self, m) -> tuple[int, np.ndarray] | None:
+        t = int(m.time_usec)
+        if m.get_type() == "ODOMETRY":
+            if m.frame_id != mav.MAV_FRAME_LOCAL_NED or m.child_frame_id != mav.MAV_FRAME_BODY_FRD:
+                self.rejected += 1
+                log.warning("ODOMETRY with frame %d/%d ignored (expected LOCAL_NED/BODY_FRD)",
+                            m.frame_id, m.child_frame_id)
+                return None
+            self._odo[t] = m
+        else:
+            self._rot[t] = m
+        if t in self._odo and t in self._rot:
+            o, r = self._odo.pop(t), self._rot.pop(t)
+            for d in (self._odo, self._rot):  # older halves will never be completed
+                for old in [k for k in d if k < t]:
+                    del d[old]
+            vals = [o.x, o.y, o.z, *o.q, o.vx, o.vy, o.vz, o.rollspeed, o.pitchspeed, o.yawspeed, *r.omega_khz]
+            if not all(math.isfinite(v) for v in vals):
+                self.rejected += 1
+                log.warning("non-finite state at t=%d us rejected", t)
+                return None
+            try:
+                xi = ned_to_state(NedState(
+                    pos_ned_m=(o.x, o.y, o.z), q_ned_frd=tuple(o.q), euler_ned_rad=(0.0, 0.0, 0.0),
+                    vel_frd_mps=(o.vx, o.vy, o.vz), rate_frd_radps=(o.rollspeed, o.pitchspeed, o.yawspeed),
+                    omega_khz=tuple(r.omega_khz)))
+            except ValueError as exc:
+                self.rejected += 1
+                log.warning("state at t=%d us rejected: %s", t, exc)
+                return None
+            return t, xi
+        return None
+
+
+class ControlService:
+    """configure (settings, scenario) -> :meth:`run` until stopped or the simulator finishes."""
+
+    def __init__(self, scenario: Scenario, settings: ServiceSettings = ServiceSettings(),
+                 model: QuadrotorModel | None = None) -> None:
+        self.scenario = scenario
+        self.settings = settings
+        self.model = model or QuadrotorModel()
+        self.params = ParamTable(horizon_steps=MiSettings().ocp.horizon_steps)
+        self._apply_scenario_overrides()
+        self._params_version = self.params.version
+        self.mapping = StickMapping(self.model.params, math.radians(self.params.get("MI_MAX_TILT")))
+        deadline = self.params.get("MI_DEADLINE_MS") / 1000.0
+        if settings.lockstep_pilot:
+            deadline = math.inf  # simulated time waits for us: a slow step is not late
+        mi = MiSettings()
+        self.mi_settings = dataclasses.replace(mi, ocp=dataclasses.replace(mi.ocp, deadline_s=deadline))
+        self.controller = MixedInitiativeController(self.model, self.mi_settings).build()
+        self.blender = PhBlender(self.params.blender_settings())
+        self.stepper = MiStep(self.controller, self.blender, scenario.reference, scenario.world, self._blend_mode())
+        self.gcs = GroundStationLink(settings.gcs_url, self.params, self.mapping, sysid=settings.sysid, compid=1)
+        self.sim = MavlinkUdp(settings.sim_url, source_system=settings.sysid, source_component=1)
+        self.telemetry = None
+        if settings.zenoh:
+            from minmpc.service.telemetry import TelemetryPublisher, load_zenoh_config
+
+            cfg = load_zenoh_config(settings.zenoh_config, settings.zenoh_listen, list(settings.zenoh_connect))
+            self.telemetry = TelemetryPublisher(cfg, settings.vehicle, config_provider=self.params.as_dict)
+        self.armed = settings.arm_on_start
+        self.gcs.set_armed(self.armed)
+        self.records: list[StepRecord] = []
+        self.stale_commands = 0
+        self.pilot_timeouts = 0
+        self.outcome = "interrupted"
+        self._stop = False
+        self._assembler = _StateAssembler()
+        self._last_cmd: tuple[int, object] | None = None
+        self._last_state_t: int | None = None
+        self._writer: RunLogWriter | None = None
+
+    # ------------------------------------------------------------ settings
+    def _apply_scenario_overrides(self) -> None:
+        names = {"radius_m": "MI_R", "virtual_horizon": "MI_NB", "mu1": "MI_MU1", "mu2": "MI_MU2",
+                 "theta2": "MI_THETA2", "zeta": "MI_ZETA", "lambda_initial": "MI_LAMBDA0"}
+        wanted = {names[k]: v for k, v in self.scenario.blender_overrides().items()}
+        wanted["MI_MAX_TILT"] = self.scenario.pilot.max_tilt_deg
+        for name, value in wanted.items():
+            res = self.params.set(name, value)
+            if not res.accepted:
+                raise ValueError(f"{self.scenario.path.name}: {res.message}")
+
+    def _blend_mode(self) -> BlendMode:
+        return BlendMode(blend=not bool(self.params.get("MI_NO_BLEND")),
+                         no_blend_lambda=float(self.params.get("MI_NOBLEND_LAM")))
+
+    def _apply_params_if_changed(self) -> None:
+        """Parameters set over MAVLink take effect here, at the next preparation phase."""
+        if self.params.version == self._params_version:
+            return
+        self._params_version = self.params.version
+        self.stepper.set_blender(self.params.blender_settings())
+        self.stepper.mode = self._blend_mode()
+        self.mapping = StickMapping(self.model.params, math.radians(self.params.get("MI_MAX_TILT")))
+        self.gcs.mapping = self.mapping
+        log.info("parameters applied (version %d)", self._params_version)
+
+    def stop(self, *_: object) -> None:
+        self._stop = True
+
+    # ---------------------------------------------------------------- loop
+    def _handle_gcs_events(self, events: list) -> bool:
+        got_input = False
+        for ev in events:
+            if isinstance(ev, ArmEvent):
+                self.armed = ev.armed
+                log.info("%s by ground station", "armed" if ev.armed else "disarmed")
+            elif isinstance(ev, ManualInputEvent):
+                got_input = True
+            elif isinstance(ev, ParamChangedEvent):
+                log.info("param %s = %g", ev.name, ev.value)
+        return got_input
+
+    def _wait_pilot_input(self) -> None:
+        deadline = time.monotonic() + self.settings.pilot_timeout_s
+        while not self._stop:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                self.pilot_timeouts += 1
+                log.warning("no pilot input within %.1f s in lockstep; using the last sticks",
+                            self.settings.pilot_timeout_s)
+                self.gcs.statustext(mav.MAV_SEVERITY_WARNING, "minmpc: pilot input timeout (lockstep)")
+                return
+            if self._handle_gcs_events(self.gcs.poll(min(left, 0.05))):
+                return
+
+    def _send_command(self, t_us: int, tau_nm: np.ndarray) -> None:
+        controls = [0.0] * 16
+        tau_max = self.model.params.tau_max_nm
+        for i in range(4):
+            controls[i] = float(tau_nm[i] / tau_max)
+        mode = mav.MAV_MODE_FLAG_SAFETY_ARMED if self.armed else 0
+        flags = mav.HIL_ACTUATOR_CONTROLS_FLAGS_LOCKSTEP if self.settings.lockstep_pilot else 0
+        msg = self.sim.mav.hil_actuator_controls_encode(t_us, controls, mode, flags)
+        self._last_cmd = (t_us, msg)
+        self.sim.send(msg)
+
+    def _on_state(self, t_us: int, xi: np.ndarray) -> None:
+        arrived = time.monotonic()
+        t_s = t_us * 1e-6
+        dt = self.stepper.dt_s
+        if self._last_state_t is None:
+            self.stepper.reset(xi, k0=int(round(t_s / dt)))
+            self.stepper.prepare(t_s)
+        self._last_state_t = t_us
+        if self.settings.lockstep_pilot:
+            self._handle_gcs_events(self.gcs.poll(0.0))  # inputs of earlier steps are not this step's
+            self.gcs.publish(t_s, xi, self._blend_payload(), self._solver_payload(), self.armed,
+                             len(self.records), tau_nm=self._last_tau(), force_all=True)
+            self._wait_pilot_input()
+        sticks = self.gcs.sticks()
+        nu = self.mapping.to_command(sticks).nu_ref()
+        res, rec = self.stepper.feedback(t_s, xi, nu)
+        self._send_command(t_us, res.tau_nm)
+        stale = (time.monotonic() - arrived) > dt and not self.settings.lockstep_pilot
+        if stale:
+            self.stale_commands += 1
+            log.warning("command for t=%.3f s left %.1f ms after its state", t_s,
+                        1e3 * (time.monotonic() - arrived))
+        self.records.append(rec)
+        k = len(self.records) - 1
+        if self._writer is not None:
+            self._writer.write_step(step_message(k, rec))
+        self._publish_telemetry(k, rec, res, sticks, stale)
+        if not self.settings.lockstep_pilot:
+            self.gcs.publish(t_s, xi, self._blend_payload(), self._solver_payload(), self.armed, k,
+                             tau_nm=res.tau_nm)
+        self.stepper.advance()
+        self._apply_params_if_changed()
+        self.stepper.prepare(t_s + dt)  # preparation for the next sample, before its state arrives
+
+    def _last_tau(self) -> np.ndarray:
+        if self.records:
+            return self.records[-1].tau_nm
+        return np.full(4, self.model.params.tau_hover_nm)
+
+    def _blend_payload(self) -> dict:
+        if not self.records:
+            return {"lambda": self.params.get("MI_LAMBDA0"), "d_res_m": 0.0, "d_max_m": 0.0, "d_sat_m": 0.0}
+        r = self.records[-1]
+        return {"lambda": r.lam, "d_res_m": r.d_res_m, "d_max_m": r.d_max_m, "d_sat_m": r.d_sat_m}
+
+    def _solver_payload(self) -> dict:
+        if not self.records:
+            return {"prep_us": 0, "feedback_us": 0, "total_us": 0, "qp_status": "ok", "qp_iter": 0,
+                    "failures": 0, "overruns": 0}
+        r = self.records[-1]
+        return {"prep_us": int(r.prep_s * 1e6), "feedback_us": int(r.feedback_s * 1e6),
+                "total_us": int((r.prep_s + r.feedback_s) * 1e6), "qp_status": r.qp_status,
+                "qp_iter": int(r.qp_iter), "failures": int(r.failures), "overruns": int(r.overruns)}
+
+    def _publish_telemetry(self, k: int, rec: StepRecord, res, sticks, stale: bool) -> None:
+        if self.telemetry is None:
+            return
+        base = {"t_s": rec.t_s, "step": k}
+        xi = rec.xi
+        tel = self.telemetry
+        tel.publish("state", {**base, "pos_m": xi[0:3].tolist(), "euler_rad": xi[3:6].tolist(),
+                              "vel_body_mps": xi[6:9].tolist(), "rate_body_radps": xi[9:12].tolist(),
+                              "omega_khz": xi[12:16].tolist()})
+        tel.publish("pilot", {**base, "roll_rad": float(rec.pilot_nu[0]), "pitch_rad": float(rec.pilot_nu[1]),
+                              "omega_khz": float(rec.pilot_nu[2]),
+                              "sticks": {"roll": sticks.roll, "pitch": sticks.pitch, "thrust": sticks.thrust},
+                              "input_age_s": float(min(self.gcs.input_age_s(), 1e9))})
+        tel.publish("command", {**base, "tau_nm": rec.tau_nm.tolist(), "mi_roll_rad": float(rec.mi_stage1[0]),
+                                "mi_pitch_rad": float(rec.mi_stage1[1]), "mi_omega_khz": rec.mi_stage1[2:].tolist(),
+                                "stale_state": bool(stale)})
+        tel.publish("blend", {**base, "lambda": rec.lam, "d_res_m": rec.d_res_m, "d_max_m": rec.d_max_m,
+                              "d_sat_m": rec.d_sat_m})
+        tel.publish("solver", {**base, **self._solver_payload()})
+        tel.publish("prediction", {**base, "pos_m": res.x_pred[:, 0:3].tolist()})
+        href = self.stepper.reference_horizon
+        if href is not None:
+            tel.publish("reference", {**base, "pos_m": href.tolist()})
+
+    def run(self) -> int:
+        s = self.settings
+        if s.out_dir is not None:
+            s.out_dir.mkdir(parents=True, exist_ok=True)
+            self._writer = RunLogWriter(s.out_dir / "log.mcap", validate=False, metadata={
+                "scenario": self.scenario.name, "mode": "sitl", "minmpc_version": __version__,
+                "gcs": s.gcs_url, "sim": s.sim_url})
+        log.info("minmpc service: ground station %s (port %d), simulator %s, vehicle %s", s.gcs_url,
+                 self.gcs.port, s.sim_url, s.vehicle)
+        t_wall = time.perf_counter()
+        last_sim_rx = time.monotonic()
+        last_sim_hb = 0.0
+        code = EXIT_OK
+        try:
+            while not self._stop:
+                now = time.monotonic()
+                self.gcs.tick()
+                self._handle_gcs_events(self.gcs.poll(0.0))
+                if now - last_sim_hb >= 1.0:
+                    self.sim.send(self.sim.mav.heartbeat_encode(mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_GENERIC,
+                                                                0, 0, mav.MAV_STATE_ACTIVE))
+                    last_sim_hb = now
+                if s.lockstep_pilot and not self.gcs.connected:
+                    # lockstep: the pilot must see state 0 too, so wait for a ground station first
+                    self._handle_gcs_events(self.gcs.poll(0.01))
+                    continue
+                m = self.sim.recv(0.005, ("ODOMETRY", "MINMPC_ROTOR_SPEED", "MINMPC_SIM_STATUS",
+                                          "MINMPC_COLLISION"))
+                if m is None:
+                    if s.exit_with_sim and time.monotonic() - last_sim_rx > s.sim_timeout_s:
+                        log.error("no message from the simulator for %.0f s", s.sim_timeout_s)
+                        self.outcome = "interrupted"
+                        code = EXIT_FAILED
+                        break
+                    continue
+                last_sim_rx = time.monotonic()
+                mt = m.get_type()
+                if mt in ("ODOMETRY", "MINMPC_ROTOR_SPEED"):
+                    t_us = int(m.time_usec)
+                    if self._last_state_t is not None and t_us <= self._last_state_t:
+                        if self._last_cmd is not None and t_us == self._last_cmd[0] and mt == "ODOMETRY":
+                            self.sim.send(self._last_cmd[1])  # the simulator re-sent: our command was lost
+                        continue
+                    got = self._assembler.add(m)
+                    if got is not None:
+                        self._on_state(*got)
+                elif mt == "MINMPC_COLLISION":
+                    log.warning("simulator reports a collision at t=%.3f s (obstacle %d)", m.time_usec * 1e-6,
+                                m.obstacle_index)
+                    self.gcs.statustext(mav.MAV_SEVERITY_CRITICAL, "minmpc: collision")
+                elif mt == "MINMPC_SIM_STATUS":
+                    if m.state == mav.MINMPC_SIM_STATE_FINISHED and s.exit_with_sim:
+                        self.outcome = "completed"
+                        break
+                    if m.state == mav.MINMPC_SIM_STATE_COLLIDED and s.exit_with_sim:
+                        self.outcome = "collision"
+                        code = EXIT_COLLIDED
+                        break
+        finally:
+            wall = time.perf_counter() - t_wall
+            self._finish(wall)
+        return code
+
+    def _finish(self, wall_s: float) -> None:
+        summary = None
+        if self.records:
+            summary = summarize(self.records, pilot=self.scenario.pilot.profile, scenario=self.scenario.name,
+                                mode="sitl", blend=self.stepper.mode.blend,
+                                tube_radius_m=self.stepper.blender.settings.radius_m, wall_s=wall_s)
+            summary["outcome"] = self.outcome
+        if self._writer is not None:
+            if summary is not None:
+                self._writer.write_summary(summary)
+            self._writer.close()
+        if summary is not None and self.settings.out_dir is not None:
+            (self.settings.out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        if self.telemetry is not None:
+            self.telemetry.close()
+        self.gcs.close()
+        self.sim.close()
+        log.info("service stopped after %d steps (%s)", len(self.records), self.outcome)
+
+
+def _resolve(arg: str) -> Path:
+    p = Path(arg)
+    if not p.exists() and arg.removesuffix(".toml") in list_builtin_scenarios():
+        return builtin_scenario(arg)
+    return p
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="minmpc service",
+        description="The mixed-initiative controller daemon: MAVLink vehicle on the ground-station link, "
+                    "rotor commands to the simulator, telemetry on Zenoh. Δt = 15 ms, N = 50; frames on the "
+                    "wire NED/FRD, rotor speeds kHz, torques N·m.")
+    p.add_argument("--scenario", default="helix-novice",
+                   help="scenario whose reference, world and blender settings to use (file or built-in name; "
+                        "default helix-novice)")
+    p.add_argument("--gcs", default="udpin:127.0.0.1:14550",
+                   help="ground-station link URL (default udpin:127.0.0.1:14550, QGroundControl's port)")
+    p.add_argument("--sim", default="udpout:127.0.0.1:14560", help="simulator link URL (default udpout:127.0.0.1:14560)")
+    p.add_argument("--vehicle", default="quad1", help="vehicle id in Zenoh keys minmpc/<vehicle>/... (default quad1)")
+    p.add_argument("--sysid", type=int, default=1, help="MAVLink system id of the vehicle (default 1; compid 1)")
+    p.add_argument("--lockstep-pilot", action="store_true",
+                   help="after each state, wait for the pilot's MANUAL_CONTROL before the feedback phase "
+                        "(SITL scenario runs; default: use the latest input, real time)")
+    p.add_argument("--pilot-timeout-s", type=float, default=5.0,
+                   help="lockstep: seconds to wait for pilot input before using the last sticks (default 5)")
+    p.add_argument("--exit-with-sim", action="store_true",
+                   help="exit when the simulator reports FINISHED or COLLIDED (scenario runs)")
+    p.add_argument("--arm", action="store_true", help="start armed (default: wait for an arm command)")
+    p.add_argument("--no-blend", action="store_true", help="start with MI_NO_BLEND = 1 (λ fixed near 1)")
+    p.add_argument("--out", default=None, help="write log.mcap and summary.json here")
+    p.add_argument("--no-zenoh", action="store_true", help="do not publish telemetry on Zenoh")
+    p.add_argument("--zenoh-config", default=None,
+                   help="Zenoh JSON5 config (default: the shipped peer-mode config, multicast off, tcp/127.0.0.1:7447)")
+    p.add_argument("--zenoh-listen", default=None, help="override the Zenoh listen endpoint, e.g. tcp/127.0.0.1:7447")
+    p.add_argument("--zenoh-connect", action="append", default=[], help="Zenoh endpoint to connect to (repeatable)")
+    p.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.WARNING - 10 * min(args.verbose, 2),
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        scenario = load_scenario(_resolve(args.scenario))
+        settings = ServiceSettings(gcs_url=args.gcs, sim_url=args.sim, vehicle=args.vehicle, sysid=args.sysid,
+                                   lockstep_pilot=args.lockstep_pilot, pilot_timeout_s=args.pilot_timeout_s,
+                                   exit_with_sim=args.exit_with_sim, arm_on_start=args.arm,
+                                   out_dir=Path(args.out) if args.out else None, zenoh=not args.no_zenoh,
+                                   zenoh_config=Path(args.zenoh_config) if args.zenoh_config else None,
+                                   zenoh_listen=args.zenoh_listen, zenoh_connect=tuple(args.zenoh_connect))
+        service = ControlService(scenario, settings)
+        if args.no_blend:
+            service.params.set("MI_NO_BLEND", 1)
+            service._apply_params_if_changed()
+    except (ScenarioError, ValueError, OSError) as exc:
+        print(f"minmpc service: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    signal.signal(signal.SIGINT, service.stop)
+    signal.signal(signal.SIGTERM, service.stop)
+    return service.run()
+
+
+if __name__ == "__main__":
+    sys.exit(main())
