@@ -26,6 +26,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 log = logging.getLogger(__name__)
 
@@ -43,12 +44,20 @@ def free_port(kind: int = socket.SOCK_DGRAM) -> int:
 
 @dataclass(frozen=True)
 class SitlOptions:
+    """``realtime``: wall-clock simulator and 50 Hz pilot (default lockstep); ``blend``: False runs
+    the service with MI_NO_BLEND = 1; ``timeout_s`` bounds the whole run; ``zenoh_port``: the
+    service's Zenoh listen port on 127.0.0.1 (default: a free one); ``steps``: override the
+    scenario's duration; ``on_started``: called with the children {name: Popen} once all
+    three are started (tests use it to inject faults)."""
+
     realtime: bool = False
     blend: bool = True
     timeout_s: float = 900.0
     zenoh: bool = True
+    zenoh_port: int | None = None
     vehicle: str = "quad1"
     steps: int | None = None
+    on_started: Callable[[dict[str, subprocess.Popen]], None] | None = None
 
 
 @dataclass
@@ -93,7 +102,7 @@ def run_scenario_sitl(scenario: Path, out_dir: Path, options: SitlOptions = Sitl
     """Run one scenario as three processes; returns the service's summary dict."""
     out_dir.mkdir(parents=True, exist_ok=True)
     sim_port, gcs_port = free_port(), free_port()
-    zenoh_port = free_port(socket.SOCK_STREAM)
+    zenoh_port = options.zenoh_port or free_port(socket.SOCK_STREAM)
     sc = str(scenario)
     sim_args = ["sim", sc, "--link", f"udpin:127.0.0.1:{sim_port}"] + (["--realtime"] if options.realtime else [])
     if options.steps is not None:
@@ -118,6 +127,9 @@ def run_scenario_sitl(scenario: Path, out_dir: Path, options: SitlOptions = Sitl
         children.append(_spawn("sim", sim_args, out_dir))
         children.append(_spawn("service", svc_args, out_dir))
         children.append(_spawn("pilot", pilot_args, out_dir))
+        (out_dir / "sitl-pids.json").write_text(json.dumps({c.name: c.proc.pid for c in children}) + "\n")
+        if options.on_started is not None:
+            options.on_started({c.name: c.proc for c in children})
         service = children[1]
         while True:
             rc = service.proc.poll()

@@ -1,0 +1,169 @@
+"""SITL scenario runs: three real processes on 127.0.0.1 (simulator, service, pilot)."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from minmpc.inproc import ClosedLoop, RunOptions
+from minmpc.service.runlog import read_steps, read_summary
+from minmpc.sim.scenario import builtin_scenario, load_scenario
+from minmpc.sitl import SitlError, SitlOptions, free_port, run_scenario_sitl
+
+STEPS = 200
+TIMING_FIELDS = ("prep_ms", "feedback_ms", "total_ms")
+
+
+def _without_timing(msg: dict) -> dict:
+    m = json.loads(json.dumps(msg))
+    for k in TIMING_FIELDS:
+        m["solver"].pop(k)
+    return m
+
+
+@pytest.fixture(scope="module")
+def sitl_runs(tmp_path_factory):
+    scenario = builtin_scenario("helix-novice")
+    a = tmp_path_factory.mktemp("sitl-a")
+    b = tmp_path_factory.mktemp("sitl-b")
+    sa = run_scenario_sitl(scenario, a, SitlOptions(steps=STEPS, zenoh=False))
+    sb = run_scenario_sitl(scenario, b, SitlOptions(steps=STEPS, zenoh=False))
+    return (a, sa), (b, sb)
+
+
+def test_lockstep_run_completes_and_writes_the_inproc_outputs(sitl_runs):
+    (a, s), _ = sitl_runs
+    assert s["outcome"] == "completed" and s["mode"] == "sitl" and s["steps"] == STEPS
+    assert read_summary(a / "log.mcap")["steps"] == STEPS
+    assert len(list(read_steps(a / "log.mcap"))) == STEPS
+    for name in ("sim.log", "service.log", "pilot.log"):
+        assert (a / name).exists()
+
+
+def test_lockstep_is_deterministic(sitl_runs):
+    (a, _), (b, _) = sitl_runs
+    la = [_without_timing(m) for m in read_steps(a / "log.mcap")]
+    lb = [_without_timing(m) for m in read_steps(b / "log.mcap")]
+    # Everything but the wall-clock solver timings is bit-identical: simulated
+    # time, not the machine's load, drives every process.
+    assert la == lb
+
+
+def test_lockstep_agrees_with_inproc(sitl_runs, tmp_path):
+    (a, _), _ = sitl_runs
+    sitl = list(read_steps(a / "log.mcap"))
+    loop = ClosedLoop(load_scenario(builtin_scenario("helix-novice")),
+                      RunOptions(steps=STEPS, deadline_s=math.inf, wire_sticks=True))
+    ref = loop.run(tmp_path).records
+    pos_s = np.array([m["pos_m"] for m in sitl])
+    pos_i = np.array([r.xi[:3] for r in ref])
+    lam_s = np.array([m["blend"]["lambda"] for m in sitl])
+    lam_i = np.array([r.lam for r in ref])
+    dpos, dlam = float(np.abs(pos_s - pos_i).max()), float(np.abs(lam_s - lam_i).max())
+    print(f"SITL vs in-process (sticks through MANUAL_CONTROL's encoding): max |Δp| = {dpos:.2e} m, "
+          f"max |Δλ| = {dlam:.2e}")
+    # The wire carries float32 (relative 6e-8) state and telemetry; over 200
+    # closed-loop steps that grew to 8e-8 m / 4e-7 when measured: 1e-6 m and
+    # 1e-5 leave margin without hiding a real divergence (sticks not quantized
+    # the same way already give 7e-4 m).
+    assert dpos < 1e-6
+    assert dlam < 1e-5
+
+
+def test_dead_child_fails_the_run_naming_it(tmp_path):
+    def kill_pilot(children):
+        threading.Timer(3.0, children["pilot"].kill).start()
+
+    t0 = time.monotonic()
+    with pytest.raises(SitlError, match="pilot exited with status -9"):
+        run_scenario_sitl(builtin_scenario("helix-novice"), tmp_path,
+                          SitlOptions(zenoh=False, on_started=kill_pilot, timeout_s=120))
+    assert time.monotonic() - t0 < 60
+    pids = json.loads((tmp_path / "sitl-pids.json").read_text())
+    for pid in pids.values():
+        assert not Path(f"/proc/{pid}").exists() or "zombie" in Path(f"/proc/{pid}/status").read_text().lower()
+
+
+def test_ctrl_c_stops_every_process(tmp_path):
+    out = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, "-m", "minmpc", "scenario", "run", "helix-novice", "--sitl",
+                             "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            if (out / "service.log").exists() and "steps" in (out / "sim.log").read_text() + "":
+                break
+            time.sleep(0.2)
+        time.sleep(3.0)  # flying
+        proc.send_signal(signal.SIGINT)
+        rc = proc.wait(30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert rc != 0
+    pids = json.loads((out / "sitl-pids.json").read_text())
+    time.sleep(0.5)
+    alive = [n for n, pid in pids.items() if Path(f"/proc/{pid}").exists()
+             and "zombie" not in Path(f"/proc/{pid}/status").read_text().lower()]
+    assert alive == []
+    # what was flown is kept: the service closed its log on SIGINT
+    assert len(list(read_steps(out / "log.mcap"))) > 0
+
+
+SUBSCRIBER = textwrap.dedent("""
+    import json, sys, time, zenoh
+    port, out = sys.argv[1], sys.argv[2]
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("scouting/gossip/enabled", "false")
+    conf.insert_json5("listen/endpoints", "[]")
+    conf.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+    with open(out, "w") as f, zenoh.open(conf) as s:
+        def on(sample):
+            f.write(json.dumps({"key": str(sample.key_expr), "payload": json.loads(sample.payload.to_bytes())}) + "\\n")
+            f.flush()
+        sub = s.declare_subscriber("minmpc/sitlq/telemetry/**", on)
+        t_end = time.monotonic() + float(sys.argv[3])
+        while time.monotonic() < t_end:
+            time.sleep(0.05)
+""")
+
+
+def test_zenoh_telemetry_seen_by_an_independent_subscriber(tmp_path):
+    port = free_port(socket.SOCK_STREAM)
+    script = tmp_path / "sub.py"
+    script.write_text(SUBSCRIBER)
+    got = tmp_path / "got.jsonl"
+    sub = subprocess.Popen([sys.executable, str(script), str(port), str(got), "90"])
+    try:
+        out = tmp_path / "run"
+        run_scenario_sitl(builtin_scenario("helix-novice"), out,
+                          SitlOptions(steps=400, zenoh_port=port, vehicle="sitlq"))
+    finally:
+        sub.send_signal(signal.SIGTERM)
+        sub.wait(10)
+    lines = [json.loads(x) for x in got.read_text().splitlines()]
+    keys = {x["key"] for x in lines}
+    for topic in ("state", "pilot", "command", "blend", "solver", "prediction", "reference"):
+        assert f"minmpc/sitlq/telemetry/{topic}" in keys
+    log = {m["step"]: m for m in read_steps(out / "log.mcap")}
+    blends = [x["payload"] for x in lines if x["key"].endswith("/blend")]
+    assert len(blends) > 100  # the subscriber joins while the service starts; later steps all arrive
+    for b in blends:
+        assert b["lambda"] == log[b["step"]]["blend"]["lambda"]
+    states = [x["payload"] for x in lines if x["key"].endswith("/state")]
+    for st in states[-20:]:
+        assert st["pos_m"] == log[st["step"]]["pos_m"]
