@@ -46,8 +46,8 @@ def free_port(kind: int = socket.SOCK_DGRAM) -> int:
 class SitlOptions:
     """``realtime``: wall-clock simulator and 50 Hz pilot (default lockstep); ``blend``: False runs
     the service with MI_NO_BLEND = 1; ``timeout_s`` bounds the whole run; ``zenoh_port``: the
-    service's Zenoh listen port on 127.0.0.1 (default: a free one); ``steps``: override the
-    scenario's duration; ``on_started``: called with the children {name: Popen} once all
+    service's Zenoh listen port on 127.0.0.1 (default: a free one); ``zenoh_connect``: endpoints the service connects to (a subscriber that listens);
+    ``steps``: override the scenario's duration; ``on_started``: called with the children {name: Popen} once all
     three are started (tests use it to inject faults)."""
 
     realtime: bool = False
@@ -55,6 +55,7 @@ class SitlOptions:
     timeout_s: float = 900.0
     zenoh: bool = True
     zenoh_port: int | None = None
+    zenoh_connect: tuple[str, ...] = ()
     vehicle: str = "quad1"
     steps: int | None = None
     on_started: Callable[[dict[str, subprocess.Popen]], None] | None = None
@@ -116,6 +117,8 @@ def run_scenario_sitl(scenario: Path, out_dir: Path, options: SitlOptions = Sitl
         svc_args.append("--no-blend")
     if options.zenoh:
         svc_args += ["--zenoh-listen", f"tcp/127.0.0.1:{zenoh_port}"]
+        for ep in options.zenoh_connect:
+            svc_args += ["--zenoh-connect", ep]
     else:
         svc_args.append("--no-zenoh")
     pilot_args = ["pilot", "--gcs", f"udpout:127.0.0.1:{gcs_port}", "--scenario", sc]

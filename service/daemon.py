@@ -170,6 +170,7 @@ class ControlService:
         self._last_cmd: tuple[int, object] | None = None
         self._last_state_t: int | None = None
         self._writer: RunLogWriter | None = None
+        self._warned_disarmed = False
 
     # ------------------------------------------------------------ settings
     def _apply_scenario_overrides(self) -> None:
@@ -205,6 +206,8 @@ class ControlService:
         got_input = False
         for ev in events:
             if isinstance(ev, ArmEvent):
+                if ev.armed and not self.armed:
+                    self._last_state_t = None  # restart the controller from the next state
                 self.armed = ev.armed
                 log.info("%s by ground station", "armed" if ev.armed else "disarmed")
             elif isinstance(ev, ManualInputEvent):
@@ -238,6 +241,16 @@ class ControlService:
         self.sim.send(msg)
 
     def _on_state(self, t_us: int, xi: np.ndarray) -> None:
+        if not self.armed:
+            # Disarmed: no rotor commands at all.  In real time the simulator then
+            # holds hover torque (its command-timeout failsafe); the controller
+            # restarts from the current state when armed.
+            if not self._warned_disarmed:
+                log.warning("disarmed: state received, no rotor commands sent until armed")
+                self._warned_disarmed = True
+            self.gcs.publish(t_us * 1e-6, xi, self._blend_payload(), self._solver_payload(), False,
+                             len(self.records), tau_nm=self._last_tau())
+            return
         arrived = time.monotonic()
         t_s = t_us * 1e-6
         dt = self.stepper.dt_s
@@ -354,7 +367,7 @@ class ControlService:
                 mt = m.get_type()
                 if mt in ("ODOMETRY", "MINMPC_ROTOR_SPEED"):
                     t_us = int(m.time_usec)
-                    if self._last_state_t is not None and t_us <= self._last_state_t:
+                    if self.armed and self._last_state_t is not None and t_us <= self._last_state_t:
                         if self._last_cmd is not None and t_us == self._last_cmd[0] and mt == "ODOMETRY":
                             self.sim.send(self._last_cmd[1])  # the simulator re-sent: our command was lost
                         continue

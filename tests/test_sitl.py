@@ -129,9 +129,12 @@ SUBSCRIBER = textwrap.dedent("""
     conf.insert_json5("mode", '"peer"')
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("scouting/gossip/enabled", "false")
-    conf.insert_json5("listen/endpoints", "[]")
-    conf.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+    # the subscriber listens and the service connects to it at start-up, so no
+    # message is lost to a connect-retry back-off
+    conf.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+    conf.insert_json5("connect/endpoints", "[]")
     with open(out, "w") as f, zenoh.open(conf) as s:
+        open(out + ".ready", "w").close()
         def on(sample):
             f.write(json.dumps({"key": str(sample.key_expr), "payload": json.loads(sample.payload.to_bytes())}) + "\\n")
             f.flush()
@@ -149,9 +152,12 @@ def test_zenoh_telemetry_seen_by_an_independent_subscriber(tmp_path):
     got = tmp_path / "got.jsonl"
     sub = subprocess.Popen([sys.executable, str(script), str(port), str(got), "90"])
     try:
+        deadline = time.monotonic() + 30
+        while not Path(str(got) + ".ready").exists() and time.monotonic() < deadline:
+            time.sleep(0.05)
         out = tmp_path / "run"
         run_scenario_sitl(builtin_scenario("helix-novice"), out,
-                          SitlOptions(steps=400, zenoh_port=port, vehicle="sitlq"))
+                          SitlOptions(steps=400, vehicle="sitlq", zenoh_connect=(f"tcp/127.0.0.1:{port}",)))
     finally:
         sub.send_signal(signal.SIGTERM)
         sub.wait(10)
@@ -161,7 +167,7 @@ def test_zenoh_telemetry_seen_by_an_independent_subscriber(tmp_path):
         assert f"minmpc/sitlq/telemetry/{topic}" in keys
     log = {m["step"]: m for m in read_steps(out / "log.mcap")}
     blends = [x["payload"] for x in lines if x["key"].endswith("/blend")]
-    assert len(blends) > 100  # the subscriber joins while the service starts; later steps all arrive
+    assert len(blends) >= 390  # DROP congestion control may lose a few under load, never most
     for b in blends:
         assert b["lambda"] == log[b["step"]]["blend"]["lambda"]
     states = [x["payload"] for x in lines if x["key"].endswith("/state")]

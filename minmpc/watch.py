@@ -1,0 +1,92 @@
+"""``minmpc watch`` — print a running service's Zenoh telemetry as JSON lines.
+
+An independent subscriber (peer mode, no router): it connects to the
+service's Zenoh endpoint (default ``tcp/127.0.0.1:7447``, the shipped
+config's listen endpoint), subscribes to ``minmpc/<vehicle>/telemetry/**``
+and writes one line per sample: ``{"key": ..., "payload": {...}}``.  With
+``--config`` it also prints the service's live parameters (queryable
+``minmpc/<vehicle>/config``) and exits.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import threading
+
+from minmpc.proto.telemetry import config_key, telemetry_wildcard, validate_vehicle
+
+
+def _session_config(connect: list[str], allow_remote: bool):
+    import zenoh
+
+    from minmpc.service.telemetry import is_loopback_endpoint
+
+    for ep in connect:
+        if not allow_remote and not is_loopback_endpoint(ep):
+            raise ValueError(f"{ep} is not a loopback endpoint; pass --allow-remote to use it")
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("scouting/gossip/enabled", "false")
+    conf.insert_json5("listen/endpoints", "[]")
+    conf.insert_json5("connect/endpoints", json.dumps(connect))
+    return conf
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="minmpc watch", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--vehicle", default="quad1", help="vehicle id (default quad1)")
+    p.add_argument("--connect", action="append", default=None,
+                   help="Zenoh endpoint of the service (default tcp/127.0.0.1:7447; repeatable)")
+    p.add_argument("--topic", default=None, help="only this topic (state, pilot, command, blend, solver, ...)")
+    p.add_argument("--count", type=int, default=0, help="stop after this many samples (default 0 = until Ctrl-C)")
+    p.add_argument("--config", action="store_true", help="print the live parameters and exit")
+    p.add_argument("--timeout-s", type=float, default=10.0, help="--config: query timeout, s (default 10)")
+    p.add_argument("--allow-remote", action="store_true", help="allow non-loopback endpoints")
+    args = p.parse_args(argv)
+    import zenoh
+
+    try:
+        vehicle = validate_vehicle(args.vehicle)
+        conf = _session_config(args.connect or ["tcp/127.0.0.1:7447"], args.allow_remote)
+    except ValueError as exc:
+        print(f"minmpc watch: {exc}", file=sys.stderr)
+        return 2
+    done = threading.Event()
+    signal.signal(signal.SIGINT, lambda *_: done.set())
+    signal.signal(signal.SIGTERM, lambda *_: done.set())
+    with zenoh.open(conf) as session:
+        if args.config:
+            for reply in session.get(config_key(vehicle), timeout=args.timeout_s):
+                if reply.ok is not None:
+                    print(json.dumps(json.loads(reply.ok.payload.to_bytes())))
+                    return 0
+            print(f"minmpc watch: no reply from {config_key(vehicle)}", file=sys.stderr)
+            return 1
+        n = 0
+        lock = threading.Lock()
+        key = telemetry_wildcard(vehicle) if args.topic is None else f"minmpc/{vehicle}/telemetry/{args.topic}"
+
+        def on_sample(sample) -> None:
+            nonlocal n
+            with lock:
+                if done.is_set():
+                    return
+                line = {"key": str(sample.key_expr), "payload": json.loads(sample.payload.to_bytes())}
+                print(json.dumps(line), flush=True)
+                n += 1
+                if args.count and n >= args.count:
+                    done.set()
+
+        sub = session.declare_subscriber(key, on_sample)
+        done.wait()
+        sub.undeclare()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,289 @@
+"""A real third-party ground station drives the service: MAVSDK over loopback UDP.
+
+Processes, all on 127.0.0.1 (free ports picked per test, so runs can overlap):
+
+* ``minmpc service --gcs udpin:127.0.0.1:GCS --sim udpout:127.0.0.1:SIM --no-zenoh
+  --out DIR -v`` (a MAVLink vehicle on the ground-station link, sysid 1 compid 1);
+* ``minmpc sim helix-novice --link udpin:127.0.0.1:SIM --realtime --steps 4000``
+  (wall-clock simulator, 15 ms steps), started only once the vehicle is armed:
+  disarmed, the simulator applies zero torque and the vehicle would drop onto
+  the floor (a collision, exit 3) before anyone could arm it;
+* ``tests/helpers/mavsdk_client.py GCS``: MAVSDK (PyPI ``mavsdk`` 4.x, the
+  native C++ library through ctypes — no mavsdk_server, no gRPC port) with the
+  connection URL ``udpout://127.0.0.1:GCS``, in a process of its own so that a
+  hang in the C++ library can be bounded and killed.
+
+MAVSDK connects (HEARTBEAT discovery: autopilot GENERIC, vehicle MULTICOPTER),
+reads and sets a REAL32 and a bytewise INT32 parameter, sees a rejected set
+and an unknown name fail, lists all parameters, arms (COMMAND_ACK ACCEPTED and
+HEARTBEAT's SAFETY_ARMED seen by its telemetry), sends MANUAL_CONTROL through
+``set_manual_control_input`` and ``start_altitude_control`` (DO_SET_MODE),
+reads the service's LOCAL_POSITION_NED, and disarms.  What the service did
+with it is checked from its own records: the MCAP step log (the pilot's
+commanded attitude and rotor speed of every step) and summary.json (the tube
+radius the controller used).
+
+Loopback only: every URL names 127.0.0.1, and the second test runs the same
+session with all three processes inside a fresh network namespace whose only
+interface is ``lo`` (``unshare -n`` + ``nsenter``), so no packet can have
+used another interface.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import queue
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import mavsdk  # noqa: F401 - a test dependency (the "test" extra): missing, the module fails, it is not skipped
+
+from minmpc.model import QuadrotorParams
+from minmpc.service.runlog import read_steps
+from minmpc.sitl import free_port
+
+CLIENT = Path(__file__).parent / "helpers" / "mavsdk_client.py"
+SCENARIO = "helix-novice"
+MAX_TILT_DEG = 25.0  # helix-novice [pilot] max_tilt_deg -> MI_MAX_TILT
+# Sticks MAVSDK sends: x pitch, y roll, z thrust.  MAVSDK puts int16(v * 1000) on the
+# wire (float32 arithmetic, truncated); these three give exactly 100, -200 and 530.
+X_PITCH, Y_ROLL, Z_THRUST = 0.1, -0.2, 0.53
+STOP_TIMEOUT_S = 10.0
+
+
+def _wait_for_text(path: Path, text: str, timeout_s: float, procs: dict[str, subprocess.Popen]) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if path.exists() and text in path.read_text(errors="replace"):
+            return
+        for name, p in procs.items():
+            if p.poll() is not None:
+                raise AssertionError(f"{name} exited with {p.returncode} while waiting for {text!r} in {path.name}")
+        time.sleep(0.05)
+    raise AssertionError(f"{text!r} not in {path.name} within {timeout_s} s")
+
+
+def _stop(proc: subprocess.Popen, name: str) -> int:
+    """SIGINT and the exit code within STOP_TIMEOUT_S (killed and failed otherwise)."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+    try:
+        return proc.wait(STOP_TIMEOUT_S)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(5)
+        raise AssertionError(f"{name} did not exit within {STOP_TIMEOUT_S} s of SIGINT") from None
+
+
+class _Client:
+    """The MAVSDK helper process: JSON events on stdout (``@@ `` lines), commands on stdin."""
+
+    def __init__(self, cmd: list[str], stderr_path: Path) -> None:
+        self.stderr = open(stderr_path, "w")
+        self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self.stderr,
+                                     text=True, bufsize=1)
+        self.events: queue.Queue = queue.Queue()
+        self.other: list[str] = []
+        threading.Thread(target=self._read, daemon=True).start()
+
+    def _read(self) -> None:
+        for line in self.proc.stdout:
+            if line.startswith("@@ "):
+                self.events.put(json.loads(line[3:]))
+            else:
+                self.other.append(line)
+        self.events.put(None)
+
+    def expect(self, event: str, timeout_s: float) -> dict:
+        try:
+            got = self.events.get(timeout=timeout_s)
+        except queue.Empty:
+            raise AssertionError(f"MAVSDK client: no {event!r} within {timeout_s} s") from None
+        if got is None:
+            raise AssertionError(f"MAVSDK client exited (rc {self.proc.poll()}) before {event!r}")
+        if got.get("event") != event:
+            raise AssertionError(f"MAVSDK client: expected {event!r}, got {got}")
+        return got
+
+    def send(self, line: str) -> None:
+        self.proc.stdin.write(line + "\n")
+        self.proc.stdin.flush()
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait(5)
+        self.stderr.close()
+
+
+def run_mavsdk_session(tmp_path: Path, prefix: list[str] = ()) -> dict:
+    """Service, MAVSDK client and (once armed) simulator; ``prefix`` runs each command under
+    e.g. ``nsenter``.  Returns the client's report, the paths and the measured times."""
+    prefix = list(prefix)
+    gcs, simp = free_port(), free_port()
+    out = tmp_path / "run"
+    logs = {n: tmp_path / f"{n}.log" for n in ("service", "sim", "mavsdk")}
+    py = sys.executable
+    service_cmd = prefix + [py, "-m", "minmpc", "service", "--scenario", SCENARIO, "--gcs", f"udpin:127.0.0.1:{gcs}",
+                            "--sim", f"udpout:127.0.0.1:{simp}", "--no-zenoh", "--out", str(out), "-v"]
+    sim_cmd = prefix + [py, "-m", "minmpc", "sim", SCENARIO, "--link", f"udpin:127.0.0.1:{simp}", "--realtime",
+                        "--steps", "4000"]
+    client_cmd = prefix + [py, str(CLIENT), str(gcs), "--x", str(X_PITCH), "--y", str(Y_ROLL), "--z", str(Z_THRUST),
+                           "--manual-s", "2.0", "--timeout-s", "45"]
+    files = {n: open(p, "w") for n, p in logs.items() if n != "mavsdk"}
+    procs: dict[str, subprocess.Popen] = {}
+    client = None
+    rc: dict[str, int] = {}
+    t = {}
+    try:
+        procs["service"] = subprocess.Popen(service_cmd, stdout=files["service"], stderr=subprocess.STDOUT)
+        _wait_for_text(logs["service"], "minmpc service: ground station", 30, procs)
+        t0 = time.monotonic()
+        client = _Client(client_cmd, logs["mavsdk"])
+        armed = client.expect("armed", 30)
+        t["armed_after_client_start_s"] = time.monotonic() - t0
+
+        procs["sim"] = subprocess.Popen(sim_cmd, stdout=files["sim"], stderr=subprocess.STDOUT)
+        client.send("go")
+        manual = client.expect("manual_done", 25)
+        # Stop the simulator before disarming: a disarmed vehicle falls (collision, exit 3).
+        rc["sim"] = _stop(procs.pop("sim"), "simulator")
+        client.send("disarm")
+        done = client.expect("done", 15)
+        rc["mavsdk"] = client.proc.wait(10)
+        rc["service"] = _stop(procs.pop("service"), "service")
+    finally:
+        for name, p in procs.items():  # only on failure: whatever is still running
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT)
+                try:
+                    p.wait(STOP_TIMEOUT_S)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+                    p.wait(5)
+        if client is not None:
+            client.close()
+        for f in files.values():
+            f.close()
+    return {"report": done, "armed": armed, "manual": manual, "rc": rc, "out": out, "logs": logs, "times": t}
+
+
+def check_session(s: dict) -> None:
+    r, logs = s["report"], s["logs"]
+    service_log = logs["service"].read_text()
+    sim_log = logs["sim"].read_text()
+    assert s["rc"] == {"sim": 0, "mavsdk": 0, "service": 0}, (s["rc"], service_log[-2000:], sim_log[-2000:])
+
+    # --- connection: discovered from HEARTBEAT as the vehicle the service says it is
+    assert r["url"].startswith("udpout://127.0.0.1:")
+    assert r["is_connected"] is True
+    assert r["system_id"] == 1 and r["component_ids"] == [1]
+    assert r["autopilot_type"] == "GENERIC" and r["vehicle_type"] == "MULTICOPTER"
+
+    # --- parameters: REAL32, INT32 bytewise, set, rejected set, unknown name, full list
+    assert r["MI_R"] == pytest.approx(0.175, abs=1e-7)  # float32 of 0.175
+    assert r["MI_NB"] == 10 and isinstance(r["MI_NB"], int)
+    assert r["COM_RC_LOSS_T"] == pytest.approx(0.5)
+    assert r["MI_R_after_set"] == pytest.approx(0.2, abs=1e-7)
+    assert r["MI_NB_after_set"] == 12
+    # MI_R is in (0, 2]: the service answers with the old value (and a STATUSTEXT), which
+    # MAVSDK does not take as an acknowledgement -- it retries, then gives up; nothing changed.
+    assert r["set_out_of_range"] != "SUCCESS"
+    assert r["MI_R_after_rejected_set"] == pytest.approx(0.2, abs=1e-7)
+    assert "MI_R rejected" in logs["mavsdk"].read_text()  # the service's STATUSTEXT, as MAVSDK logged it
+    assert r["get_unknown"] != "SUCCESS"
+    assert set(r["all_params"]) == {"MI_NB", "MI_R", "MI_MU1", "MI_MU2", "MI_THETA2", "MI_ZETA", "MI_LAMBDA0",
+                                    "MI_MAX_TILT", "COM_RC_LOSS_T", "MI_NO_BLEND", "MI_NOBLEND_LAM",
+                                    "MI_DEADLINE_MS"}
+    assert r["all_params"]["MI_NB"] == 12 and r["all_params"]["MI_MAX_TILT"] == MAX_TILT_DEG
+    assert "parameter MI_R set to 0.2 by" in service_log and "parameter MI_NB set to 12 by" in service_log
+    assert "MI_R set to 5" not in service_log
+
+    # --- arming: ACK (arm() returned) and the HEARTBEAT's armed flag both ways
+    assert r["armed_before"] is False
+    assert "armed by ground station" in service_log and "disarmed by ground station" in service_log
+    assert r["start_altitude_control"] == "SUCCESS"
+    # every command the simulator applied was an armed one (it started after arming)
+    assert "'commands_disarmed': 0" in sim_log
+
+    # --- what the controller did with it, from the service's own step log
+    steps = list(read_steps(s["out"] / "log.mcap"))
+    assert len(steps) > 100  # ~2.5 s of 15 ms steps
+    summary = json.loads((s["out"] / "summary.json").read_text())
+    assert summary["tube_radius_m"] == 0.2  # MAVSDK's set reached the blender
+    assert summary["collided"] is False
+    p = QuadrotorParams()
+    tilt = math.radians(MAX_TILT_DEG)
+    want = (Y_ROLL * tilt, X_PITCH * tilt, math.sqrt(Z_THRUST * 4 * p.c_t * p.omega_max_khz ** 2 / (4 * p.c_t)))
+    hover = (0.0, 0.0, math.sqrt(p.mass_kg * p.gravity_mps2 / (4 * p.c_t)))
+
+    def pilot(m):
+        om = m["pilot"]["omega_khz"]
+        assert max(om) == min(om)
+        return m["pilot"]["roll_rad"], m["pilot"]["pitch_rad"], om[0]
+
+    seen = [pilot(m) for m in steps]
+    first = next(i for i, v in enumerate(seen) if v != seen[0])
+    # neutral sticks (hover thrust) until MAVSDK's first MANUAL_CONTROL, then exactly the sent ones
+    assert first >= 1
+    for v in seen[:first]:
+        assert v == pytest.approx(hover, rel=1e-12, abs=1e-15)
+    for v in seen[first:]:
+        assert v == pytest.approx(want, rel=1e-12)
+    assert len(seen) - first > 100
+    assert r["manual_sent"] > 30
+
+    # --- the service's telemetry as MAVSDK decoded it: LOCAL_POSITION_NED of a logged step
+    ned = np.array([[m["pos_m"][1], m["pos_m"][0], -m["pos_m"][2]] for m in steps])  # ENU -> NED
+    assert np.allclose(r["first_position_ned"], ned[0], atol=1e-6)
+    assert float(np.min(np.linalg.norm(ned - np.array(r["last_position_ned"]), axis=1))) < 1e-5
+
+    print(f"\nMAVSDK {r['mavsdk_python']} (core {r['mavsdk_core']}) on {r['url']}: connected in "
+          f"{r['connect_s']:.3f} s; param get {1e3 * r['get_float_median_s']:.1f} ms (median of 10), "
+          f"set {1e3 * r['set_float_s']:.1f} ms (float) / {1e3 * r['set_int_s']:.1f} ms (int), all 12 in "
+          f"{1e3 * r['all_params_s']:.1f} ms; arm ack {1e3 * r['arm_s']:.1f} ms, armed in HEARTBEAT after "
+          f"{r['armed_seen_s']:.2f} s; {r['manual_sent']} MANUAL_CONTROL, {len(seen) - first} of {len(seen)} "
+          f"steps on the sent sticks; first telemetry {r['telemetry_after_go_s']:.2f} s after the sim start")
+
+
+def test_mavsdk_connects_sets_params_arms_and_flies_the_service(tmp_path):
+    check_session(run_mavsdk_session(tmp_path))
+
+
+def _netns_available() -> str | None:
+    if os.geteuid() != 0:
+        return "needs root"
+    for tool in ("unshare", "nsenter", "ip"):
+        if shutil.which(tool) is None:
+            return f"needs {tool}"
+    return None
+
+
+@pytest.mark.skipif(_netns_available() is not None, reason=f"network namespace: {_netns_available()}")
+def test_mavsdk_session_inside_a_network_namespace_with_only_loopback(tmp_path):
+    holder = subprocess.Popen(["unshare", "-n", "sleep", "120"])
+    try:
+        ours = os.readlink("/proc/self/ns/net")
+        deadline = time.monotonic() + 5
+        while os.readlink(f"/proc/{holder.pid}/ns/net") == ours:
+            assert time.monotonic() < deadline, "unshare -n did not create a network namespace"
+            time.sleep(0.01)
+        enter = ["nsenter", "-t", str(holder.pid), "-n"]
+        subprocess.run(enter + ["ip", "link", "set", "lo", "up"], check=True, timeout=10)
+        links = subprocess.run(enter + ["ip", "-o", "link", "show"], check=True, capture_output=True, text=True,
+                               timeout=10).stdout.splitlines()
+        assert len(links) == 1 and ": lo:" in links[0], links
+        check_session(run_mavsdk_session(tmp_path, prefix=enter))
+    finally:
+        holder.kill()
+        holder.wait(5)
