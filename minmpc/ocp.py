@@ -188,6 +188,9 @@ class RtiOcp:
         self.scaling = Scaling.for_params(model.params)
         self._built = False
         self.counters = FailureCounters()
+        # The deadline is a run-time limit, not part of the built problem: the
+        # service changes it live (parameter MI_DEADLINE_MS).
+        self.deadline_s = settings.deadline_s
 
     def __setattr__(self, name: str, value: object) -> None:
         if name in ("model", "cost", "settings") and getattr(self, "_built", False):
@@ -405,7 +408,7 @@ class RtiOcp:
             status = SolveStatus.QP_FAILED
             w_new = self._w
         fb_s = time.perf_counter() - t0
-        if status is SolveStatus.OK and prep_s + fb_s > self.settings.deadline_s:
+        if status is SolveStatus.OK and prep_s + fb_s > self.deadline_s:
             status = SolveStatus.OVERRUN
         if status is SolveStatus.OK:
             self._w = w_new
@@ -431,6 +434,12 @@ class RtiOcp:
         self._prepared = False
         return RtiResult(tau_nm=tau, status=status, qp_iter=qp_iter, prep_s=prep_s, feedback_s=fb_s,
                          x_pred=x_pred, u_pred=u_pred, qp_status_code=code)
+
+    def set_deadline(self, deadline_s: float) -> None:
+        """Change the overrun deadline (s, > 0; ``math.inf`` disables) from the next step on."""
+        if not (deadline_s > 0):
+            raise ValueError(f"deadline_s must be positive (math.inf disables), got {deadline_s!r}")
+        self.deadline_s = deadline_s
 
     def _record_failure(self, status: SolveStatus) -> None:
         c = self.counters

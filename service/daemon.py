@@ -77,7 +77,9 @@ class ServiceSettings:
     zenoh: bool = True
     zenoh_config: Path | None = None
     zenoh_listen: str | None = None
-    zenoh_connect: tuple[str, ...] = ()
+    zenoh_connect: tuple[str, ...] | None = None
+    zenoh_allow_remote: bool = False
+    zenoh_allow_multicast: bool = False
     sim_timeout_s: float = 30.0
 
     def __post_init__(self) -> None:
@@ -157,7 +159,10 @@ class ControlService:
         if settings.zenoh:
             from minmpc.service.telemetry import TelemetryPublisher, load_zenoh_config
 
-            cfg = load_zenoh_config(settings.zenoh_config, settings.zenoh_listen, list(settings.zenoh_connect))
+            cfg = load_zenoh_config(settings.zenoh_config, settings.zenoh_listen,
+                                    None if settings.zenoh_connect is None else list(settings.zenoh_connect),
+                                    allow_multicast=settings.zenoh_allow_multicast,
+                                    allow_remote=settings.zenoh_allow_remote)
             self.telemetry = TelemetryPublisher(cfg, settings.vehicle, config_provider=self.params.as_dict)
         self.armed = settings.arm_on_start
         self.gcs.set_armed(self.armed)
@@ -196,6 +201,8 @@ class ControlService:
         self.stepper.mode = self._blend_mode()
         self.mapping = StickMapping(self.model.params, math.radians(self.params.get("MI_MAX_TILT")))
         self.gcs.mapping = self.mapping
+        if not self.settings.lockstep_pilot:
+            self.controller.ocp.set_deadline(self.params.get("MI_DEADLINE_MS") / 1000.0)
         log.info("parameters applied (version %d)", self._params_version)
 
     def stop(self, *_: object) -> None:
@@ -316,7 +323,8 @@ class ControlService:
         tel.publish("pilot", {**base, "roll_rad": float(rec.pilot_nu[0]), "pitch_rad": float(rec.pilot_nu[1]),
                               "omega_khz": float(rec.pilot_nu[2]),
                               "sticks": {"roll": sticks.roll, "pitch": sticks.pitch, "thrust": sticks.thrust},
-                              "input_age_s": float(min(self.gcs.input_age_s(), 1e9))})
+                              "input_age_s": (None if math.isinf(self.gcs.input_age_s())
+                                              else float(self.gcs.input_age_s()))})
         tel.publish("command", {**base, "tau_nm": rec.tau_nm.tolist(), "mi_roll_rad": float(rec.mi_stage1[0]),
                                 "mi_pitch_rad": float(rec.mi_stage1[1]), "mi_omega_khz": rec.mi_stage1[2:].tolist(),
                                 "stale_state": bool(stale)})
@@ -443,10 +451,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-blend", action="store_true", help="start with MI_NO_BLEND = 1 (λ fixed near 1)")
     p.add_argument("--out", default=None, help="write log.mcap and summary.json here")
     p.add_argument("--no-zenoh", action="store_true", help="do not publish telemetry on Zenoh")
-    p.add_argument("--zenoh-config", default=None,
-                   help="Zenoh JSON5 config (default: the shipped peer-mode config, multicast off, tcp/127.0.0.1:7447)")
-    p.add_argument("--zenoh-listen", default=None, help="override the Zenoh listen endpoint, e.g. tcp/127.0.0.1:7447")
-    p.add_argument("--zenoh-connect", action="append", default=[], help="Zenoh endpoint to connect to (repeatable)")
+    from minmpc.service.telemetry import add_zenoh_arguments
+
+    add_zenoh_arguments(p)
     p.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
     return p
 
@@ -461,8 +468,10 @@ def main(argv: list[str] | None = None) -> int:
                                    lockstep_pilot=args.lockstep_pilot, pilot_timeout_s=args.pilot_timeout_s,
                                    exit_with_sim=args.exit_with_sim, arm_on_start=args.arm,
                                    out_dir=Path(args.out) if args.out else None, zenoh=not args.no_zenoh,
-                                   zenoh_config=Path(args.zenoh_config) if args.zenoh_config else None,
-                                   zenoh_listen=args.zenoh_listen, zenoh_connect=tuple(args.zenoh_connect))
+                                   zenoh_config=args.zenoh_config, zenoh_listen=args.zenoh_listen,
+                                   zenoh_connect=None if args.zenoh_connect is None else tuple(args.zenoh_connect),
+                                   zenoh_allow_remote=args.zenoh_allow_remote,
+                                   zenoh_allow_multicast=args.zenoh_allow_multicast)
         service = ControlService(scenario, settings)
         if args.no_blend:
             service.params.set("MI_NO_BLEND", 1)

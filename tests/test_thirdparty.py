@@ -1,29 +1,36 @@
-"""A real third-party ground station drives the service: MAVSDK over loopback UDP.
+"""Real third-party ground stations drive the service over loopback UDP: MAVSDK and MAVProxy.
 
-Processes, all on 127.0.0.1 (free ports picked per test, so runs can overlap):
+Processes, all on 127.0.0.1 (free ports picked per test, so runs can overlap;
+every process runs in the test's tmp_path):
 
-* ``minmpc service --gcs udpin:127.0.0.1:GCS --sim udpout:127.0.0.1:SIM --no-zenoh
-  --out DIR -v`` (a MAVLink vehicle on the ground-station link, sysid 1 compid 1);
+* ``minmpc service --scenario helix-novice --gcs udpin:127.0.0.1:GCS
+  --sim udpout:127.0.0.1:SIM --no-zenoh --out DIR -v`` (a MAVLink vehicle on the
+  ground-station link, sysid 1 compid 1);
 * ``minmpc sim helix-novice --link udpin:127.0.0.1:SIM --realtime --steps 4000``
-  (wall-clock simulator, 15 ms steps), started only once the vehicle is armed:
-  disarmed, the simulator applies zero torque and the vehicle would drop onto
-  the floor (a collision, exit 3) before anyone could arm it;
-* ``tests/helpers/mavsdk_client.py GCS``: MAVSDK (PyPI ``mavsdk`` 4.x, the
-  native C++ library through ctypes — no mavsdk_server, no gRPC port) with the
-  connection URL ``udpout://127.0.0.1:GCS``, in a process of its own so that a
-  hang in the C++ library can be bounded and killed.
+  (wall-clock simulator, 15 ms steps), started once the vehicle is armed, so
+  that the controller flies the scenario from its start (vehicle and
+  reference at t = 0), and stopped before it is disarmed;
+* the ground station:
+
+  - ``tests/helpers/mavsdk_client.py GCS``: MAVSDK (PyPI ``mavsdk`` 4.x, the
+    native C++ library through ctypes -- no mavsdk_server, no gRPC port) with
+    the connection URL ``udpout://127.0.0.1:GCS``, in a process of its own so
+    that a hang in the C++ library is bounded and killed;
+  - ``python -m MAVProxy.mavproxy --master=udpout:127.0.0.1:GCS --no-state
+    --default-modules=param,arm,rc,cmdlong`` driven through its shell on a pipe.
 
 MAVSDK connects (HEARTBEAT discovery: autopilot GENERIC, vehicle MULTICOPTER),
 reads and sets a REAL32 and a bytewise INT32 parameter, sees a rejected set
 and an unknown name fail, lists all parameters, arms (COMMAND_ACK ACCEPTED and
 HEARTBEAT's SAFETY_ARMED seen by its telemetry), sends MANUAL_CONTROL through
 ``set_manual_control_input`` and ``start_altitude_control`` (DO_SET_MODE),
-reads the service's LOCAL_POSITION_NED, and disarms.  What the service did
-with it is checked from its own records: the MCAP step log (the pilot's
-commanded attitude and rotor speed of every step) and summary.json (the tube
-radius the controller used).
+reads the service's LOCAL_POSITION_NED, and disarms.  MAVProxy lists, fetches
+and sets parameters, arms, overrides RC channels 1-3 and disarms.  What the
+service did with it is checked from its own records: the MCAP step log (the
+pilot's commanded attitude and rotor speed of every step) and summary.json
+(the tube radius the controller used).
 
-Loopback only: every URL names 127.0.0.1, and the second test runs the same
+Loopback only: every URL names 127.0.0.1, and one test runs the whole MAVSDK
 session with all three processes inside a fresh network namespace whose only
 interface is ``lo`` (``unshare -n`` + ``nsenter``), so no packet can have
 used another interface.
@@ -31,10 +38,13 @@ used another interface.
 
 from __future__ import annotations
 
+import importlib.metadata
+import importlib.util
 import json
 import math
 import os
 import queue
+import re
 import shutil
 import signal
 import subprocess
@@ -46,7 +56,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import mavsdk  # noqa: F401 - a test dependency (the "test" extra): missing, the module fails, it is not skipped
+import mavsdk  # a test dependency (the "test" extra): when missing the module fails, it is not skipped
 
 from minmpc.model import QuadrotorParams
 from minmpc.service.runlog import read_steps
@@ -88,10 +98,11 @@ def _stop(proc: subprocess.Popen, name: str) -> int:
 class _Client:
     """The MAVSDK helper process: JSON events on stdout (``@@ `` lines), commands on stdin."""
 
-    def __init__(self, cmd: list[str], stderr_path: Path) -> None:
+    def __init__(self, cmd: list[str], cwd: Path, stderr_path: Path) -> None:
         self.stderr = open(stderr_path, "w")
+        env = dict(os.environ, HOME=str(cwd))  # MAVSDK makes ~/.cache/mavsdk: keep it in tmp_path
         self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self.stderr,
-                                     text=True, bufsize=1)
+                                     text=True, bufsize=1, cwd=cwd, env=env)
         self.events: queue.Queue = queue.Queue()
         self.other: list[str] = []
         threading.Thread(target=self._read, daemon=True).start()
@@ -146,17 +157,18 @@ def run_mavsdk_session(tmp_path: Path, prefix: list[str] = ()) -> dict:
     rc: dict[str, int] = {}
     t = {}
     try:
-        procs["service"] = subprocess.Popen(service_cmd, stdout=files["service"], stderr=subprocess.STDOUT)
+        procs["service"] = subprocess.Popen(service_cmd, stdout=files["service"], stderr=subprocess.STDOUT,
+                                            cwd=tmp_path)
         _wait_for_text(logs["service"], "minmpc service: ground station", 30, procs)
         t0 = time.monotonic()
-        client = _Client(client_cmd, logs["mavsdk"])
+        client = _Client(client_cmd, tmp_path, logs["mavsdk"])
         armed = client.expect("armed", 30)
         t["armed_after_client_start_s"] = time.monotonic() - t0
 
-        procs["sim"] = subprocess.Popen(sim_cmd, stdout=files["sim"], stderr=subprocess.STDOUT)
+        procs["sim"] = subprocess.Popen(sim_cmd, stdout=files["sim"], stderr=subprocess.STDOUT, cwd=tmp_path)
         client.send("go")
         manual = client.expect("manual_done", 25)
-        # Stop the simulator before disarming: a disarmed vehicle falls (collision, exit 3).
+        # Stop the simulator before disarming: disarmed, nothing stabilizes the (tilted) vehicle.
         rc["sim"] = _stop(procs.pop("sim"), "simulator")
         client.send("disarm")
         done = client.expect("done", 15)
@@ -185,6 +197,7 @@ def check_session(s: dict) -> None:
     assert s["rc"] == {"sim": 0, "mavsdk": 0, "service": 0}, (s["rc"], service_log[-2000:], sim_log[-2000:])
 
     # --- connection: discovered from HEARTBEAT as the vehicle the service says it is
+    assert r["mavsdk_python"] == mavsdk.__version__ and r["mavsdk_python"].startswith("4.")
     assert r["url"].startswith("udpout://127.0.0.1:")
     assert r["is_connected"] is True
     assert r["system_id"] == 1 and r["component_ids"] == [1]
@@ -287,3 +300,165 @@ def test_mavsdk_session_inside_a_network_namespace_with_only_loopback(tmp_path):
     finally:
         holder.kill()
         holder.wait(5)
+
+
+# ---------------------------------------------------------------------------- MAVProxy
+
+MAVPROXY_MODULES = "param,arm,rc,cmdlong"  # not the default list: its terrain module looks up a tile server
+# RC_CHANNELS_OVERRIDE: ch1 roll (1400 -> -0.2), ch2 pitch (1550 -> -0.1: 1000 us is full forward),
+# ch3 throttle (1530 -> 0.53)
+RC_ROLL, RC_PITCH, RC_THROTTLE = 1400, 1550, 1530
+
+
+class _MavProxy:
+    """MAVProxy's interactive shell on a pipe: commands on stdin, its console output collected."""
+
+    def __init__(self, cmd: list[str], cwd: Path, log_path: Path) -> None:
+        env = dict(os.environ, HOME=str(cwd))  # no ~/.mavinit.scr of the user's
+        self.log = open(log_path, "w")
+        self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                     text=True, bufsize=1, cwd=cwd, env=env)
+        self.text = ""
+        self._lock = threading.Lock()
+        threading.Thread(target=self._read, daemon=True).start()
+
+    def _read(self) -> None:
+        for line in self.proc.stdout:
+            self.log.write(line)
+            self.log.flush()
+            with self._lock:
+                self.text += line
+
+    def send(self, line: str) -> None:
+        self.proc.stdin.write(line + "\n")
+        self.proc.stdin.flush()
+
+    def wait_for(self, pattern: str, timeout_s: float = 10.0, since: int = 0) -> re.Match:
+        deadline = time.monotonic() + timeout_s
+        while True:
+            with self._lock:
+                m = re.compile(pattern).search(self.text, since)
+            if m:
+                return m
+            if self.proc.poll() is not None or time.monotonic() > deadline:
+                raise AssertionError(f"MAVProxy: no {pattern!r} within {timeout_s} s; output:\n{self.text[-3000:]}")
+            time.sleep(0.02)
+
+    def mark(self) -> int:
+        with self._lock:
+            return len(self.text)
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait(5)
+        self.log.close()
+
+
+def test_mavproxy_fetches_and_sets_params_arms_and_overrides_rc(tmp_path):
+    # a test dependency like mavsdk; `pip install --no-deps MAVProxy pyserial` is enough: the modules
+    # used here need only pymavlink, pyserial and numpy (not its GUI, map or terrain dependencies)
+    assert importlib.util.find_spec("MAVProxy") is not None, "MAVProxy is not installed"
+    mavproxy_version = importlib.metadata.version("MAVProxy")
+    gcs, simp = free_port(), free_port()
+    out = tmp_path / "run"
+    logs = {n: tmp_path / f"{n}.log" for n in ("service", "sim", "mavproxy")}
+    py = sys.executable
+    files = {n: open(logs[n], "w") for n in ("service", "sim")}
+    procs: dict[str, subprocess.Popen] = {}
+    mp = None
+    rc: dict[str, int] = {}
+    try:
+        procs["service"] = subprocess.Popen(
+            [py, "-m", "minmpc", "service", "--scenario", SCENARIO, "--gcs", f"udpin:127.0.0.1:{gcs}", "--sim",
+             f"udpout:127.0.0.1:{simp}", "--no-zenoh", "--out", str(out), "-v"],
+            stdout=files["service"], stderr=subprocess.STDOUT, cwd=tmp_path)
+        _wait_for_text(logs["service"], "minmpc service: ground station", 30, procs)
+        t0 = time.monotonic()
+        mp = _MavProxy([py, "-m", "MAVProxy.mavproxy", f"--master=udpout:127.0.0.1:{gcs}", "--no-state",
+                        f"--default-modules={MAVPROXY_MODULES}", "--target-system=1", "--target-component=1"],
+                       tmp_path, logs["mavproxy"])
+        mp.wait_for(r"Detected vehicle 1:1 on link 0", 20)
+        t_connect = time.monotonic() - t0
+        mp.wait_for(r"Received 12 parameters", 20)  # the param module's PARAM_REQUEST_LIST on connect
+        t_list = time.monotonic() - t0
+
+        k = mp.mark()
+        mp.send("param fetch MI_R")
+        mp.wait_for(r"MI_R = 0\.1750000", 10, k)
+        k = mp.mark()
+        t1 = time.monotonic()
+        mp.send("param set MI_R 0.2")
+        _wait_for_text(logs["service"], "parameter MI_R set to 0.2 by 255/230", 10, procs)
+        t_set = time.monotonic() - t1
+        mp.send("param fetch MI_R")
+        mp.wait_for(r"MI_R = 0\.2000000", 10, k)
+        # An integer parameter: MAVProxy sends 12.0 (C-cast, ArduPilot style), which the service
+        # takes as 12; MAVProxy cannot read it back (it does not decode PX4's bytewise INT32).
+        mp.send("param set MI_NB 12")
+        _wait_for_text(logs["service"], "parameter MI_NB set to 12 by 255/230", 10, procs)
+
+        k = mp.mark()
+        mp.send("arm throttle")
+        mp.wait_for(r"COMPONENT_ARM_DISARM: ACCEPTED", 10, k)
+        mp.wait_for(r"\bARMED\b", 5, k)  # HEARTBEAT's SAFETY_ARMED
+        procs["sim"] = subprocess.Popen(
+            [py, "-m", "minmpc", "sim", SCENARIO, "--link", f"udpin:127.0.0.1:{simp}", "--realtime", "--steps",
+             "4000"], stdout=files["sim"], stderr=subprocess.STDOUT, cwd=tmp_path)
+        _wait_for_text(logs["sim"], "peer 127.0.0.1:", 15, procs)
+        time.sleep(0.3)
+        mp.send(f"rc 1 {RC_ROLL};rc 2 {RC_PITCH};rc 3 {RC_THROTTLE}")
+        time.sleep(2.0)  # the rc module repeats the override at 10 Hz
+        rc["sim"] = _stop(procs.pop("sim"), "simulator")
+        k = mp.mark()
+        mp.send("disarm")
+        mp.wait_for(r"\bDISARMED\b", 5, k)
+        mp.proc.stdin.close()  # EOF ends MAVProxy's shell
+        try:
+            rc["mavproxy"] = mp.proc.wait(STOP_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            raise AssertionError("MAVProxy did not exit on EOF") from None
+        mp.wait_for(r"Unloading module cmdlong", 2)  # its orderly shutdown ran...
+        rc["service"] = _stop(procs.pop("service"), "service")
+    finally:
+        for p in procs.values():
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT)
+                try:
+                    p.wait(STOP_TIMEOUT_S)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+                    p.wait(5)
+        if mp is not None:
+            mp.close()
+        for f in files.values():
+            f.close()
+
+    service_log = logs["service"].read_text()
+    # ... and MAVProxy 1.8 ends every orderly shutdown with sys.exit(1)
+    assert rc == {"sim": 0, "mavproxy": 1, "service": 0}, (rc, service_log[-2000:])
+    assert "armed by ground station" in service_log and "disarmed by ground station" in service_log
+    assert "'commands_disarmed': 0" in logs["sim"].read_text()
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["tube_radius_m"] == 0.2 and summary["collided"] is False
+
+    p = QuadrotorParams()
+    tilt = math.radians(MAX_TILT_DEG)
+    roll, pitch, thrust = (RC_ROLL - 1500) / 500, (1500 - RC_PITCH) / 500, (RC_THROTTLE - 1000) / 1000
+    hover_om = math.sqrt(p.mass_kg * p.gravity_mps2 / (4 * p.c_t))
+    thrust_om = math.sqrt(thrust * 4 * p.c_t * p.omega_max_khz ** 2 / (4 * p.c_t))
+    # set_override sends at once after each of the three `rc` commands: the service may see
+    # the partial overrides (ch1 only, ch1 + ch2) for a step
+    allowed = [(0.0, 0.0, hover_om), (roll * tilt, 0.0, hover_om), (roll * tilt, pitch * tilt, hover_om),
+               (roll * tilt, pitch * tilt, thrust_om)]
+    steps = list(read_steps(out / "log.mcap"))
+    seen = [(m["pilot"]["roll_rad"], m["pilot"]["pitch_rad"], m["pilot"]["omega_khz"][0]) for m in steps]
+    assert len(seen) > 100
+    assert seen[0] == pytest.approx(allowed[0], rel=1e-12)
+    for v in seen:
+        assert any(v == pytest.approx(a, rel=1e-12, abs=1e-15) for a in allowed), v
+    on_final = sum(v == pytest.approx(allowed[-1], rel=1e-12) for v in seen)
+    assert on_final > 100 and seen[-1] == pytest.approx(allowed[-1], rel=1e-12)
+    print(f"\nMAVProxy {mavproxy_version} on udpout:127.0.0.1:{gcs}: vehicle detected in {t_connect:.2f} s, "
+          f"12 parameters listed after {t_list:.2f} s, param set applied within {1e3 * t_set:.0f} ms; "
+          f"{on_final} of {len(seen)} steps on the RC override")
