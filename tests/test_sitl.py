@@ -173,3 +173,15 @@ def test_zenoh_telemetry_seen_by_an_independent_subscriber(tmp_path):
     states = [x["payload"] for x in lines if x["key"].endswith("/state")]
     for st in states[-20:]:
         assert st["pos_m"] == log[st["step"]]["pos_m"]
+
+
+def test_sitl_needs_nothing_but_loopback(tmp_path):
+    """The whole SITL (three processes, MAVLink, Zenoh) in a network namespace whose only
+    interface is lo: proof that nothing talks beyond 127.0.0.1."""
+    out = tmp_path / "ns"
+    cmd = (f"ip link set lo up && {sys.executable} -m minmpc scenario run helix-experienced --sitl "
+           f"--steps 60 --out {out} --json")
+    p = subprocess.run(["unshare", "-n", "sh", "-c", cmd], capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-3000:]
+    s = json.loads(p.stdout)
+    assert s["outcome"] == "completed" and s["steps"] == 60
