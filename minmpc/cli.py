@@ -23,14 +23,9 @@ EXIT_BAD_INPUT = 2
 
 
 def _resolve_scenario(arg: str) -> Path:
-    from minmpc.sim.scenario import builtin_scenario, list_builtin_scenarios
+    from minmpc.sim.scenario import resolve_scenario
 
-    p = Path(arg)
-    if p.suffix == ".toml" and p.exists():
-        return p
-    if arg in list_builtin_scenarios() or arg.removesuffix(".toml") in list_builtin_scenarios():
-        return builtin_scenario(arg)
-    return p  # load_scenario reports the missing file by name
+    return resolve_scenario(arg)
 
 
 def cpu_name() -> str:
@@ -238,8 +233,9 @@ def main(argv: list[str] | None = None) -> int:
         return int(importlib.import_module(PROCESS_COMMANDS[argv[0]]).main(argv[1:]))
     parser = build_parser()
     args = parser.parse_args(argv)
-    level = logging.WARNING - 10 * min(args.verbose, 2)
-    logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    from minmpc.logsetup import configure
+
+    configure(args.verbose)
     if getattr(args, "steps", None) is not None and args.steps < 1:
         parser.error("--steps must be >= 1")
     try:

@@ -345,7 +345,6 @@ class RtiOcp:
 
     def shift(self) -> None:
         """Shift the iterate one stage forward (last stage duplicated)."""
-        N = self.horizon_steps
         X = self._w[self._ix].copy()
         U = self._w[self._iu].copy()
         X[:-1] = X[1:]
@@ -378,7 +377,6 @@ class RtiOcp:
         if not self._prepared:
             prep_s += self.prepare()
         t0 = time.perf_counter()
-        N = self.horizon_steps
         xi = np.asarray(xi, float)
         status = SolveStatus.OK
         qp_iter = 0

@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from minmpc.logsetup import configure
 from minmpc.model import QuadrotorModel
 from minmpc.ocp import OcpSettings
 from minmpc.pilot import PILOT_PROFILES, EmulatedPilot, Pilot, PilotError, ReplayPilot, StickMapping
@@ -40,7 +41,7 @@ from minmpc.proto import mavlink_minmpc as mav
 from minmpc.proto.frames import state_from_telemetry
 from minmpc.proto.link import LinkTimeout, MavlinkUdp
 from minmpc.proto.manual import encode_manual_control
-from minmpc.sim.scenario import ScenarioError, builtin_scenario, list_builtin_scenarios, load_scenario
+from minmpc.sim.scenario import ScenarioError, load_scenario, resolve_scenario
 
 log = logging.getLogger("minmpc.pilot")
 
@@ -186,12 +187,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    logging.basicConfig(level=logging.WARNING - 10 * min(args.verbose, 2),
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    configure(args.verbose)
     try:
-        sc_path = Path(args.scenario)
-        if not sc_path.exists() and args.scenario.removesuffix(".toml") in list_builtin_scenarios():
-            sc_path = builtin_scenario(args.scenario)
+        sc_path = resolve_scenario(args.scenario)
         sc = load_scenario(sc_path)
         mapping = StickMapping(QuadrotorModel().params, math.radians(args.max_tilt_deg or sc.pilot.max_tilt_deg))
         profile = args.profile or sc.pilot.profile

@@ -41,6 +41,7 @@ from pathlib import Path
 import numpy as np
 
 from minmpc import __version__
+from minmpc.logsetup import configure
 from minmpc.model import QuadrotorModel
 from minmpc.pilot import StickMapping
 from minmpc.proto import mavlink_minmpc as mav
@@ -52,7 +53,7 @@ from minmpc.service.gcs import ArmEvent, GroundStationLink, ManualInputEvent, Pa
 from minmpc.service.mistep import BlendMode, MiStep
 from minmpc.service.params import ParamTable
 from minmpc.service.runlog import RunLogWriter
-from minmpc.sim.scenario import Scenario, ScenarioError, builtin_scenario, list_builtin_scenarios, load_scenario
+from minmpc.sim.scenario import Scenario, ScenarioError, load_scenario, resolve_scenario
 from minmpc.summary import StepRecord, step_message, summarize
 
 log = logging.getLogger("minmpc.service")
@@ -419,13 +420,6 @@ class ControlService:
         log.info("service stopped after %d steps (%s)", len(self.records), self.outcome)
 
 
-def _resolve(arg: str) -> Path:
-    p = Path(arg)
-    if not p.exists() and arg.removesuffix(".toml") in list_builtin_scenarios():
-        return builtin_scenario(arg)
-    return p
-
-
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="minmpc service",
@@ -460,10 +454,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    logging.basicConfig(level=logging.WARNING - 10 * min(args.verbose, 2),
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    configure(args.verbose)
     try:
-        scenario = load_scenario(_resolve(args.scenario))
+        scenario = load_scenario(resolve_scenario(args.scenario))
         settings = ServiceSettings(gcs_url=args.gcs, sim_url=args.sim, vehicle=args.vehicle, sysid=args.sysid,
                                    lockstep_pilot=args.lockstep_pilot, pilot_timeout_s=args.pilot_timeout_s,
                                    exit_with_sim=args.exit_with_sim, arm_on_start=args.arm,

@@ -9,7 +9,6 @@ and eq (9) itself would happily integrate through zero.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Protocol
 

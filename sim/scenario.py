@@ -489,3 +489,17 @@ def builtin_scenario(name: str) -> Path:
     if not path.is_file():
         raise ScenarioError(f"unknown built-in scenario {name!r} (available: {', '.join(list_builtin_scenarios())})")
     return path
+
+
+def resolve_scenario(arg: str) -> Path:
+    """A command-line scenario argument: an existing file, else a built-in name (``helix-novice``).
+
+    An argument that is neither comes back as a path, so that :func:`load_scenario`
+    reports the missing file by name.
+    """
+    p = Path(arg)
+    if p.exists():
+        return p
+    if arg.removesuffix(".toml") in list_builtin_scenarios():
+        return builtin_scenario(arg)
+    return p

@@ -115,17 +115,17 @@ import sys
 import threading
 import time
 from dataclasses import dataclass
-from pathlib import Path
 from types import FrameType
 
 import numpy as np
 
+from minmpc.logsetup import configure
 from minmpc.model import NU, QuadrotorModel, StateIndex, hover_state
 from minmpc.proto import mavlink_minmpc as mavlink
 from minmpc.proto.frames import state_to_ned
 from minmpc.proto.link import LinkError, LinkUrl, MavlinkUdp
 from minmpc.sim.plant import QuadrotorPlant
-from minmpc.sim.scenario import Scenario, ScenarioError, builtin_scenario, list_builtin_scenarios, load_scenario
+from minmpc.sim.scenario import Scenario, ScenarioError, load_scenario, resolve_scenario
 from minmpc.sim.world import CollisionCheck
 
 __all__ = [
@@ -666,15 +666,6 @@ class Simulator:
 # ---------------------------------------------------------------------- command line
 
 
-def _resolve_scenario(arg: str) -> Path:
-    p = Path(arg)
-    if p.exists():
-        return p
-    if arg.removesuffix(".toml") in list_builtin_scenarios():
-        return builtin_scenario(arg)
-    return p  # load_scenario reports the missing file by name
-
-
 def build_parser(prog: str = "minmpc sim") -> argparse.ArgumentParser:
     """Parser of ``minmpc sim`` (and ``python -m minmpc.sim.simproc``)."""
     d = SimSettings()
@@ -726,10 +717,9 @@ def build_parser(prog: str = "minmpc sim") -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     """``minmpc sim``: returns the exit code (see module docstring)."""
     args = build_parser().parse_args(argv)
-    level = logging.WARNING if args.quiet else (logging.DEBUG if args.verbose else logging.INFO)
-    logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    configure(0, logging.WARNING if args.quiet else (logging.DEBUG if args.verbose else logging.INFO))
     try:
-        scenario = load_scenario(_resolve_scenario(args.scenario))
+        scenario = load_scenario(resolve_scenario(args.scenario))
         settings = SimSettings(link=args.link, lockstep=args.lockstep, period_s=args.period_s,
                                plant_dt_s=args.plant_dt_s, duration_s=args.duration_s, steps=args.steps,
                                resend_s=args.resend_s, lockstep_timeout_s=args.lockstep_timeout_s,

@@ -526,7 +526,7 @@ def _E_np(euler: np.ndarray) -> np.ndarray:
 
 def f_numpy(xi: np.ndarray, tau: np.ndarray) -> np.ndarray:
     """Eq (9) of the paper, written from the text, not from minmpc.model."""
-    p, gam, v, w, om = xi[0:3], xi[3:6], xi[6:9], xi[9:12], xi[12:16]
+    gam, v, w, om = xi[3:6], xi[6:9], xi[9:12], xi[12:16]  # p does not enter f
     S = R_np(gam).T  # inertial -> body
     Jm = np.diag(J_DIAG)
     Fz = C_T * np.sum(om**2)  # (11a)
