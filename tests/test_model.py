@@ -1,6 +1,6 @@
 """Tests of the quadrotor model, eqs (9)-(11) and Table I of Carlos, Franchi, Oriolo (RA-L 2021).
 
-Conventions under test (see minmpc/model.py): inertial frame z up, body frame FLU
+Conventions under test (see src/minmpc/model.py): inertial frame z up, body frame FLU
 (x forward, y left, z up), plus configuration (rotor 1 on +x, 2 on +y, 3 on -x,
 4 on -y), ZYX Euler angles with R = Rz(psi) Ry(theta) Rx(phi) body -> inertial,
 rotor speeds in kHz, inputs are rotor torques in N*m.

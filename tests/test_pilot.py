@@ -1,6 +1,6 @@
 """Tests of the pilots (paper IV.A.3, eqs 12-13 and Remark 1): sticks, stick files, replay, emulators.
 
-Conventions under test (see minmpc/pilot.py and minmpc/model.py): inertial frame
+Conventions under test (see src/minmpc/pilot.py and src/minmpc/model.py): inertial frame
 z up, body frame FLU, ZYX Euler angles with R = Rz(psi) Ry(theta) Rx(phi).
 ``roll = +1`` is full right stick (phi_h = +max_tilt, the vehicle accelerates to
 its right, -y), ``pitch = +1`` full forward stick (theta_h = +max_tilt, the
