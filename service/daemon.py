@@ -341,7 +341,7 @@ class ControlService:
         s = self.settings
         if s.out_dir is not None:
             s.out_dir.mkdir(parents=True, exist_ok=True)
-            self._writer = RunLogWriter(s.out_dir / "log.mcap", validate=False, metadata={
+            self._writer = RunLogWriter(s.out_dir / "log.mcap", validate=False, flush_every_steps=67, metadata={
                 "scenario": self.scenario.name, "mode": "sitl", "minmpc_version": __version__,
                 "gcs": s.gcs_url, "sim": s.sim_url})
         log.info("minmpc service: ground station %s (port %d), simulator %s, vehicle %s", s.gcs_url,
