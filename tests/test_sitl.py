@@ -100,12 +100,12 @@ def test_ctrl_c_stops_every_process(tmp_path):
     proc = subprocess.Popen([sys.executable, "-m", "minmpc", "scenario", "run", "helix-novice", "--sitl",
                              "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        deadline = time.monotonic() + 60
+        # fly until the service's log holds at least one flushed chunk (67 steps)
+        deadline = time.monotonic() + 120
         while time.monotonic() < deadline:
-            if (out / "service.log").exists() and "steps" in (out / "sim.log").read_text() + "":
+            if (out / "log.mcap").exists() and next(iter(read_steps(out / "log.mcap")), None) is not None:
                 break
-            time.sleep(0.2)
-        time.sleep(3.0)  # flying
+            time.sleep(0.25)
         proc.send_signal(signal.SIGINT)
         rc = proc.wait(30)
     finally:
