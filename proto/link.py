@@ -12,6 +12,10 @@ URLs, as pymavlink and MAVProxy write them:
 
 Only loopback hosts are accepted unless ``allow_remote=True`` is passed
 explicitly (docs/sitl.md explains when that is appropriate).
+
+MAVLink 2 signing is layered on by :class:`minmpc.service.signing.LinkSigning`
+(it replaces ``mav`` and sets ``peer_filter``); frames its policy refuses are
+counted here as ``signature`` rejections, not as bad frames.
 """
 
 from __future__ import annotations
@@ -24,12 +28,16 @@ import select
 import socket
 import time
 from dataclasses import dataclass
+from typing import Callable
 
 from minmpc.proto import mavlink_minmpc as mavlink
 
 log = logging.getLogger(__name__)
 
 MAX_DATAGRAM = 65535
+# pymavlink's decode raises MAVError("Invalid signature") for a frame its signing
+# policy refuses; robust parsing turns it into BAD_DATA with that reason.
+SIGNATURE_REJECTED = "Invalid signature"
 
 
 class LinkError(ValueError):
@@ -113,6 +121,8 @@ class MavlinkUdp:
         self.mav = mavlink.MAVLink(_Sink(self), srcSystem=source_system, srcComponent=source_component)
         self.mav.robust_parsing = True
         self.counters = LinkCounters()
+        # udpin: only a message this accepts makes its sender the peer (None: any valid frame)
+        self.peer_filter: Callable[[mavlink.MAVLink_message], bool] | None = None
         self._queue: collections.deque = collections.deque()
         self.closed = False
 
@@ -162,6 +172,9 @@ class MavlinkUdp:
             self.mav.expected_length = mavlink.HEADER_LEN_V1 + 2
             for m in msgs:
                 if m.get_type() == "BAD_DATA":
+                    if getattr(m, "reason", None) == SIGNATURE_REJECTED:
+                        self.counters.reject("signature")  # intact frame refused by the signing policy
+                        continue
                     self.counters.bad_frames += 1
                     self.counters.reject("bad_data")
                     continue
@@ -171,7 +184,7 @@ class MavlinkUdp:
                     self.counters.reject("unknown_msgid")
                     continue
                 self.counters.frames_ok += 1
-                if self.url.mode == "udpin":
+                if self.url.mode == "udpin" and (self.peer_filter is None or self.peer_filter(m)):
                     self.peer = addr
                 self._queue.append(m)
 

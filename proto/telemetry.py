@@ -4,7 +4,9 @@ Key expressions (``<vehicle>`` is one Zenoh key chunk, see :func:`validate_vehic
 
 * ``minmpc/<vehicle>/telemetry/<topic>`` — one publication per controller step
   and topic, ``<topic>`` in :data:`TOPICS` (``state``, ``pilot``, ``command``,
-  ``blend``, ``solver``, ``prediction``, ``reference``);
+  ``blend``, ``solver``, ``prediction``, ``reference``), except ``health`` (link
+  states and reliability counters: 1 Hz of the wall clock and at every
+  link-loss transition, also while no steps run);
 * ``minmpc/<vehicle>/config`` — queryable answering the live parameters as JSON;
 * ``minmpc/<vehicle>/alive`` — liveliness token, present while the service runs.
 
@@ -34,7 +36,7 @@ import jsonschema
 SCHEMA_VERSION = 1
 KEY_PREFIX = "minmpc"
 SCHEMA_PREFIX = "minmpc.telemetry."
-TOPICS: tuple[str, ...] = ("state", "pilot", "command", "blend", "solver", "prediction", "reference")
+TOPICS: tuple[str, ...] = ("state", "pilot", "command", "blend", "solver", "prediction", "reference", "health")
 QP_STATUSES = ("ok", "qp_failed", "nan", "overrun")
 SCHEMA_RESOURCE = "telemetry.schema.json"
 

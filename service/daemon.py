@@ -21,6 +21,28 @@ step k on the ground-station link, for the pilot's MANUAL_CONTROL before the
 feedback phase: this is how a SITL scenario run keeps the pilot process in
 step with simulated time (see docs/sitl.md).
 
+Links lost and recovered (:mod:`minmpc.service.linkloss`, docs/sitl.md "Link loss"):
+
+* **pilot input** older than COM_RC_LOSS_T (wall clock in real time, sim time
+  in lockstep; none yet counts as lost) while armed: λ held at
+  ``LAMBDA_LOSS`` = 1e-6 and hover-neutral sticks for νʳ — the automatic
+  controller tracks the reference alone; STATUSTEXT WARNING ``minmpc: pilot
+  input lost, automatic control`` once.  When input returns (STATUSTEXT INFO)
+  the sticks are used at once and λ comes back through a first-order filter
+  (τ = 2 s, at most +0.0075 per step) up to the blender's λ;
+* **simulator link** (real time only): a state arriving more than
+  ``--sim-stale-s`` (0.1 s) later than the simulator's clock says is stale and
+  dropped — nothing is computed or sent from it; no fresh state for that long
+  marks the link lost (HEARTBEAT MAV_STATE_CRITICAL, SYS_STATUS control and
+  motor health clear, STATUSTEXT CRITICAL ``minmpc: simulator link lost``
+  once).  The next fresh state restores it and the controller restarts from
+  that state (as on arming), never from the iterate prepared before the gap.
+
+Counters (rejected input by reason, bad frames of both links, link-loss
+events, stale states and commands, solver failures, overruns) go to the
+Zenoh topic ``health`` at 1 Hz of the wall clock and at every link-loss
+transition.
+
 Telemetry goes to Zenoh (:mod:`service.telemetry`) and, with ``--out DIR``, to
 the same MCAP step log and summary.json as an in-process run.
 """
@@ -47,12 +69,15 @@ from minmpc.pilot import StickMapping
 from minmpc.proto import mavlink_minmpc as mav
 from minmpc.proto.frames import NedState, ned_to_state
 from minmpc.proto.link import MavlinkUdp
+from minmpc.proto.manual import neutral_sticks
 from minmpc.service.blender import PhBlender
 from minmpc.service.controller import MiSettings, MixedInitiativeController
 from minmpc.service.gcs import ArmEvent, GroundStationLink, ManualInputEvent, ParamChangedEvent
+from minmpc.service.linkloss import SIM_STALE_S, PilotAuthority, SimLinkWatch
 from minmpc.service.mistep import BlendMode, MiStep
 from minmpc.service.params import ParamTable
 from minmpc.service.runlog import RunLogWriter
+from minmpc.service.signing import load_signing_key
 from minmpc.sim.scenario import Scenario, ScenarioError, load_scenario, resolve_scenario
 from minmpc.summary import StepRecord, step_message, summarize
 
@@ -82,6 +107,8 @@ class ServiceSettings:
     zenoh_allow_remote: bool = False
     zenoh_allow_multicast: bool = False
     sim_timeout_s: float = 30.0
+    sim_stale_s: float = SIM_STALE_S  # real time: later states are stale, no fresh one for this long = link lost
+    signing_key_file: Path | None = None  # MAVLink 2 signing on the GCS link (service/signing.py); the path only
 
     def __post_init__(self) -> None:
         if not (1 <= self.sysid <= 255):
@@ -90,6 +117,8 @@ class ServiceSettings:
             raise ValueError("ServiceSettings.pilot_timeout_s must be positive")
         if not (self.sim_timeout_s > 0):
             raise ValueError("ServiceSettings.sim_timeout_s must be positive")
+        if not (math.isfinite(self.sim_stale_s) and self.sim_stale_s > 0):
+            raise ValueError("ServiceSettings.sim_stale_s must be positive")
 
 
 class _StateAssembler:
@@ -139,6 +168,7 @@ class ControlService:
 
     def __init__(self, scenario: Scenario, settings: ServiceSettings = ServiceSettings(),
                  model: QuadrotorModel | None = None) -> None:
+        signing_key = None if settings.signing_key_file is None else load_signing_key(settings.signing_key_file)
         self.scenario = scenario
         self.settings = settings
         self.model = model or QuadrotorModel()
@@ -154,7 +184,8 @@ class ControlService:
         self.controller = MixedInitiativeController(self.model, self.mi_settings).build()
         self.blender = PhBlender(self.params.blender_settings())
         self.stepper = MiStep(self.controller, self.blender, scenario.reference, scenario.world, self._blend_mode())
-        self.gcs = GroundStationLink(settings.gcs_url, self.params, self.mapping, sysid=settings.sysid, compid=1)
+        self.gcs = GroundStationLink(settings.gcs_url, self.params, self.mapping, sysid=settings.sysid, compid=1,
+                                     signing_key=signing_key)
         self.sim = MavlinkUdp(settings.sim_url, source_system=settings.sysid, source_component=1)
         self.telemetry = None
         if settings.zenoh:
@@ -177,6 +208,13 @@ class ControlService:
         self._last_state_t: int | None = None
         self._writer: RunLogWriter | None = None
         self._warned_disarmed = False
+        self.authority = PilotAuthority()
+        self.sim_watch = SimLinkWatch(settings.sim_stale_s)
+        self.controller_restarts = 0
+        self._input_sim_t: float | None = None  # lockstep: sim time of the step the latest input was for
+        self._t_last_s = 0.0
+        self._warned_no_input = False
+        self._stale_warned_at = -math.inf
 
     # ------------------------------------------------------------ settings
     def _apply_scenario_overrides(self) -> None:
@@ -224,7 +262,8 @@ class ControlService:
                 log.info("param %s = %g", ev.name, ev.value)
         return got_input
 
-    def _wait_pilot_input(self) -> None:
+    def _wait_pilot_input(self) -> bool:
+        """Lockstep: wait for this step's pilot input; True if it came."""
         deadline = time.monotonic() + self.settings.pilot_timeout_s
         while not self._stop:
             left = deadline - time.monotonic()
@@ -233,9 +272,44 @@ class ControlService:
                 log.warning("no pilot input within %.1f s in lockstep; using the last sticks",
                             self.settings.pilot_timeout_s)
                 self.gcs.statustext(mav.MAV_SEVERITY_WARNING, "minmpc: pilot input timeout (lockstep)")
-                return
+                return False
             if self._handle_gcs_events(self.gcs.poll(min(left, 0.05))):
-                return
+                return True
+        return False
+
+    def _pilot_input_fresh(self, t_s: float) -> bool:
+        """Input at most COM_RC_LOSS_T old: wall clock in real time, sim time in lockstep."""
+        if not self.settings.lockstep_pilot:
+            return self.gcs.input_fresh()
+        return self._input_sim_t is not None and t_s - self._input_sim_t <= self.params.input_timeout_s + 1e-9
+
+    def _pilot_authority(self, t_s: float) -> float | None:
+        """This step's λ cap from the pilot-input state (:class:`PilotAuthority`); announces transitions."""
+        cap, transition = self.authority.update(self._pilot_input_fresh(t_s), self.stepper.mode_lambda,
+                                                self.stepper.dt_s)
+        if transition == "lost":
+            log.warning("pilot input lost at t=%.3f s (older than COM_RC_LOSS_T = %g s): automatic control, "
+                        "lambda = %g, hover-neutral sticks", t_s, self.params.input_timeout_s,
+                        self.authority.lambda_loss)
+            self.gcs.statustext(mav.MAV_SEVERITY_WARNING, "minmpc: pilot input lost, automatic control")
+            self._publish_health()
+        elif transition == "restored":
+            log.info("pilot input back at t=%.3f s: lambda returns to the blender's over tau = %g s", t_s,
+                     self.authority.recovery_tau_s)
+            self.gcs.statustext(mav.MAV_SEVERITY_INFO, "minmpc: pilot input back, authority returning")
+            self._publish_health()
+        elif transition == "first_input":
+            log.info("first pilot input at t=%.3f s: lambda rises to the blender's over tau = %g s", t_s,
+                     self.authority.recovery_tau_s)
+            self.gcs.statustext(mav.MAV_SEVERITY_INFO, "minmpc: pilot input received, authority returning")
+        elif transition == "handover":
+            log.info("pilot authority back at t=%.3f s: lambda = %.6f from the blender again", t_s,
+                     self.authority.lam)
+        elif self.authority.input_lost and not self.authority.had_input and not self._warned_no_input:
+            self._warned_no_input = True
+            log.warning("armed without pilot input at t=%.3f s: automatic control until input arrives", t_s)
+            self.gcs.statustext(mav.MAV_SEVERITY_WARNING, "minmpc: no pilot input, automatic control")
+        return cap
 
     def _send_command(self, t_us: int, tau_nm: np.ndarray) -> None:
         controls = [0.0] * 16
@@ -249,6 +323,7 @@ class ControlService:
         self.sim.send(msg)
 
     def _on_state(self, t_us: int, xi: np.ndarray) -> None:
+        self._t_last_s = t_us * 1e-6
         if not self.armed:
             # Disarmed: no rotor commands at all.  In real time the simulator then
             # holds hover torque (its command-timeout failsafe); the controller
@@ -270,10 +345,13 @@ class ControlService:
             self._handle_gcs_events(self.gcs.poll(0.0))  # inputs of earlier steps are not this step's
             self.gcs.publish(t_s, xi, self._blend_payload(), self._solver_payload(), self.armed,
                              len(self.records), tau_nm=self._last_tau(), force_all=True)
-            self._wait_pilot_input()
-        sticks = self.gcs.sticks()
+            if self._wait_pilot_input():
+                self._input_sim_t = t_s
+        cap = self._pilot_authority(t_s)
+        # input lost: the stale sticks are not used, hover-neutral ones stand in for them
+        sticks = neutral_sticks(self.gcs.hover_thrust) if self.authority.input_lost else self.gcs.sticks()
         nu = self.mapping.to_command(sticks).nu_ref()
-        res, rec = self.stepper.feedback(t_s, xi, nu)
+        res, rec = self.stepper.feedback(t_s, xi, nu, lam_cap=cap)
         self._send_command(t_us, res.tau_nm)
         stale = (time.monotonic() - arrived) > dt and not self.settings.lockstep_pilot
         if stale:
@@ -312,6 +390,66 @@ class ControlService:
                 "total_us": int((r.prep_s + r.feedback_s) * 1e6), "qp_status": r.qp_status,
                 "qp_iter": int(r.qp_iter), "failures": int(r.failures), "overruns": int(r.overruns)}
 
+    def health_payload(self) -> dict:
+        """The ``health`` telemetry payload: link states and the reliability counters."""
+        gc = self.gcs.counters()
+        c = self.controller.counters
+        authority = self.authority.state
+        if authority is None:  # no armed step yet
+            fresh = self._pilot_input_fresh(self._t_last_s)
+            authority = PilotAuthority.PILOT if fresh else PilotAuthority.AUTOMATIC
+        return {"t_s": float(self._t_last_s), "step": max(len(self.records) - 1, 0), "armed": bool(self.armed),
+                "authority": authority, "sim_link_lost": bool(self.sim_watch.lost),
+                "rejected": {str(k): int(v) for k, v in gc["rejected"].items()},
+                "rejected_inputs": int(gc["rejected_inputs"]),
+                "bad_frames": {"gcs": int(gc["link"]["bad_frames"]), "sim": int(self.sim.counters.bad_frames)},
+                "rejected_states": int(self._assembler.rejected),
+                "pilot_loss_events": int(self.authority.losses),
+                "sim_link_loss_events": int(self.sim_watch.events),
+                "stale_states": int(self.sim_watch.stale_states),
+                "controller_restarts": int(self.controller_restarts),
+                "stale_commands": int(self.stale_commands),
+                "pilot_timeouts": int(self.pilot_timeouts),
+                "solver_failures": int(c.solver_failures), "overruns": int(c.overruns)}
+
+    def _publish_health(self) -> None:
+        if self.telemetry is not None:
+            self.telemetry.publish("health", self.health_payload())
+
+    def _on_sim_link_lost(self) -> None:
+        log.warning("simulator link lost: no current state for %.0f ms (--sim-stale-s %g) after t=%.3f s; "
+                    "nothing is computed or sent until states are current again",
+                    1e3 * self.sim_watch.since_fresh_s(), self.settings.sim_stale_s, self._t_last_s)
+        self.gcs.set_sim_link_ok(False)
+        self.gcs.statustext(mav.MAV_SEVERITY_CRITICAL, "minmpc: simulator link lost")
+        self._publish_health()
+
+    def _on_sim_link_restored(self, t_us: int) -> None:
+        self._last_state_t = None  # restart the controller from this state, as on arming
+        if self.armed:
+            self.controller_restarts += 1
+        log.warning("simulator link restored: controller restarted from the state at t=%.3f s (%d stale states "
+                    "dropped so far)", t_us * 1e-6, self.sim_watch.stale_states)
+        self.gcs.set_sim_link_ok(True)
+        self.gcs.statustext(mav.MAV_SEVERITY_INFO, "minmpc: simulator link back, controller restarted")
+        self._publish_health()
+
+    def _fresh_sim_state(self, t_us: int) -> bool:
+        """Real time: pass a complete state through the :class:`SimLinkWatch`; False drops it as stale."""
+        if self.settings.lockstep_pilot:
+            return True
+        was_lost = self.sim_watch.lost
+        now = time.monotonic()
+        if not self.sim_watch.on_state(t_us * 1e-6, now):
+            if now - self._stale_warned_at >= 1.0:
+                self._stale_warned_at = now
+                log.warning("stale simulator state t=%.3f s dropped (%.0f ms late; %d so far)", t_us * 1e-6,
+                            1e3 * self.sim_watch.lateness_s(t_us * 1e-6, now), self.sim_watch.stale_states)
+            return False
+        if was_lost:
+            self._on_sim_link_restored(t_us)
+        return True
+
     def _publish_telemetry(self, k: int, rec: StepRecord, res, sticks, stale: bool) -> None:
         if self.telemetry is None:
             return
@@ -349,6 +487,7 @@ class ControlService:
         t_wall = time.perf_counter()
         last_sim_rx = time.monotonic()
         last_sim_hb = 0.0
+        last_health = -math.inf
         code = EXIT_OK
         try:
             while not self._stop:
@@ -359,6 +498,11 @@ class ControlService:
                     self.sim.send(self.sim.mav.heartbeat_encode(mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_GENERIC,
                                                                 0, 0, mav.MAV_STATE_ACTIVE))
                     last_sim_hb = now
+                if now - last_health >= 1.0:
+                    self._publish_health()
+                    last_health = now
+                if not s.lockstep_pilot and self.sim_watch.check(now):
+                    self._on_sim_link_lost()
                 if s.lockstep_pilot and not self.gcs.connected:
                     # lockstep: the pilot must see state 0 too, so wait for a ground station first
                     self._handle_gcs_events(self.gcs.poll(0.01))
@@ -381,7 +525,7 @@ class ControlService:
                             self.sim.send(self._last_cmd[1])  # the simulator re-sent: our command was lost
                         continue
                     got = self._assembler.add(m)
-                    if got is not None:
+                    if got is not None and self._fresh_sim_state(got[0]):
                         self._on_state(*got)
                 elif mt == "MINMPC_COLLISION":
                     log.warning("simulator reports a collision at t=%.3f s (obstacle %d)", m.time_usec * 1e-6,
@@ -413,7 +557,12 @@ class ControlService:
             self._writer.close()
         if summary is not None and self.settings.out_dir is not None:
             (self.settings.out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        health = self.health_payload()
+        events = health["pilot_loss_events"] + health["sim_link_loss_events"] + health["stale_states"]
+        log.log(logging.WARNING if events else logging.INFO, "health at exit: %s",
+                json.dumps({k: v for k, v in health.items() if k not in ("t_s", "step")}, sort_keys=True))
         if self.telemetry is not None:
+            self.telemetry.publish("health", health)
             self.telemetry.close()
         self.gcs.close()
         self.sim.close()
@@ -439,12 +588,20 @@ def build_parser() -> argparse.ArgumentParser:
                         "(SITL scenario runs; default: use the latest input, real time)")
     p.add_argument("--pilot-timeout-s", type=float, default=5.0,
                    help="lockstep: seconds to wait for pilot input before using the last sticks (default 5)")
+    p.add_argument("--sim-stale-s", type=float, default=SIM_STALE_S,
+                   help=f"real time: a simulator state later than this (s) is dropped as stale, and no current "
+                        f"state for this long marks the simulator link lost (controller restarts from the next "
+                        f"current state; default {SIM_STALE_S:g})")
     p.add_argument("--exit-with-sim", action="store_true",
                    help="exit when the simulator reports FINISHED or COLLIDED (scenario runs)")
     p.add_argument("--arm", action="store_true", help="start armed (default: wait for an arm command)")
     p.add_argument("--no-blend", action="store_true", help="start with MI_NO_BLEND = 1 (λ fixed near 1)")
     p.add_argument("--out", default=None, help="write log.mcap and summary.json here")
     p.add_argument("--no-zenoh", action="store_true", help="do not publish telemetry on Zenoh")
+    p.add_argument("--signing-key-file", default=None, metavar="PATH",
+                   help="MAVLink 2 signing on the ground-station link: PATH holds the 32-byte key as 64 hex "
+                        "characters; everything sent is signed, unsigned input (except HEARTBEAT, RADIO_STATUS) "
+                        "is rejected (docs/sitl.md, Message signing)")
     from minmpc.service.telemetry import add_zenoh_arguments
 
     add_zenoh_arguments(p)
@@ -460,11 +617,13 @@ def main(argv: list[str] | None = None) -> int:
         settings = ServiceSettings(gcs_url=args.gcs, sim_url=args.sim, vehicle=args.vehicle, sysid=args.sysid,
                                    lockstep_pilot=args.lockstep_pilot, pilot_timeout_s=args.pilot_timeout_s,
                                    exit_with_sim=args.exit_with_sim, arm_on_start=args.arm,
+                                   sim_stale_s=args.sim_stale_s,
                                    out_dir=Path(args.out) if args.out else None, zenoh=not args.no_zenoh,
                                    zenoh_config=args.zenoh_config, zenoh_listen=args.zenoh_listen,
                                    zenoh_connect=None if args.zenoh_connect is None else tuple(args.zenoh_connect),
                                    zenoh_allow_remote=args.zenoh_allow_remote,
-                                   zenoh_allow_multicast=args.zenoh_allow_multicast)
+                                   zenoh_allow_multicast=args.zenoh_allow_multicast,
+                                   signing_key_file=Path(args.signing_key_file) if args.signing_key_file else None)
         service = ControlService(scenario, settings)
         if args.no_blend:
             service.params.set("MI_NO_BLEND", 1)

@@ -15,7 +15,10 @@ answers whoever talks to it — QGroundControl, MAVProxy
 Identity.  HEARTBEAT type MAV_TYPE_QUADROTOR, autopilot
 MAV_AUTOPILOT_GENERIC, base_mode CUSTOM_MODE_ENABLED | MANUAL_INPUT_ENABLED
 (| SAFETY_ARMED when armed), custom_mode 0, system_status MAV_STATE_STANDBY
-(disarmed) / MAV_STATE_ACTIVE (armed).  HEARTBEAT's rate is fixed at 1 Hz.
+(disarmed) / MAV_STATE_ACTIVE (armed) / MAV_STATE_CRITICAL (armed while the
+loop reports the simulator link lost, :meth:`GroundStationLink.set_sim_link_ok`).
+HEARTBEAT's rate is fixed at 1 Hz; a change of the simulator-link health also
+sends HEARTBEAT and SYS_STATUS at once.
 
 Addressing.  A message with a ``target_system`` that is neither our sysid
 nor 0 (broadcast) is ignored and counted as ``other_target``; likewise a
@@ -105,6 +108,18 @@ MAV_CMD_SET_MESSAGE_INTERVAL changes any of the first six; ``force_all`` (a
 constructor option, overridable per call) sends every enabled stream at every
 call whatever its interval (lockstep runs that want complete telemetry); a
 stream disabled with interval −1 stays off.
+
+Signing (``signing_key``, 32 bytes; :mod:`minmpc.service.signing`).  With a key
+every frame sent is MAVLink 2 signed, and only validly signed frames with a
+fresh timestamp are handled: every handled message (commands, parameters,
+pilot input, TIMESYNC) must be signed.  HEARTBEAT and RADIO_STATUS are
+accepted unsigned but only counted (``received``; ``signing.allowed_unsigned``)
+and never make their sender the peer, so nothing is sent until a ground
+station has sent a valid signed frame.  Rejected frames are counted by reason
+in ``rejected`` (``unsigned``, ``bad_signature``, ``replay``) and in
+``signing.rejected``, summed in SYS_STATUS.errors_count4, and logged as a
+warning at most once per second per reason (sender and message type, never
+the key).
 """
 
 from __future__ import annotations
@@ -128,6 +143,7 @@ from minmpc.proto.frames import state_to_ned
 from minmpc.proto.link import MavlinkUdp
 from minmpc.proto.manual import InputStatus, decode_manual_control, decode_rc_override, neutral_sticks
 from minmpc.service.params import ParamSetResult, ParamStatus, ParamTable
+from minmpc.service.signing import REASON_TEXT, LinkSigning
 
 log = logging.getLogger(__name__)
 
@@ -286,19 +302,28 @@ class GroundStationLink:
     sticks; ``clock`` (s) times heartbeats, input ages, TIMESYNC and warning
     rate limits.  ``dt_s`` is the controller period: SYS_STATUS.load is the
     solver time over it, and every-step streams report it as their interval.
-    ``max_messages_per_poll`` bounds the work of one :meth:`poll`.
+    ``max_messages_per_poll`` bounds the work of one :meth:`poll`.  ``signing_key``
+    (32 bytes, e.g. from :func:`~minmpc.service.signing.load_signing_key`) turns on
+    MAVLink 2 signing (module docstring); :attr:`signing` is then its
+    :class:`~minmpc.service.signing.LinkSigning`, else None.
     """
 
     def __init__(self, url: str, params: ParamTable, mapping: StickMapping, sysid: int = 1, compid: int = 1,
                  clock: Callable[[], float] = time.monotonic, *, dt_s: float = 0.015, force_all: bool = False,
-                 max_messages_per_poll: int = 256, allow_remote: bool = False) -> None:
+                 max_messages_per_poll: int = 256, allow_remote: bool = False,
+                 signing_key: bytes | None = None) -> None:
         if not (1 <= sysid <= 255 and 1 <= compid <= 255):
             raise ValueError("sysid and compid must be in 1..255")
         if not (math.isfinite(dt_s) and dt_s > 0):
             raise ValueError(f"dt_s must be positive, got {dt_s!r}")
         if max_messages_per_poll < 1:
             raise ValueError("max_messages_per_poll must be >= 1")
+        self.signing: LinkSigning | None = None
+        if signing_key is not None:
+            self.signing = LinkSigning(signing_key, on_reject=self._on_signature_reject)  # validates the key first
         self.link = MavlinkUdp(url, source_system=sysid, source_component=compid, allow_remote=allow_remote)
+        if self.signing is not None:
+            self.signing.install(self.link)
         self.params = params
         self.mapping = mapping
         self.sysid = sysid
@@ -327,6 +352,8 @@ class GroundStationLink:
         self._last_qp_ok = True
         self._last_failures = 0
         self._last_overruns = 0
+        self._last_total_us = 0.0
+        self._sim_ok = True
         self.uid = int.from_bytes(hashlib.blake2b(f"minmpc:{sysid}:{compid}".encode(), digest_size=8).digest(),
                                   "little") | 1
 
@@ -371,7 +398,8 @@ class GroundStationLink:
 
     def counters(self) -> dict:
         """``received`` by message type, ``sent`` by type, ``rejected`` by reason,
-        ``rejected_inputs`` (pilot input only) and the link's own ``link`` counters."""
+        ``rejected_inputs`` (pilot input only), the link's own ``link`` counters and
+        ``signing`` (None without a key; else :meth:`LinkSigning.counters`)."""
         lc = self.link.counters
         return {
             "received": dict(self._received),
@@ -380,7 +408,11 @@ class GroundStationLink:
             "rejected_inputs": self._rejected_inputs,
             "link": {"frames_ok": lc.frames_ok, "bad_frames": lc.bad_frames, "datagrams": lc.datagrams,
                      "rejected": dict(lc.rejected)},
+            "signing": None if self.signing is None else self.signing.counters(),
         }
+
+    def _on_signature_reject(self, reason: str, mtype: str, src_system: int, src_component: int) -> None:
+        self._reject(reason, f"rejected {mtype} from {src_system}/{src_component}: {REASON_TEXT[reason]}")
 
     # ------------------------------------------------------------------ state
 
@@ -388,6 +420,24 @@ class GroundStationLink:
     def armed(self) -> bool:
         """Armed as reported in HEARTBEAT: set by an accepted arm command and by :meth:`publish`."""
         return self._armed
+
+    @property
+    def sim_link_ok(self) -> bool:
+        """False while the loop reports the simulator link lost (see :meth:`set_sim_link_ok`)."""
+        return self._sim_ok
+
+    def set_sim_link_ok(self, ok: bool) -> None:
+        """The loop's verdict on the simulator link.  Lost: HEARTBEAT system_status
+        MAV_STATE_CRITICAL while armed, SYS_STATUS control and motor-output health bits
+        clear.  A change sends HEARTBEAT and SYS_STATUS at once (if a ground station is known)."""
+        ok = bool(ok)
+        if ok == self._sim_ok:
+            return
+        self._sim_ok = ok
+        if self.connected:
+            self.send_heartbeat()
+            if self._streams[mavlink.MAVLINK_MSG_ID_SYS_STATUS].interval_s is not None:
+                self._stream_send(mavlink.MAVLINK_MSG_ID_SYS_STATUS, self._sys_status(self._last_total_us))
 
     def set_armed(self, armed: bool) -> None:
         self._armed = bool(armed)
@@ -444,8 +494,14 @@ class GroundStationLink:
         mtype = msg.get_type()
         self._received[mtype] += 1
         handler = self._HANDLERS.get(mtype)
-        if handler is not None:
-            handler(self, msg, events)
+        if handler is None:
+            return
+        if self.signing is not None and not msg.get_signed():
+            # only allow-listed types get here unsigned, and none has a handler; kept as a second lock
+            self._reject("unsigned", f"rejected {mtype} from {msg.get_srcSystem()}/{msg.get_srcComponent()}: "
+                                     f"{REASON_TEXT['unsigned']}")
+            return
+        handler(self, msg, events)
 
     def _on_manual_control(self, msg, events: list[GcsEvent]) -> None:
         if not self._target_ok(msg, "target", None, exact=True):
@@ -635,6 +691,8 @@ class GroundStationLink:
         if self._armed:
             base |= R.MAV_MODE_FLAG_SAFETY_ARMED
         status = R.MAV_STATE_ACTIVE if self._armed else R.MAV_STATE_STANDBY
+        if self._armed and not self._sim_ok:
+            status = R.MAV_STATE_CRITICAL
         self._send(self.link.mav.heartbeat_encode(R.MAV_TYPE_QUADROTOR, R.MAV_AUTOPILOT_GENERIC, base, 0, status))
 
     def send_autopilot_version(self) -> None:
@@ -730,11 +788,14 @@ class GroundStationLink:
         SYS_STATUS: sensors present = rate/attitude/altitude/position control,
         motor outputs and RC receiver (the pilot input); enabled = RC receiver
         always, the rest while armed; healthy = control bits while the last QP
-        status is ok, motor outputs always, RC receiver while the input is fresh.
+        status is ok, motor outputs always, RC receiver while the input is fresh
+        — except that control bits and motor outputs are clear while the loop
+        reports the simulator link lost (:meth:`set_sim_link_ok`).
         load = solver time / dt in permille (≤ 1000); battery unknown
         (UINT16_MAX, −1, −1); drop_rate_comm = bad frames / all frames (c%);
         errors_comm = bad frames; errors_count1 = rejected pilot inputs,
-        errors_count2 = solver failures, errors_count3 = overruns.
+        errors_count2 = solver failures, errors_count3 = overruns, errors_count4 =
+        frames rejected by signing (unsigned, bad signature, replay; 0 without a key).
 
         Until a ground station has sent a valid frame nothing is built or sent.
         """
@@ -794,14 +855,17 @@ class GroundStationLink:
     def _sys_status(self, total_us: float):
         present = _CONTROL_SENSORS | _MOTORS | _RC
         enabled = _RC | ((_CONTROL_SENSORS | _MOTORS) if self._armed else 0)
-        health = _MOTORS | (_CONTROL_SENSORS if self._last_qp_ok else 0) | (_RC if self.input_fresh() else 0)
+        self._last_total_us = total_us
+        control = (_MOTORS | (_CONTROL_SENSORS if self._last_qp_ok else 0)) if self._sim_ok else 0
+        health = control | (_RC if self.input_fresh() else 0)
         load = _uint(min(total_us / (self.dt_s * 1e6) * 1000.0, 1000.0), 16)
         lc = self.link.counters
         frames = lc.frames_ok + lc.bad_frames
         drop = _uint(lc.bad_frames / frames * 10000.0, 16) if frames else 0
         return self.link.mav.sys_status_encode(
             present, enabled, health, load, 65535, -1, -1, min(drop, 10000), _uint(lc.bad_frames, 16),
-            _uint(self._rejected_inputs, 16), _uint(self._last_failures, 16), _uint(self._last_overruns, 16), 0)
+            _uint(self._rejected_inputs, 16), _uint(self._last_failures, 16), _uint(self._last_overruns, 16),
+            _uint(0 if self.signing is None else self.signing.rejected_total, 16))
 
 
 GroundStationLink._HANDLERS = {

@@ -84,8 +84,22 @@ class MiStep:
         else:
             self._blend = self.blender.step(self.controller.predicted_positions(), self._ref_h)
 
-    def feedback(self, t_s: float, xi: np.ndarray, nu_ref: np.ndarray) -> tuple[RtiResult, StepRecord]:
-        """Feedback phase with the newest state ``xi`` (16,) and pilot νʳ (6,)."""
+    @property
+    def mode_lambda(self) -> float:
+        """The λ the blend mode chose for the prepared step (PH index, or the fixed no-blend λ)."""
+        if self._blend is None:
+            raise RuntimeError("MiStep.mode_lambda before prepare()")
+        return self._blend.lam if self.mode.blend else self.mode.no_blend_lambda
+
+    def feedback(self, t_s: float, xi: np.ndarray, nu_ref: np.ndarray,
+                 lam_cap: float | None = None) -> tuple[RtiResult, StepRecord]:
+        """Feedback phase with the newest state ``xi`` (16,) and pilot νʳ (6,).
+
+        ``lam_cap`` (in (0, 1), or None for no limit) caps the pilot's weight:
+        λ = min(λ, lam_cap) after the blend mode has chosen λ (the service's
+        pilot-input-loss authority, :class:`minmpc.service.linkloss.PilotAuthority`);
+        the record's ``lam`` is the λ the QP used.
+        """
         if self._ref_h is None or self._blend is None:
             raise RuntimeError("MiStep.feedback() before prepare()")
         b = self._blend
@@ -93,6 +107,11 @@ class MiStep:
             lam, oml = b.lam, b.one_minus_lam
         else:
             lam, oml = self.mode.no_blend_lambda, 1.0 - self.mode.no_blend_lambda
+        if lam_cap is not None:
+            if not (0.0 < lam_cap < 1.0):
+                raise ValueError(f"lam_cap must lie strictly inside (0, 1), got {lam_cap!r}")
+            if lam_cap < lam:
+                lam, oml = float(lam_cap), 1.0 - float(lam_cap)
         res = self.controller.feedback(xi, lam, self._ref_h, nu_ref, prep_s=self._prep_s, one_minus_lam=oml)
         x1 = res.x_pred[1]
         mi1 = np.concatenate([x1[[StateIndex.ROLL, StateIndex.PITCH]], x1[StateIndex.OMEGA]])

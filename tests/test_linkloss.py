@@ -1,0 +1,416 @@
+"""Links lost and recovered (service/linkloss.py, docs/sitl.md "Link loss").
+
+Unit tests of the two state machines, then one real-time run with real
+processes on 127.0.0.1 (free ports), as tests/test_daemon.py: the service, a
+MAVLink ground station in a thread of this process (MANUAL_CONTROL at 25 Hz,
+roll stick 0.3), then the real-time simulator.  The ground station stops
+sending for 1.5 s and resumes; later the simulator is stopped (SIGSTOP) for
+0.5 s and continued.  What happened is read back from the service's MCAP log,
+its log file, what the ground station received and the Zenoh ``health`` topic.
+Every process is stopped with SIGINT in ``finally`` blocks; every wait is bounded.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import queue
+import re
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from minmpc.model import QuadrotorParams
+from minmpc.proto import mavlink_minmpc as mav
+from minmpc.proto import telemetry as T
+from minmpc.proto.link import MavlinkUdp
+from minmpc.service.linkloss import (
+    LAMBDA_LOSS,
+    LAMBDA_RECOVERY_TAU_S,
+    SIM_RESTORE_S,
+    SIM_STALE_S,
+    PilotAuthority,
+    SimLinkWatch,
+)
+from minmpc.service.runlog import read_steps, read_summary
+from minmpc.sim.scenario import load_scenario, resolve_scenario
+from minmpc.sitl import free_port
+
+DT = 0.015
+ROLL_STICK = 0.3  # distinctive: MANUAL_CONTROL y = 300
+THRUST_Z = 530
+FLY_S, GAP_S, RECOVER_S = 4.0, 1.5, 4.0
+SIM_STOP_S, AFTER_S = 0.5, 2.5
+
+
+# ----------------------------------------------------------------- state machines
+
+
+def test_pilot_authority_loss_holds_lambda_and_recovery_is_rate_limited():
+    a = PilotAuthority()
+    assert a.update(True, 0.8, DT) == (None, None) and a.state == "pilot"  # fresh from the start: no ramp
+    cap, tr = a.update(False, 0.8, DT)
+    assert (cap, tr, a.state, a.losses) == (LAMBDA_LOSS, "lost", "automatic", 1)
+    assert a.update(False, 0.8, DT) == (LAMBDA_LOSS, None)
+    rise = a.max_rise_per_step(DT)
+    assert rise == pytest.approx(DT / LAMBDA_RECOVERY_TAU_S)
+    lams, trs = [], []
+    for k in range(2000):
+        lam_mode = 0.8 if k < 150 else 0.5  # the PH index drops: λ follows it down at once
+        cap, tr = a.update(True, lam_mode, DT)
+        lams.append(lam_mode if cap is None else min(cap, lam_mode))
+        trs.append(tr)
+        assert lams[-1] == a.lam
+    assert trs[0] == "restored" and trs.count("handover") == 1 and a.state == "pilot"
+    steps = np.diff([LAMBDA_LOSS] + lams)
+    assert steps.max() <= rise + 1e-15  # never faster than Δt/τ
+    assert lams[149] < 0.8 and lams[-1] == 0.5
+    # lost again while recovering: straight back to the loss value
+    a.update(False, 0.9, DT)
+    a.update(True, 0.9, DT)
+    assert a.update(False, 0.9, DT) == (LAMBDA_LOSS, "lost") and a.losses == 3
+
+
+def test_pilot_authority_without_any_input_starts_automatic_without_a_loss():
+    a = PilotAuthority()
+    assert a.update(False, 0.5, DT) == (LAMBDA_LOSS, None) and a.input_lost and a.losses == 0
+    cap, tr = a.update(True, 0.5, DT)
+    assert tr == "first_input" and cap == pytest.approx(LAMBDA_LOSS + (0.5 - LAMBDA_LOSS) * DT / LAMBDA_RECOVERY_TAU_S)
+
+
+def test_sim_link_watch_drops_a_backlog_and_restores_on_a_current_state():
+    w = SimLinkWatch()
+    t0 = 100.0
+    for k in range(10):  # 15 ms states arriving 1 ms after their tick
+        assert w.on_state(k * DT, t0 + k * DT + 0.001)
+    assert not w.check(t0 + 9 * DT + 0.001 + SIM_STALE_S - 0.01)
+    # the simulator stops for 0.5 s at k = 9
+    assert w.check(t0 + 9 * DT + SIM_STALE_S + 0.01) and w.lost and w.events == 1
+    assert not w.check(t0 + 0.4)  # counted once
+    # it catches up: states k = 10..43 arrive back to back at t0 + 0.65 s
+    t_cont = t0 + 0.65
+    fresh = [w.on_state(k * DT, t_cont + 0.0001 * (k - 10)) for k in range(10, 44)]
+    late = [t_cont + 0.0001 * (k - 10) - (t0 + k * DT) for k in range(10, 44)]
+    assert fresh == [x <= SIM_RESTORE_S for x in late] and fresh[-1]  # only current ones (2 Δt) restore it
+    assert not w.lost and w.stale_states == fresh.index(True)
+    # sim time going back (a new simulator run): the offset is re-estimated, not "late"
+    assert w.on_state(0.0, t0 + 5.0)
+
+
+def test_sim_link_watch_rebases_a_clock_that_stays_late():
+    w = SimLinkWatch()
+    assert w.on_state(0.0, 10.0)
+    # from now on every state is 0.3 s late (a simulator that re-based its clock)
+    results = [w.on_state(0.015 * k, 10.3 + 0.015 * k) for k in range(1, 120)]
+    first_ok = results.index(True)
+    assert 0.9 < first_ok * 0.015 < 1.2 and all(results[first_ok:]) and w.rebases == 1
+
+
+def test_lockstep_pilot_loss_is_timed_in_sim_time_and_health_validates():
+    """The service's loop in process (sockets unused): lockstep input for steps 0..39 only, back at 100."""
+    from minmpc.model import hover_state
+    from minmpc.pilot import StickInput
+    from minmpc.service.daemon import ControlService, ServiceSettings
+
+    sc = load_scenario(resolve_scenario("helix-novice"))
+    svc = ControlService(sc, ServiceSettings(gcs_url="udpin:127.0.0.1:0", sim_url=f"udpout:127.0.0.1:{free_port()}",
+                                             zenoh=False, lockstep_pilot=True, arm_on_start=True))
+    try:
+        svc.gcs._sticks = StickInput(ROLL_STICK, 0.0, 0.53)  # as if MANUAL_CONTROL had set them
+        k_now = [0]
+        svc._wait_pilot_input = lambda: k_now[0] < 40 or k_now[0] >= 100  # the pilot answers these steps
+        xi = hover_state(QuadrotorParams(), np.array(sc.start_pos_m, float))
+        for k in range(250):
+            k_now[0] = k
+            svc._on_state(k * 15000, xi)
+        lam = np.array([r.lam for r in svc.records])
+        roll = np.array([r.pilot_nu[0] for r in svc.records])
+        # input of step 39 (t = 0.585 s) is fresh until t = 1.085 s: step 72 still flies it, 73 is lost
+        assert np.all(roll[:73] > 0) and np.all(roll[73:100] == 0.0) and np.all(roll[100:] > 0)
+        assert np.all(lam[73:100] == LAMBDA_LOSS) and np.all(lam[:73] > 1e-3)
+        d = np.diff(lam[99:])
+        assert d[:10].min() > 0 and d.max() <= DT / LAMBDA_RECOVERY_TAU_S + 1e-12
+        assert svc.authority.losses == 1
+        h = svc.health_payload()
+        T.decode("health", T.encode("health", h))  # the schema accepts what the service builds
+        assert h["pilot_loss_events"] == 1 and h["authority"] == "recovering" and h["step"] == 249
+    finally:
+        svc.gcs.close()
+        svc.sim.close()
+
+
+# ------------------------------------------------------------------ real processes
+
+
+def _start(args: list[str], log_path):
+    f = log_path.open("w")
+    return subprocess.Popen([sys.executable, "-m", "minmpc", *args], stdout=f, stderr=subprocess.STDOUT,
+                            stdin=subprocess.DEVNULL)
+
+
+class GroundStation(threading.Thread):
+    """HEARTBEAT at 1 Hz, MANUAL_CONTROL at 25 Hz while ``sending`` is set; records what arrives."""
+
+    def __init__(self, port: int) -> None:
+        super().__init__(daemon=True)
+        self.link = MavlinkUdp(f"udpout:127.0.0.1:{port}", source_system=255, source_component=190)
+        self.sending = threading.Event()
+        self.done = threading.Event()
+        self.outbox: queue.Queue = queue.Queue()
+        self.lock = threading.Lock()
+        self.statustext: list[tuple[float, int, str]] = []
+        self.heartbeats: list[tuple[float, int, int]] = []
+        self.sys_status: list[tuple[float, int]] = []
+        self.acks: list = []
+        self.attitudes = 0
+        self.manual_sent = 0
+        self.error: BaseException | None = None
+
+    def run(self) -> None:
+        try:
+            next_hb = next_mc = 0.0
+            while not self.done.is_set():
+                now = time.monotonic()
+                if now >= next_hb:
+                    self.link.send(self.link.mav.heartbeat_encode(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0,
+                                                                  mav.MAV_STATE_ACTIVE))
+                    next_hb = now + 1.0
+                if self.sending.is_set() and now >= next_mc:
+                    self.link.send(self.link.mav.manual_control_encode(1, 0, int(ROLL_STICK * 1000), THRUST_Z, 0, 0))
+                    self.manual_sent += 1
+                    next_mc = now + 0.04
+                while not self.outbox.empty():
+                    self.link.send(self.outbox.get_nowait())
+                m = self.link.recv(0.004)
+                while m is not None:
+                    self._record(m, time.monotonic())
+                    m = self.link.recv(0.0)
+        except BaseException as exc:  # noqa: BLE001 - reported by the test
+            self.error = exc
+
+    def _record(self, m, t: float) -> None:
+        mt = m.get_type()
+        with self.lock:
+            if mt == "STATUSTEXT":
+                self.statustext.append((t, m.severity, m.text))
+            elif mt == "HEARTBEAT":
+                self.heartbeats.append((t, m.system_status, m.base_mode))
+            elif mt == "SYS_STATUS":
+                self.sys_status.append((t, m.onboard_control_sensors_health))
+            elif mt == "COMMAND_ACK":
+                self.acks.append(m)
+            elif mt == "ATTITUDE":
+                self.attitudes += 1
+
+    def wait_for(self, what, timeout_s: float):
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            with self.lock:
+                v = what()
+            if v:
+                return v
+            time.sleep(0.02)
+        return None
+
+
+def _runs(labels: list[str]) -> list[tuple[str, int, int]]:
+    """Run-length encoding: (label, first index, end index)."""
+    out: list[tuple[str, int, int]] = []
+    for i, lab in enumerate(labels):
+        if out and out[-1][0] == lab:
+            out[-1] = (lab, out[-1][1], i + 1)
+        else:
+            out.append((lab, i, i + 1))
+    return out
+
+
+def _stop_all(procs: list[subprocess.Popen]) -> None:
+    for p in procs:
+        if p.poll() is None:
+            try:
+                p.send_signal(signal.SIGCONT)  # a stopped simulator must be able to act on SIGINT
+                p.send_signal(signal.SIGINT)
+            except ProcessLookupError:
+                pass
+    for p in procs:
+        try:
+            p.wait(15)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait(5)
+
+
+def test_links_lost_and_recovered_in_real_time(tmp_path):
+    sim_port, gcs_port, z_port = free_port(), free_port(), free_port(socket.SOCK_STREAM)
+    out = tmp_path / "svc"
+    procs: list[subprocess.Popen] = []
+    gcs = GroundStation(gcs_port)
+    t = {}
+    try:
+        svc = _start(["service", "--scenario", "helix-novice", "--gcs", f"udpin:127.0.0.1:{gcs_port}",
+                      "--sim", f"udpout:127.0.0.1:{sim_port}", "--out", str(out), "--vehicle", "ll1",
+                      "--zenoh-listen", f"tcp/127.0.0.1:{z_port}", "-v"], tmp_path / "svc.log")
+        procs.append(svc)
+        gcs.start()
+        assert gcs.wait_for(lambda: gcs.heartbeats, 40), (tmp_path / "svc.log").read_text()[-2000:]
+        watch_out = (tmp_path / "health.jsonl").open("w")
+        watch = subprocess.Popen([sys.executable, "-m", "minmpc", "watch", "--vehicle", "ll1", "--connect",
+                                  f"tcp/127.0.0.1:{z_port}", "--topic", "health"], stdout=watch_out,
+                                 stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+        procs.append(watch)
+        # sticks first, then arm, then the simulator: the flight starts at t = 0 with fresh input
+        gcs.sending.set()
+        time.sleep(0.3)
+        gcs.outbox.put(gcs.link.mav.command_long_encode(1, 1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0))
+        ack = gcs.wait_for(lambda: [a for a in gcs.acks if a.command == mav.MAV_CMD_COMPONENT_ARM_DISARM], 10)
+        assert ack and ack[0].result == mav.MAV_RESULT_ACCEPTED
+        sim = _start(["sim", "helix-novice", "--link", f"udpin:127.0.0.1:{sim_port}", "--realtime",
+                      "--steps", "4000"], tmp_path / "sim.log")
+        procs.insert(0, sim)
+        assert gcs.wait_for(lambda: gcs.attitudes > 5, 40), (tmp_path / "sim.log").read_text()[-2000:]
+        # --- pilot input: fly, stop sending for GAP_S, resume
+        time.sleep(FLY_S)
+        gcs.sending.clear()
+        t["cut"] = time.monotonic()
+        time.sleep(GAP_S)
+        gcs.sending.set()
+        t["resume"] = time.monotonic()
+        time.sleep(RECOVER_S)
+        # --- simulator link: SIGSTOP for SIM_STOP_S
+        t["stop"] = time.monotonic()
+        sim.send_signal(signal.SIGSTOP)
+        time.sleep(SIM_STOP_S)
+        sim.send_signal(signal.SIGCONT)
+        t["cont"] = time.monotonic()
+        time.sleep(AFTER_S)
+        assert sim.poll() is None and svc.poll() is None
+        svc.send_signal(signal.SIGINT)
+        assert svc.wait(20) == 0
+        time.sleep(0.3)
+    finally:
+        gcs.done.set()
+        if gcs.is_alive():
+            gcs.join(5)
+        gcs.link.close()
+        _stop_all(procs)
+    assert gcs.error is None, gcs.error
+    svc_log = (tmp_path / "svc.log").read_text()
+
+    # ------------------------------------------------------------ the step log
+    steps = list(read_steps(out / "log.mcap"))
+    summary = read_summary(out / "log.mcap")
+    r = summary["tube_radius_m"]
+    ts = np.array([m["t_s"] for m in steps])
+    lam = np.array([m["blend"]["lambda"] for m in steps])
+    tau = np.array([m["tau_nm"] for m in steps])
+    dev = np.array([m["deviation_m"] for m in steps])
+    gaps = np.flatnonzero(np.diff(ts) > 3 * DT + 1e-9)
+    assert len(gaps) == 1, ts[np.r_[gaps, gaps + 1]]  # only the simulator's stop
+    i_gap = int(gaps[0])  # last step before the stop
+
+    p = QuadrotorParams()
+    sc = load_scenario(resolve_scenario("helix-novice"))
+    roll_rad = ROLL_STICK * math.radians(sc.pilot.max_tilt_deg)
+    hover_om = math.sqrt(p.mass_kg * p.gravity_mps2 / (4 * p.c_t))
+
+    def label(m) -> str:
+        pl = m["pilot"]
+        if pl["roll_rad"] == pytest.approx(roll_rad, rel=1e-12):
+            return "stick"
+        if pl["roll_rad"] == 0.0 and pl["pitch_rad"] == 0.0 and pl["omega_khz"] == pytest.approx([hover_om] * 4,
+                                                                                                  rel=1e-12):
+            return "neutral"
+        return "other"
+
+    runs = _runs([label(m) for m in steps[: i_gap + 1]])
+    assert [x[0] for x in runs] == ["stick", "neutral", "stick"], runs
+    _, i_loss, i_back = runs[1]  # the neutral run: input lost
+    n_loss = i_back - i_loss
+    # the loss starts COM_RC_LOSS_T = 0.5 s after the last input and ends when input is back: ~1.0 s
+    assert 0.7 <= n_loss * DT <= 1.3, n_loss * DT
+    # --- during the loss: λ at the loss value, νʳ hover-neutral (checked by the label)
+    assert np.all(lam[i_loss:i_back] <= LAMBDA_LOSS), lam[i_loss:i_back].max()
+    assert np.count_nonzero(lam[i_loss:i_back] == LAMBDA_LOSS) >= n_loss - 2
+    # --- after resumption: λ rises no faster than Δt/τ until the blender has it again
+    m = re.search(r"pilot authority back at t=([0-9.]+) s", svc_log)
+    i_hand = i_gap + 1
+    if m and float(m.group(1)) < ts[i_gap]:
+        i_hand = int(np.argmin(np.abs(ts - float(m.group(1)))))
+    rise = DT / LAMBDA_RECOVERY_TAU_S
+    d_lam = np.diff(lam[i_back - 1: i_hand + 1])
+    assert d_lam.max() <= rise + 1e-12, d_lam.max()
+    assert np.all(d_lam[:-1] > 0)  # strictly rising while recovering
+    assert lam[i_hand] > 0.3
+    # --- the torque command: largest step between consecutive steps.  Normal flight: from 1 s after
+    # the start (the reference's own start transient) to the loss; recovery: from the last lost step
+    # for RECOVER_S.  Pairs with a step whose QP was not ok are left out of both: a deadline overrun
+    # (a loaded machine) applies the fallback command, a step of its own that says nothing about λ.
+    d_tau = np.abs(np.diff(tau, axis=0)).max(axis=1)  # d_tau[i]: step i -> i + 1
+    ok = np.array([m["solver"]["qp_status"] == "ok" for m in steps])
+    pair_ok = ok[:-1] & ok[1:]
+    t_first = ts[0]
+    normal = [i for i in range(i_loss - 1) if ts[i] >= t_first + 1.0 and pair_ok[i]]
+    rec_end = min(i_back + int(round(RECOVER_S / DT)), i_gap)
+    recovery = [i for i in range(i_back - 1, rec_end) if pair_ok[i]]
+    y, x = float(d_tau[normal].max()), float(d_tau[recovery].max())
+    entry = float(d_tau[i_loss - 1: i_loss + 2].max())
+    left_out = int(np.count_nonzero(~pair_ok[: i_gap]))
+    print(f"\nlargest torque step at recovery: {x:.4f} N·m vs normal flight {y:.4f} N·m "
+          f"(loss entry {entry:.4f} N·m; {left_out} pairs with a QP not ok left out); loss {n_loss * DT:.2f} s "
+          f"at lambda {LAMBDA_LOSS:g}, authority back {(i_hand - i_back) * DT:.2f} s after input at lambda "
+          f"{lam[i_hand]:.3f}; max deviation {dev[: i_gap + 1].max():.3f} m (r = {r} m)")
+    assert len(normal) > 100 and len(recovery) > 100
+    assert x <= y, (x, y)  # measured 0.0035-0.0037 vs 0.0081-0.0084 N·m on an idle machine
+    # --- the vehicle kept tracking the reference: inside the tube
+    assert dev[: i_gap + 1].max() < r
+
+    # ------------------------------------------------------------ the simulator's stop
+    stop_s = t["cont"] - t["stop"]
+    jump = ts[i_gap + 1] - ts[i_gap]
+    # no step from the backlog the simulator integrated after SIGCONT: the first step after the gap is
+    # (nearly) current, and it is a restart from that state
+    assert jump >= stop_s - SIM_RESTORE_S - 2 * DT, (jump, stop_s)
+    restarts = re.findall(r"controller restarted from the state at t=([0-9.]+) s", svc_log)
+    assert restarts == [f"{ts[i_gap + 1]:.3f}"], (restarts, ts[i_gap + 1])
+    after = ts[i_gap + 1:]
+    assert len(after) > (AFTER_S - 0.5) / DT and np.allclose(np.diff(after), DT)  # control resumed
+    print(f"simulator stopped {stop_s:.3f} s: steps jump {jump:.3f} s of sim time, "
+          f"{len(after)} steps after; max deviation after {dev[i_gap + 1:].max():.3f} m")
+
+    # ------------------------------------------------------------ what the ground station saw
+    texts = gcs.statustext
+    lost = [x for x in texts if x[2] == "minmpc: pilot input lost, automatic control"]
+    assert len(lost) == 1 and lost[0][1] == mav.MAV_SEVERITY_WARNING
+    assert t["cut"] + 0.4 < lost[0][0] < t["resume"] + 0.1
+    back = [x for x in texts if x[2] == "minmpc: pilot input back, authority returning"]
+    assert len(back) == 1 and back[0][1] == mav.MAV_SEVERITY_INFO and back[0][0] > t["resume"]
+    sim_lost = [x for x in texts if x[2] == "minmpc: simulator link lost"]
+    assert len(sim_lost) == 1 and sim_lost[0][1] == mav.MAV_SEVERITY_CRITICAL
+    assert t["stop"] < sim_lost[0][0] < t["cont"] + 0.05
+    assert [x[1] for x in texts if x[2] == "minmpc: simulator link back, controller restarted"] == \
+        [mav.MAV_SEVERITY_INFO]
+    assert not [x for x in texts if "no pilot input" in x[2]]
+    critical = [x for x in gcs.heartbeats if x[1] == mav.MAV_STATE_CRITICAL]
+    assert critical and all(t["stop"] < x[0] < t["cont"] + 0.1 for x in critical), critical
+    assert all(x[2] & mav.MAV_MODE_FLAG_SAFETY_ARMED for x in critical)
+    unhealthy = [x for x in gcs.sys_status if not x[1] & mav.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS]
+    assert unhealthy and all(t["stop"] < x[0] < t["cont"] + 0.1 for x in unhealthy)
+
+    # ------------------------------------------------------------ the health topic
+    lines = [json.loads(x) for x in (tmp_path / "health.jsonl").read_text().splitlines() if x.startswith("{")]
+    health = [x["payload"] for x in lines]
+    for h in health:
+        T.validate_payload("health", h)
+    assert any(h["sim_link_lost"] for h in health) and any(h["authority"] == "automatic" for h in health)
+    last = health[-1]
+    assert last["sim_link_loss_events"] == 1 and last["pilot_loss_events"] == 1, last
+    assert last["controller_restarts"] == 1 and last["stale_states"] >= 1 and not last["sim_link_lost"]
+    assert last["rejected_inputs"] == 0 and last["bad_frames"] == {"gcs": 0, "sim": 0}
+    shown = {k: v for k, v in last.items() if k not in ("schema", "version")}
+    print(f"health: {len(health)} samples; last {json.dumps(shown)}")
