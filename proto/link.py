@@ -9,6 +9,28 @@ URLs, as pymavlink and MAVProxy write them:
 * ``udpin:127.0.0.1:PORT`` — bind PORT and answer whoever sent the last
   valid frame (a server: the service's ground-station link, the simulator);
 * ``udpout:127.0.0.1:PORT`` — send to PORT from an ephemeral port (a client).
+  Only datagrams *from* 127.0.0.1:PORT are read; anything else that reaches
+  the ephemeral port is dropped unparsed and counted as ``other_peer``.
+
+Whom a udpin link answers (``peer_mode``):
+
+* ``"latest"`` (default) — the sender of the last valid frame (``peer``);
+* ``"sticky"`` — the sender of the first valid frame, as long as it is alive:
+  while it has sent a valid frame within the last :data:`PEER_TAKEOVER_S`
+  seconds, datagrams from any other address are dropped and counted as
+  ``other_peer`` (unparsed, unless the header names the peer's own
+  system/component id: a restarted peer on a new port takes over at once);
+  after that silence the next valid frame from anyone makes its sender the
+  peer (the simulator: a stray sender can neither redirect its state nor
+  command it);
+* ``"recent"`` — every address that sent a valid frame within the last
+  :data:`PEER_RECENT_S` seconds (and always the latest one): several ground
+  stations at once, and a stray sender of a valid frame cannot take the
+  telemetry away from the real one (the service's ground-station link).
+
+One receive call reads at most :data:`MAX_DATAGRAMS_PER_PUMP` datagrams from
+the socket, so a flood cannot keep a caller inside ``recv`` (the rest waits in
+the socket buffer, which the kernel bounds).
 
 Only loopback hosts are accepted unless ``allow_remote=True`` is passed
 explicitly (docs/sitl.md explains when that is appropriate).
@@ -24,6 +46,7 @@ import collections
 import dataclasses
 import ipaddress
 import logging
+import math
 import select
 import socket
 import time
@@ -38,6 +61,13 @@ MAX_DATAGRAM = 65535
 # pymavlink's decode raises MAVError("Invalid signature") for a frame its signing
 # policy refuses; robust parsing turns it into BAD_DATA with that reason.
 SIGNATURE_REJECTED = "Invalid signature"
+PEER_MODES = ("latest", "sticky", "recent")
+PEER_RECENT_S = 5.0
+"""peer_mode "recent": answer every address heard from within this many seconds."""
+PEER_TAKEOVER_S = 2.0
+"""peer_mode "sticky": another address may become the peer after the peer was silent this long."""
+MAX_DATAGRAMS_PER_PUMP = 256
+"""Datagrams read per receive call at most (bounded work under a flood)."""
 
 
 class LinkError(ValueError):
@@ -90,6 +120,15 @@ class LinkCounters:
         self.rejected[reason] += 1
 
 
+def _header_ids(data: bytes) -> tuple[int, int] | None:
+    """(system, component) id in the header of the datagram's first frame (None: not a frame start)."""
+    if len(data) >= 7 and data[0] == mavlink.PROTOCOL_MARKER_V2:
+        return data[5], data[6]
+    if len(data) >= 5 and data[0] == mavlink.PROTOCOL_MARKER_V1:
+        return data[3], data[4]
+    return None
+
+
 class _Sink:
     """File-like target for pymavlink's MAVLink.send (we send ourselves)."""
 
@@ -105,8 +144,14 @@ class MavlinkUdp:
     """A MAVLink 2 endpoint.  ``recv`` never blocks longer than its timeout."""
 
     def __init__(self, url: str, *, source_system: int = 1, source_component: int = 1,
-                 allow_remote: bool = False) -> None:
+                 allow_remote: bool = False, peer_mode: str = "latest") -> None:
         self.url = LinkUrl.parse(url, allow_remote)
+        if peer_mode not in PEER_MODES:
+            raise LinkError(f"peer_mode must be one of {', '.join(PEER_MODES)}, got {peer_mode!r}")
+        self.peer_mode = peer_mode
+        self._peers: dict[tuple[str, int], float] = {}  # peer_mode "recent": address -> last valid frame
+        self._peer_t = -math.inf  # monotonic time of the peer's last valid frame (udpin)
+        self._peer_ids: tuple[int, int] | None = None  # its (system, component) id
         if not (1 <= source_system <= 255 and 0 <= source_component <= 255):
             raise LinkError("source_system must be 1..255 and source_component 0..255")
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -130,14 +175,24 @@ class MavlinkUdp:
     def local_port(self) -> int:
         return self.sock.getsockname()[1]
 
-    def _send_bytes(self, data: bytes) -> None:
+    def peers(self) -> list[tuple[str, int]]:
+        """The addresses a send goes to (peer_mode "recent": all heard within PEER_RECENT_S)."""
         if self.peer is None:
-            return  # udpin with nobody talking to us yet: nothing to answer
-        try:
-            self.sock.sendto(data, self.peer)
-        except (BlockingIOError, ConnectionRefusedError, OSError) as exc:
-            # loopback UDP: a full buffer or an absent peer drops the frame, as the medium would
-            log.debug("send to %s dropped: %s", self.peer, exc)
+            return []
+        if self.peer_mode != "recent":
+            return [self.peer]
+        now = time.monotonic()
+        for a in [a for a, t in self._peers.items() if now - t > PEER_RECENT_S and a != self.peer]:
+            del self._peers[a]
+        return [self.peer, *(a for a in self._peers if a != self.peer)]
+
+    def _send_bytes(self, data: bytes) -> None:
+        for peer in self.peers():  # udpin with nobody talking to us yet: nothing to answer
+            try:
+                self.sock.sendto(data, peer)
+            except (BlockingIOError, ConnectionRefusedError, OSError) as exc:
+                # loopback UDP: a full buffer or an absent peer drops the frame, as the medium would
+                log.debug("send to %s dropped: %s", peer, exc)
 
     def send(self, msg: "mavlink.MAVLink_message") -> None:
         self.mav.send(msg)
@@ -148,7 +203,7 @@ class MavlinkUdp:
         r, _, _ = select.select([self.sock], [], [], max(timeout_s, 0.0))
         if not r:
             return
-        while True:
+        for _ in range(MAX_DATAGRAMS_PER_PUMP):
             try:
                 data, addr = self.sock.recvfrom(MAX_DATAGRAM)
             except (BlockingIOError, InterruptedError):
@@ -156,6 +211,14 @@ class MavlinkUdp:
             except ConnectionRefusedError:
                 continue
             self.counters.datagrams += 1
+            if self.peer is not None and addr != self.peer and self.url.mode == "udpout":
+                self.counters.reject("other_peer")  # not the address we talk to: never parsed
+                continue
+            guarded = (self.peer_mode == "sticky" and self.peer is not None and addr != self.peer
+                       and time.monotonic() - self._peer_t < PEER_TAKEOVER_S)
+            if guarded and _header_ids(data) != self._peer_ids:
+                self.counters.reject("other_peer")  # sticky: not the peer's ids in the header; never parsed
+                continue
             try:
                 msgs = self.mav.parse_buffer(data) or []
             except mavlink.MAVError as exc:
@@ -183,9 +246,18 @@ class MavlinkUdp:
                     self.counters.bad_frames += 1
                     self.counters.reject("unknown_msgid")
                     continue
+                ids = (m.get_srcSystem(), m.get_srcComponent())
+                if guarded and ids != self._peer_ids:
+                    self.counters.reject("other_peer")  # sticky: someone else while the peer is alive
+                    continue
                 self.counters.frames_ok += 1
                 if self.url.mode == "udpin" and (self.peer_filter is None or self.peer_filter(m)):
-                    self.peer = addr
+                    if self.peer != addr:
+                        log.debug("udpin %s: peer %s (%d/%d)", self.url, addr, *ids)
+                    self.peer, self._peer_ids = addr, ids
+                    self._peer_t = time.monotonic()
+                    if self.peer_mode == "recent":
+                        self._peers[addr] = self._peer_t
                 self._queue.append(m)
 
     def recv(self, timeout_s: float = 0.0, types: tuple[str, ...] | None = None):

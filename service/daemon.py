@@ -44,7 +44,14 @@ Zenoh topic ``health`` at 1 Hz of the wall clock and at every link-loss
 transition.
 
 Telemetry goes to Zenoh (:mod:`service.telemetry`) and, with ``--out DIR``, to
-the same MCAP step log and summary.json as an in-process run.
+the same MCAP step log and summary.json as an in-process run.  With ``--out DIR``
+the service also writes, at start-up, ``DIR/service-ports.json``
+(``{"gcs": port, "sim_local": port}``: the bound ground-station port and the
+local, ephemeral port of the simulator link) and, at exit,
+``DIR/service-counters.json``: ``{"gcs": GroundStationLink.counters(),
+"sim_link": {"frames_ok", "bad_frames", "datagrams", "rejected": {reason: n}},
+"health": the final health payload}``.  The simulator link only reads datagrams
+from the simulator's address (others: ``other_peer``).
 """
 
 from __future__ import annotations
@@ -482,6 +489,8 @@ class ControlService:
             self._writer = RunLogWriter(s.out_dir / "log.mcap", validate=False, flush_every_steps=67, metadata={
                 "scenario": self.scenario.name, "mode": "sitl", "minmpc_version": __version__,
                 "gcs": s.gcs_url, "sim": s.sim_url})
+            (s.out_dir / "service-ports.json").write_text(
+                json.dumps({"gcs": self.gcs.port, "sim_local": self.sim.local_port}) + "\n")
         log.info("minmpc service: ground station %s (port %d), simulator %s, vehicle %s", s.gcs_url,
                  self.gcs.port, s.sim_url, s.vehicle)
         t_wall = time.perf_counter()
@@ -561,6 +570,13 @@ class ControlService:
         events = health["pilot_loss_events"] + health["sim_link_loss_events"] + health["stale_states"]
         log.log(logging.WARNING if events else logging.INFO, "health at exit: %s",
                 json.dumps({k: v for k, v in health.items() if k not in ("t_s", "step")}, sort_keys=True))
+        if self.settings.out_dir is not None:
+            lc = self.sim.counters
+            counters = {"gcs": self.gcs.counters(),
+                        "sim_link": {"frames_ok": lc.frames_ok, "bad_frames": lc.bad_frames,
+                                     "datagrams": lc.datagrams, "rejected": dict(lc.rejected)},
+                        "health": health}
+            (self.settings.out_dir / "service-counters.json").write_text(json.dumps(counters, indent=2) + "\n")
         if self.telemetry is not None:
             self.telemetry.publish("health", health)
             self.telemetry.close()

@@ -20,6 +20,13 @@ loop reports the simulator link lost, :meth:`GroundStationLink.set_sim_link_ok`)
 HEARTBEAT's rate is fixed at 1 Hz; a change of the simulator-link health also
 sends HEARTBEAT and SYS_STATUS at once.
 
+Peers.  Everything sent goes to every address that sent a valid frame within
+the last ``PEER_RECENT_S`` (5 s; :mod:`minmpc.proto.link` peer_mode
+``"recent"``) — with signing, a validly signed one — and always to the latest
+such sender: several ground stations can listen at once, and a stray or
+hostile sender of a valid frame (a HEARTBEAT, a rejected MANUAL_CONTROL) only
+adds itself, it never takes the telemetry away from the real ground station.
+
 Addressing.  A message with a ``target_system`` that is neither our sysid
 nor 0 (broadcast) is ignored and counted as ``other_target``; likewise a
 ``target_component`` that is neither our compid nor 0 (``other_component``).
@@ -321,7 +328,10 @@ class GroundStationLink:
         self.signing: LinkSigning | None = None
         if signing_key is not None:
             self.signing = LinkSigning(signing_key, on_reject=self._on_signature_reject)  # validates the key first
-        self.link = MavlinkUdp(url, source_system=sysid, source_component=compid, allow_remote=allow_remote)
+        # "recent": answer every ground station heard from within PEER_RECENT_S, so that a stray
+        # sender of one valid frame cannot take the telemetry away from the real one
+        self.link = MavlinkUdp(url, source_system=sysid, source_component=compid, allow_remote=allow_remote,
+                               peer_mode="recent")
         if self.signing is not None:
             self.signing.install(self.link)
         self.params = params

@@ -9,11 +9,18 @@ with ``plant_dt_s`` (default 0.001 s) RK4 sub-steps under a zero-order hold.
 
 Link
 ----
-MAVLink 2 on one ``udpin`` link (bind the port, answer whoever sent the last
-valid frame), ``sysid 1``, ``compid 200`` (:data:`SIM_SYSTEM_ID`,
-:data:`SIM_COMPONENT_ID`).  The simulator learns its peer from the first valid
-frame it receives (the service sends HEARTBEAT at 1 Hz); it sends nothing
-before that.  Port 0 binds an ephemeral port (:attr:`Simulator.port`; the
+MAVLink 2 on one ``udpin`` link, ``sysid 1``, ``compid 200``
+(:data:`SIM_SYSTEM_ID`, :data:`SIM_COMPONENT_ID`).  The simulator learns its
+peer from the first valid frame it receives (the service sends HEARTBEAT at
+1 Hz); it sends nothing before that.  It then keeps that peer while it is
+alive (:mod:`minmpc.proto.link` peer_mode ``"sticky"``): datagrams from any
+other address are dropped and counted as the link's ``other_peer`` rejection,
+so a stray sender can neither redirect the state nor command the vehicle.  A frame from the peer's own system/component id (a
+restarted service, on a new port) takes over at once; anyone may after the peer
+has sent nothing valid for ``PEER_TAKEOVER_S`` (2 s; the service sends
+HEARTBEAT at 1 Hz).  At exit the ``outcome`` log line ends with the link counters as JSON
+(``link counters {"frames_ok": …, "bad_frames": …, "datagrams": …,
+"rejected": {reason: n}}``).  Port 0 binds an ephemeral port (:attr:`Simulator.port`; the
 ``listening on`` log line names it).  Non-MAVLink datagrams are counted by the
 link (``LinkCounters.bad_frames``) and ignored.
 
@@ -108,6 +115,7 @@ import argparse
 import collections
 import dataclasses
 import enum
+import json
 import logging
 import math
 import signal
@@ -427,7 +435,7 @@ class Simulator:
         """Bind the link (idempotent); returns the bound port.  Raises LinkError/OSError."""
         if self.link is None:
             self.link = MavlinkUdp(self.settings.link, source_system=SIM_SYSTEM_ID,
-                                   source_component=SIM_COMPONENT_ID)
+                                   source_component=SIM_COMPONENT_ID, peer_mode="sticky")
             s = self.settings
             log.info("listening on udpin:%s:%d (sysid %d, compid %d): scenario %r, %s, %d steps of %g ms "
                      "(plant dt %g ms), start %s m ENU", self.link.url.host, self.link.local_port, SIM_SYSTEM_ID,
@@ -535,8 +543,10 @@ class Simulator:
                      self.step, self.time_usec * 1e-6)
         assert self.link is not None
         lc = self.link.counters
-        log.info("outcome %s (exit %d); counters %s; link frames ok %d, bad frames %d", outcome.value,
-                 outcome.exit_code, self.counters.as_dict(), lc.frames_ok, lc.bad_frames)
+        log.info("outcome %s (exit %d); counters %s; link frames ok %d, bad frames %d; link counters %s",
+                 outcome.value, outcome.exit_code, self.counters.as_dict(), lc.frames_ok, lc.bad_frames,
+                 json.dumps({"frames_ok": lc.frames_ok, "bad_frames": lc.bad_frames, "datagrams": lc.datagrams,
+                             "rejected": dict(lc.rejected)}, sort_keys=True))
         self.outcome = outcome
         return outcome
 
