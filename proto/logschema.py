@@ -20,6 +20,7 @@ import json
 import math
 from functools import cache
 from importlib.resources import files
+from collections.abc import Mapping
 from typing import Any
 
 import jsonschema
@@ -93,7 +94,7 @@ def _join(base: str, key: str) -> str:
     return f"{base}.{key}" if base else key
 
 
-def _describe(err: jsonschema.ValidationError) -> list[tuple[str, str]]:
+def describe_error(err: jsonschema.ValidationError) -> list[tuple[str, str]]:
     """(path, reason) pairs for one jsonschema error; names missing/extra keys in the path."""
     base = _fmt_path(err.absolute_path)
     if err.validator == "required" and isinstance(err.instance, dict):
@@ -110,12 +111,14 @@ def _non_finite(obj: Any, path: str, out: list[tuple[str, str]]) -> None:
     if isinstance(obj, float):
         if not math.isfinite(obj):
             out.append((path, f"{obj!r} is not a finite number"))
-    elif isinstance(obj, dict):
+    elif isinstance(obj, Mapping):
         for k, v in obj.items():
             _non_finite(v, _join(path, str(k)), out)
     elif isinstance(obj, (list, tuple)):
         for i, v in enumerate(obj):
             _non_finite(v, f"{path}[{i}]", out)
+    elif hasattr(obj, "tolist"):  # numpy arrays and scalars
+        _non_finite(obj.tolist(), path, out)
 
 
 def non_finite_paths(obj: Any) -> list[tuple[str, str]]:
@@ -130,7 +133,7 @@ def _validate(kind: str, msg: Any) -> None:
     errors: list[tuple[str, str]] = []
     if not v.is_valid(msg):
         for err in sorted(v.iter_errors(msg), key=lambda e: (list(map(str, e.absolute_path)), e.validator)):
-            errors.extend(_describe(err))
+            errors.extend(describe_error(err))
     errors.extend(non_finite_paths(msg))
     errors = list(dict.fromkeys(errors))  # one jsonschema error per missing key would repeat them
     if errors:
@@ -158,6 +161,7 @@ __all__ = [
     "STEP_SCHEMA_NAME",
     "SUMMARY_SCHEMA_NAME",
     "load_schema",
+    "describe_error",
     "non_finite_paths",
     "schema_bytes",
     "step_schema",

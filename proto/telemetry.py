@@ -25,13 +25,14 @@ them (the ``schema`` constant picks the branch). :func:`encode` and
 from __future__ import annotations
 
 import json
-import math
 from collections.abc import Mapping
 from functools import cache
 from importlib.resources import files
 from typing import Any
 
 import jsonschema
+
+from minmpc.proto.logschema import describe_error, non_finite_paths
 
 SCHEMA_VERSION = 1
 KEY_PREFIX = "minmpc"
@@ -155,45 +156,6 @@ def _validator(topic: str) -> jsonschema.protocols.Validator:
     return cls(schema)
 
 
-def _fmt_path(parts) -> str:
-    out = ""
-    for p in parts:
-        if isinstance(p, int):
-            out += f"[{p}]"
-        else:
-            out += f".{p}" if out else str(p)
-    return out
-
-
-def _join(base: str, key: str) -> str:
-    return f"{base}.{key}" if base else key
-
-
-def _describe(err: jsonschema.ValidationError) -> list[tuple[str, str]]:
-    base = _fmt_path(err.absolute_path)
-    if err.validator == "required" and isinstance(err.instance, dict):
-        missing = [k for k in err.validator_value if k not in err.instance]
-        return [(_join(base, k), "required field is missing") for k in missing]
-    if err.validator == "additionalProperties" and isinstance(err.instance, dict) and err.validator_value is False:
-        known = err.schema.get("properties", {})
-        return [(_join(base, str(k)), "unexpected field") for k in err.instance if k not in known]
-    return [(base, err.message)]
-
-
-def _non_finite(obj: Any, path: str, out: list[tuple[str, str]]) -> None:
-    if isinstance(obj, float):
-        if not math.isfinite(obj):
-            out.append((path, f"{obj!r} is not a finite number"))
-    elif isinstance(obj, Mapping):
-        for k, v in obj.items():
-            _non_finite(v, _join(path, str(k)), out)
-    elif isinstance(obj, (list, tuple)):
-        for i, v in enumerate(obj):
-            _non_finite(v, f"{path}[{i}]", out)
-    elif hasattr(obj, "tolist"):  # numpy arrays and scalars
-        _non_finite(obj.tolist(), path, out)
-
-
 def validate_payload(topic: str, msg: Any) -> None:
     """Raise :class:`TelemetrySchemaError` unless ``msg`` is a valid payload of ``topic``.
 
@@ -203,8 +165,8 @@ def validate_payload(topic: str, msg: Any) -> None:
     errors: list[tuple[str, str]] = []
     if not v.is_valid(msg):
         for err in sorted(v.iter_errors(msg), key=lambda e: (list(map(str, e.absolute_path)), str(e.validator))):
-            errors.extend(_describe(err))
-    _non_finite(msg, "", errors)
+            errors.extend(describe_error(err))
+    errors.extend(non_finite_paths(msg))
     errors = list(dict.fromkeys(errors))
     if errors:
         raise TelemetrySchemaError(topic, errors)
@@ -249,7 +211,7 @@ def encode(topic: str, payload: Mapping[str, Any], *, validate: bool = True) -> 
         text = json.dumps(msg, separators=(",", ":"), allow_nan=False, ensure_ascii=False, default=_json_default)
     except ValueError:
         errors: list[tuple[str, str]] = []
-        _non_finite(msg, "", errors)
+        errors.extend(non_finite_paths(msg))
         raise TelemetrySchemaError(topic, errors or [("", "not JSON serializable")]) from None
     except TypeError as e:
         raise TelemetrySchemaError(topic, [("", str(e))]) from None

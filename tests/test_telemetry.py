@@ -432,7 +432,9 @@ def test_end_to_end_with_subscriber_in_another_process(tmp_path):
                 p = sample_payload(t, k)
                 assert pub.publish(t, p)
                 sent[t].append(full(t, p))
-            time.sleep(0.002)  # a controller publishes once per step, not in a burst
+            # a controller publishes once per 15 ms step, not in a burst; with validate=True
+            # the drain thread needs ~0.26 ms a message, 8 topics ~2 ms a step
+            time.sleep(0.01)
         total = N_PER_TOPIC * len(T.TOPICS)
         recs = sub.wait(lambda r: len(_events(r, "sample")) >= total, what=f"{total} samples")
 
