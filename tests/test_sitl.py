@@ -184,3 +184,14 @@ def test_sitl_needs_nothing_but_loopback(tmp_path):
     assert p.returncode == 0, p.stderr[-3000:]
     s = json.loads(p.stdout)
     assert s["outcome"] == "completed" and s["steps"] == 60
+
+
+def test_soak_reports_steps_counters_and_memory(tmp_path):
+    from minmpc.soak import run_soak
+
+    r = run_soak(tmp_path / "soak", duration_s=30.0, sample_s=1.0)
+    assert r["outcome"] == "completed" and r["steps"] == 2000
+    assert r["solver_failures"] == 0 and r["rejected_inputs"] == 0
+    assert r["rss_mib"]["samples"] > 0 and r["rss_mib"]["peak"] >= r["rss_mib"]["start"] > 50
+    assert r["max_deviation_m"] < 0.175
+    assert (tmp_path / "soak" / "soak.json").exists()

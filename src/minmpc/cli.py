@@ -158,7 +158,8 @@ def build_parser() -> argparse.ArgumentParser:
     for name, what in (("sim", "the quadrotor simulator process (MAVLink, lockstep or real time)"),
                        ("service", "the controller daemon (ground-station link, simulator link, Zenoh)"),
                        ("pilot", "the joystick-bridge pilot process (emulator or replay -> MANUAL_CONTROL)"),
-                       ("watch", "print a running service's Zenoh telemetry as JSON lines")):
+                       ("watch", "print a running service's Zenoh telemetry as JSON lines"),
+                       ("soak", "a long lockstep SITL run with the service's memory watched")):
         sub.add_parser(name, help=f"{what}; see 'minmpc {name} --help'", add_help=False)
     sc = sub.add_parser("scenario", help="run or list scenarios")
     scs = sc.add_subparsers(dest="scenario_command", required=True)
@@ -222,6 +223,7 @@ PROCESS_COMMANDS = {
     "service": "minmpc.service.daemon",
     "pilot": "minmpc.pilotproc",
     "watch": "minmpc.watch",
+    "soak": "minmpc.soak",
 }
 
 

@@ -1,0 +1,128 @@
+"""``minmpc soak`` — one long lockstep SITL run, with the service's memory watched.
+
+Flies the ``soak-circle`` scenario (a level circle, so that the reference stays
+in the arena for as long as wanted) as a normal three-process lockstep SITL
+run of ``--duration-s`` simulated seconds (default 3600), samples the
+service's resident memory (``VmRSS`` of ``/proc/<pid>/status``) every
+``--sample-s`` wall seconds, and reports
+
+* steps flown, solver failures, overruns, outcome;
+* rejected inputs and bad frames (``service-counters.json``);
+* RSS at the first sample 20 s after start-up, at the end, its peak, and the
+  slope of a least-squares line through the samples after the first minute
+  (MiB per hour): memory must not grow with time;
+* the largest RTI step time (``summary.json`` ``rti_ms.max``).
+
+The report is printed as JSON and written to ``DIR/soak.json``.  A full hour
+takes about 50 minutes of wall time on a 2-core machine; it is not part of
+the default test command.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from minmpc.sim.scenario import builtin_scenario, resolve_scenario
+from minmpc.sitl import SitlError, SitlOptions, run_scenario_sitl
+
+
+STARTUP_S = 20.0
+"""RSS samples taken in the first seconds (imports, JIT build) are not the steady state."""
+
+
+def _rss_mib(pid: int) -> float | None:
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+    except OSError:
+        return None
+    return None
+
+
+def run_soak(out_dir: Path, duration_s: float = 3600.0, sample_s: float = 5.0,
+             scenario: Path | None = None) -> dict:
+    """Fly ``duration_s`` simulated seconds in lockstep SITL; returns the soak report."""
+    if not (duration_s > 0 and sample_s > 0):
+        raise ValueError("run_soak: duration_s and sample_s must be positive")
+    samples: list[tuple[float, float]] = []
+    stop = threading.Event()
+
+    def watch(children) -> None:
+        pid = children["service"].pid
+        t0 = time.monotonic()
+
+        def loop() -> None:
+            while not stop.is_set() and children["service"].poll() is None:
+                rss = _rss_mib(pid)
+                if rss is not None:
+                    samples.append((time.monotonic() - t0, rss))
+                stop.wait(sample_s)
+
+        threading.Thread(target=loop, daemon=True).start()
+
+    steps = int(round(duration_s / 0.015))
+    t_wall = time.monotonic()
+    try:
+        summary = run_scenario_sitl(scenario or builtin_scenario("soak-circle"), out_dir,
+                                    SitlOptions(steps=steps, zenoh=False, on_started=watch,
+                                                timeout_s=max(600.0, 10.0 * duration_s)))
+    finally:
+        stop.set()
+    wall = time.monotonic() - t_wall
+    counters = json.loads((out_dir / "service-counters.json").read_text())
+    arr = np.array(samples) if samples else np.zeros((0, 2))
+    arr = arr[arr[:, 0] >= STARTUP_S] if len(arr) else arr  # after imports and the JIT build
+    late = arr[arr[:, 0] >= 60.0] if len(arr) else arr
+    slope = float(np.polyfit(late[:, 0] / 3600.0, late[:, 1], 1)[0]) if len(late) >= 3 else None
+    report = {
+        "scenario": summary["scenario"],
+        "simulated_s": summary["duration_s"],
+        "wall_s": wall,
+        "steps": summary["steps"],
+        "outcome": summary["outcome"],
+        "solver_failures": summary["solver_failures"],
+        "overruns": summary["overruns"],
+        "rejected_inputs": counters["gcs"].get("rejected_inputs", 0),
+        "gcs_bad_frames": counters["gcs"]["link"]["bad_frames"],
+        "sim_link_bad_frames": counters["sim_link"]["bad_frames"],
+        "rss_mib": {"start": float(arr[0, 1]) if len(arr) else None,
+                    "end": float(arr[-1, 1]) if len(arr) else None,
+                    "peak": float(arr[:, 1].max()) if len(arr) else None,
+                    "samples": len(arr),
+                    "slope_mib_per_h_after_1_min": slope},
+        "rti_ms_max": summary["rti_ms"]["max"],
+        "rti_ms_p99": summary["rti_ms"]["p99"],
+        "max_deviation_m": summary["max_deviation_m"],
+    }
+    (out_dir / "soak.json").write_text(json.dumps(report, indent=2) + "\n")
+    return report
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="minmpc soak", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", required=True, help="output directory (logs, summary.json, soak.json)")
+    p.add_argument("--duration-s", type=float, default=3600.0, help="simulated seconds (default 3600)")
+    p.add_argument("--sample-s", type=float, default=5.0, help="RSS sampling period, wall seconds (default 5)")
+    p.add_argument("--scenario", default=None, help="scenario (default soak-circle)")
+    args = p.parse_args(argv)
+    try:
+        report = run_soak(Path(args.out), args.duration_s, args.sample_s,
+                          resolve_scenario(args.scenario) if args.scenario else None)
+    except (SitlError, ValueError) as exc:
+        print(f"minmpc soak: {exc}", file=sys.stderr)
+        return 1
+    print(json.dumps(report, indent=2))
+    return 0 if report["outcome"] == "completed" else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
