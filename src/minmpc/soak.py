@@ -8,7 +8,7 @@ service's resident memory (``VmRSS`` of ``/proc/<pid>/status``) every
 
 * steps flown, solver failures, overruns, outcome;
 * rejected inputs and bad frames (``service-counters.json``);
-* RSS at the first sample 20 s after start-up, at the end, its peak, and the
+* RSS at the first sample 10 s after start-up (imports and JIT build take ~3 s), at the end, its peak, and the
   slope of a least-squares line through the samples after the first minute
   (MiB per hour): memory must not grow with time;
 * the largest RTI step time (``summary.json`` ``rti_ms.max``).
@@ -33,7 +33,7 @@ from minmpc.sim.scenario import builtin_scenario, resolve_scenario
 from minmpc.sitl import SitlError, SitlOptions, run_scenario_sitl
 
 
-STARTUP_S = 20.0
+STARTUP_S = 10.0
 """RSS samples taken in the first seconds (imports, JIT build) are not the steady state."""
 
 
