@@ -161,7 +161,10 @@ class MavlinkUdp:
             self.sock.bind((self.url.host, self.url.port))
             self.peer: tuple[str, int] | None = None
         else:
-            self.sock.bind(("127.0.0.1" if ipaddress.ip_address(self.url.host).is_loopback else "0.0.0.0", 0))
+            if ipaddress.ip_address(self.url.host).is_loopback:
+                self.sock.bind(("127.0.0.1", 0))
+            # else (allow_remote): the kernel binds the socket at its first send,
+            # with the source address its routing table picks for that host
             self.peer = (self.url.host, self.url.port)
         self.mav = mavlink.MAVLink(_Sink(self), srcSystem=source_system, srcComponent=source_component)
         self.mav.robust_parsing = True

@@ -83,6 +83,18 @@ def _wait_for_text(path: Path, text: str, timeout_s: float, procs: dict[str, sub
     raise AssertionError(f"{text!r} not in {path.name} within {timeout_s} s")
 
 
+def _stop_leftovers(procs: dict[str, subprocess.Popen]) -> None:
+    """SIGINT whatever of ``procs`` still runs; kill what does not stop in time."""
+    for p in procs.values():
+        if p.poll() is None:
+            p.send_signal(signal.SIGINT)
+            try:
+                p.wait(STOP_TIMEOUT_S)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait(5)
+
+
 def _stop(proc: subprocess.Popen, name: str) -> int:
     """SIGINT and the exit code within STOP_TIMEOUT_S (killed and failed otherwise)."""
     if proc.poll() is None:
@@ -175,14 +187,7 @@ def run_mavsdk_session(tmp_path: Path, prefix: list[str] = ()) -> dict:
         rc["mavsdk"] = client.proc.wait(10)
         rc["service"] = _stop(procs.pop("service"), "service")
     finally:
-        for name, p in procs.items():  # only on failure: whatever is still running
-            if p.poll() is None:
-                p.send_signal(signal.SIGINT)
-                try:
-                    p.wait(STOP_TIMEOUT_S)
-                except subprocess.TimeoutExpired:
-                    p.kill()
-                    p.wait(5)
+        _stop_leftovers(procs)  # only on failure: whatever is still running
         if client is not None:
             client.close()
         for f in files.values():
@@ -421,14 +426,7 @@ def test_mavproxy_fetches_and_sets_params_arms_and_overrides_rc(tmp_path):
         mp.wait_for(r"Unloading module cmdlong", 2)  # its orderly shutdown ran...
         rc["service"] = _stop(procs.pop("service"), "service")
     finally:
-        for p in procs.values():
-            if p.poll() is None:
-                p.send_signal(signal.SIGINT)
-                try:
-                    p.wait(STOP_TIMEOUT_S)
-                except subprocess.TimeoutExpired:
-                    p.kill()
-                    p.wait(5)
+        _stop_leftovers(procs)
         if mp is not None:
             mp.close()
         for f in files.values():
