@@ -86,7 +86,7 @@ from minmpc.service.params import ParamTable
 from minmpc.service.runlog import RunLogWriter
 from minmpc.service.signing import load_signing_key
 from minmpc.sim.scenario import Scenario, ScenarioError, load_scenario, resolve_scenario
-from minmpc.summary import StepRecord, step_message, summarize
+from minmpc.summary import StepRecord, SummaryAccumulator, step_message
 
 log = logging.getLogger("minmpc.service")
 
@@ -205,7 +205,10 @@ class ControlService:
             self.telemetry = TelemetryPublisher(cfg, settings.vehicle, config_provider=self.params.as_dict)
         self.armed = settings.arm_on_start
         self.gcs.set_armed(self.armed)
-        self.records: list[StepRecord] = []
+        # Only the last step is kept: a daemon flies for hours, so the summary is reduced step by step.
+        self.steps = 0
+        self._last_rec: StepRecord | None = None
+        self._summary = SummaryAccumulator(tube_radius_m=self.stepper.blender.settings.radius_m)
         self.stale_commands = 0
         self.pilot_timeouts = 0
         self.outcome = "interrupted"
@@ -339,7 +342,7 @@ class ControlService:
                 log.warning("disarmed: state received, no rotor commands sent until armed")
                 self._warned_disarmed = True
             self.gcs.publish(t_us * 1e-6, xi, self._blend_payload(), self._solver_payload(), False,
-                             len(self.records), tau_nm=self._last_tau())
+                             self.steps, tau_nm=self._last_tau())
             return
         arrived = time.monotonic()
         t_s = t_us * 1e-6
@@ -351,7 +354,7 @@ class ControlService:
         if self.settings.lockstep_pilot:
             self._handle_gcs_events(self.gcs.poll(0.0))  # inputs of earlier steps are not this step's
             self.gcs.publish(t_s, xi, self._blend_payload(), self._solver_payload(), self.armed,
-                             len(self.records), tau_nm=self._last_tau(), force_all=True)
+                             self.steps, tau_nm=self._last_tau(), force_all=True)
             if self._wait_pilot_input():
                 self._input_sim_t = t_s
         cap = self._pilot_authority(t_s)
@@ -365,8 +368,10 @@ class ControlService:
             self.stale_commands += 1
             log.warning("command for t=%.3f s left %.1f ms after its state", t_s,
                         1e3 * (time.monotonic() - arrived))
-        self.records.append(rec)
-        k = len(self.records) - 1
+        k = self.steps
+        self.steps += 1
+        self._last_rec = rec
+        self._summary.add(rec)
         if self._writer is not None:
             self._writer.write_step(step_message(k, rec))
         self._publish_telemetry(k, rec, res, sticks, stale)
@@ -378,21 +383,21 @@ class ControlService:
         self.stepper.prepare(t_s + dt)  # preparation for the next sample, before its state arrives
 
     def _last_tau(self) -> np.ndarray:
-        if self.records:
-            return self.records[-1].tau_nm
+        if self._last_rec is not None:
+            return self._last_rec.tau_nm
         return np.full(4, self.model.params.tau_hover_nm)
 
     def _blend_payload(self) -> dict:
-        if not self.records:
+        r = self._last_rec
+        if r is None:
             return {"lambda": self.params.get("MI_LAMBDA0"), "d_res_m": 0.0, "d_max_m": 0.0, "d_sat_m": 0.0}
-        r = self.records[-1]
         return {"lambda": r.lam, "d_res_m": r.d_res_m, "d_max_m": r.d_max_m, "d_sat_m": r.d_sat_m}
 
     def _solver_payload(self) -> dict:
-        if not self.records:
+        r = self._last_rec
+        if r is None:
             return {"prep_us": 0, "feedback_us": 0, "total_us": 0, "qp_status": "ok", "qp_iter": 0,
                     "failures": 0, "overruns": 0}
-        r = self.records[-1]
         return {"prep_us": int(r.prep_s * 1e6), "feedback_us": int(r.feedback_s * 1e6),
                 "total_us": int((r.prep_s + r.feedback_s) * 1e6), "qp_status": r.qp_status,
                 "qp_iter": int(r.qp_iter), "failures": int(r.failures), "overruns": int(r.overruns)}
@@ -405,7 +410,7 @@ class ControlService:
         if authority is None:  # no armed step yet
             fresh = self._pilot_input_fresh(self._t_last_s)
             authority = PilotAuthority.PILOT if fresh else PilotAuthority.AUTOMATIC
-        return {"t_s": float(self._t_last_s), "step": max(len(self.records) - 1, 0), "armed": bool(self.armed),
+        return {"t_s": float(self._t_last_s), "step": max(self.steps - 1, 0), "armed": bool(self.armed),
                 "authority": authority, "sim_link_lost": bool(self.sim_watch.lost),
                 "rejected": {str(k): int(v) for k, v in gc["rejected"].items()},
                 "rejected_inputs": int(gc["rejected_inputs"]),
@@ -555,10 +560,9 @@ class ControlService:
 
     def _finish(self, wall_s: float) -> None:
         summary = None
-        if self.records:
-            summary = summarize(self.records, pilot=self.scenario.pilot.profile, scenario=self.scenario.name,
-                                mode="sitl", blend=self.stepper.mode.blend,
-                                tube_radius_m=self.stepper.blender.settings.radius_m, wall_s=wall_s)
+        if self.steps:
+            summary = self._summary.result(pilot=self.scenario.pilot.profile, scenario=self.scenario.name,
+                                           mode="sitl", blend=self.stepper.mode.blend, wall_s=wall_s)
             summary["outcome"] = self.outcome
         if self._writer is not None:
             if summary is not None:
@@ -582,7 +586,7 @@ class ControlService:
             self.telemetry.close()
         self.gcs.close()
         self.sim.close()
-        log.info("service stopped after %d steps (%s)", len(self.records), self.outcome)
+        log.info("service stopped after %d steps (%s)", self.steps, self.outcome)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -124,13 +124,16 @@ def test_lockstep_pilot_loss_is_timed_in_sim_time_and_health_validates():
     try:
         svc.gcs._sticks = StickInput(ROLL_STICK, 0.0, 0.53)  # as if MANUAL_CONTROL had set them
         k_now = [0]
+        recs = []  # the service keeps no steps; collect them as its summary sees them
+        add = svc._summary.add
+        svc._summary.add = lambda r: (recs.append(r), add(r))
         svc._wait_pilot_input = lambda: k_now[0] < 40 or k_now[0] >= 100  # the pilot answers these steps
         xi = hover_state(QuadrotorParams(), np.array(sc.start_pos_m, float))
         for k in range(250):
             k_now[0] = k
             svc._on_state(k * 15000, xi)
-        lam = np.array([r.lam for r in svc.records])
-        roll = np.array([r.pilot_nu[0] for r in svc.records])
+        lam = np.array([r.lam for r in recs])
+        roll = np.array([r.pilot_nu[0] for r in recs])
         # input of step 39 (t = 0.585 s) is fresh until t = 1.085 s: step 72 still flies it, 73 is lost
         assert np.all(roll[:73] > 0) and np.all(roll[73:100] == 0.0) and np.all(roll[100:] > 0)
         assert np.all(lam[73:100] == LAMBDA_LOSS) and np.all(lam[:73] > 1e-3)

@@ -22,6 +22,7 @@ report identical figures.  Definitions:
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -55,77 +56,177 @@ class StepRecord:
     collided: bool
 
 
-def _stats_ms(values_s: np.ndarray) -> dict[str, float]:
-    ms = np.asarray(values_s, float) * 1e3
-    if ms.size == 0:
-        return {"median": 0.0, "p90": 0.0, "p99": 0.0, "max": 0.0}
-    return {"median": float(np.median(ms)), "p90": float(np.percentile(ms, 90)),
-            "p99": float(np.percentile(ms, 99)), "max": float(np.max(ms))}
+TIMING_SIGNIFICANT_DIGITS = 3
+"""Timing quantiles come from an HDR histogram of nanoseconds at 3 significant
+digits: a quantile is within 0.1 % of the exact order statistic (2 µs at a
+2 ms step), at a fixed memory cost whatever the length of the run.  The max is
+kept exactly."""
+
+_TIMING_MAX_NS = 60_000_000_000  # 60 s: far beyond any step; larger values are clamped, not dropped
+
+
+class _TimingStats:
+    """Median / p90 / p99 / max of a stream of durations in seconds, in fixed memory."""
+
+    def __init__(self) -> None:
+        from hdrh.histogram import HdrHistogram
+
+        self._h = HdrHistogram(1, _TIMING_MAX_NS, TIMING_SIGNIFICANT_DIGITS)
+        self._max_s = 0.0
+        self.count = 0
+
+    def add(self, value_s: float) -> None:
+        if not math.isfinite(value_s) or value_s < 0:
+            raise ValueError(f"timing value must be finite and >= 0 s, got {value_s!r}")
+        self._h.record_value(min(max(int(round(value_s * 1e9)), 1), _TIMING_MAX_NS))
+        self._max_s = max(self._max_s, value_s)
+        self.count += 1
+
+    def stats_ms(self) -> dict[str, float]:
+        if self.count == 0:
+            return {"median": 0.0, "p90": 0.0, "p99": 0.0, "max": 0.0}
+        q = self._h.get_value_at_percentile
+        return {"median": q(50.0) * 1e-6, "p90": q(90.0) * 1e-6, "p99": q(99.0) * 1e-6,
+                "max": self._max_s * 1e3}
+
+
+class SummaryAccumulator:
+    """The summary of a run, reduced step by step in constant memory.
+
+    A service flying for hours must not keep its steps: every figure of the
+    summary is a running count, sum, extreme or (for timings) an HDR histogram,
+    so memory stays flat however long the run.  ``add`` one :class:`StepRecord`
+    per controller step in time order, then ``result``.
+    """
+
+    def __init__(self, *, tube_radius_m: float, follow_dmax_fraction: float = 0.5) -> None:
+        self.tube_radius_m = float(tube_radius_m)
+        self.follow_dmax_fraction = float(follow_dmax_fraction)
+        self.steps = 0
+        self._t0 = self._t1 = self._t_last = 0.0
+        self._prev_pilot_att: np.ndarray | None = None
+        self._dev_max = 0.0
+        self._dev_sq = 0.0
+        self._outside = 0
+        self._clear_min = math.inf
+        self._collided = False
+        self._lam_sum = 0.0
+        self._lam_min = math.inf
+        self._omega_max = -math.inf
+        self._omega_min = math.inf
+        self._tau_abs_max = 0.0
+        self._iter_sum = 0
+        self._iter_max = 0
+        self._pilot_sq = 0.0
+        self._rate_sq = 0.0  # Σ ‖Δ(φ_h, θ_h)‖² between consecutive steps; divided by dt² at the end
+        self._far_steps = 0
+        self._far_diff_sq = 0.0
+        self._far_pilot_sq = 0.0
+        self._failures = 0
+        self._overruns = 0
+        self._rti = _TimingStats()
+        self._prep = _TimingStats()
+        self._fb = _TimingStats()
+
+    def add(self, r: StepRecord) -> None:
+        for name in ("prep_s", "feedback_s"):  # checked first: a rejected step leaves no partial sums
+            v = getattr(r, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"StepRecord.{name} must be finite and >= 0 s, got {v!r}")
+        k = self.steps
+        if k == 0:
+            self._t0 = r.t_s
+        elif k == 1:
+            self._t1 = r.t_s
+        self._t_last = r.t_s
+        dev = float(np.linalg.norm(r.xi[0:3] - r.ref_pos_m))
+        self._dev_max = max(self._dev_max, dev)
+        self._dev_sq += dev * dev
+        self._outside += dev > self.tube_radius_m
+        self._clear_min = min(self._clear_min, float(r.clearance_m))
+        self._collided = self._collided or bool(r.collided)
+        self._lam_sum += float(r.lam)
+        self._lam_min = min(self._lam_min, float(r.lam))
+        omega = r.xi[12:16]
+        self._omega_max = max(self._omega_max, float(omega.max()))
+        self._omega_min = min(self._omega_min, float(omega.min()))
+        self._tau_abs_max = max(self._tau_abs_max, float(np.abs(r.tau_nm).max()))
+        self._iter_sum += int(r.qp_iter)
+        self._iter_max = max(self._iter_max, int(r.qp_iter))
+        att = np.asarray(r.pilot_nu[0:2], float)
+        self._pilot_sq += float(att @ att)
+        if self._prev_pilot_att is not None:
+            d = att - self._prev_pilot_att
+            self._rate_sq += float(d @ d)
+        self._prev_pilot_att = att
+        # the first step has no previous solution: its d fields are 0 by convention
+        if k > 0 and r.d_max_m <= self.follow_dmax_fraction * self.tube_radius_m:
+            diff = np.asarray(r.mi_stage1[0:2], float) - att
+            self._far_steps += 1
+            self._far_diff_sq += float(diff @ diff)
+            self._far_pilot_sq += float(att @ att)
+        self._failures = int(r.failures)
+        self._overruns = int(r.overruns)
+        self._rti.add(r.prep_s + r.feedback_s)
+        self._prep.add(r.prep_s)
+        self._fb.add(r.feedback_s)
+        self.steps += 1
+
+    def result(self, *, pilot: str, scenario: str, mode: str, blend: bool, wall_s: float) -> dict:
+        """The summary dict of ``proto/schemas/summary.schema.json``."""
+        n = self.steps
+        if n == 0:
+            raise ValueError("summarize(): no steps recorded")
+        dt = self._t1 - self._t0 if n > 1 else 0.015
+        duration = self._t_last - self._t0 + dt
+        follow: dict[str, float] = {"dmax_fraction": self.follow_dmax_fraction, "steps": float(self._far_steps)}
+        if self._far_steps:
+            diff = math.sqrt(self._far_diff_sq / self._far_steps)
+            prms = math.sqrt(self._far_pilot_sq / self._far_steps)
+            follow.update(attitude_rms_diff_rad=diff, pilot_attitude_rms_rad=prms,
+                          relative_attitude_diff=diff / prms if prms > 0 else 0.0)
+        rate_rms = math.sqrt(self._rate_sq / (n - 1)) / dt if n > 1 else 0.0
+        return {
+            "schema_version": SUMMARY_SCHEMA_VERSION,
+            "pilot": pilot,
+            "scenario": scenario,
+            "mode": mode,
+            "blend": blend,
+            "duration_s": float(duration),
+            "steps": n,
+            "max_deviation_m": self._dev_max,
+            "fraction_outside_tube": self._outside / n,
+            "min_obstacle_clearance_m": float(min(self._clear_min, NO_OBSTACLES_CLEARANCE_M)),
+            "collided": self._collided,
+            "lambda_mean": self._lam_sum / n,
+            "lambda_min": self._lam_min,
+            "rotor_speed_max_khz": self._omega_max,
+            "rotor_speed_min_khz": self._omega_min,
+            "torque_abs_max_nm": self._tau_abs_max,
+            "rti_ms": self._rti.stats_ms(),
+            "prep_ms": self._prep.stats_ms(),
+            "feedback_ms": self._fb.stats_ms(),
+            "qp_iter": {"mean": self._iter_sum / n, "max": self._iter_max},
+            "solver_failures": self._failures,
+            "overruns": self._overruns,
+            "tube_radius_m": self.tube_radius_m,
+            "realtime_factor": float(duration / wall_s) if wall_s > 0 else 0.0,
+            "pilot_metrics": {
+                "rms_deviation_m": math.sqrt(self._dev_sq / n),
+                "attitude_rms_rad": math.sqrt(self._pilot_sq / n),
+                "attitude_rate_rms_radps": rate_rms,
+            },
+            "follow": follow,
+        }
 
 
 def summarize(records: list[StepRecord], *, pilot: str, scenario: str, mode: str, blend: bool,
               tube_radius_m: float, wall_s: float, follow_dmax_fraction: float = 0.5) -> dict:
-    """Reduce a run to the summary dict of ``proto/schemas/summary.schema.json``."""
-    if not records:
-        raise ValueError("summarize(): no steps recorded")
-    dt = records[1].t_s - records[0].t_s if len(records) > 1 else 0.015
-    pos = np.array([r.xi[0:3] for r in records])
-    ref = np.array([r.ref_pos_m for r in records])
-    dev = np.linalg.norm(pos - ref, axis=1)
-    omega = np.array([r.xi[12:16] for r in records])
-    tau = np.array([r.tau_nm for r in records])
-    lam = np.array([r.lam for r in records])
-    prep = np.array([r.prep_s for r in records])
-    fb = np.array([r.feedback_s for r in records])
-    iters = np.array([r.qp_iter for r in records])
-    pilot_att = np.array([r.pilot_nu[0:2] for r in records])
-    mi_att = np.array([r.mi_stage1[0:2] for r in records])
-    dmax = np.array([r.d_max_m for r in records])
-    clear = np.array([r.clearance_m for r in records])
-    duration = records[-1].t_s - records[0].t_s + dt
-
-    far = dmax <= follow_dmax_fraction * tube_radius_m
-    far[0] = False  # the first step has no previous solution: d fields are 0 by convention
-    follow: dict[str, float] = {"dmax_fraction": follow_dmax_fraction, "steps": float(np.sum(far))}
-    if np.any(far):
-        diff = np.sqrt(np.mean(np.sum((mi_att[far] - pilot_att[far]) ** 2, axis=1)))
-        prms = np.sqrt(np.mean(np.sum(pilot_att[far] ** 2, axis=1)))
-        follow.update(attitude_rms_diff_rad=float(diff), pilot_attitude_rms_rad=float(prms),
-                      relative_attitude_diff=float(diff / prms) if prms > 0 else 0.0)
-    rate = np.diff(pilot_att, axis=0) / dt if len(records) > 1 else np.zeros((1, 2))
-    pilot_metrics = {
-        "rms_deviation_m": float(np.sqrt(np.mean(dev ** 2))),
-        "attitude_rms_rad": float(np.sqrt(np.mean(np.sum(pilot_att ** 2, axis=1)))),
-        "attitude_rate_rms_radps": float(np.sqrt(np.mean(np.sum(rate ** 2, axis=1)))),
-    }
-    return {
-        "schema_version": SUMMARY_SCHEMA_VERSION,
-        "pilot": pilot,
-        "scenario": scenario,
-        "mode": mode,
-        "blend": blend,
-        "duration_s": float(duration),
-        "steps": len(records),
-        "max_deviation_m": float(dev.max()),
-        "fraction_outside_tube": float(np.mean(dev > tube_radius_m)),
-        "min_obstacle_clearance_m": float(min(np.min(clear), NO_OBSTACLES_CLEARANCE_M)),
-        "collided": bool(any(r.collided for r in records)),
-        "lambda_mean": float(lam.mean()),
-        "lambda_min": float(lam.min()),
-        "rotor_speed_max_khz": float(omega.max()),
-        "rotor_speed_min_khz": float(omega.min()),
-        "torque_abs_max_nm": float(np.abs(tau).max()),
-        "rti_ms": _stats_ms(prep + fb),
-        "prep_ms": _stats_ms(prep),
-        "feedback_ms": _stats_ms(fb),
-        "qp_iter": {"mean": float(iters.mean()), "max": int(iters.max())},
-        "solver_failures": int(records[-1].failures),
-        "overruns": int(records[-1].overruns),
-        "tube_radius_m": float(tube_radius_m),
-        "realtime_factor": float(duration / wall_s) if wall_s > 0 else 0.0,
-        "pilot_metrics": pilot_metrics,
-        "follow": follow,
-    }
+    """Reduce a list of steps to the summary dict (a :class:`SummaryAccumulator` fed in one go)."""
+    acc = SummaryAccumulator(tube_radius_m=tube_radius_m, follow_dmax_fraction=follow_dmax_fraction)
+    for r in records:
+        acc.add(r)
+    return acc.result(pilot=pilot, scenario=scenario, mode=mode, blend=blend, wall_s=wall_s)
 
 
 def step_message(k: int, r: StepRecord) -> dict:

@@ -1,0 +1,121 @@
+"""The streaming summary against a direct numpy reduction of the same steps.
+
+The accumulator keeps no steps (a service flies for hours); every figure is
+checked against an independent whole-array computation.  Tolerances: sums
+accumulated step by step differ from numpy's pairwise sums by rounding only
+(rel 1e-12 over a few thousand steps); timing quantiles come from an HDR
+histogram at 3 significant digits, so they are within 0.1 % of numpy's
+(nearest-rank vs interpolated percentiles differ by less than that here,
+since the synthetic timings are dense).
+"""
+
+from __future__ import annotations
+
+import tracemalloc
+
+import numpy as np
+import pytest
+
+from minmpc.summary import StepRecord, SummaryAccumulator, summarize
+
+R = 0.175
+DT = 0.015
+
+
+def _records(n: int, seed: int = 3) -> list[StepRecord]:
+    rng = np.random.default_rng(seed)
+    out = []
+    for k in range(n):
+        xi = np.zeros(16)
+        xi[0:3] = rng.normal(0.0, 0.1, 3)
+        xi[12:16] = 0.0655 + rng.normal(0.0, 1e-3, 4)
+        out.append(StepRecord(
+            t_s=k * DT, xi=xi, ref_pos_m=rng.normal(0.0, 0.02, 3), pilot_nu=rng.normal(0.0, 0.1, 6),
+            tau_nm=rng.normal(0.09, 0.01, 4), mi_stage1=rng.normal(0.0, 0.1, 6), lam=float(rng.uniform(0, 1)),
+            d_res_m=0.0, d_max_m=float(rng.uniform(0.0, 0.2)) if k else 0.0, d_sat_m=0.0,
+            prep_s=float(rng.lognormal(np.log(3e-4), 0.2)), feedback_s=float(rng.lognormal(np.log(2e-3), 0.2)),
+            qp_status="ok", qp_iter=int(rng.integers(3, 8)), failures=k // 1000, overruns=k // 2000,
+            clearance_m=float(rng.uniform(0.5, 3.0)), collided=(k == 1234)))
+    return out
+
+
+def _reference(recs: list[StepRecord]) -> dict:
+    """The same figures from whole arrays (the pre-streaming definition)."""
+    pos = np.array([r.xi[0:3] for r in recs])
+    dev = np.linalg.norm(pos - np.array([r.ref_pos_m for r in recs]), axis=1)
+    att = np.array([r.pilot_nu[0:2] for r in recs])
+    mi = np.array([r.mi_stage1[0:2] for r in recs])
+    far = np.array([r.d_max_m for r in recs]) <= 0.5 * R
+    far[0] = False
+    rti = np.array([r.prep_s + r.feedback_s for r in recs]) * 1e3
+    return {
+        "max_deviation_m": dev.max(), "fraction_outside_tube": np.mean(dev > R),
+        "lambda_mean": np.mean([r.lam for r in recs]), "lambda_min": np.min([r.lam for r in recs]),
+        "rotor_speed_max_khz": np.max([r.xi[12:16] for r in recs]),
+        "torque_abs_max_nm": np.abs([r.tau_nm for r in recs]).max(),
+        "rms_deviation_m": np.sqrt(np.mean(dev ** 2)),
+        "attitude_rms_rad": np.sqrt(np.mean(np.sum(att ** 2, axis=1))),
+        "attitude_rate_rms_radps": np.sqrt(np.mean(np.sum((np.diff(att, axis=0) / DT) ** 2, axis=1))),
+        "far_steps": int(far.sum()),
+        "attitude_rms_diff_rad": np.sqrt(np.mean(np.sum((mi[far] - att[far]) ** 2, axis=1))),
+        "qp_iter_mean": np.mean([r.qp_iter for r in recs]),
+        "rti": {"median": np.median(rti), "p90": np.percentile(rti, 90), "p99": np.percentile(rti, 99),
+                "max": rti.max()},
+        "min_clearance_m": np.min([r.clearance_m for r in recs]),
+    }
+
+
+def test_streaming_summary_equals_the_whole_array_reduction():
+    recs = _records(5000)
+    s = summarize(recs, pilot="novice", scenario="synthetic", mode="inproc", blend=True, tube_radius_m=R,
+                  wall_s=15.0)
+    ref = _reference(recs)
+    for key in ("max_deviation_m", "fraction_outside_tube", "lambda_mean", "lambda_min", "rotor_speed_max_khz",
+                "torque_abs_max_nm"):
+        assert s[key] == pytest.approx(ref[key], rel=1e-12), key
+    for key in ("rms_deviation_m", "attitude_rms_rad", "attitude_rate_rms_radps"):
+        assert s["pilot_metrics"][key] == pytest.approx(ref[key], rel=1e-12), key
+    assert s["follow"]["steps"] == ref["far_steps"] > 1000
+    assert s["follow"]["attitude_rms_diff_rad"] == pytest.approx(ref["attitude_rms_diff_rad"], rel=1e-12)
+    assert s["qp_iter"]["mean"] == pytest.approx(ref["qp_iter_mean"], rel=1e-12)
+    assert s["min_obstacle_clearance_m"] == pytest.approx(ref["min_clearance_m"], rel=1e-12)
+    assert s["collided"] is True and s["solver_failures"] == 4 and s["overruns"] == 2
+    assert s["steps"] == 5000 and s["duration_s"] == pytest.approx(5000 * DT, rel=1e-12)
+    assert s["realtime_factor"] == pytest.approx(5000 * DT / 15.0, rel=1e-12)
+    for q in ("median", "p90", "p99"):
+        assert s["rti_ms"][q] == pytest.approx(ref["rti"][q], rel=1e-3), q
+    assert s["rti_ms"]["max"] == pytest.approx(ref["rti"]["max"], rel=1e-12)  # the max is kept exactly
+
+
+def test_accumulator_memory_does_not_grow_with_steps():
+    """20,000 more steps (5 simulated minutes) must not grow the accumulator's memory.
+
+    tracemalloc counts Python allocations only; the step records themselves are
+    created and dropped inside the loop, so what stays is the accumulator's.
+    """
+    recs = _records(200)
+    acc = SummaryAccumulator(tube_radius_m=R)
+    for r in recs:
+        acc.add(r)
+    tracemalloc.start()
+    try:
+        base, _ = tracemalloc.get_traced_memory()
+        for i in range(20_000):
+            acc.add(recs[i % 200])
+        grown, _ = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    print(f"accumulator growth over 20,000 steps: {grown - base} bytes")
+    assert grown - base < 4096  # a kept list of steps would be > 1 MB
+
+
+def test_accumulator_rejects_bad_timings_and_empty_runs():
+    acc = SummaryAccumulator(tube_radius_m=R)
+    with pytest.raises(ValueError, match="no steps recorded"):
+        acc.result(pilot="p", scenario="s", mode="inproc", blend=True, wall_s=1.0)
+    bad = _records(1)[0]
+    with pytest.raises(ValueError, match=r"StepRecord.prep_s must be finite"):
+        acc.add(StepRecord(**{**bad.__dict__, "prep_s": float("nan")}))
+    assert acc.steps == 0  # nothing half-added
+    acc.add(bad)
+    assert acc.result(pilot="p", scenario="s", mode="inproc", blend=True, wall_s=1.0)["steps"] == 1
