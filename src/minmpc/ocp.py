@@ -25,14 +25,10 @@ Transcription (paper IV.A.5 and IV.B.1)
 
 from __future__ import annotations
 
-import atexit
 import dataclasses
 import enum
-import functools
 import logging
 import math
-import shutil
-import tempfile
 import time
 from dataclasses import dataclass
 from typing import Protocol
@@ -40,17 +36,10 @@ from typing import Protocol
 import casadi as ca
 import numpy as np
 
+from .jitcache import compiled
 from .model import NU, NX, QuadrotorModel, Scaling, StateIndex
 
 log = logging.getLogger(__name__)
-
-
-@functools.cache
-def jit_directory() -> str:
-    """Per-process scratch folder for CasADi's JIT (never the working tree), removed at exit."""
-    d = tempfile.mkdtemp(prefix="minmpc-jit-")
-    atexit.register(shutil.rmtree, d, True)
-    return d
 
 
 class SolveStatus(enum.Enum):
@@ -222,12 +211,9 @@ class RtiOcp:
         z = ca.vertcat(xt, ut)
         Fz = Ft(xt, ut)
         Jz = ca.jacobian(Fz, z)
-        opts: dict = {}
+        lin = ca.Function("rti_lin", [xt, ut], [Fz, ca.densify(Jz)])
         if s.jit:
-            opts = {"jit": True, "compiler": "shell",
-                    "jit_options": {"flags": ["-O2"], "verbose": False, "directory": jit_directory(), "cleanup": False},
-                    "jit_temp_suffix": True, "jit_cleanup": False}
-        lin = ca.Function("rti_lin", [xt, ut], [Fz, ca.densify(Jz)], opts)
+            lin = compiled(lin)  # from the on-disk cache when this exact code was compiled before
         lin_map = lin.map(N, "serial")
 
         # A sparsity: dense A_i, B_i blocks and −I on x_{i+1}
@@ -366,13 +352,17 @@ class RtiOcp:
         return time.perf_counter() - t0
 
     def feedback(self, xi: np.ndarray, yref: np.ndarray, yref_terminal: np.ndarray,
-                 weights: np.ndarray, weights_terminal: np.ndarray, prep_s: float = 0.0) -> RtiResult:
+                 weights: np.ndarray, weights_terminal: np.ndarray, prep_s: float = 0.0,
+                 tau_box_nm: tuple[np.ndarray, np.ndarray] | None = None) -> RtiResult:
         """Feedback phase: embed the measured state ``xi`` (16,), solve the QP.
 
         ``yref`` (N, ny) and ``yref_terminal`` (nyN,) are references in scaled
         units; ``weights`` (ny,) and ``weights_terminal`` (nyN,) the diagonal
-        weights, the same at every stage.  Returns the command to apply (the previous
-        solution's stage-1 input on any failure, paper IV.D).
+        weights, the same at every stage.  ``tau_box_nm`` = (lo, hi), each (M, 4)
+        N·m with M ≤ N, tightens the torque bounds of stages 0..M−1 for this
+        step only (intersected with ±τ_max; lo ≤ hi is required): the
+        service's takeover slew limit.  Returns the command to apply (the
+        previous solution's stage-1 input on any failure, paper IV.D).
         """
         if not self._prepared:
             prep_s += self.prepare()
@@ -389,6 +379,8 @@ class RtiOcp:
         ubw = self._ubw.copy()
         lbw[self._ix[0]] = x0
         ubw[self._ix[0]] = x0
+        if tau_box_nm is not None:
+            self._tighten_inputs(lbw, ubw, tau_box_nm)
         H, g = self._hessian_gradient(yref, yref_terminal, weights, weights_terminal)
         try:
             sol = self._qp(h=H, g=g, a=self._A, lba=self._lba, uba=self._lba,
@@ -432,6 +424,20 @@ class RtiOcp:
         self._prepared = False
         return RtiResult(tau_nm=tau, status=status, qp_iter=qp_iter, prep_s=prep_s, feedback_s=fb_s,
                          x_pred=x_pred, u_pred=u_pred, qp_status_code=code)
+
+    def _tighten_inputs(self, lbw: np.ndarray, ubw: np.ndarray, box: tuple[np.ndarray, np.ndarray]) -> None:
+        lo = np.asarray(box[0], float) / self.scaling.u
+        hi = np.asarray(box[1], float) / self.scaling.u
+        if lo.ndim != 2 or lo.shape != hi.shape or lo.shape[1] != NU or not (1 <= lo.shape[0] <= self.horizon_steps):
+            raise ValueError(f"tau_box_nm must be two (M, {NU}) arrays with 1 <= M <= {self.horizon_steps}, "
+                             f"got {lo.shape} and {hi.shape}")
+        if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and np.all(lo <= hi)):
+            raise ValueError("tau_box_nm must be finite with lo <= hi")
+        for i in range(lo.shape[0]):
+            iu = self._iu[i]
+            # clipped into ±τ_max so that the box can only tighten, and stays non-empty
+            lbw[iu] = np.clip(lo[i], -1.0, 1.0)
+            ubw[iu] = np.clip(hi[i], lbw[iu], 1.0)
 
     def set_deadline(self, deadline_s: float) -> None:
         """Change the overrun deadline (s, > 0; ``math.inf`` disables) from the next step on."""
