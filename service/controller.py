@@ -131,8 +131,9 @@ class MixedInitiativeController:
     def counters(self):
         return self.ocp.counters
 
-    def initialize(self, xi: np.ndarray) -> None:
-        self.ocp.initialize(xi)
+    def initialize(self, xi: np.ndarray, tau_nm: np.ndarray | None = None) -> None:
+        """Guess at state ``xi`` (16,) with inputs ``tau_nm`` (4,) N·m (default hover torque) at every stage."""
+        self.ocp.initialize(xi, tau_nm)
 
     def prepare(self) -> float:
         return self.ocp.prepare()
@@ -178,11 +179,13 @@ class MixedInitiativeController:
         return yref, yterm
 
     def feedback(self, xi: np.ndarray, lam: float, eta_ref_m: np.ndarray, nu_ref: np.ndarray,
-                 prep_s: float = 0.0, one_minus_lam: float | None = None) -> RtiResult:
+                 prep_s: float = 0.0, one_minus_lam: float | None = None,
+                 tau_box_nm: tuple[np.ndarray, np.ndarray] | None = None) -> RtiResult:
         """Feedback phase with the newest state ``xi`` (16,), λ ∈ (0, 1) and references.
 
         ``eta_ref_m`` (N+1, 3) reference positions at t_k .. t_k+N (m, z-up);
-        ``nu_ref`` (6,) the pilot's νʳ (rad, rad, kHz ×4).
+        ``nu_ref`` (6,) the pilot's νʳ (rad, rad, kHz ×4); ``tau_box_nm`` tighter
+        torque bounds on the first stages (:meth:`minmpc.ocp.RtiOcp.feedback`).
         """
         if not (0.0 < lam < 1.0):
             raise ValueError(f"lambda must lie strictly inside (0, 1), got {lam!r}")
@@ -190,7 +193,7 @@ class MixedInitiativeController:
             raise ValueError(f"one_minus_lam must lie strictly inside (0, 1), got {one_minus_lam!r}")
         yref, yterm = self.references(eta_ref_m, nu_ref)
         ws, wt = self.weights(lam, one_minus_lam)
-        return self.ocp.feedback(xi, yref, yterm, ws, wt, prep_s=prep_s)
+        return self.ocp.feedback(xi, yref, yterm, ws, wt, prep_s=prep_s, tau_box_nm=tau_box_nm)
 
     def with_settings(self, **changes: object) -> MiSettings:
         return dataclasses.replace(self.settings, **changes)

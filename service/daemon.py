@@ -71,7 +71,7 @@ import numpy as np
 
 from minmpc import __version__
 from minmpc.logsetup import configure
-from minmpc.model import QuadrotorModel
+from minmpc.model import QuadrotorModel, hover_state
 from minmpc.pilot import StickMapping
 from minmpc.proto import mavlink_minmpc as mav
 from minmpc.proto.frames import NedState, ned_to_state
@@ -85,6 +85,7 @@ from minmpc.service.mistep import BlendMode, MiStep
 from minmpc.service.params import ParamTable
 from minmpc.service.runlog import RunLogWriter
 from minmpc.service.signing import load_signing_key
+from minmpc.service.takeover import TakeoverEvent, TakeoverSettings, TorqueTakeover
 from minmpc.sim.scenario import Scenario, ScenarioError, load_scenario, resolve_scenario
 from minmpc.summary import StepRecord, SummaryAccumulator, step_message
 
@@ -104,6 +105,7 @@ class ServiceSettings:
     sysid: int = 1
     lockstep_pilot: bool = False
     pilot_timeout_s: float = 5.0
+    pilot_resend_s: float = 1.0  # lockstep: state sent to the pilot again after this long without its input
     exit_with_sim: bool = False
     arm_on_start: bool = False
     out_dir: Path | None = None
@@ -115,6 +117,7 @@ class ServiceSettings:
     zenoh_allow_multicast: bool = False
     sim_timeout_s: float = 30.0
     sim_stale_s: float = SIM_STALE_S  # real time: later states are stale, no fresh one for this long = link lost
+    takeover: TakeoverSettings = TakeoverSettings()  # slew limit when taking over a flight in progress
     signing_key_file: Path | None = None  # MAVLink 2 signing on the GCS link (service/signing.py); the path only
 
     def __post_init__(self) -> None:
@@ -122,6 +125,8 @@ class ServiceSettings:
             raise ValueError(f"ServiceSettings.sysid must be 1..255, got {self.sysid}")
         if not (self.pilot_timeout_s > 0):
             raise ValueError("ServiceSettings.pilot_timeout_s must be positive")
+        if not (math.isfinite(self.pilot_resend_s) and self.pilot_resend_s > 0):
+            raise ValueError("ServiceSettings.pilot_resend_s must be positive")
         if not (self.sim_timeout_s > 0):
             raise ValueError("ServiceSettings.sim_timeout_s must be positive")
         if not (math.isfinite(self.sim_stale_s) and self.sim_stale_s > 0):
@@ -135,6 +140,7 @@ class _StateAssembler:
         self._odo: dict[int, object] = {}
         self._rot: dict[int, object] = {}
         self.rejected = 0
+        self.applied_tau_nm: np.ndarray | None = None  # MINMPC_ROTOR_SPEED.tau_nm of the latest complete state
 
     def add(self, m) -> tuple[int, np.ndarray] | None:
         t = int(m.time_usec)
@@ -152,7 +158,8 @@ class _StateAssembler:
             for d in (self._odo, self._rot):  # older halves will never be completed
                 for old in [k for k in d if k < t]:
                     del d[old]
-            vals = [o.x, o.y, o.z, *o.q, o.vx, o.vy, o.vz, o.rollspeed, o.pitchspeed, o.yawspeed, *r.omega_khz]
+            vals = [o.x, o.y, o.z, *o.q, o.vx, o.vy, o.vz, o.rollspeed, o.pitchspeed, o.yawspeed, *r.omega_khz,
+                    *r.tau_nm]
             if not all(math.isfinite(v) for v in vals):
                 self.rejected += 1
                 log.warning("non-finite state at t=%d us rejected", t)
@@ -166,6 +173,7 @@ class _StateAssembler:
                 self.rejected += 1
                 log.warning("state at t=%d us rejected: %s", t, exc)
                 return None
+            self.applied_tau_nm = np.array(r.tau_nm, float)
             return t, xi
         return None
 
@@ -211,6 +219,7 @@ class ControlService:
         self._summary = SummaryAccumulator(tube_radius_m=self.stepper.blender.settings.radius_m)
         self.stale_commands = 0
         self.pilot_timeouts = 0
+        self.pilot_resends = 0
         self.outcome = "interrupted"
         self._stop = False
         self._assembler = _StateAssembler()
@@ -219,6 +228,8 @@ class ControlService:
         self._writer: RunLogWriter | None = None
         self._warned_disarmed = False
         self.authority = PilotAuthority()
+        self.takeover = TorqueTakeover(self.mi_settings.ocp.horizon_steps, self.model.params.tau_max_nm,
+                                       settings.takeover)
         self.sim_watch = SimLinkWatch(settings.sim_stale_s)
         self.controller_restarts = 0
         self._input_sim_t: float | None = None  # lockstep: sim time of the step the latest input was for
@@ -272,18 +283,32 @@ class ControlService:
                 log.info("param %s = %g", ev.name, ev.value)
         return got_input
 
-    def _wait_pilot_input(self) -> bool:
-        """Lockstep: wait for this step's pilot input; True if it came."""
-        deadline = time.monotonic() + self.settings.pilot_timeout_s
+    def _wait_pilot_input(self, resend=None) -> bool:
+        """Lockstep: wait for this step's pilot input; True if it came.
+
+        ``resend()`` re-publishes this step's state to the pilot every ``pilot_resend_s`` while
+        nothing came (a datagram lost either way); the pilot answers a repeated state with its
+        stored answer for that instant, so the step's input is the same as without the loss.
+        """
+        start = time.monotonic()
+        deadline = start + self.settings.pilot_timeout_s
+        next_resend = start + self.settings.pilot_resend_s
         while not self._stop:
-            left = deadline - time.monotonic()
+            now = time.monotonic()
+            left = deadline - now
+            if resend is not None and now >= next_resend and left > 0:
+                self.pilot_resends += 1
+                log.warning("no pilot input %.2f s after the state at t=%.3f s in lockstep: state sent again "
+                            "(%d resends so far)", now - start, self._t_last_s, self.pilot_resends)
+                resend()
+                next_resend = now + self.settings.pilot_resend_s
             if left <= 0:
                 self.pilot_timeouts += 1
                 log.warning("no pilot input within %.1f s in lockstep; using the last sticks",
                             self.settings.pilot_timeout_s)
                 self.gcs.statustext(mav.MAV_SEVERITY_WARNING, "minmpc: pilot input timeout (lockstep)")
                 return False
-            if self._handle_gcs_events(self.gcs.poll(min(left, 0.05))):
+            if self._handle_gcs_events(self.gcs.poll(max(min(left, next_resend - now, 0.05), 0.0))):
                 return True
         return False
 
@@ -348,21 +373,41 @@ class ControlService:
         t_s = t_us * 1e-6
         dt = self.stepper.dt_s
         if self._last_state_t is None:
-            self.stepper.reset(xi, k0=int(round(t_s / dt)))
+            k0 = int(round(t_s / dt))
+            applied = self._assembler.applied_tau_nm
+            self.stepper.reset(xi, k0=k0, tau_nm=applied if k0 > 0 else None)
+            if k0 > 0:  # a flight in progress: take over from the torque the simulator applies now
+                held = applied if applied is not None else self._last_tau()
+                self.takeover.start(held)
+                log.info("taking over the flight at t=%.3f s from tau = %s N·m (slew limit %g N·m per step)",
+                         t_s, np.array2string(held, precision=6, floatmode="fixed"),
+                         self.takeover.settings.slew_nm_per_step)
             self.stepper.prepare(t_s)
         self._last_state_t = t_us
         if self.settings.lockstep_pilot:
             self._handle_gcs_events(self.gcs.poll(0.0))  # inputs of earlier steps are not this step's
-            self.gcs.publish(t_s, xi, self._blend_payload(), self._solver_payload(), self.armed,
-                             self.steps, tau_nm=self._last_tau(), force_all=True)
-            if self._wait_pilot_input():
+            def publish_state() -> None:
+                self.gcs.publish(t_s, xi, self._blend_payload(), self._solver_payload(), self.armed,
+                                 self.steps, tau_nm=self._last_tau(), force_all=True)
+
+            publish_state()
+            if self._wait_pilot_input(publish_state):
                 self._input_sim_t = t_s
         cap = self._pilot_authority(t_s)
         # input lost: the stale sticks are not used, hover-neutral ones stand in for them
         sticks = neutral_sticks(self.gcs.hover_thrust) if self.authority.input_lost else self.gcs.sticks()
         nu = self.mapping.to_command(sticks).nu_ref()
-        res, rec = self.stepper.feedback(t_s, xi, nu, lam_cap=cap)
-        self._send_command(t_us, res.tau_nm)
+        res, rec = self.stepper.feedback(t_s, xi, nu, lam_cap=cap, tau_box_nm=self.takeover.box())
+        if self.takeover.active:
+            tau = self.takeover.clip(res.tau_nm)
+            if not np.array_equal(tau, res.tau_nm):
+                rec = dataclasses.replace(rec, tau_nm=tau)
+            event = self.takeover.update(tau, dt)
+            if event is not None:
+                log.log(logging.INFO if event is TakeoverEvent.RELEASED else logging.WARNING,
+                        "takeover slew limit %s at t=%.3f s (%d steps on the limit so far)", event.value, t_s,
+                        self.takeover.limited_steps)
+        self._send_command(t_us, rec.tau_nm)
         stale = (time.monotonic() - arrived) > dt and not self.settings.lockstep_pilot
         if stale:
             self.stale_commands += 1
@@ -381,6 +426,23 @@ class ControlService:
         self.stepper.advance()
         self._apply_params_if_changed()
         self.stepper.prepare(t_s + dt)  # preparation for the next sample, before its state arrives
+
+    def _warm_up(self) -> None:
+        """One throwaway RTI step at hover before the loop: the QP solver's first call allocates its
+        workspace (measured ~15 ms), which would otherwise make the first real command late."""
+        t0 = time.perf_counter()
+        ocp = self.controller.ocp
+        deadline = ocp.deadline_s
+        ocp.set_deadline(math.inf)  # the slow first call is the point: it must not count as an overrun
+        try:
+            xi = hover_state(self.model.params, np.asarray(self.scenario.start_pos_m, float))
+            self.stepper.reset(xi)
+            self.stepper.prepare(0.0)
+            self.stepper.feedback(0.0, xi, self.mapping.to_command(neutral_sticks(self.gcs.hover_thrust)).nu_ref())
+        finally:
+            ocp.set_deadline(deadline)
+        self.stepper.blender.reset()
+        log.debug("controller warmed up in %.1f ms", 1e3 * (time.perf_counter() - t0))
 
     def _last_tau(self) -> np.ndarray:
         if self._last_rec is not None:
@@ -422,6 +484,8 @@ class ControlService:
                 "controller_restarts": int(self.controller_restarts),
                 "stale_commands": int(self.stale_commands),
                 "pilot_timeouts": int(self.pilot_timeouts),
+                "pilot_resends": int(self.pilot_resends),
+                "takeovers": int(self.takeover.takeovers),
                 "solver_failures": int(c.solver_failures), "overruns": int(c.overruns)}
 
     def _publish_health(self) -> None:
@@ -498,6 +562,8 @@ class ControlService:
                 json.dumps({"gcs": self.gcs.port, "sim_local": self.sim.local_port}) + "\n")
         log.info("minmpc service: ground station %s (port %d), simulator %s, vehicle %s", s.gcs_url,
                  self.gcs.port, s.sim_url, s.vehicle)
+        if not s.lockstep_pilot:
+            self._warm_up()
         t_wall = time.perf_counter()
         last_sim_rx = time.monotonic()
         last_sim_hb = 0.0
@@ -608,6 +674,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "(SITL scenario runs; default: use the latest input, real time)")
     p.add_argument("--pilot-timeout-s", type=float, default=5.0,
                    help="lockstep: seconds to wait for pilot input before using the last sticks (default 5)")
+    p.add_argument("--pilot-resend-s", type=float, default=1.0,
+                   help="lockstep: seconds without pilot input after which the state is sent to the pilot again "
+                        "(a lost datagram; the pilot repeats its answer for that instant; default 1)")
     p.add_argument("--sim-stale-s", type=float, default=SIM_STALE_S,
                    help=f"real time: a simulator state later than this (s) is dropped as stale, and no current "
                         f"state for this long marks the simulator link lost (controller restarts from the next "
@@ -636,6 +705,7 @@ def main(argv: list[str] | None = None) -> int:
         scenario = load_scenario(resolve_scenario(args.scenario))
         settings = ServiceSettings(gcs_url=args.gcs, sim_url=args.sim, vehicle=args.vehicle, sysid=args.sysid,
                                    lockstep_pilot=args.lockstep_pilot, pilot_timeout_s=args.pilot_timeout_s,
+                                   pilot_resend_s=args.pilot_resend_s,
                                    exit_with_sim=args.exit_with_sim, arm_on_start=args.arm,
                                    sim_stale_s=args.sim_stale_s,
                                    out_dir=Path(args.out) if args.out else None, zenoh=not args.no_zenoh,

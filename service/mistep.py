@@ -64,9 +64,10 @@ class MiStep:
     def horizon_steps(self) -> int:
         return self.controller.horizon_steps
 
-    def reset(self, xi0: np.ndarray, k0: int = 0) -> None:
-        """Start (or restart) at state ``xi0`` (16,), step ``k0``."""
-        self.controller.initialize(xi0)
+    def reset(self, xi0: np.ndarray, k0: int = 0, tau_nm: np.ndarray | None = None) -> None:
+        """Start (or restart) at state ``xi0`` (16,), step ``k0``; ``tau_nm`` (4,) N·m the torques applied
+        now (the guess' inputs; default hover torque)."""
+        self.controller.initialize(xi0, tau_nm)
         self.blender.reset()
         self._k = k0
         self._blend = None
@@ -92,13 +93,16 @@ class MiStep:
         return self._blend.lam if self.mode.blend else self.mode.no_blend_lambda
 
     def feedback(self, t_s: float, xi: np.ndarray, nu_ref: np.ndarray,
-                 lam_cap: float | None = None) -> tuple[RtiResult, StepRecord]:
+                 lam_cap: float | None = None,
+                 tau_box_nm: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[RtiResult, StepRecord]:
         """Feedback phase with the newest state ``xi`` (16,) and pilot νʳ (6,).
 
         ``lam_cap`` (in (0, 1), or None for no limit) caps the pilot's weight:
         λ = min(λ, lam_cap) after the blend mode has chosen λ (the service's
         pilot-input-loss authority, :class:`minmpc.service.linkloss.PilotAuthority`);
-        the record's ``lam`` is the λ the QP used.
+        the record's ``lam`` is the λ the QP used.  ``tau_box_nm`` tightens the
+        torque bounds of the first stages (the service's takeover slew limit,
+        :class:`minmpc.service.takeover.TorqueTakeover`).
         """
         if self._ref_h is None or self._blend is None:
             raise RuntimeError("MiStep.feedback() before prepare()")
@@ -112,7 +116,8 @@ class MiStep:
                 raise ValueError(f"lam_cap must lie strictly inside (0, 1), got {lam_cap!r}")
             if lam_cap < lam:
                 lam, oml = float(lam_cap), 1.0 - float(lam_cap)
-        res = self.controller.feedback(xi, lam, self._ref_h, nu_ref, prep_s=self._prep_s, one_minus_lam=oml)
+        res = self.controller.feedback(xi, lam, self._ref_h, nu_ref, prep_s=self._prep_s, one_minus_lam=oml,
+                                       tau_box_nm=tau_box_nm)
         x1 = res.x_pred[1]
         mi1 = np.concatenate([x1[[StateIndex.ROLL, StateIndex.PITCH]], x1[StateIndex.OMEGA]])
         check = self.world.check(np.asarray(xi)[StateIndex.POS])

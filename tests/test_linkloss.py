@@ -14,13 +14,11 @@ from __future__ import annotations
 
 import json
 import math
-import queue
 import re
 import signal
 import socket
 import subprocess
 import sys
-import threading
 import time
 
 import numpy as np
@@ -29,7 +27,7 @@ import pytest
 from minmpc.model import QuadrotorParams
 from minmpc.proto import mavlink_minmpc as mav
 from minmpc.proto import telemetry as T
-from minmpc.proto.link import MavlinkUdp
+from helpers.procs import GroundStation, start_minmpc, stop_all
 from minmpc.service.linkloss import (
     LAMBDA_LOSS,
     LAMBDA_RECOVERY_TAU_S,
@@ -127,7 +125,7 @@ def test_lockstep_pilot_loss_is_timed_in_sim_time_and_health_validates():
         recs = []  # the service keeps no steps; collect them as its summary sees them
         add = svc._summary.add
         svc._summary.add = lambda r: (recs.append(r), add(r))
-        svc._wait_pilot_input = lambda: k_now[0] < 40 or k_now[0] >= 100  # the pilot answers these steps
+        svc._wait_pilot_input = lambda resend=None: k_now[0] < 40 or k_now[0] >= 100  # the pilot answers these
         xi = hover_state(QuadrotorParams(), np.array(sc.start_pos_m, float))
         for k in range(250):
             k_now[0] = k
@@ -151,77 +149,6 @@ def test_lockstep_pilot_loss_is_timed_in_sim_time_and_health_validates():
 # ------------------------------------------------------------------ real processes
 
 
-def _start(args: list[str], log_path):
-    f = log_path.open("w")
-    return subprocess.Popen([sys.executable, "-m", "minmpc", *args], stdout=f, stderr=subprocess.STDOUT,
-                            stdin=subprocess.DEVNULL)
-
-
-class GroundStation(threading.Thread):
-    """HEARTBEAT at 1 Hz, MANUAL_CONTROL at 25 Hz while ``sending`` is set; records what arrives."""
-
-    def __init__(self, port: int) -> None:
-        super().__init__(daemon=True)
-        self.link = MavlinkUdp(f"udpout:127.0.0.1:{port}", source_system=255, source_component=190)
-        self.sending = threading.Event()
-        self.done = threading.Event()
-        self.outbox: queue.Queue = queue.Queue()
-        self.lock = threading.Lock()
-        self.statustext: list[tuple[float, int, str]] = []
-        self.heartbeats: list[tuple[float, int, int]] = []
-        self.sys_status: list[tuple[float, int]] = []
-        self.acks: list = []
-        self.attitudes = 0
-        self.manual_sent = 0
-        self.error: BaseException | None = None
-
-    def run(self) -> None:
-        try:
-            next_hb = next_mc = 0.0
-            while not self.done.is_set():
-                now = time.monotonic()
-                if now >= next_hb:
-                    self.link.send(self.link.mav.heartbeat_encode(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0,
-                                                                  mav.MAV_STATE_ACTIVE))
-                    next_hb = now + 1.0
-                if self.sending.is_set() and now >= next_mc:
-                    self.link.send(self.link.mav.manual_control_encode(1, 0, int(ROLL_STICK * 1000), THRUST_Z, 0, 0))
-                    self.manual_sent += 1
-                    next_mc = now + 0.04
-                while not self.outbox.empty():
-                    self.link.send(self.outbox.get_nowait())
-                m = self.link.recv(0.004)
-                while m is not None:
-                    self._record(m, time.monotonic())
-                    m = self.link.recv(0.0)
-        except BaseException as exc:  # noqa: BLE001 - reported by the test
-            self.error = exc
-
-    def _record(self, m, t: float) -> None:
-        mt = m.get_type()
-        with self.lock:
-            if mt == "STATUSTEXT":
-                self.statustext.append((t, m.severity, m.text))
-            elif mt == "HEARTBEAT":
-                self.heartbeats.append((t, m.system_status, m.base_mode))
-            elif mt == "SYS_STATUS":
-                self.sys_status.append((t, m.onboard_control_sensors_health))
-            elif mt == "COMMAND_ACK":
-                self.acks.append(m)
-            elif mt == "ATTITUDE":
-                self.attitudes += 1
-
-    def wait_for(self, what, timeout_s: float):
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            with self.lock:
-                v = what()
-            if v:
-                return v
-            time.sleep(0.02)
-        return None
-
-
 def _runs(labels: list[str]) -> list[tuple[str, int, int]]:
     """Run-length encoding: (label, first index, end index)."""
     out: list[tuple[str, int, int]] = []
@@ -233,30 +160,14 @@ def _runs(labels: list[str]) -> list[tuple[str, int, int]]:
     return out
 
 
-def _stop_all(procs: list[subprocess.Popen]) -> None:
-    for p in procs:
-        if p.poll() is None:
-            try:
-                p.send_signal(signal.SIGCONT)  # a stopped simulator must be able to act on SIGINT
-                p.send_signal(signal.SIGINT)
-            except ProcessLookupError:
-                pass
-    for p in procs:
-        try:
-            p.wait(15)
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait(5)
-
-
 def test_links_lost_and_recovered_in_real_time(tmp_path):
     sim_port, gcs_port, z_port = free_port(), free_port(), free_port(socket.SOCK_STREAM)
     out = tmp_path / "svc"
     procs: list[subprocess.Popen] = []
-    gcs = GroundStation(gcs_port)
+    gcs = GroundStation(gcs_port, ROLL_STICK, THRUST_Z)
     t = {}
     try:
-        svc = _start(["service", "--scenario", "helix-novice", "--gcs", f"udpin:127.0.0.1:{gcs_port}",
+        svc = start_minmpc(["service", "--scenario", "helix-novice", "--gcs", f"udpin:127.0.0.1:{gcs_port}",
                       "--sim", f"udpout:127.0.0.1:{sim_port}", "--out", str(out), "--vehicle", "ll1",
                       "--zenoh-listen", f"tcp/127.0.0.1:{z_port}", "-v"], tmp_path / "svc.log")
         procs.append(svc)
@@ -273,7 +184,7 @@ def test_links_lost_and_recovered_in_real_time(tmp_path):
         gcs.outbox.put(gcs.link.mav.command_long_encode(1, 1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0))
         ack = gcs.wait_for(lambda: [a for a in gcs.acks if a.command == mav.MAV_CMD_COMPONENT_ARM_DISARM], 10)
         assert ack and ack[0].result == mav.MAV_RESULT_ACCEPTED
-        sim = _start(["sim", "helix-novice", "--link", f"udpin:127.0.0.1:{sim_port}", "--realtime",
+        sim = start_minmpc(["sim", "helix-novice", "--link", f"udpin:127.0.0.1:{sim_port}", "--realtime",
                       "--steps", "4000"], tmp_path / "sim.log")
         procs.insert(0, sim)
         assert gcs.wait_for(lambda: gcs.attitudes > 5, 40), (tmp_path / "sim.log").read_text()[-2000:]
@@ -297,11 +208,8 @@ def test_links_lost_and_recovered_in_real_time(tmp_path):
         assert svc.wait(20) == 0
         time.sleep(0.3)
     finally:
-        gcs.done.set()
-        if gcs.is_alive():
-            gcs.join(5)
-        gcs.link.close()
-        _stop_all(procs)
+        gcs.close()
+        stop_all(procs)
     assert gcs.error is None, gcs.error
     svc_log = (tmp_path / "svc.log").read_text()
 

@@ -72,7 +72,8 @@ def sample_payload(topic: str, k: int) -> dict:
              "sim_link_lost": k % 5 == 0, "rejected": {"out_of_range": k, "other_target": 1},
              "rejected_inputs": k, "bad_frames": {"gcs": 2, "sim": k // 3}, "rejected_states": 0,
              "pilot_loss_events": k // 4, "sim_link_loss_events": k // 6, "stale_states": 3 * k,
-             "controller_restarts": k // 6, "stale_commands": 1, "pilot_timeouts": 0, "solver_failures": k // 10,
+             "controller_restarts": k // 6, "stale_commands": 1, "pilot_timeouts": 0, "pilot_resends": k // 7,
+             "takeovers": k // 9, "solver_failures": k // 10,
              "overruns": k // 20}
     else:  # pragma: no cover
         raise AssertionError(topic)

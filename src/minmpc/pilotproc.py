@@ -18,7 +18,10 @@ Clock modes:
 * ``--lockstep``: exactly one MANUAL_CONTROL per complete state set, sent as
   soon as the set is complete; the service (``--lockstep-pilot``) waits for it
   before its feedback phase, so pilot and controller advance with simulated
-  time, not the wall clock.
+  time, not the wall clock.  A state set repeated for the same instant (the
+  service sends it again when our answer was lost, ``--pilot-resend-s``) is
+  answered with the stored MANUAL_CONTROL of that instant: the pilot is not
+  stepped twice, so the run is the same as without the loss.
 """
 
 from __future__ import annotations
@@ -94,6 +97,8 @@ class PilotBridge:
         self.period_s = 1.0 / rate_hz
         self.sent = 0
         self.states = 0
+        self.repeats = 0  # lockstep: repeated states answered with the stored MANUAL_CONTROL
+        self._answer: tuple[float, object] | None = None  # lockstep: (t_s, MANUAL_CONTROL) of the last state
         self._stop = False
         self._asm = TelemetryAssembler()
         self._started = False
@@ -124,8 +129,20 @@ class PilotBridge:
         cmd = self.pilot.command(t_s, xi)
         sticks = self.mapping.to_sticks(cmd.roll_rad, cmd.pitch_rad, cmd.thrust_n_for(self.mapping.params))
         x, y, z, r = encode_manual_control(sticks)
-        self.link.send(self.link.mav.manual_control_encode(self.target, x, y, z, r, 0))
+        msg = self.link.mav.manual_control_encode(self.target, x, y, z, r, 0)
+        self._answer = (t_s, msg)
+        self.link.send(msg)
         self.sent += 1
+
+    def _answer_lockstep(self, t_s: float, xi: np.ndarray) -> None:
+        if self._answer is not None and self._answer[0] == t_s:
+            self.repeats += 1
+            log.warning("state at t=%.3f s received again: our MANUAL_CONTROL was lost; sent again (%d repeats)",
+                        t_s, self.repeats)
+            self.link.send(self._answer[1])
+            self.sent += 1
+            return
+        self._send_sticks(t_s, xi)
 
     def run(self, max_states: int | None = None, idle_timeout_s: float = 60.0) -> int:
         last_hb = 0.0
@@ -142,6 +159,9 @@ class PilotBridge:
             if m is not None:
                 last_rx = time.monotonic()
                 got = self._asm.add(m)
+                if got is not None and self.lockstep and self._answer is not None and got[0] == self._answer[0]:
+                    self._answer_lockstep(*got)  # a repeated state: not a new one
+                    continue
                 if got is not None:
                     self.states += 1
                     if not self._started:
@@ -149,7 +169,7 @@ class PilotBridge:
                         self._started = True
                     latest = got
                     if self.lockstep:
-                        self._send_sticks(*got)
+                        self._answer_lockstep(*got)
                     if max_states is not None and self.states >= max_states:
                         break
             elif time.monotonic() - last_rx > idle_timeout_s:
@@ -158,7 +178,8 @@ class PilotBridge:
             if not self.lockstep and latest is not None and now - last_send >= self.period_s:
                 self._send_sticks(*latest)
                 last_send = now
-        log.info("pilot bridge stopped: %d states seen, %d MANUAL_CONTROL sent", self.states, self.sent)
+        log.info("pilot bridge stopped: %d states seen, %d MANUAL_CONTROL sent (%d repeated)", self.states, self.sent,
+                 self.repeats)
         return 0
 
 

@@ -48,7 +48,8 @@ class SitlOptions:
     the service with MI_NO_BLEND = 1; ``timeout_s`` bounds the whole run; ``zenoh_port``: the
     service's Zenoh listen port on 127.0.0.1 (default: a free one); ``zenoh_connect``: endpoints the service connects to (a subscriber that listens);
     ``steps``: override the scenario's duration; ``on_started``: called with the children {name: Popen} once all
-    three are started (tests use it to inject faults)."""
+    three are started (tests use it to inject faults); ``pilot_port``: called with the service's ground-station
+    port before the pilot starts, returns the port the pilot sends to (a relay in between, for loss tests)."""
 
     realtime: bool = False
     blend: bool = True
@@ -59,6 +60,7 @@ class SitlOptions:
     vehicle: str = "quad1"
     steps: int | None = None
     on_started: Callable[[dict[str, subprocess.Popen]], None] | None = None
+    pilot_port: Callable[[int], int] | None = None
 
 
 @dataclass
@@ -121,7 +123,8 @@ def run_scenario_sitl(scenario: Path, out_dir: Path, options: SitlOptions = Sitl
             svc_args += ["--zenoh-connect", ep]
     else:
         svc_args.append("--no-zenoh")
-    pilot_args = ["pilot", "--gcs", f"udpout:127.0.0.1:{gcs_port}", "--scenario", sc]
+    pilot_gcs = options.pilot_port(gcs_port) if options.pilot_port is not None else gcs_port
+    pilot_args = ["pilot", "--gcs", f"udpout:127.0.0.1:{pilot_gcs}", "--scenario", sc]
     if not options.realtime:
         pilot_args.append("--lockstep")
     children: list[_Child] = []

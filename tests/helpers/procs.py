@@ -1,0 +1,112 @@
+"""Real processes and a scripted ground station for the process tests (loopback only, bounded waits)."""
+
+from __future__ import annotations
+
+import queue
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+from minmpc.proto import mavlink_minmpc as mav
+from minmpc.proto.link import MavlinkUdp
+
+
+def start_minmpc(args: list[str], log_path):
+    f = log_path.open("w")
+    return subprocess.Popen([sys.executable, "-m", "minmpc", *args], stdout=f, stderr=subprocess.STDOUT,
+                            stdin=subprocess.DEVNULL)
+
+
+class GroundStation(threading.Thread):
+    """HEARTBEAT at 1 Hz, MANUAL_CONTROL at 25 Hz while ``sending`` is set; records what arrives.
+
+    The sticks are fixed: ``roll_stick`` in [-1, 1] (MANUAL_CONTROL y = 1000 · roll_stick), ``thrust_z``
+    the raw z axis (0..1000).
+    """
+
+    def __init__(self, port: int, roll_stick: float, thrust_z: int) -> None:
+        super().__init__(daemon=True)
+        self.roll_stick, self.thrust_z = roll_stick, thrust_z
+        self.link = MavlinkUdp(f"udpout:127.0.0.1:{port}", source_system=255, source_component=190)
+        self.sending = threading.Event()
+        self.done = threading.Event()
+        self.outbox: queue.Queue = queue.Queue()
+        self.lock = threading.Lock()
+        self.statustext: list[tuple[float, int, str]] = []
+        self.heartbeats: list[tuple[float, int, int]] = []
+        self.sys_status: list[tuple[float, int]] = []
+        self.acks: list = []
+        self.attitudes = 0
+        self.manual_sent = 0
+        self.error: BaseException | None = None
+
+    def run(self) -> None:
+        try:
+            next_hb = next_mc = 0.0
+            while not self.done.is_set():
+                now = time.monotonic()
+                if now >= next_hb:
+                    self.link.send(self.link.mav.heartbeat_encode(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0,
+                                                                  mav.MAV_STATE_ACTIVE))
+                    next_hb = now + 1.0
+                if self.sending.is_set() and now >= next_mc:
+                    self.link.send(self.link.mav.manual_control_encode(1, 0, int(self.roll_stick * 1000), self.thrust_z, 0, 0))
+                    self.manual_sent += 1
+                    next_mc = now + 0.04
+                while not self.outbox.empty():
+                    self.link.send(self.outbox.get_nowait())
+                m = self.link.recv(0.004)
+                while m is not None:
+                    self._record(m, time.monotonic())
+                    m = self.link.recv(0.0)
+        except BaseException as exc:  # noqa: BLE001 - reported by the test
+            self.error = exc
+
+    def _record(self, m, t: float) -> None:
+        mt = m.get_type()
+        with self.lock:
+            if mt == "STATUSTEXT":
+                self.statustext.append((t, m.severity, m.text))
+            elif mt == "HEARTBEAT":
+                self.heartbeats.append((t, m.system_status, m.base_mode))
+            elif mt == "SYS_STATUS":
+                self.sys_status.append((t, m.onboard_control_sensors_health))
+            elif mt == "COMMAND_ACK":
+                self.acks.append(m)
+            elif mt == "ATTITUDE":
+                self.attitudes += 1
+
+    def close(self) -> None:
+        """Stop the thread (bounded) and close its link."""
+        self.done.set()
+        if self.is_alive():
+            self.join(5)
+        self.link.close()
+
+    def wait_for(self, what, timeout_s: float):
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            with self.lock:
+                v = what()
+            if v:
+                return v
+            time.sleep(0.02)
+        return None
+
+
+def stop_all(procs: list[subprocess.Popen]) -> None:
+    for p in procs:
+        if p.poll() is None:
+            try:
+                p.send_signal(signal.SIGCONT)  # a stopped simulator must be able to act on SIGINT
+                p.send_signal(signal.SIGINT)
+            except ProcessLookupError:
+                pass
+    for p in procs:
+        try:
+            p.wait(15)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait(5)
