@@ -85,7 +85,7 @@ from minmpc.service.mistep import BlendMode, MiStep
 from minmpc.service.params import ParamTable
 from minmpc.service.runlog import RunLogWriter
 from minmpc.service.signing import load_signing_key
-from minmpc.service.takeover import TakeoverEvent, TakeoverSettings, TorqueTakeover
+from minmpc.service.takeover import TakeoverSettings, TorqueTakeover
 from minmpc.sim.scenario import Scenario, ScenarioError, load_scenario, resolve_scenario
 from minmpc.summary import StepRecord, SummaryAccumulator, step_message
 
@@ -117,7 +117,7 @@ class ServiceSettings:
     zenoh_allow_multicast: bool = False
     sim_timeout_s: float = 30.0
     sim_stale_s: float = SIM_STALE_S  # real time: later states are stale, no fresh one for this long = link lost
-    takeover: TakeoverSettings = TakeoverSettings()  # slew limit when taking over a flight in progress
+    takeover: TakeoverSettings | None = TakeoverSettings()  # slew limit taking over a flight in progress; None: off
     signing_key_file: Path | None = None  # MAVLink 2 signing on the GCS link (service/signing.py); the path only
 
     def __post_init__(self) -> None:
@@ -229,7 +229,7 @@ class ControlService:
         self._warned_disarmed = False
         self.authority = PilotAuthority()
         self.takeover = TorqueTakeover(self.mi_settings.ocp.horizon_steps, self.model.params.tau_max_nm,
-                                       settings.takeover)
+                                       settings.takeover or TakeoverSettings())
         self.sim_watch = SimLinkWatch(settings.sim_stale_s)
         self.controller_restarts = 0
         self._input_sim_t: float | None = None  # lockstep: sim time of the step the latest input was for
@@ -376,12 +376,13 @@ class ControlService:
             k0 = int(round(t_s / dt))
             applied = self._assembler.applied_tau_nm
             self.stepper.reset(xi, k0=k0, tau_nm=applied if k0 > 0 else None)
-            if k0 > 0:  # a flight in progress: take over from the torque the simulator applies now
+            if k0 > 0 and self.settings.takeover is not None:  # a flight in progress: from the torque applied now
                 held = applied if applied is not None else self._last_tau()
                 self.takeover.start(held)
-                log.info("taking over the flight at t=%.3f s from tau = %s N·m (slew limit %g N·m per step)",
+                log.info("taking over the flight at t=%.3f s from tau = %s N·m (slew limit %g N·m per step, "
+                         "doubling every %d steps)",
                          t_s, np.array2string(held, precision=6, floatmode="fixed"),
-                         self.takeover.settings.slew_nm_per_step)
+                         self.takeover.settings.slew_nm_per_step, self.takeover.settings.doubling_steps)
             self.stepper.prepare(t_s)
         self._last_state_t = t_us
         if self.settings.lockstep_pilot:
@@ -402,11 +403,10 @@ class ControlService:
             tau = self.takeover.clip(res.tau_nm)
             if not np.array_equal(tau, res.tau_nm):
                 rec = dataclasses.replace(rec, tau_nm=tau)
-            event = self.takeover.update(tau, dt)
+            event = self.takeover.update(tau)
             if event is not None:
-                log.log(logging.INFO if event is TakeoverEvent.RELEASED else logging.WARNING,
-                        "takeover slew limit %s at t=%.3f s (%d steps on the limit so far)", event.value, t_s,
-                        self.takeover.limited_steps)
+                log.info("takeover slew limit %s at t=%.3f s (%d steps on the limit so far)", event.value, t_s,
+                         self.takeover.limited_steps)
         self._send_command(t_us, rec.tau_nm)
         stale = (time.monotonic() - arrived) > dt and not self.settings.lockstep_pilot
         if stale:
@@ -677,6 +677,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pilot-resend-s", type=float, default=1.0,
                    help="lockstep: seconds without pilot input after which the state is sent to the pilot again "
                         "(a lost datagram; the pilot repeats its answer for that instant; default 1)")
+    p.add_argument("--takeover-slew-nm", type=float, default=TakeoverSettings().slew_nm_per_step,
+                   help="taking over a flight in progress (restart, re-arm, simulator link back): the first "
+                        "command moves at most this far from the applied torque, N·m, the limit doubling every "
+                        f"{TakeoverSettings().doubling_steps} steps (default %(default)g; 0: full authority at "
+                        "once; see service/takeover.py for the trade-off)")
     p.add_argument("--sim-stale-s", type=float, default=SIM_STALE_S,
                    help=f"real time: a simulator state later than this (s) is dropped as stale, and no current "
                         f"state for this long marks the simulator link lost (controller restarts from the next "
@@ -708,6 +713,8 @@ def main(argv: list[str] | None = None) -> int:
                                    pilot_resend_s=args.pilot_resend_s,
                                    exit_with_sim=args.exit_with_sim, arm_on_start=args.arm,
                                    sim_stale_s=args.sim_stale_s,
+                                   takeover=(TakeoverSettings(slew_nm_per_step=args.takeover_slew_nm)
+                                             if args.takeover_slew_nm != 0 else None),
                                    out_dir=Path(args.out) if args.out else None, zenoh=not args.no_zenoh,
                                    zenoh_config=args.zenoh_config, zenoh_listen=args.zenoh_listen,
                                    zenoh_connect=None if args.zenoh_connect is None else tuple(args.zenoh_connect),

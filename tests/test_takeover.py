@@ -38,19 +38,35 @@ def test_box_is_a_widening_envelope_around_the_applied_torque():
     assert np.allclose(hi[0] - lo[0], 2 * SLEW) and np.allclose(hi[9] - lo[9], 20 * SLEW)
     assert np.allclose((lo + hi)[0] / 2, [0.07, 0.08, 0.075, 0.076])
     assert np.allclose(t.clip(np.array([0.2, -0.2, 0.075, 0.0])), [0.08, 0.07, 0.075, 0.066])
+    assert np.allclose(hi[49] - lo[49], 100 * SLEW)
 
 
-def test_released_after_steps_clear_of_the_limit_or_at_the_time_cap():
-    t = TorqueTakeover(50, P.tau_max_nm, TakeoverSettings(release_after_steps=3, max_duration_s=1.0))
+def test_released_after_steps_clear_of_the_limit():
+    t = TorqueTakeover(50, P.tau_max_nm, TakeoverSettings(release_after_steps=3))
     tau = np.full(4, P.tau_hover_nm)
     t.start(tau)
-    assert t.update(tau + SLEW, DT) is None  # on the limit
+    assert t.update(tau + SLEW) is None  # on the limit
     assert t.limited_steps == 1
-    events = [t.update(tau + SLEW + 0.001 * k, DT) for k in (1, 2, 3)]  # 0.001 per step: clear of it
+    events = [t.update(tau + SLEW + 0.001 * k) for k in (1, 2, 3)]  # 0.001 per step: clear of it
     assert events == [None, None, TakeoverEvent.RELEASED] and not t.active and t.box() is None
+
+
+def test_limit_doubles_every_doubling_steps_until_it_cannot_bind():
+    st = TakeoverSettings(doubling_steps=5)
+    t = TorqueTakeover(50, P.tau_max_nm, st)
+    tau = np.full(4, P.tau_hover_nm)
     t.start(tau)
-    ev = [t.update(tau + SLEW * (k + 1), DT) for k in range(67)]  # always on the limit
-    assert ev[:66] == [None] * 66 and ev[66] is TakeoverEvent.TIMED_OUT and t.takeovers == 2
+    slews, events = [], []
+    while t.active:
+        slews.append(t.slew_nm)
+        lo, hi = t.box()
+        tau = hi[0].copy()  # always on the limit
+        assert np.allclose(hi[3] - tau, 3 * slews[-1])  # stage i: (i + 1) s_k from the previous torque
+        events.append(t.update(tau))
+    assert np.allclose(slews[:11:5], [SLEW, 2 * SLEW, 4 * SLEW])
+    # released when s_k >= 2 τ_max: 2^(k/5) >= 25.7 -> k = 24 steps (0.36 s)
+    assert len(slews) == 24 and events[-1] is TakeoverEvent.WIDENED and events[:-1] == [None] * 23
+    assert st.slew_at(24) >= 2 * P.tau_max_nm > st.slew_at(23)
 
 
 @pytest.mark.parametrize("field, value, match", [
@@ -58,7 +74,7 @@ def test_released_after_steps_clear_of_the_limit_or_at_the_time_cap():
     ("slew_nm_per_step", math.nan, "slew_nm_per_step must be positive"),
     ("release_after_steps", 0, "release_after_steps must be an integer >= 1"),
     ("release_after_steps", True, "release_after_steps must be an integer >= 1"),
-    ("max_duration_s", -1.0, "max_duration_s must be positive"),
+    ("doubling_steps", 2.5, "doubling_steps must be an integer >= 1"),
 ])
 def test_settings_are_validated(field, value, match):
     with pytest.raises(ValueError, match=match):
@@ -95,7 +111,7 @@ def _fly(svc, plant, sent, k_from: int, k_to: int, applied: np.ndarray) -> None:
         plant.advance(applied)
 
 
-def _handover(takeover: TakeoverSettings, fly_s: float = 5.0, gap_s: float = 0.6):
+def _handover(takeover: TakeoverSettings | None, fly_s: float = 5.0, gap_s: float = 0.6):
     """First service flies ``fly_s``, the vehicle holds hover torque for ``gap_s``, a second one takes over."""
     model = QuadrotorModel()
     first, sc, sent1 = _service({})
@@ -124,12 +140,15 @@ def _handover(takeover: TakeoverSettings, fly_s: float = 5.0, gap_s: float = 0.6
 
 def test_second_service_takes_over_without_a_torque_spike():
     normal, steps, dev, tk = _handover(TakeoverSettings())
-    _, raw_steps, _, _ = _handover(TakeoverSettings(slew_nm_per_step=1.0))  # effectively no limit
-    released_at = tk.limited_steps
-    print(f"\nafter a 0.6 s failsafe: largest torque step {steps.max():.4f} N·m with the slew limit "
-          f"({tk.limited_steps} steps on it), {raw_steps.max():.4f} N·m without; normal flight "
-          f"{normal:.4f} N·m; max deviation {dev.max():.3f} m")
-    assert steps.max() <= SLEW + STEP_TOL_NM
-    assert raw_steps.max() > 5 * SLEW  # the spike the limit removes (measured 0.19 N·m)
-    assert not tk.active and tk.takeovers == 1 and 0 < released_at < 300  # released, by the rule
+    _, raw_steps, raw_dev, _ = _handover(None)  # full authority at once
+    schedule = np.array([TakeoverSettings().slew_at(k) for k in range(len(steps))])
+    print(f"\nafter a 0.6 s failsafe: first torque step {steps[0]:.4f} N·m with the slew limit, largest "
+          f"{steps.max():.4f} ({tk.limited_steps} steps on it); without: first {raw_steps[0]:.4f}, largest "
+          f"{raw_steps.max():.4f}; normal flight {normal:.4f} N·m; max deviation {dev.max():.3f} m "
+          f"(without the limit {raw_dev.max():.3f} m)")
+    assert steps[0] <= SLEW + STEP_TOL_NM
+    assert np.all(steps <= schedule + STEP_TOL_NM)  # step k moves at most s_k
+    assert raw_steps[0] > 5 * SLEW  # the spike the limit removes (measured 0.074 N·m)
+    assert steps.max() < 0.5 * raw_steps.max()
+    assert not tk.active and tk.takeovers == 1
     assert dev.max() < 0.175  # the vehicle stays inside the tube r
