@@ -119,3 +119,29 @@ def test_accumulator_rejects_bad_timings_and_empty_runs():
     assert acc.steps == 0  # nothing half-added
     acc.add(bad)
     assert acc.result(pilot="p", scenario="s", mode="inproc", blend=True, wall_s=1.0)["steps"] == 1
+
+
+def test_skill_metrics_equal_a_direct_computation():
+    recs = _records(3000, seed=11)
+    s = summarize(recs, pilot="novice", scenario="synthetic", mode="inproc", blend=True, tube_radius_m=R,
+                  wall_s=1.0)
+    sk = s["skill"]
+    lam = np.array([r.lam for r in recs])
+    below = lam < 0.5
+    # takeovers: maximal runs of True, found from the edges of the padded boolean series
+    edges = np.flatnonzero(np.diff(np.r_[0, below.astype(int), 0]))
+    starts, ends = edges[0::2], edges[1::2]
+    assert sk["takeover_count"] == len(starts) > 100
+    assert sk["takeover_time_s"] == pytest.approx(below.sum() * DT, rel=1e-12)
+    assert sk["takeover_longest_s"] == pytest.approx((ends - starts).max() * DT, rel=1e-12)
+    om = np.array([r.pilot_nu[2] for r in recs])
+    assert sk["thrust_rate_rms_khzps"] == pytest.approx(np.sqrt(np.mean((np.diff(om) / DT) ** 2)), rel=1e-12)
+    ref = _reference(recs)
+    assert sk["input_smoothness_radps"] == pytest.approx(ref["attitude_rate_rms_radps"], rel=1e-12)
+    assert sk["tracking_rms_m"] == pytest.approx(ref["rms_deviation_m"], rel=1e-12)
+    assert sk["tracking_max_m"] == pytest.approx(ref["max_deviation_m"], rel=1e-12)
+    assert sk["time_inside_tube_fraction"] == pytest.approx(1 - ref["fraction_outside_tube"], rel=1e-12)
+    assert sk["time_inside_tube_s"] == pytest.approx((1 - ref["fraction_outside_tube"]) * 3000 * DT, rel=1e-12)
+    from minmpc.proto.logschema import validate_summary
+
+    validate_summary({**s, "outcome": "completed"})

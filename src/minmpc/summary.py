@@ -18,6 +18,20 @@ report identical figures.  Definitions:
   the pilot's input itself);
 * ``pilot_metrics``: the pilot's own figures in this run: RMS deviation from
   the reference, RMS of its attitude inputs and of their rate of change.
+* ``skill`` (pilot-skill metrics, the paper's future work; one flight of one
+  pilot, comparable across flights with ``minmpc report RUN1 RUN2 ...``):
+
+  - ``time_inside_tube_s`` / ``time_inside_tube_fraction``: steps with
+    ‖p − pʳ‖ ≤ r, as seconds and as a fraction of the run;
+  - ``lambda_mean``: the pilot's mean authority (the PH index λ);
+  - ``takeover_count``, ``takeover_time_s``, ``takeover_longest_s``: a
+    *takeover* is a maximal run of consecutive steps with λ < ``takeover_lambda``
+    (0.5: the automatic controller weighs more than the pilot); how many, their
+    total and their longest duration (s);
+  - ``input_smoothness_radps``: RMS rate of change of the pilot's attitude
+    inputs (φ_h, θ_h) between consecutive steps (rad/s; lower is smoother);
+  - ``thrust_rate_rms_khzps``: the same for the pilot's rotor-speed input Ω_h (kHz/s);
+  - ``tracking_rms_m`` / ``tracking_max_m``: RMS and largest distance to the reference.
 """
 
 from __future__ import annotations
@@ -30,6 +44,9 @@ import numpy as np
 from minmpc.proto.logschema import NO_OBSTACLES_CLEARANCE_M
 
 SUMMARY_SCHEMA_VERSION = 1
+
+TAKEOVER_LAMBDA = 0.5
+"""λ below this: the automatic controller has more weight than the pilot (a "takeover", ``skill``)."""
 
 
 @dataclass(frozen=True)
@@ -105,6 +122,12 @@ class SummaryAccumulator:
         self.steps = 0
         self._t0 = self._t1 = self._t_last = 0.0
         self._prev_pilot_att: np.ndarray | None = None
+        self._prev_pilot_omega: float | None = None
+        self._thrust_rate_sq = 0.0  # Σ (ΔΩ_h)² between consecutive steps, kHz²; divided by dt² at the end
+        self._takeover_count = 0
+        self._takeover_steps = 0
+        self._takeover_run = 0
+        self._takeover_longest = 0
         self._dev_max = 0.0
         self._dev_sq = 0.0
         self._outside = 0
@@ -159,6 +182,17 @@ class SummaryAccumulator:
             d = att - self._prev_pilot_att
             self._rate_sq += float(d @ d)
         self._prev_pilot_att = att
+        om_h = float(r.pilot_nu[2])
+        if self._prev_pilot_omega is not None:
+            self._thrust_rate_sq += (om_h - self._prev_pilot_omega) ** 2
+        self._prev_pilot_omega = om_h
+        if r.lam < TAKEOVER_LAMBDA:
+            self._takeover_count += self._takeover_run == 0
+            self._takeover_run += 1
+            self._takeover_steps += 1
+            self._takeover_longest = max(self._takeover_longest, self._takeover_run)
+        else:
+            self._takeover_run = 0
         # the first step has no previous solution: its d fields are 0 by convention
         if k > 0 and r.d_max_m <= self.follow_dmax_fraction * self.tube_radius_m:
             diff = np.asarray(r.mi_stage1[0:2], float) - att
@@ -186,6 +220,21 @@ class SummaryAccumulator:
             follow.update(attitude_rms_diff_rad=diff, pilot_attitude_rms_rad=prms,
                           relative_attitude_diff=diff / prms if prms > 0 else 0.0)
         rate_rms = math.sqrt(self._rate_sq / (n - 1)) / dt if n > 1 else 0.0
+        thrust_rate_rms = math.sqrt(self._thrust_rate_sq / (n - 1)) / dt if n > 1 else 0.0
+        inside = n - self._outside
+        skill = {
+            "time_inside_tube_s": inside * dt,
+            "time_inside_tube_fraction": inside / n,
+            "lambda_mean": self._lam_sum / n,
+            "takeover_lambda": TAKEOVER_LAMBDA,
+            "takeover_count": self._takeover_count,
+            "takeover_time_s": self._takeover_steps * dt,
+            "takeover_longest_s": self._takeover_longest * dt,
+            "input_smoothness_radps": rate_rms,
+            "thrust_rate_rms_khzps": thrust_rate_rms,
+            "tracking_rms_m": math.sqrt(self._dev_sq / n),
+            "tracking_max_m": self._dev_max,
+        }
         return {
             "schema_version": SUMMARY_SCHEMA_VERSION,
             "pilot": pilot,
@@ -217,6 +266,7 @@ class SummaryAccumulator:
                 "attitude_rate_rms_radps": rate_rms,
             },
             "follow": follow,
+            "skill": skill,
         }
 
 
