@@ -498,7 +498,7 @@ def resolve_scenario(arg: str) -> Path:
     reports the missing file by name.
     """
     p = Path(arg)
-    if p.exists():
+    if p.is_file():  # a folder named like a built-in scenario (a run directory) is not a scenario
         return p
     if arg.removesuffix(".toml") in list_builtin_scenarios():
         return builtin_scenario(arg)

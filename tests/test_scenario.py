@@ -284,3 +284,11 @@ def test_missing_file_and_bad_toml(tmp_path):
     with pytest.raises(ScenarioError, match=r"^broken\.toml: invalid TOML"):
         load_scenario(_write(tmp_path, "name = \n", "broken.toml"))
     assert issubclass(ScenarioError, ValueError)
+
+
+def test_a_folder_named_like_a_builtin_does_not_shadow_it(tmp_path, monkeypatch):
+    from minmpc.sim.scenario import builtin_scenario, resolve_scenario
+
+    (tmp_path / "helix-novice").mkdir()  # e.g. a run directory from `minmpc scenario run helix-novice --out helix-novice`
+    monkeypatch.chdir(tmp_path)
+    assert resolve_scenario("helix-novice") == builtin_scenario("helix-novice")

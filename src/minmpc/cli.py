@@ -60,6 +60,7 @@ def _cmd_scenario_run(args: argparse.Namespace) -> int:
         print(json.dumps(summary, indent=2) if args.json else
               f"{sc.name} (SITL): {summary['outcome']}; {summary['steps']} steps, max deviation "
               f"{summary['max_deviation_m']:.3f} m, lambda mean {summary['lambda_mean']:.3f}; wrote {args.out}")
+        _report(args)
         return EXIT_OK if summary["outcome"] == "completed" else EXIT_RUN_FAILED
     deadline = math.inf if args.no_deadline else None
     opts = RunOptions(blend=not args.no_blend, steps=args.steps, deadline_s=deadline,
@@ -75,7 +76,19 @@ def _cmd_scenario_run(args: argparse.Namespace) -> int:
               f"outside tube {100 * s['fraction_outside_tube']:.1f} %, lambda mean {s['lambda_mean']:.3f}, "
               f"RTI median {s['rti_ms']['median']:.2f} ms, p99 {s['rti_ms']['p99']:.2f} ms; "
               f"wrote {out / 'summary.json'}")
+    _report(args)
     return EXIT_OK if result.outcome is RunOutcome.COMPLETED else EXIT_RUN_FAILED
+
+
+def _report(args: argparse.Namespace) -> None:
+    """The run's figures and report (``minmpc report``), unless ``--no-report``; never fails the run."""
+    if args.no_report:
+        return
+    from minmpc.report import report_after_run
+
+    path = report_after_run(Path(args.out))
+    if path is not None and not args.json:
+        print(f"report: {path}")
 
 
 def _cmd_scenario_list(args: argparse.Namespace) -> int:
@@ -159,7 +172,11 @@ def build_parser() -> argparse.ArgumentParser:
                        ("service", "the controller daemon (ground-station link, simulator link, Zenoh)"),
                        ("pilot", "the joystick-bridge pilot process (emulator or replay -> MANUAL_CONTROL)"),
                        ("watch", "print a running service's Zenoh telemetry as JSON lines"),
-                       ("soak", "a long lockstep SITL run with the service's memory watched")):
+                       ("soak", "a long lockstep SITL run with the service's memory watched"),
+                       ("report", "the paper's figures (Figs 3-6) and a report from one or more run directories"),
+                       ("sweep", "a grid of scenario runs on a process pool or a Dask cluster, with Fig 7"),
+                       ("telemetry", "a live terminal dashboard of a running service's Zenoh telemetry"),
+                       ("joystick", "a USB gamepad bridged to MANUAL_CONTROL for the service")):
         sub.add_parser(name, help=f"{what}; see 'minmpc {name} --help'", add_help=False)
     sc = sub.add_parser("scenario", help="run or list scenarios")
     scs = sc.add_subparsers(dest="scenario_command", required=True)
@@ -187,6 +204,8 @@ def build_parser() -> argparse.ArgumentParser:
                           "steps slower than Δt = 15 ms apply the previous stage-1 input, paper IV.D)")
     run.add_argument("--continue-after-collision", action="store_true",
                      help="keep flying after a collision (default: stop the run there)")
+    run.add_argument("--no-report", action="store_true",
+                     help="do not draw the figures and report at the end (default: as 'minmpc report DIR')")
     run.set_defaults(func=_cmd_scenario_run)
     lst = scs.add_parser("list", help="list the built-in scenarios")
     lst.set_defaults(func=_cmd_scenario_list)
@@ -224,6 +243,10 @@ PROCESS_COMMANDS = {
     "pilot": "minmpc.pilotproc",
     "watch": "minmpc.watch",
     "soak": "minmpc.soak",
+    "report": "minmpc.report",
+    "sweep": "minmpc.sweep",
+    "telemetry": "minmpc.dashboard",
+    "joystick": "minmpc.joystick",
 }
 
 
