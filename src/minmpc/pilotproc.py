@@ -36,11 +36,11 @@ from pathlib import Path
 
 import numpy as np
 
+from minmpc.gcsclient import arm_vehicle, send_gcs_heartbeat
 from minmpc.logsetup import configure
 from minmpc.model import QuadrotorModel
 from minmpc.ocp import OcpSettings
 from minmpc.pilot import PILOT_PROFILES, EmulatedPilot, Pilot, PilotError, ReplayPilot, StickMapping
-from minmpc.proto import mavlink_minmpc as mav
 from minmpc.proto.frames import state_from_telemetry
 from minmpc.proto.link import LinkTimeout, MavlinkUdp
 from minmpc.proto.manual import encode_manual_control
@@ -107,23 +107,11 @@ class PilotBridge:
         self._stop = True
 
     def heartbeat(self) -> None:
-        self.link.send(self.link.mav.heartbeat_encode(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0,
-                                                      mav.MAV_STATE_ACTIVE))
+        send_gcs_heartbeat(self.link)
 
     def arm(self, timeout_s: float = 5.0) -> None:
-        """Send MAV_CMD_COMPONENT_ARM_DISARM until the vehicle acknowledges it."""
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline and not self._stop:
-            self.heartbeat()
-            self.link.send(self.link.mav.command_long_encode(self.target, 1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0,
-                                                             1, 0, 0, 0, 0, 0, 0))
-            ack = self.link.recv(0.3, ("COMMAND_ACK",))
-            if ack is not None and ack.command == mav.MAV_CMD_COMPONENT_ARM_DISARM:
-                if ack.result == mav.MAV_RESULT_ACCEPTED:
-                    log.info("vehicle armed")
-                    return
-                raise RuntimeError(f"arming refused (MAV_RESULT {ack.result})")
-        raise LinkTimeout(f"no COMMAND_ACK for arming from {self.link.url} within {timeout_s:g} s")
+        """Arm the vehicle: :func:`minmpc.gcsclient.arm_vehicle` (heartbeats meanwhile)."""
+        arm_vehicle(self.link, self.target, timeout_s, stopped=lambda: self._stop)
 
     def _send_sticks(self, t_s: float, xi: np.ndarray) -> None:
         cmd = self.pilot.command(t_s, xi)
