@@ -73,6 +73,9 @@ def test_killed_service_restarted_mid_flight_takes_over_smoothly(tmp_path):
     held = np.array([float(v) for v in m.group(2).split()])
     sim_log = (tmp_path / "sim.log").read_text()
     failsafe = "FAILSAFE, holding hover torque" in sim_log
+    fs = re.search(r"no valid rotor command for ([0-9.]+) s .* at t=([0-9.]+) s: FAILSAFE", sim_log)
+    # outage in sim time: from the last command the simulator applied to the first of the new service
+    outage_s = t_take - (float(fs.group(2)) - float(fs.group(1))) if fs else float("nan")
     steps = list(read_steps(tmp_path / "second" / "log.mcap"))
     ts = np.array([s["t_s"] for s in steps])
     tau = np.array([s["tau_nm"] for s in steps])
@@ -82,7 +85,8 @@ def test_killed_service_restarted_mid_flight_takes_over_smoothly(tmp_path):
     first_steps = list(read_steps(tmp_path / "first" / "log.mcap"))  # cut by SIGKILL: up to its last chunk
     normal = np.abs(np.diff(np.array([s["tau_nm"] for s in first_steps[67:]]), axis=0)).max()
     released = re.search(r"takeover slew limit (released|widened) at t=([0-9.]+) s", log2)
-    print(f"\nrestart: takeover at t={t_take:.3f} s ({'after' if failsafe else 'before'} the simulator's failsafe), "
+    print(f"\nrestart: takeover at t={t_take:.3f} s, {outage_s:.2f} s after the last command "
+          f"({'after' if failsafe else 'before'} the simulator's failsafe), "
           f"largest torque step {d_tau.max():.4f} N·m (first {d_tau[0]:.4f}), normal flight {normal:.4f} N·m; "
           f"limit {released.group(1) if released else 'still active'} "
           f"{float(released.group(2)) - t_take if released else float('nan'):.2f} s after takeover; "
