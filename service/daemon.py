@@ -258,6 +258,7 @@ class ControlService:
             return
         self._params_version = self.params.version
         self.stepper.set_blender(self.params.blender_settings())
+        self._summary.tube_radius_m = self.stepper.blender.settings.radius_m  # later steps judged against it
         self.stepper.mode = self._blend_mode()
         self.mapping = StickMapping(self.model.params, math.radians(self.params.get("MI_MAX_TILT")))
         self.gcs.mapping = self.mapping

@@ -113,7 +113,9 @@ class SummaryAccumulator:
     A service flying for hours must not keep its steps: every figure of the
     summary is a running count, sum, extreme or (for timings) an HDR histogram,
     so memory stays flat however long the run.  ``add`` one :class:`StepRecord`
-    per controller step in time order, then ``result``.
+    per controller step in time order, then ``result``.  ``tube_radius_m`` may be
+    changed between steps (the service's MI_R set live): each step is judged
+    against the radius of its time, and the summary reports the latest.
     """
 
     def __init__(self, *, tube_radius_m: float, follow_dmax_fraction: float = 0.5) -> None:
