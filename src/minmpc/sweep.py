@@ -559,6 +559,18 @@ def fig_solve_times(results: SweepResult | Iterable[PointResult]):
         ax.set_title(f"{pilot} pilot")
         ax.grid(True, axis="y", alpha=0.3)
     axes[0].set_ylabel("solution time [ms]")
+    # A few slow steps (a shared machine) would squash every violin to a line: the axis ends above the
+    # 99.5th percentiles, and a maximum beyond it is written at the top of its column instead.
+    timed = [p for p in pts if p.solve_times_ms.size]
+    if timed:
+        top = 1.25 * max(float(np.percentile(p.solve_times_ms, 99.5)) for p in timed)
+        if any(float(p.solve_times_ms.max()) > top for p in timed):
+            for ax, pilot in zip(axes, pilots):
+                ax.set_ylim(0.0, top)
+                for p in timed:
+                    if p.pilot == pilot and float(p.solve_times_ms.max()) > top:
+                        ax.text(pos[p.nb], 0.98 * top, f"max {float(p.solve_times_ms.max()):.1f}", ha="center",
+                                va="top", fontsize="x-small", gid=f"{p.label}-max")
     fig.suptitle("RTI solution time (preparation + feedback) per virtual horizon; bars: mean, min, max",
                  fontsize="medium")
     return fig
