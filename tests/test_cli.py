@@ -67,7 +67,12 @@ def test_bench_reports_the_figures(tmp_path):
     for key in ("rti_ms", "prep_ms", "feedback_ms"):
         assert set(r[key]) == {"median", "p90", "p99", "max"}
         assert 0 < r[key]["median"] <= r[key]["p90"] <= r[key]["p99"] <= r[key]["max"]
-    assert r["qp_iter"]["mean"] >= 1 and r["cpu"]
+    for key in ("linearization", "qp", "python_in_feedback"):
+        assert 0 < r["split_ms"][key]["median"] <= r["split_ms"][key]["max"]
+    # helix-novice never reaches a bound: every step is the Riccati fast path, none needs HPIPM
+    assert r["fast_path_share"] == 1.0 and r["hpipm_steps"] == 0 and r["cpu"]
+    # the second run (HPIPM every step) iterates; the ratio of the medians is reported
+    assert r["hpipm_every_step"]["qp_iter_mean"] >= 1 and r["speedup_vs_hpipm_median"] > 0
 
 
 def test_scenario_list_names_the_shipped_files(capsys):

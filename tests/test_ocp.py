@@ -51,12 +51,18 @@ def ctrl() -> MixedInitiativeController:
     return make_controller()
 
 
+@pytest.fixture(scope="module")
+def ctrl_hpipm() -> MixedInitiativeController:
+    """HPIPM on every step (no Riccati fast path): the tests of the QP plumbing and its faults."""
+    return make_controller(qp_fast_path=False)
+
+
 @pytest.fixture()
-def clean(ctrl):
-    """The shared controller with fresh failure counters (the counters are not locked)."""
-    ctrl.ocp.counters = FailureCounters()
-    yield ctrl
-    ctrl.ocp.counters = FailureCounters()
+def clean(ctrl_hpipm):
+    """The HPIPM-only controller with fresh failure counters (the counters are not locked)."""
+    ctrl_hpipm.ocp.counters = FailureCounters()
+    yield ctrl_hpipm
+    ctrl_hpipm.ocp.counters = FailureCounters()
 
 
 def displaced_state() -> np.ndarray:
@@ -198,7 +204,8 @@ def test_rti_converges_to_ipopt_optimum(ctrl, ipopt_reference, case):
 # ----------------------------------------------------------------------------- preparation / feedback
 
 
-def test_prepare_depends_only_on_the_iterate_and_feedback_embeds_the_state(ctrl):
+def test_prepare_depends_only_on_the_iterate_and_feedback_embeds_the_state(ctrl_hpipm):
+    ctrl = ctrl_hpipm
     ocp = ctrl.ocp
     assert list(inspect.signature(ocp.prepare).parameters) == []  # prepare() cannot see the state
     lam, eta, nu = 0.5, np.tile([0.05, 0.0, 0.02], (N + 1, 1)), np.array([0.02, -0.01, *([OMEGA_HOV] * 4)])
@@ -498,7 +505,7 @@ def test_ocp_settings_validation(field, value):
 
 def test_ocp_settings_accept_valid_values():
     s = OcpSettings(horizon_steps=10, dt_s=0.01, qp_max_iter=5, qp_tol=1e-8, qp_mode="robust", jit=False,
-                    deadline_s=math.inf, max_consecutive_failures=1)
+                    qp_fast_path=False, deadline_s=math.inf, max_consecutive_failures=1)
     assert s.horizon_steps == 10 and s.deadline_s == math.inf
     defaults = OcpSettings()
     assert (defaults.horizon_steps, defaults.dt_s, defaults.qp_tol) == (50, 0.015, 1e-6)  # paper: N = 50, Δt = 15 ms
@@ -524,7 +531,7 @@ def test_settings_locked_after_build(ctrl):
 
 
 def test_unbuilt_and_uninitialized_use_is_refused():
-    ocp = RtiOcp(MODEL, mi_cost(), OcpSettings(horizon_steps=3, jit=False))
+    ocp = RtiOcp(MODEL, mi_cost(), OcpSettings(horizon_steps=3, jit=False, qp_fast_path=False))
     with pytest.raises(RuntimeError, match="build"):
         ocp.initialize(hover_state(P))
     ocp.build()

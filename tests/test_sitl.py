@@ -189,8 +189,8 @@ def test_sitl_needs_nothing_but_loopback(tmp_path):
 def test_soak_reports_steps_counters_and_memory(tmp_path):
     from minmpc.soak import run_soak
 
-    r = run_soak(tmp_path / "soak", duration_s=30.0, sample_s=1.0)
-    assert r["outcome"] == "completed" and r["steps"] == 2000
+    r = run_soak(tmp_path / "soak", duration_s=45.0, sample_s=0.5)  # ~12 s of wall time
+    assert r["outcome"] == "completed" and r["steps"] == 3000
     assert r["solver_failures"] == 0 and r["rejected_inputs"] == 0
     assert r["rss_mib"]["samples"] > 0 and r["rss_mib"]["peak"] >= r["rss_mib"]["start"] > 50
     assert r["max_deviation_m"] < 0.175

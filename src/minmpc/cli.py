@@ -102,16 +102,27 @@ def _cmd_scenario_list(args: argparse.Namespace) -> int:
 def _cmd_bench(args: argparse.Namespace) -> int:
     from minmpc.bench import run_bench
 
-    result = run_bench(steps=args.steps, scenario=_resolve_scenario(args.scenario))
+    result = run_bench(steps=args.steps, scenario=_resolve_scenario(args.scenario), compare=not args.no_compare)
     if args.json:
         print(json.dumps(result, indent=2))
-    else:
-        r = result
-        print(f"CPU: {r['cpu']}  (N={r['N']}, nx={r['nx']}, nu={r['nu']}, {r['steps']} RTI steps)")
-        for key in ("rti_ms", "prep_ms", "feedback_ms"):
-            v = r[key]
-            print(f"  {key:12s} median {v['median']:.3f}  p90 {v['p90']:.3f}  p99 {v['p99']:.3f}  max {v['max']:.3f}")
-        print(f"  qp_iter      mean {r['qp_iter']['mean']:.2f}  max {r['qp_iter']['max']}")
+        return EXIT_OK
+    r = result
+
+    def row(name: str, v: dict) -> None:
+        print(f"  {name:22s} median {v['median']:.3f}  p90 {v['p90']:.3f}  p99 {v['p99']:.3f}  max {v['max']:.3f}")
+
+    print(f"CPU: {r['cpu']}  (N={r['N']}, nx={r['nx']}, nu={r['nu']}, {r['steps']} RTI steps, ms)")
+    for key in ("rti_ms", "prep_ms", "feedback_ms"):
+        row(key, r[key])
+    for key, v in r["split_ms"].items():
+        row(f"  {key}", v)
+    print(f"  fast path (Riccati) on {100 * r['fast_path_share']:.1f} % of steps; {r['hpipm_steps']} by HPIPM "
+          f"(mean {r['qp_iter']['mean_hpipm_steps']:.2f} iterations)")
+    if "hpipm_every_step" in r:
+        row("HPIPM every step: rti", r["hpipm_every_step"]["rti_ms"])
+        print(f"  speed-up of the median: {r['speedup_vs_hpipm_median']:.2f}x; acados on this machine "
+              f"{r['acados_ms']['c'][0]}-{r['acados_ms']['c'][1]} ms in C, "
+              f"{r['acados_ms']['python_user'][0]}-{r['acados_ms']['python_user'][1]} ms from Python")
     return EXIT_OK
 
 
@@ -213,10 +224,14 @@ def build_parser() -> argparse.ArgumentParser:
     bench = sub.add_parser(
         "bench", help="time the RTI step on the helix-novice closed loop",
         description="Run the helix-novice closed loop in process (no log) and report RTI step times in ms "
-                    "(median, p90, p99, max of prep + feedback as seen from Python) and QP iterations.")
+                    "(median, p90, p99, max of prep + feedback as seen from Python), their split "
+                    "(linearization, QP solver calls, Python), the share of steps the Riccati fast path "
+                    "solved, and the same loop with HPIPM on every step for the ratio.")
     bench.add_argument("--steps", type=int, default=1333, help="RTI steps (default 1333 = 20 s; minimum 1)")
     bench.add_argument("--scenario", default="helix-novice", help="scenario to fly (default helix-novice)")
     bench.add_argument("--json", action="store_true", help="print the figures as JSON")
+    bench.add_argument("--no-compare", action="store_true",
+                       help="skip the second run with HPIPM on every step (default: fly it and report the ratio)")
     bench.set_defaults(func=_cmd_bench)
 
     lg = sub.add_parser("log", help="run logs")

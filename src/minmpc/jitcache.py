@@ -94,17 +94,35 @@ def generate_c(fn: ca.Function) -> str:
 
 def compiled(fn: ca.Function, flags: tuple[str, ...] = DEFAULT_FLAGS) -> ca.Function:
     """``fn`` as an external function from a cached shared library (same inputs and outputs)."""
-    src = generate_c(fn)
+    return ca.external(fn.name(), str(compiled_library(fn.name(), generate_c(fn), flags)))
+
+
+@functools.cache
+def _cpu_identity() -> str:
+    """Model and feature flags of this CPU: part of the key of code built with ``-march=native``."""
+    try:
+        lines = Path("/proc/cpuinfo").read_text().splitlines()
+    except OSError:
+        import platform
+
+        return platform.processor() or platform.machine()
+    keep = [ln for ln in lines if ln.startswith(("model name", "flags"))]
+    return "\n".join(dict.fromkeys(keep))
+
+
+def compiled_library(name: str, src: str, flags: tuple[str, ...] = DEFAULT_FLAGS) -> Path:
+    """The shared library built from the C source ``src`` (cached by its hash); returns its path."""
     cmd = tuple(_compiler())
-    key_material = "\0".join([src, " ".join(cmd), _compiler_identity(cmd), " ".join(flags), ca.__version__])
-    key = hashlib.sha256(key_material.encode()).hexdigest()[:24]
-    cache = cache_directory()
-    lib = cache / f"{fn.name()}-{key}.so"
+    parts = [src, " ".join(cmd), _compiler_identity(cmd), " ".join(flags), ca.__version__]
+    if any(f.startswith(("-march=native", "-mtune=native", "-mcpu=native")) for f in flags):
+        parts.append(_cpu_identity())  # a cache folder shared by several machines must not mix their code
+    key = hashlib.sha256("\0".join(parts).encode()).hexdigest()[:24]
+    lib = cache_directory() / f"{name}-{key}.so"
     if lib.exists():
-        log.debug("%s: cached %s", fn.name(), lib)
+        log.debug("%s: cached %s", name, lib)
     else:
         _compile(src, lib, cmd, flags)
-    return ca.external(fn.name(), str(lib))
+    return lib
 
 
 def _compile(src: str, lib: Path, cmd: tuple[str, ...], flags: tuple[str, ...]) -> None:

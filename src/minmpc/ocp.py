@@ -37,6 +37,7 @@ import casadi as ca
 import numpy as np
 
 from .jitcache import compiled
+from .riccati import RiccatiSolver, RiccatiStatus
 from .model import NU, NX, QuadrotorModel, Scaling, StateIndex
 
 log = logging.getLogger(__name__)
@@ -51,6 +52,13 @@ class SolveStatus(enum.Enum):
     OVERRUN = "overrun"
 
 
+class QpPath(enum.Enum):
+    """Which solver produced a step's QP solution."""
+
+    RICCATI = "riccati"   # the fast path: no bound active, exact Riccati solve (minmpc.riccati)
+    HPIPM = "hpipm"       # the interior-point QP with its bounds
+
+
 class SettingsLocked(RuntimeError):
     """A setting was changed after :meth:`RtiOcp.build`."""
 
@@ -63,6 +71,9 @@ class OcpSettings:
     ``qp_tol`` go to HPIPM (interior-point iterations and the stationarity /
     equality / inequality / complementarity tolerances, scaled units);
     ``jit`` compiles the linearization with the system C compiler;
+    ``qp_fast_path`` (needs ``jit``) solves each QP first without its bounds by
+    a compiled Riccati recursion and keeps that exact solution when it
+    satisfies every bound, HPIPM otherwise (:mod:`minmpc.riccati`);
     ``deadline_s`` an RTI step slower than this counts as an overrun and its
     result is replaced by the previous solution's stage-1 input (paper IV.D;
     ``math.inf`` disables the check for reproducible offline runs);
@@ -75,6 +86,7 @@ class OcpSettings:
     qp_tol: float = 1e-6
     qp_mode: str = "speed"
     jit: bool = True
+    qp_fast_path: bool = True
     deadline_s: float = 0.015
     max_consecutive_failures: int = 3
 
@@ -89,6 +101,8 @@ class OcpSettings:
             raise ValueError(f"OcpSettings.qp_tol must be positive, got {self.qp_tol!r}")
         if self.qp_mode not in ("speed_abs", "speed", "balance", "robust"):
             raise ValueError(f"OcpSettings.qp_mode must be speed_abs, speed, balance or robust, got {self.qp_mode!r}")
+        if self.qp_fast_path and not self.jit:
+            raise ValueError("OcpSettings.qp_fast_path needs jit=True (the Riccati fast path is compiled C)")
         if not (self.deadline_s > 0):
             raise ValueError(f"OcpSettings.deadline_s must be positive (math.inf disables), got {self.deadline_s!r}")
         if not (isinstance(self.max_consecutive_failures, int) and self.max_consecutive_failures >= 1):
@@ -137,6 +151,12 @@ class RtiResult:
     x_pred: np.ndarray
     u_pred: np.ndarray
     qp_status_code: int = 0
+    qp_path: "QpPath" = None  # type: ignore[assignment]  # set in __post_init__
+    qp_s: float = 0.0  # of feedback_s: inside the QP solver calls (Riccati C code, and HPIPM if it ran)
+
+    def __post_init__(self) -> None:
+        if self.qp_path is None:
+            self.qp_path = QpPath.HPIPM
 
     @property
     def total_s(self) -> float:
@@ -150,6 +170,7 @@ class FailureCounters:
     overruns: int = 0
     reinitializations: int = 0
     consecutive: int = 0
+    fast_path_fallbacks: int = 0  # steps the Riccati fast path handed to HPIPM (a bound active)
 
     @property
     def solver_failures(self) -> int:
@@ -211,9 +232,11 @@ class RtiOcp:
         z = ca.vertcat(xt, ut)
         Fz = Ft(xt, ut)
         Jz = ca.jacobian(Fz, z)
-        lin = ca.Function("rti_lin", [xt, ut], [Fz, ca.densify(Jz)])
-        if s.jit:
-            lin = compiled(lin)  # from the on-disk cache when this exact code was compiled before
+        lin_sx = ca.Function("rti_lin", [xt, ut], [Fz, ca.densify(Jz)])
+        # from the on-disk cache when this exact code was compiled before
+        lin = compiled(lin_sx) if s.jit else lin_sx
+        self._F_lin = lin
+        self._fast = RiccatiSolver(lin_sx, N, nx, nu) if s.qp_fast_path else None
         lin_map = lin.map(N, "serial")
 
         # A sparsity: dense A_i, B_i blocks and −I on x_{i+1}
@@ -288,6 +311,8 @@ class RtiOcp:
         self._lbw, self._ubw = lbw, ubw
 
         self._w = np.zeros(self._nw)
+        self._w_fast = np.zeros(self._nw)  # the fast path's solution buffer
+        self._C = np.hstack([self._cx, self._cu])
         self._A: ca.DM | None = None
         self._lba: np.ndarray | None = None
         self._prepared = False
@@ -346,8 +371,11 @@ class RtiOcp:
         if not self._have_guess:
             raise RuntimeError("initialize() the OCP before the first prepare()")
         t0 = time.perf_counter()
-        self._A, lba = self._prep_fn(self._w)
-        self._lba = lba
+        if self._fast is not None:
+            self._fast.linearize(self._w)
+            self._A = None  # CasADi's QP data are built only when the fast path hands over to HPIPM
+        else:
+            self._A, self._lba = self._prep_fn(self._w)
         self._prepared = True
         return time.perf_counter() - t0
 
@@ -381,22 +409,25 @@ class RtiOcp:
         ubw[self._ix[0]] = x0
         if tau_box_nm is not None:
             self._tighten_inputs(lbw, ubw, tau_box_nm)
-        H, g = self._hessian_gradient(yref, yref_terminal, weights, weights_terminal)
-        try:
-            sol = self._qp(h=H, g=g, a=self._A, lba=self._lba, uba=self._lba,
-                           lbx=lbw, ubx=ubw, x0=self._w)
-            stats = self._qp.stats()
-            qp_iter = int(stats.get("iter_count", 0))
-            code = int(stats.get("return_status", 0)) if isinstance(stats.get("return_status", 0), (int, float)) else 0
-            w_new = np.asarray(sol["x"]).ravel()
-            if not stats.get("success", False):
-                status = SolveStatus.QP_FAILED
-            elif not np.all(np.isfinite(w_new)):
-                status = SolveStatus.NAN
-        except RuntimeError as exc:  # CasADi raises RuntimeError on solver errors
-            log.warning("QP solver raised: %s", exc)
-            status = SolveStatus.QP_FAILED
-            w_new = self._w
+        path = QpPath.HPIPM
+        fast = None
+        qp_s = 0.0
+        if self._fast is not None:
+            blocks = self._cost_blocks(yref, yref_terminal, weights, weights_terminal)
+            t_qp = time.perf_counter()
+            fast = self._fast.solve(*blocks, x0, lbw, ubw, self._w_fast)
+            qp_s = time.perf_counter() - t_qp
+            if fast is not RiccatiStatus.SOLVED:
+                self.counters.fast_path_fallbacks += 1
+                if self._A is None:
+                    self._A, self._lba = self._prep_fn(self._w)
+        if fast is RiccatiStatus.SOLVED:
+            path = QpPath.RICCATI
+            w_new = self._w_fast.copy()
+        else:
+            t_qp = time.perf_counter()
+            status, qp_iter, code, w_new = self._solve_hpipm(yref, yref_terminal, weights, weights_terminal, lbw, ubw)
+            qp_s += time.perf_counter() - t_qp
         fb_s = time.perf_counter() - t0
         if status is SolveStatus.OK and prep_s + fb_s > self.deadline_s:
             status = SolveStatus.OVERRUN
@@ -423,7 +454,42 @@ class RtiOcp:
         u_pred = self.predicted_inputs()
         self._prepared = False
         return RtiResult(tau_nm=tau, status=status, qp_iter=qp_iter, prep_s=prep_s, feedback_s=fb_s,
-                         x_pred=x_pred, u_pred=u_pred, qp_status_code=code)
+                         x_pred=x_pred, u_pred=u_pred, qp_status_code=code, qp_path=path, qp_s=qp_s)
+
+    def _solve_hpipm(self, yref: np.ndarray, yref_terminal: np.ndarray, weights: np.ndarray,
+                     weights_terminal: np.ndarray, lbw: np.ndarray,
+                     ubw: np.ndarray) -> tuple[SolveStatus, int, int, np.ndarray]:
+        """The inequality-constrained QP by HPIPM: (status, iterations, HPIPM status code, new iterate)."""
+        H, g = self._hessian_gradient(yref, yref_terminal, weights, weights_terminal)
+        status, qp_iter, code = SolveStatus.OK, 0, 0
+        try:
+            sol = self._qp(h=H, g=g, a=self._A, lba=self._lba, uba=self._lba,
+                           lbx=lbw, ubx=ubw, x0=self._w)
+            stats = self._qp.stats()
+            qp_iter = int(stats.get("iter_count", 0))
+            code = int(stats.get("return_status", 0)) if isinstance(stats.get("return_status", 0), (int, float)) else 0
+            w_new = np.asarray(sol["x"]).ravel()
+            if not stats.get("success", False):
+                status = SolveStatus.QP_FAILED
+            elif not np.all(np.isfinite(w_new)):
+                status = SolveStatus.NAN
+        except RuntimeError as exc:  # CasADi raises RuntimeError on solver errors
+            log.warning("QP solver raised: %s", exc)
+            status = SolveStatus.QP_FAILED
+            w_new = self._w
+        return status, qp_iter, code, w_new
+
+    def _cost_blocks(self, yref: np.ndarray, yref_terminal: np.ndarray, weights: np.ndarray,
+                     weights_terminal: np.ndarray) -> tuple[np.ndarray, ...]:
+        """Hessian blocks Q, S, R, QN and gradients q (N, nx), r (N, nu), qN of the LLS cost (scaled)."""
+        N = self.horizon_steps
+        W = np.asarray(weights, float)
+        WN = np.asarray(weights_terminal, float)
+        H = self._C.T @ (W[:, None] * self._C)
+        G = -(np.asarray(yref, float).reshape(N, self.cost.ny) * W) @ self._C  # (N, nx + nu)
+        QN = self._cxN.T @ (WN[:, None] * self._cxN)
+        qN = -self._cxN.T @ (WN * np.asarray(yref_terminal, float))
+        return H[:NX, :NX], H[:NX, NX:], H[NX:, NX:], QN, G[:, :NX], G[:, NX:], qN
 
     def _tighten_inputs(self, lbw: np.ndarray, ubw: np.ndarray, box: tuple[np.ndarray, np.ndarray]) -> None:
         lo = np.asarray(box[0], float) / self.scaling.u

@@ -8,9 +8,10 @@ service's resident memory (``VmRSS`` of ``/proc/<pid>/status``) every
 
 * steps flown, solver failures, overruns, outcome;
 * rejected inputs and bad frames (``service-counters.json``);
-* RSS at the first sample 10 s after start-up (imports and JIT build take ~3 s), at the end, its peak, and the
-  slope of a least-squares line through the samples after the first minute
-  (MiB per hour): memory must not grow with time;
+* RSS at the first sample 3 s after start-up (imports and loading the
+  compiled code take ~1 s), at the end, its peak, and the slope of a
+  least-squares line through the samples after the first minute (MiB per
+  hour): memory must not grow with time;
 * the largest RTI step time (``summary.json`` ``rti_ms.max``).
 
 The report is printed as JSON and written to ``DIR/soak.json``.  A full hour
@@ -33,8 +34,9 @@ from minmpc.sim.scenario import builtin_scenario, resolve_scenario
 from minmpc.sitl import SitlError, SitlOptions, run_scenario_sitl
 
 
-STARTUP_S = 10.0
-"""RSS samples taken in the first seconds (imports, JIT build) are not the steady state."""
+STARTUP_S = 3.0
+"""RSS samples taken in the first seconds (imports ~1 s, the cached compiled code, the first QP's allocations) are
+not the steady state."""
 
 
 def _rss_mib(pid: int) -> float | None:

@@ -1,0 +1,205 @@
+/*
+ * RTI fast path: linearization at the guess and a Riccati solve of the
+ * equality-constrained LQ problem (minmpc.riccati).
+ *
+ * Compiled together with the CasADi-generated C of the one-stage
+ * linearization `rti_lin(x̃, ũ) -> (F̃, ∂F̃/∂[x̃; ũ])` (prepended by
+ * minmpc.riccati before compiling), so that no data crosses into Python
+ * between the stages.  NX, NU are #defined there too.
+ *
+ * Layouts (all double, row-major unless said):
+ *   w      the iterate [x0, u0, x1, u1, ..., xN], length N (NX + NU) + NX
+ *   A      N x NX x NX,  B  N x NX x NU,  c  N x NX   (x_{i+1} = A_i x_i + B_i u_i + c_i)
+ *   Q      NX x NX, S NX x NU (cross term x' S u), R NU x NU, QN NX x NX: the cost's Hessian blocks
+ *   q      N x NX,  r  N x NU,  qN  NX: the cost's gradient (linear) terms per stage
+ * Every buffer is the caller's: the functions are reentrant.
+ */
+
+#include <math.h>
+#include <string.h>
+
+#define NZ (NX + NU)
+
+/* CasADi's work sizes of rti_lin, for the caller to allocate iw (casadi_int) and w (double). */
+int mpc_lin_work(long long *sz_iw, long long *sz_w) {
+    casadi_int a, r, iw, w;
+    if (rti_lin_work(&a, &r, &iw, &w)) return 1;
+    if (a > 2 || r > 2) return 2; /* rti_lin has two inputs and two outputs */
+    *sz_iw = (long long)iw;
+    *sz_w = (long long)w;
+    return 0;
+}
+
+/* Linearize every stage at the iterate w: A_i, B_i and c_i = F(x̄_i, ū_i) − A_i x̄_i − B_i ū_i. */
+int mpc_lin(int N, const double *w, double *A, double *B, double *c, casadi_int *iw, double *work) {
+    double F[NX], J[NX * NZ];
+    const casadi_real *arg[2];
+    casadi_real *res[2];
+    for (int i = 0; i < N; ++i) {
+        const double *x = w + i * NZ, *u = x + NX;
+        arg[0] = x;
+        arg[1] = u;
+        res[0] = F;
+        res[1] = J;
+        if (rti_lin(arg, res, iw, work, 0)) return 1;
+        double *Ai = A + i * NX * NX, *Bi = B + i * NX * NU, *ci = c + i * NX;
+        for (int r = 0; r < NX; ++r) {
+            double acc = F[r];
+            for (int k = 0; k < NX; ++k) { /* J is column-major: J[r + NX * col] */
+                Ai[r * NX + k] = J[r + NX * k];
+                acc -= J[r + NX * k] * x[k];
+            }
+            for (int k = 0; k < NU; ++k) {
+                Bi[r * NU + k] = J[r + NX * (NX + k)];
+                acc -= J[r + NX * (NX + k)] * u[k];
+            }
+            ci[r] = acc;
+        }
+    }
+    return 0;
+}
+
+/* In-place Cholesky of a symmetric NU x NU matrix (lower factor); 1 if not positive definite. */
+static int chol(double *L) {
+    for (int j = 0; j < NU; ++j) {
+        double d = L[j * NU + j];
+        for (int k = 0; k < j; ++k) d -= L[j * NU + k] * L[j * NU + k];
+        if (!(d > 0.0)) return 1;
+        d = sqrt(d);
+        L[j * NU + j] = d;
+        for (int i = j + 1; i < NU; ++i) {
+            double s = L[i * NU + j];
+            for (int k = 0; k < j; ++k) s -= L[i * NU + k] * L[j * NU + k];
+            L[i * NU + j] = s / d;
+        }
+    }
+    return 0;
+}
+
+/* Solve (L L') X = Bm for the NU x m matrix Bm (row-major, overwritten by X). */
+static void chol_solve(const double *L, double *Bm, int m) {
+    for (int col = 0; col < m; ++col) {
+        double y[NU];
+        for (int i = 0; i < NU; ++i) {
+            double s = Bm[i * m + col];
+            for (int k = 0; k < i; ++k) s -= L[i * NU + k] * y[k];
+            y[i] = s / L[i * NU + i];
+        }
+        for (int i = NU - 1; i >= 0; --i) {
+            double s = y[i];
+            for (int k = i + 1; k < NU; ++k) s -= L[k * NU + i] * Bm[k * m + col];
+            y[i] = s / L[i * NU + i];
+            Bm[i * m + col] = y[i];
+        }
+    }
+}
+
+/*
+ * Minimize  Σ_i ½[x;u]'[Q S; S' R][x;u] + q_i'x + r_i'u  +  ½ x_N'QN x_N + qN'x_N
+ * subject to x_0 = x0, x_{i+1} = A_i x_i + B_i u_i + c_i, by the Riccati
+ * recursion; the solution goes into w_out.  Then every entry of w_out but x0
+ * is checked against [lbw, ubw].
+ * Returns 0 (solved, inside the bounds), 1 (solved, some bound violated: the
+ * caller solves the inequality-constrained QP instead), 2 (a Huu not
+ * positive definite), 3 (a non-finite value).
+ * K (N x NU x NX) and k (N x NU) are workspace.
+ */
+int mpc_riccati(int N, const double *A, const double *B, const double *c, const double *Q, const double *S,
+                const double *R, const double *QN, const double *q, const double *r, const double *qN,
+                const double *x0, const double *lbw, const double *ubw, double *K, double *k, double *w_out) {
+    double P[NX * NX], p[NX], PA[NX * NX], PB[NX * NU], v[NX];
+    double Hux[NU * NX], L[NU * NU], hu[NU], Pn[NX * NX], pn[NX];
+    memcpy(P, QN, sizeof P);
+    memcpy(p, qN, sizeof p);
+    for (int i = N - 1; i >= 0; --i) {
+        const double *Ai = A + i * NX * NX, *Bi = B + i * NX * NU, *ci = c + i * NX;
+        /* PA = P A, PB = P B, v = P c + p */
+        for (int a = 0; a < NX; ++a) {
+            const double *Pa = P + a * NX;
+            for (int b = 0; b < NX; ++b) PA[a * NX + b] = 0.0;
+            for (int b = 0; b < NU; ++b) PB[a * NU + b] = 0.0;
+            double s = p[a];
+            for (int m = 0; m < NX; ++m) {
+                const double pam = Pa[m];
+                const double *Am = Ai + m * NX, *Bm = Bi + m * NU;
+                for (int b = 0; b < NX; ++b) PA[a * NX + b] += pam * Am[b];
+                for (int b = 0; b < NU; ++b) PB[a * NU + b] += pam * Bm[b];
+                s += pam * ci[m];
+            }
+            v[a] = s;
+        }
+        /* Huu = R + B' P B, Hux = S' + B' P A, hu = r + B' v */
+        for (int a = 0; a < NU; ++a) {
+            for (int b = 0; b < NU; ++b) {
+                double s = R[a * NU + b];
+                for (int m = 0; m < NX; ++m) s += Bi[m * NU + a] * PB[m * NU + b];
+                L[a * NU + b] = s;
+            }
+            for (int b = 0; b < NX; ++b) {
+                double s = S[b * NU + a];
+                for (int m = 0; m < NX; ++m) s += Bi[m * NU + a] * PA[m * NX + b];
+                Hux[a * NX + b] = s;
+            }
+            double s = r[i * NU + a];
+            for (int m = 0; m < NX; ++m) s += Bi[m * NU + a] * v[m];
+            hu[a] = s;
+        }
+        for (int a = 0; a < NU; ++a) /* symmetric by construction; average the rounding away */
+            for (int b = a + 1; b < NU; ++b) L[a * NU + b] = L[b * NU + a] = 0.5 * (L[a * NU + b] + L[b * NU + a]);
+        if (chol(L)) return 2;
+        /* K = -Huu^-1 Hux, k = -Huu^-1 hu */
+        double *Ki = K + i * NU * NX, *ki = k + i * NU;
+        memcpy(Ki, Hux, sizeof Hux);
+        chol_solve(L, Ki, NX);
+        memcpy(ki, hu, sizeof hu);
+        chol_solve(L, ki, 1);
+        for (int a = 0; a < NU * NX; ++a) Ki[a] = -Ki[a];
+        for (int a = 0; a < NU; ++a) ki[a] = -ki[a];
+        /* P = Q + A' P A + Hux' K, p = q + A' v + Hux' k */
+        for (int a = 0; a < NX; ++a) {
+            for (int b = a; b < NX; ++b) {
+                double s = Q[a * NX + b];
+                for (int m = 0; m < NX; ++m) s += Ai[m * NX + a] * PA[m * NX + b];
+                for (int m = 0; m < NU; ++m) s += Hux[m * NX + a] * Ki[m * NX + b];
+                Pn[a * NX + b] = s;
+            }
+            double s = q[i * NX + a];
+            for (int m = 0; m < NX; ++m) s += Ai[m * NX + a] * v[m];
+            for (int m = 0; m < NU; ++m) s += Hux[m * NX + a] * ki[m];
+            pn[a] = s;
+        }
+        for (int a = 0; a < NX; ++a) /* the upper triangle is computed; the lower is its mirror */
+            for (int b = 0; b < a; ++b) Pn[a * NX + b] = Pn[b * NX + a];
+        memcpy(P, Pn, sizeof P);
+        memcpy(p, pn, sizeof p);
+    }
+    /* forward: u_i = K_i x_i + k_i, x_{i+1} = A_i x_i + B_i u_i + c_i */
+    double x[NX], xn[NX];
+    memcpy(x, x0, sizeof x);
+    for (int i = 0; i < N; ++i) {
+        const double *Ai = A + i * NX * NX, *Bi = B + i * NX * NU, *ci = c + i * NX;
+        const double *Ki = K + i * NU * NX, *ki = k + i * NU;
+        double *wx = w_out + i * NZ, *wu = wx + NX;
+        memcpy(wx, x, sizeof x);
+        for (int a = 0; a < NU; ++a) {
+            double s = ki[a];
+            for (int b = 0; b < NX; ++b) s += Ki[a * NX + b] * x[b];
+            wu[a] = s;
+        }
+        for (int a = 0; a < NX; ++a) {
+            double s = ci[a];
+            for (int b = 0; b < NX; ++b) s += Ai[a * NX + b] * x[b];
+            for (int b = 0; b < NU; ++b) s += Bi[a * NU + b] * wu[b];
+            xn[a] = s;
+        }
+        memcpy(x, xn, sizeof x);
+    }
+    memcpy(w_out + N * NZ, x, sizeof x);
+    const int nw = N * NZ + NX;
+    int violated = 0;
+    for (int j = 0; j < nw; ++j) {
+        if (!isfinite(w_out[j])) return 3;
+        if (j >= NX && (w_out[j] < lbw[j] || w_out[j] > ubw[j])) violated = 1;
+    }
+    return violated;
+}

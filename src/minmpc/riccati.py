@@ -1,0 +1,126 @@
+"""The RTI fast path: linearization and a Riccati solve in compiled C, HPIPM only when a bound is active.
+
+The RTI QP (:mod:`minmpc.ocp`) is a linear-quadratic OCP with box bounds on
+the inputs (ũ ∈ [−1, 1]) and on the rotor speeds of stages 1..N.  In flight
+those bounds are almost never active (the helix scenarios: Ω ≤ 0.067 kHz of
+0.09, |τ| ≤ 0.090 N·m of 0.1285).  A convex QP whose *unconstrained*
+minimizer (equalities only) satisfies every bound has that minimizer as its
+solution, with zero bound multipliers — so the fast path solves the
+equality-constrained problem exactly by the Riccati recursion, checks every
+bound, and hands the step to HPIPM only when one is violated.  No tolerance
+is traded: the Riccati solution is the QP's exact solution (to rounding),
+where HPIPM's interior point stops at its 1e-6 tolerance.
+
+:class:`RiccatiSolver` owns one compiled library per dynamics (the CasADi C
+code of the one-stage linearization and ``csrc/rti_riccati.c``, built with
+``-O3 -march=native`` and cached by :mod:`minmpc.jitcache`) and
+preallocated buffers, so a step creates no Python objects beyond a few NumPy
+views:
+
+* :meth:`linearize` (preparation phase) — ``A_i`` (16×16), ``B_i`` (16×4),
+  ``c_i`` (16,) of x̃_{i+1} = A_i x̃_i + B_i ũ_i + c_i at the iterate, i = 0..N−1,
+  in scaled units;
+* :meth:`solve` (feedback phase) — the Riccati recursion for the given cost
+  blocks and the measured x̃_0, and the bound check; returns a
+  :class:`RiccatiStatus`.
+
+ctypes releases the GIL during the calls; each instance's buffers are its own,
+so two controllers in one process (the MI controller and the pilot emulator)
+never share state.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import enum
+import logging
+from importlib import resources
+
+import casadi as ca
+import numpy as np
+
+from .jitcache import compiled_library
+
+log = logging.getLogger(__name__)
+
+FLAGS: tuple[str, ...] = ("-O3", "-march=native")
+"""Fixed sizes (NX, NU #defined) and the native instruction set let gcc vectorize the 16×16 products."""
+
+
+class RiccatiStatus(enum.Enum):
+    SOLVED = 0            # the unconstrained minimizer satisfies every bound: it is the QP's solution
+    BOUND_VIOLATED = 1    # some bound is active: the inequality-constrained QP must be solved
+    NOT_CONVEX = 2        # a reduced Hessian Huu was not positive definite (cannot happen for a PD cost)
+    NON_FINITE = 3        # NaN or Inf in the solution
+
+
+def _source(lin: ca.Function, nx: int, nu: int) -> str:
+    from .jitcache import generate_c
+
+    body = resources.files("minmpc").joinpath("csrc/rti_riccati.c").read_text()
+    return f"{generate_c(lin)}\n#define NX {nx}\n#define NU {nu}\n{body}"
+
+
+class RiccatiSolver:
+    """Compiled linearization + Riccati solve for ``horizon_steps`` stages of ``lin`` (module docstring).
+
+    ``lin(x̃ (nx,), ũ (nu,)) -> (F̃ (nx,), ∂F̃/∂[x̃; ũ] (nx, nx+nu) dense)`` is the scaled one-stage
+    linearization; it must be named ``rti_lin`` (the C code calls it by that name).
+    """
+
+    def __init__(self, lin: ca.Function, horizon_steps: int, nx: int, nu: int) -> None:
+        if lin.name() != "rti_lin":
+            raise ValueError(f"the linearization must be named 'rti_lin', got {lin.name()!r}")
+        self.N, self.nx, self.nu = int(horizon_steps), int(nx), int(nu)
+        path = compiled_library("rti_riccati", _source(lin, nx, nu), FLAGS)
+        self._lib = ctypes.CDLL(str(path))
+        dp = ctypes.POINTER(ctypes.c_double)
+        lp = ctypes.POINTER(ctypes.c_longlong)
+        self._lib.mpc_lin_work.argtypes = [lp, lp]
+        self._lib.mpc_lin.argtypes = [ctypes.c_int, dp, dp, dp, dp, lp, dp]
+        self._lib.mpc_riccati.argtypes = [ctypes.c_int] + [dp] * 16
+        for f in (self._lib.mpc_lin_work, self._lib.mpc_lin, self._lib.mpc_riccati):
+            f.restype = ctypes.c_int
+        sz_iw, sz_w = ctypes.c_longlong(), ctypes.c_longlong()
+        if self._lib.mpc_lin_work(ctypes.byref(sz_iw), ctypes.byref(sz_w)) != 0:
+            raise RuntimeError("rti_lin has an unexpected signature")
+        N = self.N
+        self.A = np.zeros((N, nx, nx))
+        self.B = np.zeros((N, nx, nu))
+        self.c = np.zeros((N, nx))
+        self.K = np.zeros((N, nu, nx))
+        self.k = np.zeros((N, nu))
+        self._iw = np.zeros(max(int(sz_iw.value), 1), dtype=np.int64)
+        self._work = np.zeros(max(int(sz_w.value), 1))
+        self._linearized = False
+
+        def ptr(a: np.ndarray):
+            return a.ctypes.data_as(dp)
+
+        self._ptr = ptr
+        self._p_lin = (ptr(self.A), ptr(self.B), ptr(self.c), self._iw.ctypes.data_as(lp), ptr(self._work))
+        self._p_sol = (ptr(self.A), ptr(self.B), ptr(self.c))
+        self._p_gain = (ptr(self.K), ptr(self.k))
+
+    def linearize(self, w: np.ndarray) -> None:
+        """Preparation: A_i, B_i, c_i at the iterate ``w`` (N (nx+nu) + nx,) scaled; fills :attr:`A`, :attr:`B`, :attr:`c`."""
+        w = np.ascontiguousarray(w, dtype=float)
+        if self._lib.mpc_lin(self.N, self._ptr(w), *self._p_lin) != 0:
+            raise RuntimeError("rti_lin failed")
+        self._linearized = True
+
+    def solve(self, Q: np.ndarray, S: np.ndarray, R: np.ndarray, QN: np.ndarray, q: np.ndarray, r: np.ndarray,
+              qN: np.ndarray, x0: np.ndarray, lbw: np.ndarray, ubw: np.ndarray,
+              w_out: np.ndarray) -> RiccatiStatus:
+        """Feedback: minimize the LQ cost s.t. the linearized dynamics from ``x0`` into ``w_out``; check bounds.
+
+        Cost ``Σ ½[x;u]'[Q S; S' R][x;u] + q_i'x + r_i'u + ½x_N'QN x_N + qN'x_N`` in scaled units:
+        ``Q`` (nx, nx), ``S`` (nx, nu), ``R`` (nu, nu), ``QN`` (nx, nx), ``q`` (N, nx), ``r`` (N, nu),
+        ``qN`` (nx,); ``lbw``/``ubw`` the bounds of every entry of w (those of x0 are not checked).
+        """
+        if not self._linearized:
+            raise RuntimeError("RiccatiSolver.solve() before linearize()")
+        arrs = [np.ascontiguousarray(a, dtype=float) for a in (Q, S, R, QN, q, r, qN, x0, lbw, ubw)]
+        code = self._lib.mpc_riccati(self.N, *self._p_sol, *(self._ptr(a) for a in arrs), *self._p_gain,
+                                     self._ptr(w_out))
+        return RiccatiStatus(code)
