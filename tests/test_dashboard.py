@@ -14,7 +14,6 @@ import signal
 import socket
 import subprocess
 import sys
-import threading
 import time
 
 import pytest
@@ -22,6 +21,7 @@ import zenoh
 from rich.console import Console
 
 from helpers.procs import stop_all
+from helpers.telemetry_pub import Publishing
 
 from minmpc import dashboard as D
 from minmpc.proto import telemetry as T
@@ -242,29 +242,6 @@ def _publisher() -> tuple[TelemetryPublisher, str]:
     return pub, f"tcp/127.0.0.1:{port}"
 
 
-class Publishing:
-    """A background thread publishing every topic in ``topics`` each ``period_s`` until stopped."""
-
-    def __init__(self, pub: TelemetryPublisher, topics=T.TOPICS, period_s: float = 0.02):
-        self.pub, self.topics, self.period_s = pub, topics, period_s
-        self.step = 0
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
-
-    def _run(self) -> None:
-        while not self._stop.is_set():
-            for t in self.topics:
-                self.pub.publish(t, payload(t, self.step))
-            self.step += 1
-            self._stop.wait(self.period_s)
-
-    def __enter__(self) -> Publishing:
-        self._thread.start()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self._stop.set()
-        self._thread.join(5.0)
 
 
 def test_feed_over_loopback_shows_the_latest_published_values():
@@ -323,7 +300,7 @@ def test_main_once_in_process(capsys, monkeypatch):
         monkeypatch.delenv(var, raising=False)
     pub, endpoint = _publisher()
     try:
-        with Publishing(pub):
+        with Publishing(pub, payload, T.TOPICS):
             rc = D.main(["--once", "--connect", endpoint, "--vehicle", VEHICLE, "--timeout-s", "15"])
         out, err = capsys.readouterr()
         assert rc == 0, err
@@ -336,7 +313,7 @@ def test_main_once_in_process(capsys, monkeypatch):
 def test_main_once_partial_and_nothing(capsys):
     pub, endpoint = _publisher()
     try:
-        with Publishing(pub, topics=("blend", "health")):
+        with Publishing(pub, payload, ("blend", "health")):
             rc = D.main(["--once", "--connect", endpoint, "--vehicle", VEHICLE, "--timeout-s", "2"])
         out, err = capsys.readouterr()
         assert rc == 1
@@ -355,7 +332,7 @@ def test_cli_subprocess_once():
     pub, endpoint = _publisher()
     proc = None
     try:
-        with Publishing(pub):
+        with Publishing(pub, payload, T.TOPICS):
             env = plain_env()
             proc = subprocess.Popen([sys.executable, "-m", "minmpc", "telemetry", "--once", "--connect", endpoint,
                                      "--vehicle", VEHICLE], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
@@ -377,7 +354,7 @@ def test_live_mode_stops_on_sigint(tmp_path):
     pub, endpoint = _publisher()
     proc = None
     try:
-        with Publishing(pub):
+        with Publishing(pub, payload, T.TOPICS):
             env = {**plain_env(), "LINES": "60", "TTY_COMPATIBLE": "1", "TTY_INTERACTIVE": "1"}
             out_path = tmp_path / "live.out"
             with open(out_path, "w") as out_f:

@@ -187,7 +187,8 @@ def build_parser() -> argparse.ArgumentParser:
                        ("report", "the paper's figures (Figs 3-6) and a report from one or more run directories"),
                        ("sweep", "a grid of scenario runs on a process pool or a Dask cluster, with Fig 7"),
                        ("telemetry", "a live terminal dashboard of a running service's Zenoh telemetry"),
-                       ("joystick", "a USB gamepad bridged to MANUAL_CONTROL for the service")):
+                       ("joystick", "a USB gamepad bridged to MANUAL_CONTROL for the service"),
+                       ("rerun", "a flight (run log or live telemetry) as a Rerun recording (.rrd)")):
         sub.add_parser(name, help=f"{what}; see 'minmpc {name} --help'", add_help=False)
     sc = sub.add_parser("scenario", help="run or list scenarios")
     scs = sc.add_subparsers(dest="scenario_command", required=True)
@@ -262,6 +263,7 @@ PROCESS_COMMANDS = {
     "sweep": "minmpc.sweep",
     "telemetry": "minmpc.dashboard",
     "joystick": "minmpc.joystick",
+    "rerun": "minmpc.rerunrec",
 }
 
 

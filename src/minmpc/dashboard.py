@@ -44,14 +44,12 @@ from __future__ import annotations
 
 import argparse
 import collections
-import contextlib
 import logging
 import math
-import signal
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -70,6 +68,7 @@ from minmpc.proto.telemetry import (
     validate_topic,
     validate_vehicle,
 )
+from minmpc.signals import stop_on_signals
 
 log = logging.getLogger(__name__)
 
@@ -456,20 +455,6 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-@contextlib.contextmanager
-def _stop_on_signals(stop: threading.Event) -> Iterator[None]:
-    """SIGINT/SIGTERM set ``stop`` (main thread only); the previous handlers come back afterwards."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        yield
-    finally:
-        for s, h in old.items():
-            signal.signal(s, h)
-
-
 def _run_once(feed: TelemetryFeed, model: DashboardModel, console: Console, timeout_s: float,
               stop: threading.Event) -> int:
     deadline = time.monotonic() + timeout_s
@@ -527,7 +512,7 @@ def main(argv: list[str] | None = None) -> int:
     once = args.once or not console.is_terminal
     stop = threading.Event()
     model = DashboardModel(vehicle, endpoints=endpoints)
-    with _stop_on_signals(stop):
+    with stop_on_signals(stop):
         try:
             session = zenoh.open(conf)
         except zenoh.ZError as exc:
