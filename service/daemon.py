@@ -87,7 +87,7 @@ from minmpc.service.runlog import RunLogWriter
 from minmpc.service.signing import load_signing_key
 from minmpc.service.takeover import TakeoverSettings, TorqueTakeover
 from minmpc.sim.scenario import Scenario, ScenarioError, load_scenario, resolve_scenario
-from minmpc.summary import StepRecord, SummaryAccumulator, step_message
+from minmpc.summary import StepRecord, SummaryAccumulator, TimingStats, step_message
 
 log = logging.getLogger("minmpc.service")
 
@@ -217,6 +217,9 @@ class ControlService:
         self.steps = 0
         self._last_rec: StepRecord | None = None
         self._summary = SummaryAccumulator(tube_radius_m=self.stepper.blender.settings.radius_m)
+        self._overhead = TimingStats()  # per-step work besides the RTI (summary service_overhead_ms)
+        self._deferred: tuple | None = None  # lockstep: the last step's bookkeeping, done while the pilot computes
+        self._wait_s = 0.0
         self.stale_commands = 0
         self.pilot_timeouts = 0
         self.pilot_resends = 0
@@ -367,12 +370,28 @@ class ControlService:
             if not self._warned_disarmed:
                 log.warning("disarmed: state received, no rotor commands sent until armed")
                 self._warned_disarmed = True
+            self._flush_deferred()
             self.gcs.publish(t_us * 1e-6, xi, self._blend_payload(), self._solver_payload(), False,
                              self.steps, tau_nm=self._last_tau())
             return
         arrived = time.monotonic()
+        t_busy = time.perf_counter()
+        self._wait_s = 0.0
+        prep_s = 0.0
         t_s = t_us * 1e-6
         dt = self.stepper.dt_s
+        lockstep = self.settings.lockstep_pilot
+        if lockstep:
+            self._handle_gcs_events(self.gcs.poll(0.0))  # inputs of earlier steps are not this step's
+
+            def publish_state() -> None:
+                self.gcs.publish(t_s, xi, self._blend_payload(), self._solver_payload(), self.armed,
+                                 self.steps, tau_nm=self._last_tau(), force_state=True)
+
+            # The pilot gets the state first; the previous step's bookkeeping and this step's preparation
+            # run while it computes its answer (they do not depend on it).
+            publish_state()
+            self._flush_deferred()
         if self._last_state_t is None:
             k0 = int(round(t_s / dt))
             applied = self._assembler.applied_tau_nm
@@ -384,16 +403,19 @@ class ControlService:
                          "doubling every %d steps)",
                          t_s, np.array2string(held, precision=6, floatmode="fixed"),
                          self.takeover.settings.slew_nm_per_step, self.takeover.settings.doubling_steps)
+            t_p = time.perf_counter()
             self.stepper.prepare(t_s)
+            prep_s += time.perf_counter() - t_p
+        elif lockstep:
+            t_p = time.perf_counter()
+            self.stepper.prepare(t_s)
+            prep_s += time.perf_counter() - t_p
         self._last_state_t = t_us
-        if self.settings.lockstep_pilot:
-            self._handle_gcs_events(self.gcs.poll(0.0))  # inputs of earlier steps are not this step's
-            def publish_state() -> None:
-                self.gcs.publish(t_s, xi, self._blend_payload(), self._solver_payload(), self.armed,
-                                 self.steps, tau_nm=self._last_tau(), force_all=True)
-
-            publish_state()
-            if self._wait_pilot_input(publish_state):
+        if lockstep:
+            t_w = time.perf_counter()
+            got = self._wait_pilot_input(publish_state)
+            self._wait_s = time.perf_counter() - t_w
+            if got:
                 self._input_sim_t = t_s
         cap = self._pilot_authority(t_s)
         # input lost: the stale sticks are not used, hover-neutral ones stand in for them
@@ -417,16 +439,30 @@ class ControlService:
         k = self.steps
         self.steps += 1
         self._last_rec = rec
-        self._summary.add(rec)
-        if self._writer is not None:
-            self._writer.write_step(step_message(k, rec))
-        self._publish_telemetry(k, rec, res, sticks, stale)
-        if not self.settings.lockstep_pilot:
+        self._deferred = (k, rec, res, sticks, stale, self.stepper.reference_horizon)
+        if not lockstep:
+            self._flush_deferred()
             self.gcs.publish(t_s, xi, self._blend_payload(), self._solver_payload(), self.armed, k,
                              tau_nm=res.tau_nm)
         self.stepper.advance()
         self._apply_params_if_changed()
-        self.stepper.prepare(t_s + dt)  # preparation for the next sample, before its state arrives
+        if not lockstep:
+            t_p = time.perf_counter()
+            self.stepper.prepare(t_s + dt)  # preparation for the next sample, before its state arrives
+            prep_s += time.perf_counter() - t_p
+        busy = time.perf_counter() - t_busy - self._wait_s
+        self._overhead.add(max(busy - prep_s - res.feedback_s, 0.0))
+
+    def _flush_deferred(self) -> None:
+        """The bookkeeping of the last step: summary, step log, Zenoh telemetry."""
+        if self._deferred is None:
+            return
+        k, rec, res, sticks, stale, href = self._deferred
+        self._deferred = None
+        self._summary.add(rec)
+        if self._writer is not None:
+            self._writer.write_step(step_message(k, rec))
+        self._publish_telemetry(k, rec, res, sticks, stale, href)
 
     def _warm_up(self) -> None:
         """One throwaway RTI step at hover before the loop: the QP solver's first call allocates its
@@ -527,7 +563,8 @@ class ControlService:
             self._on_sim_link_restored(t_us)
         return True
 
-    def _publish_telemetry(self, k: int, rec: StepRecord, res, sticks, stale: bool) -> None:
+    def _publish_telemetry(self, k: int, rec: StepRecord, res, sticks, stale: bool, href) -> None:
+        """The step's Zenoh topics; ``href`` (N+1, 3) m the reference horizon the step used (or None)."""
         if self.telemetry is None:
             return
         base = {"t_s": rec.t_s, "step": k}
@@ -548,7 +585,6 @@ class ControlService:
                               "d_sat_m": rec.d_sat_m})
         tel.publish("solver", {**base, **self._solver_payload()})
         tel.publish("prediction", {**base, "pos_m": res.x_pred[:, 0:3].tolist()})
-        href = self.stepper.reference_horizon
         if href is not None:
             tel.publish("reference", {**base, "pos_m": href.tolist()})
 
@@ -626,11 +662,13 @@ class ControlService:
         return code
 
     def _finish(self, wall_s: float) -> None:
+        self._flush_deferred()
         summary = None
         if self.steps:
             summary = self._summary.result(pilot=self.scenario.pilot.profile, scenario=self.scenario.name,
                                            mode="sitl", blend=self.stepper.mode.blend, wall_s=wall_s)
             summary["outcome"] = self.outcome
+            summary["service_overhead_ms"] = self._overhead.stats_ms()
         if self._writer is not None:
             if summary is not None:
                 self._writer.write_summary(summary)
@@ -704,9 +742,16 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+GIL_SWITCH_INTERVAL_S = 2e-4
+"""The control loop shares the interpreter with the Zenoh telemetry thread: at Python's default 5 ms switch
+interval a step that wants the GIL back waited up to 5 ms (measured: feedback p90 6.7 ms with telemetry on,
+0.4 ms without).  0.2 ms bounds that wait well inside the 15 ms period."""
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     configure(args.verbose)
+    sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
     try:
         scenario = load_scenario(resolve_scenario(args.scenario))
         settings = ServiceSettings(gcs_url=args.gcs, sim_url=args.sim, vehicle=args.vehicle, sysid=args.sysid,

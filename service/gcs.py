@@ -174,6 +174,10 @@ STREAMED: dict[int, tuple[str, float]] = {
     mavlink.MAVLINK_MSG_ID_SYS_STATUS: ("SYS_STATUS", 1.0),
 }
 
+_PILOT_STATE_IDS = frozenset({mavlink.MAVLINK_MSG_ID_ATTITUDE, mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
+                              mavlink.MAVLINK_MSG_ID_MINMPC_ROTOR_SPEED})
+"""What a pilot bridge assembles its state from (minmpc.pilotproc.TelemetryAssembler)."""
+
 CAPABILITIES = (mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
                 | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
                 | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT)
@@ -783,7 +787,8 @@ class GroundStationLink:
         self._send(msg)
 
     def publish(self, t_s: float, xi: np.ndarray, blend: Mapping, solver: Mapping, armed: bool, step: int, *,
-                tau_nm: np.ndarray | None = None, force_all: bool | None = None) -> list[str]:
+                tau_nm: np.ndarray | None = None, force_all: bool | None = None,
+                force_state: bool = False) -> list[str]:
         """Send the step's telemetry that is due; returns the names sent.
 
         ``xi`` the model state (16,) ENU/FLU (converted by ``frames.state_to_ned``);
@@ -808,6 +813,10 @@ class GroundStationLink:
         frames rejected by signing (unsigned, bad signature, replay; 0 without a key).
 
         Until a ground station has sent a valid frame nothing is built or sent.
+        ``force_all`` sends every enabled stream now whatever its rate;
+        ``force_state`` only the pilot's view of the state (ATTITUDE,
+        LOCAL_POSITION_NED, MINMPC_ROTOR_SPEED), the others at their rates: a
+        lockstep pilot needs the state of every step, not the rest.
         """
         force = self.force_all if force_all is None else force_all
         self._armed = bool(armed)
@@ -838,7 +847,7 @@ class GroundStationLink:
             total_us = prep_us + fb_us
 
         def emit(mid: int, build: Callable[[], object]) -> None:
-            if self._due(mid, t_s, force):
+            if self._due(mid, t_s, force or (force_state and mid in _PILOT_STATE_IDS)):
                 self._stream_send(mid, build())
                 sent.append(STREAMED[mid][0])
 

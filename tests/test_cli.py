@@ -75,6 +75,20 @@ def test_bench_reports_the_figures(tmp_path):
     assert r["hpipm_every_step"]["qp_iter_mean"] >= 1 and r["speedup_vs_hpipm_median"] > 0
 
 
+def test_service_bench_probes_a_real_service(tmp_path):
+    """`minmpc bench --service`: a service process, timed from a loopback probe (sim + pilot) over 120 steps."""
+    p = _minmpc("bench", "--service", "--steps", "120", "--json", cwd=tmp_path)
+    assert p.returncode == 0, p.stderr
+    r = json.loads(p.stdout)
+    assert r["steps"] == 120
+    for key in ("manual_control_to_command_ms", "service_overhead_ms", "service_rti_ms", "service_feedback_ms"):
+        v = r[key]
+        assert 0 < v["median"] <= v["p90"] <= v["p99"] <= v["max"], key
+    # the latency contains the service's feedback phase, so it cannot be shorter than its median
+    assert r["manual_control_to_command_ms"]["median"] > r["service_feedback_ms"]["median"]
+    assert r["service_qp_iter"]["max"] == 0  # the emulated novice never drives a bound: Riccati on every step
+
+
 def test_scenario_list_names_the_shipped_files(capsys):
     assert main(["scenario", "list"]) == 0
     out = capsys.readouterr().out

@@ -42,10 +42,10 @@ from minmpc.service.runlog import read_steps
 from minmpc.sim.scenario import builtin_scenario
 from minmpc.sitl import SitlOptions, run_scenario_sitl
 
-STEPS = 500
+STEPS = 1500  # ~6 s of lockstep run on 2 cores: the fuzzing (FUZZ_S from step 67 on) ends well before it
 SEED = 20261213
 FRAMES_PER_ENDPOINT = 10_500
-FUZZ_S = 3.0  # the fuzzing lasts this long (the 500-step lockstep run about 6 s; fuzzing from step 67 on)
+FUZZ_S = 3.0  # the fuzzing lasts this long
 ENDPOINTS = ("gcs", "sim", "sim_local")
 TIMING_FIELDS = ("prep_ms", "feedback_ms", "total_ms")
 PERIOD_US = 15_000

@@ -102,6 +102,17 @@ def _cmd_scenario_list(args: argparse.Namespace) -> int:
 def _cmd_bench(args: argparse.Namespace) -> int:
     from minmpc.bench import run_bench
 
+    if args.service:
+        from minmpc.servicebench import ServiceBenchError, format_report, run_service_bench
+
+        try:
+            r = run_service_bench(steps=args.steps, scenario=_resolve_scenario(args.scenario))
+        except ServiceBenchError as exc:
+            print(f"minmpc bench --service: {exc}", file=sys.stderr)
+            return EXIT_RUN_FAILED
+        print(json.dumps(r, indent=2) if args.json else format_report(r))
+        return EXIT_OK
+
     result = run_bench(steps=args.steps, scenario=_resolve_scenario(args.scenario), compare=not args.no_compare)
     if args.json:
         print(json.dumps(result, indent=2))
@@ -231,6 +242,10 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--steps", type=int, default=1333, help="RTI steps (default 1333 = 20 s; minimum 1)")
     bench.add_argument("--scenario", default="helix-novice", help="scenario to fly (default helix-novice)")
     bench.add_argument("--json", action="store_true", help="print the figures as JSON")
+    bench.add_argument("--service", action="store_true",
+                       help="instead: start a lockstep-pilot service process and time MANUAL_CONTROL arrival -> "
+                            "rotor command out from a loopback probe playing simulator and pilot, plus the "
+                            "service's per-step work besides the RTI (summary service_overhead_ms)")
     bench.add_argument("--no-compare", action="store_true",
                        help="skip the second run with HPIPM on every step (default: fly it and report the ratio)")
     bench.set_defaults(func=_cmd_bench)

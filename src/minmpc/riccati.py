@@ -24,9 +24,9 @@ views:
   blocks and the measured x̃_0, and the bound check; returns a
   :class:`RiccatiStatus`.
 
-ctypes releases the GIL during the calls; each instance's buffers are its own,
-so two controllers in one process (the MI controller and the pilot emulator)
-never share state.
+The calls keep the GIL (``ctypes.PyDLL``): they are shorter than a thread
+switch would cost.  Each instance's buffers are its own, so two controllers
+in one process (the MI controller and the pilot emulator) never share state.
 """
 
 from __future__ import annotations
@@ -73,7 +73,9 @@ class RiccatiSolver:
             raise ValueError(f"the linearization must be named 'rti_lin', got {lin.name()!r}")
         self.N, self.nx, self.nu = int(horizon_steps), int(nx), int(nu)
         path = compiled_library("rti_riccati", _source(lin, nx, nu), FLAGS)
-        self._lib = ctypes.CDLL(str(path))
+        # PyDLL keeps the GIL during the calls (0.05-0.3 ms): with CDLL a telemetry thread took the GIL
+        # meanwhile and each call waited for it back (measured in the service: linearization 0.06 -> 0.22 ms)
+        self._lib = ctypes.PyDLL(str(path))
         dp = ctypes.POINTER(ctypes.c_double)
         lp = ctypes.POINTER(ctypes.c_longlong)
         self._lib.mpc_lin_work.argtypes = [lp, lp]

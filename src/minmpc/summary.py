@@ -82,7 +82,7 @@ kept exactly."""
 _TIMING_MAX_NS = 60_000_000_000  # 60 s: far beyond any step; larger values are clamped, not dropped
 
 
-class _TimingStats:
+class TimingStats:
     """Median / p90 / p99 / max of a stream of durations in seconds, in fixed memory."""
 
     def __init__(self) -> None:
@@ -149,9 +149,9 @@ class SummaryAccumulator:
         self._far_pilot_sq = 0.0
         self._failures = 0
         self._overruns = 0
-        self._rti = _TimingStats()
-        self._prep = _TimingStats()
-        self._fb = _TimingStats()
+        self._rti = TimingStats()
+        self._prep = TimingStats()
+        self._fb = TimingStats()
 
     def add(self, r: StepRecord) -> None:
         for name in ("prep_s", "feedback_s"):  # checked first: a rejected step leaves no partial sums
