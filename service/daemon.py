@@ -742,16 +742,9 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-GIL_SWITCH_INTERVAL_S = 2e-4
-"""The control loop shares the interpreter with the Zenoh telemetry thread: at Python's default 5 ms switch
-interval a step that wants the GIL back waited up to 5 ms (measured: feedback p90 6.7 ms with telemetry on,
-0.4 ms without).  0.2 ms bounds that wait well inside the 15 ms period."""
-
-
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     configure(args.verbose)
-    sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
     try:
         scenario = load_scenario(resolve_scenario(args.scenario))
         settings = ServiceSettings(gcs_url=args.gcs, sim_url=args.sim, vehicle=args.vehicle, sysid=args.sysid,
