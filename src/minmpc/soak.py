@@ -10,8 +10,8 @@ service's resident memory (``VmRSS`` of ``/proc/<pid>/status``) every
 * rejected inputs and bad frames (``service-counters.json``);
 * RSS at the first sample 3 s after start-up (imports and loading the
   compiled code take ~1 s), at the end, its peak, and the slope of a
-  least-squares line through the samples after the first minute (MiB per
-  hour): memory must not grow with time;
+  least-squares line through the samples after the first minute, per wall
+  hour and per simulated hour: memory must not grow with time;
 * the largest RTI step time (``summary.json`` ``rti_ms.max``).
 
 The report is printed as JSON and written to ``DIR/soak.json``.  A full hour
@@ -84,6 +84,9 @@ def run_soak(out_dir: Path, duration_s: float = 3600.0, sample_s: float = 5.0,
     arr = arr[arr[:, 0] >= STARTUP_S] if len(arr) else arr  # after imports and the JIT build
     late = arr[arr[:, 0] >= 60.0] if len(arr) else arr
     slope = float(np.polyfit(late[:, 0] / 3600.0, late[:, 1], 1)[0]) if len(late) >= 3 else None
+    # per hour of *flight*: a lockstep run flies faster than real time, so a wall-clock slope overstates it
+    speed = summary["duration_s"] / wall if wall > 0 else 0.0
+    slope_sim = slope / speed if slope is not None and speed > 0 else None
     report = {
         "scenario": summary["scenario"],
         "simulated_s": summary["duration_s"],
@@ -99,7 +102,8 @@ def run_soak(out_dir: Path, duration_s: float = 3600.0, sample_s: float = 5.0,
                     "end": float(arr[-1, 1]) if len(arr) else None,
                     "peak": float(arr[:, 1].max()) if len(arr) else None,
                     "samples": len(arr),
-                    "slope_mib_per_h_after_1_min": slope},
+                    "slope_mib_per_h_after_1_min": slope,
+                    "slope_mib_per_simulated_h": slope_sim},
         "rti_ms_max": summary["rti_ms"]["max"],
         "rti_ms_p99": summary["rti_ms"]["p99"],
         "max_deviation_m": summary["max_deviation_m"],
