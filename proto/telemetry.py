@@ -35,6 +35,9 @@ import jsonschema
 from minmpc.proto.logschema import describe_error, non_finite_paths
 
 SCHEMA_VERSION = 1
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+"""Where a subscriber finds a service by default: the listen endpoint of the shipped Zenoh config
+(``service/zenoh-default.json5``)."""
 KEY_PREFIX = "minmpc"
 SCHEMA_PREFIX = "minmpc.telemetry."
 TOPICS: tuple[str, ...] = ("state", "pilot", "command", "blend", "solver", "prediction", "reference", "health")

@@ -21,7 +21,8 @@ from minmpc.model import NU, NX
 from minmpc.sim.scenario import builtin_scenario, load_scenario
 
 
-def _stats(ms: np.ndarray) -> dict[str, float]:
+def percentile_stats(ms: np.ndarray) -> dict[str, float]:
+    """Median, p90, p99 and max of a sample (same unit in and out)."""
     return {"median": float(np.median(ms)), "p90": float(np.percentile(ms, 90)),
             "p99": float(np.percentile(ms, 99)), "max": float(np.max(ms))}
 
@@ -77,13 +78,13 @@ def run_bench(steps: int = 1333, scenario: Path | None = None, compare: bool = T
     hp = np.array([r.qp_path is QpPath.HPIPM for r in res])
     it = np.array([r.qp_iter for r in res])
     out = {
-        "rti_ms": _stats(prep + fb),
-        "prep_ms": _stats(prep),
-        "feedback_ms": _stats(fb),
+        "rti_ms": percentile_stats(prep + fb),
+        "prep_ms": percentile_stats(prep),
+        "feedback_ms": percentile_stats(fb),
         "split_ms": {
-            "linearization": _stats(prep),
-            "qp": _stats(qp),
-            "python_in_feedback": _stats(fb - qp),
+            "linearization": percentile_stats(prep),
+            "qp": percentile_stats(qp),
+            "python_in_feedback": percentile_stats(fb - qp),
         },
         "fast_path_share": float(1.0 - hp.mean()),
         "hpipm_steps": int(hp.sum()),
@@ -101,7 +102,7 @@ def run_bench(steps: int = 1333, scenario: Path | None = None, compare: bool = T
     if compare:
         _, ref = _fly(sc, steps, fast=False)
         rti_h = np.array([r.prep_s + r.feedback_s for r in ref]) * 1e3
-        out["hpipm_every_step"] = {"rti_ms": _stats(rti_h),
+        out["hpipm_every_step"] = {"rti_ms": percentile_stats(rti_h),
                                    "qp_iter_mean": float(np.mean([r.qp_iter for r in ref]))}
         out["speedup_vs_hpipm_median"] = float(np.median(rti_h) / np.median(prep + fb))
     return out

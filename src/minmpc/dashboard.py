@@ -60,6 +60,7 @@ from rich.text import Text
 
 from minmpc.logsetup import configure
 from minmpc.proto.telemetry import (
+    DEFAULT_ENDPOINT,
     TOPICS,
     TelemetrySchemaError,
     decode,
@@ -72,7 +73,6 @@ from minmpc.signals import stop_on_signals
 
 log = logging.getLogger(__name__)
 
-DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 DEFAULT_REFRESH_HZ = 4.0
 DEFAULT_TIMEOUT_S = 10.0
 RATE_WINDOW_S = 5.0

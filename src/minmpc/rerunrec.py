@@ -92,7 +92,14 @@ from typing import Any
 import numpy as np
 
 from minmpc.model import QuadrotorParams
-from minmpc.proto.telemetry import TelemetrySchemaError, decode, parse_telemetry_key, telemetry_key, validate_vehicle
+from minmpc.proto.telemetry import (
+    DEFAULT_ENDPOINT,
+    TelemetrySchemaError,
+    decode,
+    parse_telemetry_key,
+    telemetry_key,
+    validate_vehicle,
+)
 from minmpc.signals import stop_on_signals
 
 log = logging.getLogger(__name__)
@@ -114,7 +121,6 @@ TIMELINE = "sim_time"
 STEP_TIMELINE = "step"
 PIP_INSTALL = 'pip install "minmpc[rerun]"'
 """How to get the optional dependency (the extra pulls ``rerun-sdk``)."""
-DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 """The service's Zenoh listen endpoint in the shipped config (as ``minmpc telemetry``)."""
 LIVE_TOPICS: tuple[str, ...] = ("state", "reference", "prediction", "blend")
 """Telemetry topics a live recording subscribes to."""

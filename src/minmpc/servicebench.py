@@ -38,6 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
+from minmpc.bench import percentile_stats
 from minmpc.gcsclient import send_gcs_heartbeat
 from minmpc.model import QuadrotorModel, hover_state
 from minmpc.proto.link import MavlinkUdp
@@ -53,11 +54,6 @@ STEP_TIMEOUT_S = 5.0
 
 class ServiceBenchError(RuntimeError):
     """The service did not start, or stopped answering the probe."""
-
-
-def _stats(ms: np.ndarray) -> dict[str, float]:
-    return {"median": float(np.median(ms)), "p90": float(np.percentile(ms, 90)),
-            "p99": float(np.percentile(ms, 99)), "max": float(np.max(ms))}
 
 
 def run_service_bench(steps: int = 1333, scenario: Path | None = None, zenoh: bool = True) -> dict:
@@ -101,7 +97,7 @@ def run_service_bench(steps: int = 1333, scenario: Path | None = None, zenoh: bo
         summary = json.loads(summary_path.read_text())
     lat = np.array(latency) * 1e3
     return {"steps": len(lat), "scenario": sc.name,
-            "manual_control_to_command_ms": _stats(lat),
+            "manual_control_to_command_ms": percentile_stats(lat),
             "service_overhead_ms": summary["service_overhead_ms"],
             "service_rti_ms": summary["rti_ms"],
             "service_feedback_ms": summary["feedback_ms"],

@@ -16,7 +16,7 @@ import signal
 import sys
 import threading
 
-from minmpc.proto.telemetry import config_key, telemetry_wildcard, validate_vehicle
+from minmpc.proto.telemetry import DEFAULT_ENDPOINT, config_key, telemetry_wildcard, validate_vehicle
 
 
 def _session_config(connect: list[str], allow_remote: bool):
@@ -41,7 +41,7 @@ def main(argv: list[str] | None = None) -> int:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--vehicle", default="quad1", help="vehicle id (default quad1)")
     p.add_argument("--connect", action="append", default=None,
-                   help="Zenoh endpoint of the service (default tcp/127.0.0.1:7447; repeatable)")
+                   help=f"Zenoh endpoint of the service (default {DEFAULT_ENDPOINT}; repeatable)")
     p.add_argument("--topic", default=None, help="only this topic (state, pilot, command, blend, solver, ...)")
     p.add_argument("--count", type=int, default=0, help="stop after this many samples (default 0 = until Ctrl-C)")
     p.add_argument("--config", action="store_true", help="print the live parameters and exit")
@@ -52,7 +52,7 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         vehicle = validate_vehicle(args.vehicle)
-        conf = _session_config(args.connect or ["tcp/127.0.0.1:7447"], args.allow_remote)
+        conf = _session_config(args.connect or [DEFAULT_ENDPOINT], args.allow_remote)
     except ValueError as exc:
         print(f"minmpc watch: {exc}", file=sys.stderr)
         return 2
