@@ -219,7 +219,6 @@ class ControlService:
         self._summary = SummaryAccumulator(tube_radius_m=self.stepper.blender.settings.radius_m)
         self._overhead = TimingStats()  # per-step work besides the RTI (summary service_overhead_ms)
         self._deferred: tuple | None = None  # lockstep: the last step's bookkeeping, done while the pilot computes
-        self._wait_s = 0.0
         self.stale_commands = 0
         self.pilot_timeouts = 0
         self.pilot_resends = 0
@@ -376,8 +375,7 @@ class ControlService:
             return
         arrived = time.monotonic()
         t_busy = time.perf_counter()
-        self._wait_s = 0.0
-        prep_s = 0.0
+        wait_s = prep_s = 0.0
         t_s = t_us * 1e-6
         dt = self.stepper.dt_s
         lockstep = self.settings.lockstep_pilot
@@ -403,18 +401,13 @@ class ControlService:
                          "doubling every %d steps)",
                          t_s, np.array2string(held, precision=6, floatmode="fixed"),
                          self.takeover.settings.slew_nm_per_step, self.takeover.settings.doubling_steps)
-            t_p = time.perf_counter()
-            self.stepper.prepare(t_s)
-            prep_s += time.perf_counter() - t_p
-        elif lockstep:
-            t_p = time.perf_counter()
-            self.stepper.prepare(t_s)
-            prep_s += time.perf_counter() - t_p
+        if self._last_state_t is None or lockstep:  # (in real time the last step prepared this one)
+            prep_s += self._timed_prepare(t_s)
         self._last_state_t = t_us
         if lockstep:
             t_w = time.perf_counter()
             got = self._wait_pilot_input(publish_state)
-            self._wait_s = time.perf_counter() - t_w
+            wait_s = time.perf_counter() - t_w
             if got:
                 self._input_sim_t = t_s
         cap = self._pilot_authority(t_s)
@@ -431,7 +424,7 @@ class ControlService:
                 log.info("takeover slew limit %s at t=%.3f s (%d steps on the limit so far)", event.value, t_s,
                          self.takeover.limited_steps)
         self._send_command(t_us, rec.tau_nm)
-        stale = (time.monotonic() - arrived) > dt and not self.settings.lockstep_pilot
+        stale = (time.monotonic() - arrived) > dt and not lockstep
         if stale:
             self.stale_commands += 1
             log.warning("command for t=%.3f s left %.1f ms after its state", t_s,
@@ -447,11 +440,15 @@ class ControlService:
         self.stepper.advance()
         self._apply_params_if_changed()
         if not lockstep:
-            t_p = time.perf_counter()
-            self.stepper.prepare(t_s + dt)  # preparation for the next sample, before its state arrives
-            prep_s += time.perf_counter() - t_p
-        busy = time.perf_counter() - t_busy - self._wait_s
+            prep_s += self._timed_prepare(t_s + dt)  # the next sample's preparation, before its state arrives
+        busy = time.perf_counter() - t_busy - wait_s
         self._overhead.add(max(busy - prep_s - res.feedback_s, 0.0))
+
+    def _timed_prepare(self, t_s: float) -> float:
+        """The preparation phase for the sample at ``t_s``; returns its wall time (s)."""
+        t0 = time.perf_counter()
+        self.stepper.prepare(t_s)
+        return time.perf_counter() - t0
 
     def _flush_deferred(self) -> None:
         """The bookkeeping of the last step: summary, step log, Zenoh telemetry."""

@@ -151,12 +151,8 @@ class RtiResult:
     x_pred: np.ndarray
     u_pred: np.ndarray
     qp_status_code: int = 0
-    qp_path: "QpPath" = None  # type: ignore[assignment]  # set in __post_init__
+    qp_path: QpPath = QpPath.HPIPM
     qp_s: float = 0.0  # of feedback_s: inside the QP solver calls (Riccati C code, and HPIPM if it ran)
-
-    def __post_init__(self) -> None:
-        if self.qp_path is None:
-            self.qp_path = QpPath.HPIPM
 
     @property
     def total_s(self) -> float:

@@ -39,7 +39,7 @@ from importlib import resources
 import casadi as ca
 import numpy as np
 
-from .jitcache import compiled_library
+from .jitcache import compiled_library, generate_c
 
 log = logging.getLogger(__name__)
 
@@ -55,8 +55,6 @@ class RiccatiStatus(enum.Enum):
 
 
 def _source(lin: ca.Function, nx: int, nu: int) -> str:
-    from .jitcache import generate_c
-
     body = resources.files("minmpc").joinpath("csrc/rti_riccati.c").read_text()
     return f"{generate_c(lin)}\n#define NX {nx}\n#define NU {nu}\n{body}"
 
