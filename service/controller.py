@@ -136,7 +136,13 @@ class MixedInitiativeController:
         self.ocp.initialize(xi, tau_nm)
 
     def prepare(self) -> float:
+        """Preparation phase, part 1: linearize at the shifted iterate.  Returns seconds spent."""
         return self.ocp.prepare()
+
+    def prepare_weights(self, lam: float, one_minus_lam: float | None = None) -> float:
+        """Preparation phase, part 2, once the blender has chosen λ: factorize for the weights of λ
+        (:meth:`minmpc.ocp.RtiOcp.prepare_weights`).  Returns seconds spent."""
+        return self.ocp.prepare_weights(*self.weights(lam, one_minus_lam))
 
     def shift(self) -> None:
         self.ocp.shift()

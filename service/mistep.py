@@ -55,6 +55,7 @@ class MiStep:
         self._prep_s = 0.0
         self._blend: BlendResult | None = None
         self._ref_h: np.ndarray | None = None
+        self._lam_used: float | None = None  # the λ of the last command (for its record)
 
     @property
     def dt_s(self) -> float:
@@ -71,6 +72,7 @@ class MiStep:
         self.blender.reset()
         self._k = k0
         self._blend = None
+        self._lam_used = None
 
     def set_blender(self, settings: BlenderSettings) -> None:
         settings.validate_horizon(self.horizon_steps)
@@ -84,57 +86,77 @@ class MiStep:
             self._blend = self.blender.initial()
         else:
             self._blend = self.blender.step(self.controller.predicted_positions(), self._ref_h)
+        # λ is known now, so the weights are: the QP's matrix work is done before the state arrives
+        lam, oml = self._mode_weights()
+        self._prep_s += self.controller.prepare_weights(lam, oml)
+
+    def _mode_weights(self) -> tuple[float, float]:
+        """(λ, 1 − λ) of the prepared step by the blend mode (PH index, or the fixed no-blend λ)."""
+        b = self._blend
+        if self.mode.blend:
+            return b.lam, b.one_minus_lam
+        return self.mode.no_blend_lambda, 1.0 - self.mode.no_blend_lambda
 
     @property
     def mode_lambda(self) -> float:
         """The λ the blend mode chose for the prepared step (PH index, or the fixed no-blend λ)."""
         if self._blend is None:
             raise RuntimeError("MiStep.mode_lambda before prepare()")
-        return self._blend.lam if self.mode.blend else self.mode.no_blend_lambda
+        return self._mode_weights()[0]
 
     def feedback(self, t_s: float, xi: np.ndarray, nu_ref: np.ndarray,
                  lam_cap: float | None = None,
                  tau_box_nm: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[RtiResult, StepRecord]:
-        """Feedback phase with the newest state ``xi`` (16,) and pilot νʳ (6,).
+        """:meth:`command` then :meth:`record`: the feedback phase and the step's record."""
+        res = self.command(xi, nu_ref, lam_cap=lam_cap, tau_box_nm=tau_box_nm)
+        return res, self.record(t_s, xi, nu_ref, res)
+
+    def command(self, xi: np.ndarray, nu_ref: np.ndarray, lam_cap: float | None = None,
+                tau_box_nm: tuple[np.ndarray, np.ndarray] | None = None) -> RtiResult:
+        """Feedback phase with the newest state ``xi`` (16,) and pilot νʳ (6,): the command, nothing else.
 
         ``lam_cap`` (in (0, 1), or None for no limit) caps the pilot's weight:
         λ = min(λ, lam_cap) after the blend mode has chosen λ (the service's
-        pilot-input-loss authority, :class:`minmpc.service.linkloss.PilotAuthority`);
-        the record's ``lam`` is the λ the QP used.  ``tau_box_nm`` tightens the
-        torque bounds of the first stages (the service's takeover slew limit,
-        :class:`minmpc.service.takeover.TorqueTakeover`).
+        pilot-input-loss authority, :class:`minmpc.service.linkloss.PilotAuthority`).
+        ``tau_box_nm`` tightens the torque bounds of the first stages (the service's
+        takeover slew limit, :class:`minmpc.service.takeover.TorqueTakeover`).
+        The bookkeeping (:meth:`record`) can wait until the command is out.
         """
         if self._ref_h is None or self._blend is None:
-            raise RuntimeError("MiStep.feedback() before prepare()")
-        b = self._blend
-        if self.mode.blend:
-            lam, oml = b.lam, b.one_minus_lam
-        else:
-            lam, oml = self.mode.no_blend_lambda, 1.0 - self.mode.no_blend_lambda
+            raise RuntimeError("MiStep.command() before prepare()")
+        lam, oml = self._mode_weights()
         if lam_cap is not None:
             if not (0.0 < lam_cap < 1.0):
                 raise ValueError(f"lam_cap must lie strictly inside (0, 1), got {lam_cap!r}")
             if lam_cap < lam:
                 lam, oml = float(lam_cap), 1.0 - float(lam_cap)
-        res = self.controller.feedback(xi, lam, self._ref_h, nu_ref, prep_s=self._prep_s, one_minus_lam=oml,
-                                       tau_box_nm=tau_box_nm)
+        self._lam_used = lam
+        return self.controller.feedback(xi, lam, self._ref_h, nu_ref, prep_s=self._prep_s, one_minus_lam=oml,
+                                        tau_box_nm=tau_box_nm)
+
+    def record(self, t_s: float, xi: np.ndarray, nu_ref: np.ndarray, res: RtiResult) -> StepRecord:
+        """The record of the step just commanded by :meth:`command` (before :meth:`advance`): the λ
+        the QP used, the blender's distances, timings, counters, the collision check of ``xi``."""
+        if self._ref_h is None or self._lam_used is None:
+            raise RuntimeError("MiStep.record() before command()")
+        b = self._blend
         x1 = res.x_pred[1]
         mi1 = np.concatenate([x1[[StateIndex.ROLL, StateIndex.PITCH]], x1[StateIndex.OMEGA]])
         check = self.world.check(np.asarray(xi)[StateIndex.POS])
         c = self.controller.counters
-        rec = StepRecord(t_s=t_s, xi=np.array(xi, float), ref_pos_m=self._ref_h[0].copy(),
-                         pilot_nu=np.array(nu_ref, float), tau_nm=res.tau_nm.copy(), mi_stage1=mi1, lam=lam,
-                         d_res_m=b.d_res_m, d_max_m=b.d_max_m, d_sat_m=b.d_sat_m, prep_s=res.prep_s,
-                         feedback_s=res.feedback_s, qp_status=res.status.value, qp_iter=res.qp_iter,
-                         failures=c.solver_failures, overruns=c.overruns, clearance_m=check.clearance_m,
-                         collided=check.collided)
-        return res, rec
+        return StepRecord(t_s=t_s, xi=np.array(xi, float), ref_pos_m=self._ref_h[0].copy(),
+                          pilot_nu=np.array(nu_ref, float), tau_nm=res.tau_nm.copy(), mi_stage1=mi1,
+                          lam=self._lam_used, d_res_m=b.d_res_m, d_max_m=b.d_max_m, d_sat_m=b.d_sat_m,
+                          prep_s=res.prep_s, feedback_s=res.feedback_s, qp_status=res.status.value,
+                          qp_iter=res.qp_iter, failures=c.solver_failures, overruns=c.overruns,
+                          clearance_m=check.clearance_m, collided=check.collided)
 
     def advance(self) -> None:
         """Shift the iterate; the next :meth:`prepare` is for step k + 1."""
         self.controller.shift()
         self._k += 1
         self._ref_h = None
+        self._lam_used = None
 
     @property
     def reference_horizon(self) -> np.ndarray | None:

@@ -91,7 +91,8 @@ def test_compiled_linearization_equals_casadi(pair):
 def _kkt_solution(ocp, xi, yref, yterm, W, WN) -> np.ndarray:
     """The equality-constrained QP of the current linearization, solved as one dense KKT system."""
     nw = ocp._nw
-    Q, S, R, QN, q, r, qN = ocp._cost_blocks(yref, yterm, W, WN)
+    Q, S, R, QN = ocp._cost_hessian(W, WN)
+    q, r, qN = ocp._cost_gradients(yref, yterm, W, WN)
     H = np.zeros((nw, nw))
     g = np.zeros(nw)
     for i in range(N):
@@ -167,20 +168,78 @@ def test_an_active_bound_hands_the_step_to_hpipm(pair):
     np.testing.assert_array_equal(fast.ocp._w, slow.ocp._w)  # the same HPIPM call on the same data
 
 
-@pytest.mark.parametrize("status", [RiccatiStatus.NOT_CONVEX, RiccatiStatus.NON_FINITE])
-def test_a_failed_fast_path_falls_back_to_hpipm(pair, monkeypatch, status):
+@pytest.mark.parametrize("part, status", [("factorize", RiccatiStatus.NOT_CONVEX),
+                                          ("solve_factored", RiccatiStatus.NON_FINITE)])
+def test_a_failed_fast_path_falls_back_to_hpipm(pair, monkeypatch, part, status):
     fast, slow = pair
     lam, eta, nu = _refs()
     _warm(fast)
     _warm(slow)
     slow.ocp._w = fast.ocp._w.copy()
-    monkeypatch.setattr(fast.ocp._fast, "solve", lambda *a, **k: status)
+    monkeypatch.setattr(fast.ocp._fast, part, lambda *a, **k: status)
     fast.prepare()
     slow.prepare()
     r = fast.feedback(_state(), lam, eta, nu)
     r_ref = slow.feedback(_state(), lam, eta, nu)
     assert r.status is SolveStatus.OK and r.qp_path is QpPath.HPIPM
     np.testing.assert_array_equal(r.tau_nm, r_ref.tau_nm)
+
+
+def test_factorizing_in_the_preparation_gives_the_same_step_bit_for_bit(pair):
+    """prepare_weights moves the matrix recursion before the state arrives; nothing else changes."""
+    fast, _ = pair
+    lam, eta, nu = _refs()
+    _warm(fast)
+    w0 = fast.ocp.iterate()
+    late0 = fast.ocp.late_factorizations
+    fast.prepare()
+    r_late = fast.feedback(_state(), lam, eta, nu)  # factorized inside the feedback phase
+    w_late = fast.ocp.iterate()
+    assert fast.ocp.late_factorizations == late0 + 1
+    fast.ocp.restore_iterate(w0)
+    fast.prepare()
+    fast.prepare_weights(lam)
+    assert fast.ocp._fast.factorized
+    r_early = fast.feedback(_state(), lam, eta, nu)
+    assert fast.ocp.late_factorizations == late0 + 1  # not again
+    assert r_early.qp_path is QpPath.RICCATI
+    np.testing.assert_array_equal(r_early.tau_nm, r_late.tau_nm)
+    np.testing.assert_array_equal(fast.ocp.iterate(), w_late)
+
+
+def test_a_lambda_changed_after_the_preparation_is_factorized_again(pair):
+    """The service's pilot-loss cap lowers λ in the feedback phase: the factors of the prepared λ are not used."""
+    fast, _ = pair
+    lam, eta, nu = _refs()
+    _warm(fast)
+    w0 = fast.ocp.iterate()
+    fast.prepare()
+    fast.prepare_weights(lam)
+    late0 = fast.ocp.late_factorizations
+    r_capped = fast.feedback(_state(), 0.3, eta, nu)
+    assert fast.ocp.late_factorizations == late0 + 1
+    fast.ocp.restore_iterate(w0)
+    fast.prepare()
+    fast.prepare_weights(0.3)
+    r_ref = fast.feedback(_state(), 0.3, eta, nu)
+    np.testing.assert_array_equal(r_capped.tau_nm, r_ref.tau_nm)
+    fast.ocp.restore_iterate(w0)
+    fast.prepare()
+    assert not np.array_equal(fast.feedback(_state(), lam, eta, nu).tau_nm, r_capped.tau_nm)  # λ matters
+
+
+def test_the_two_parts_refuse_to_run_out_of_order(pair):
+    fast, _ = pair
+    _warm(fast)
+    rs = fast.ocp._fast
+    fast.prepare()
+    assert not rs.factorized  # a new linearization drops the old factors
+    z = np.zeros
+    with pytest.raises(RuntimeError, match=r"solve_factored\(\) before factorize\(\)"):
+        rs.solve_factored(z((N, NX)), z((N, NU)), z(NX), z(NX), fast.ocp._lbw, fast.ocp._ubw, z(fast.ocp._nw))
+    with pytest.raises(RuntimeError, match=r"prepare_weights\(\) before prepare\(\)"):
+        fast.ocp.shift()
+        fast.prepare_weights(0.5)
 
 
 def test_fast_path_needs_jit():

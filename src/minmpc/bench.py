@@ -62,8 +62,9 @@ ACADOS_PYTHON_MS = (1.1, 1.9)
 def run_bench(steps: int = 1333, scenario: Path | None = None, compare: bool = True) -> dict:
     """Fly ``steps`` RTI steps (>= 1) and return the figures ``minmpc bench --json`` prints.
 
-    The MI controller's steps are timed as Python sees them (``prep`` = linearization, ``feedback`` = newest
-    state in -> command out) and split into the QP solver calls and the Python around them.  With
+    The MI controller's steps are timed as Python sees them (``prep`` = linearization and the Riccati
+    factorization for the blender's λ, ``feedback`` = newest state in -> command out) and split into
+    those, the QP solver calls and the Python around them.  With
     ``compare`` the same loop flies again with HPIPM on every step (the fast path off), so that the
     speed-up is a ratio measured in one run.
     """
@@ -75,6 +76,7 @@ def run_bench(steps: int = 1333, scenario: Path | None = None, compare: bool = T
     prep = np.array([r.prep_s for r in res]) * 1e3
     fb = np.array([r.feedback_s for r in res]) * 1e3
     qp = np.array([r.qp_s for r in res]) * 1e3
+    fac = np.array([r.factor_s for r in res]) * 1e3
     hp = np.array([r.qp_path is QpPath.HPIPM for r in res])
     it = np.array([r.qp_iter for r in res])
     out = {
@@ -82,7 +84,8 @@ def run_bench(steps: int = 1333, scenario: Path | None = None, compare: bool = T
         "prep_ms": percentile_stats(prep),
         "feedback_ms": percentile_stats(fb),
         "split_ms": {
-            "linearization": percentile_stats(prep),
+            "linearization": percentile_stats(prep - fac),
+            "factorization": percentile_stats(fac),
             "qp": percentile_stats(qp),
             "python_in_feedback": percentile_stats(fb - qp),
         },

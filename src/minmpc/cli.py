@@ -237,8 +237,8 @@ def build_parser() -> argparse.ArgumentParser:
         "bench", help="time the RTI step on the helix-novice closed loop",
         description="Run the helix-novice closed loop in process (no log) and report RTI step times in ms "
                     "(median, p90, p99, max of prep + feedback as seen from Python), their split "
-                    "(linearization, QP solver calls, Python), the share of steps the Riccati fast path "
-                    "solved, and the same loop with HPIPM on every step for the ratio.")
+                    "(linearization, Riccati factorization, QP solver calls, Python), the share of steps the "
+                    "Riccati fast path solved, and the same loop with HPIPM on every step for the ratio.")
     bench.add_argument("--steps", type=int, default=1333, help="RTI steps (default 1333 = 20 s; minimum 1)")
     bench.add_argument("--scenario", default="helix-novice", help="scenario to fly (default helix-novice)")
     bench.add_argument("--json", action="store_true", help="print the figures as JSON")

@@ -153,6 +153,7 @@ class RtiResult:
     qp_status_code: int = 0
     qp_path: QpPath = QpPath.HPIPM
     qp_s: float = 0.0  # of feedback_s: inside the QP solver calls (Riccati C code, and HPIPM if it ran)
+    factor_s: float = 0.0  # of prep_s: the Riccati factorization done in the preparation phase
 
     @property
     def total_s(self) -> float:
@@ -308,6 +309,9 @@ class RtiOcp:
 
         self._w = np.zeros(self._nw)
         self._w_fast = np.zeros(self._nw)  # the fast path's solution buffer
+        self._fact_w: tuple[np.ndarray, np.ndarray] | None = None  # weights of the current factorization
+        self.late_factorizations = 0  # feedback phases that had to factorize (weights unknown at preparation)
+        self._factor_s = 0.0  # the last prepare_weights' time
         self._C = np.hstack([self._cx, self._cu])
         self._A: ca.DM | None = None
         self._lba: np.ndarray | None = None
@@ -342,6 +346,23 @@ class RtiOcp:
         if not self._built:
             raise RuntimeError("call build() before using the OCP")
 
+    @property
+    def prepared(self) -> bool:
+        """True between :meth:`prepare` and the next :meth:`feedback` (or shift / initialize)."""
+        return self._prepared
+
+    def iterate(self) -> np.ndarray:
+        """A copy of the current iterate w (scaled), for :meth:`restore_iterate`."""
+        return self._w.copy()
+
+    def restore_iterate(self, w: np.ndarray) -> None:
+        """Go back to an iterate from :meth:`iterate` (the next step prepares again)."""
+        w = np.asarray(w, float)
+        if w.shape != self._w.shape:
+            raise ValueError(f"restore_iterate: expected shape {self._w.shape}, got {w.shape}")
+        self._w[:] = w
+        self._prepared = False
+
     def predicted_states(self) -> np.ndarray:
         """Current iterate's states, physical units, shape (N+1, 16)."""
         return self._w[self._ix] * self.scaling.x
@@ -352,12 +373,10 @@ class RtiOcp:
 
     def shift(self) -> None:
         """Shift the iterate one stage forward (last stage duplicated)."""
-        X = self._w[self._ix].copy()
-        U = self._w[self._iu].copy()
-        X[:-1] = X[1:]
-        U[:-1] = U[1:]
-        self._w[self._ix] = X
-        self._w[self._iu] = U
+        N, nz = self.horizon_steps, NX + NU
+        Z = self._w[: N * nz].reshape(N, nz)  # row i = (x_i, u_i), a view
+        Z[:-1] = Z[1:].copy()
+        Z[-1, :NX] = self._w[N * nz:]  # x_{N-1} <- x_N; u_{N-1} and x_N stay (the duplicated last stage)
         self._prepared = False
 
     # ----------------------------------------------------------------- phases
@@ -409,9 +428,15 @@ class RtiOcp:
         fast = None
         qp_s = 0.0
         if self._fast is not None:
-            blocks = self._cost_blocks(yref, yref_terminal, weights, weights_terminal)
+            W = np.asarray(weights, float)
+            WN = np.asarray(weights_terminal, float)
+            q, r, qN = self._cost_gradients(yref, yref_terminal, W, WN)
             t_qp = time.perf_counter()
-            fast = self._fast.solve(*blocks, x0, lbw, ubw, self._w_fast)
+            if not self._factorized_for(W, WN):  # λ changed since the preparation (or it did not factorize)
+                self.late_factorizations += 1
+                fast = self._factorize(W, WN)
+            if fast is None:
+                fast = self._fast.solve_factored(q, r, qN, x0, lbw, ubw, self._w_fast)
             qp_s = time.perf_counter() - t_qp
             if fast is not RiccatiStatus.SOLVED:
                 self.counters.fast_path_fallbacks += 1
@@ -449,8 +474,10 @@ class RtiOcp:
         x_pred = self.predicted_states()
         u_pred = self.predicted_inputs()
         self._prepared = False
+        factor_s, self._factor_s = self._factor_s, 0.0
         return RtiResult(tau_nm=tau, status=status, qp_iter=qp_iter, prep_s=prep_s, feedback_s=fb_s,
-                         x_pred=x_pred, u_pred=u_pred, qp_status_code=code, qp_path=path, qp_s=qp_s)
+                         x_pred=x_pred, u_pred=u_pred, qp_status_code=code, qp_path=path, qp_s=qp_s,
+                         factor_s=factor_s)
 
     def _solve_hpipm(self, yref: np.ndarray, yref_terminal: np.ndarray, weights: np.ndarray,
                      weights_terminal: np.ndarray, lbw: np.ndarray,
@@ -475,17 +502,50 @@ class RtiOcp:
             w_new = self._w
         return status, qp_iter, code, w_new
 
-    def _cost_blocks(self, yref: np.ndarray, yref_terminal: np.ndarray, weights: np.ndarray,
-                     weights_terminal: np.ndarray) -> tuple[np.ndarray, ...]:
-        """Hessian blocks Q, S, R, QN and gradients q (N, nx), r (N, nu), qN of the LLS cost (scaled)."""
-        N = self.horizon_steps
-        W = np.asarray(weights, float)
-        WN = np.asarray(weights_terminal, float)
+    def _cost_hessian(self, W: np.ndarray, WN: np.ndarray) -> tuple[np.ndarray, ...]:
+        """Hessian blocks Q (nx, nx), S (nx, nu), R (nu, nu), QN (nx, nx) of the LLS cost (scaled)."""
         H = self._C.T @ (W[:, None] * self._C)
-        G = -(np.asarray(yref, float).reshape(N, self.cost.ny) * W) @ self._C  # (N, nx + nu)
         QN = self._cxN.T @ (WN[:, None] * self._cxN)
+        return H[:NX, :NX], H[:NX, NX:], H[NX:, NX:], QN
+
+    def _cost_gradients(self, yref: np.ndarray, yref_terminal: np.ndarray, W: np.ndarray,
+                        WN: np.ndarray) -> tuple[np.ndarray, ...]:
+        """Gradients q (N, nx), r (N, nu), qN (nx,) of the LLS cost (scaled) for the references."""
+        G = -(np.asarray(yref, float).reshape(self.horizon_steps, self.cost.ny) * W) @ self._C  # (N, nx + nu)
         qN = -self._cxN.T @ (WN * np.asarray(yref_terminal, float))
-        return H[:NX, :NX], H[:NX, NX:], H[NX:, NX:], QN, G[:, :NX], G[:, NX:], qN
+        return G[:, :NX], G[:, NX:], qN
+
+    def _factorize(self, W: np.ndarray, WN: np.ndarray) -> RiccatiStatus | None:
+        """Factorize for weights W, WN; None on success, else the failed status (the step goes to HPIPM)."""
+        status = self._fast.factorize(*self._cost_hessian(W, WN))
+        if status is RiccatiStatus.SOLVED:
+            self._fact_w = (W.copy(), WN.copy())
+            return None
+        self._fact_w = None
+        return status
+
+    def _factorized_for(self, W: np.ndarray, WN: np.ndarray) -> bool:
+        f = self._fact_w
+        return (self._fast.factorized and f is not None and np.array_equal(f[0], W)
+                and np.array_equal(f[1], WN))
+
+    def prepare_weights(self, weights: np.ndarray, weights_terminal: np.ndarray) -> float:
+        """Preparation, once the weights are known: factorize the fast path's Riccati recursion.
+
+        ``weights`` (ny,), ``weights_terminal`` (nyN,) as for :meth:`feedback`.  The
+        feedback phase then only runs the vector recursion (O(N nx²) instead of
+        O(N nx³)); if it is called with other weights, it factorizes again
+        itself (counted in :attr:`late_factorizations`).  Without the fast path
+        this does nothing.  Returns seconds spent.
+        """
+        if not self._prepared:
+            raise RuntimeError("prepare_weights() before prepare()")
+        if self._fast is None:
+            return 0.0
+        t0 = time.perf_counter()
+        self._factorize(np.array(weights, float), np.array(weights_terminal, float))
+        self._factor_s = time.perf_counter() - t0
+        return self._factor_s
 
     def _tighten_inputs(self, lbw: np.ndarray, ubw: np.ndarray, box: tuple[np.ndarray, np.ndarray]) -> None:
         lo = np.asarray(box[0], float) / self.scaling.u

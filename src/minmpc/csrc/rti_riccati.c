@@ -59,6 +59,25 @@ int mpc_lin(int N, const double *w, double *A, double *B, double *c, casadi_int 
     return 0;
 }
 
+/*
+ * The LQ problem
+ *   minimize  Σ_i ½[x;u]'[Q S; S' R][x;u] + q_i'x + r_i'u  +  ½ x_N'QN x_N + qN'x_N
+ *   subject to x_0 = x0, x_{i+1} = A_i x_i + B_i u_i + c_i
+ * is solved by the Riccati recursion in two parts, as RTI splits its work:
+ *
+ *   mpc_factor (preparation phase: needs only the linearization and the
+ *     Hessian blocks, both known before the state and the pilot's input
+ *     arrive) — the matrix recursion P_i, the Cholesky factor L_i of
+ *     Huu_i = R + B_i' P_{i+1} B_i, Hux_i = S' + B_i' P_{i+1} A_i and the
+ *     feedback gains K_i = −Huu_i⁻¹ Hux_i; O(N nx³);
+ *   mpc_solve (feedback phase: the gradients, which carry the pilot's νʳ,
+ *     and x0) — the vector recursion p_i, k_i = −Huu_i⁻¹ hu_i and the
+ *     forward pass, then the bound check; O(N nx²).
+ *
+ * Stored per stage: P (N+1) x NX x NX (P_N = QN), L N x NU x NU, Hux N x NU x NX,
+ * K N x NU x NX; k N x NU is workspace of mpc_solve.
+ */
+
 /* In-place Cholesky of a symmetric NU x NU matrix (lower factor); 1 if not positive definite. */
 static int chol(double *L) {
     for (int j = 0; j < NU; ++j) {
@@ -94,83 +113,109 @@ static void chol_solve(const double *L, double *Bm, int m) {
     }
 }
 
+/* The matrix part of the recursion.  Returns 0, or 2 if some Huu_i is not positive definite. */
+int mpc_factor(int N, const double *A, const double *B, const double *Q, const double *S, const double *R,
+               const double *QN, double *P, double *Lst, double *Huxst, double *K) {
+    /* Locals for every product: the compiler then knows that nothing aliases and vectorizes the
+     * contiguous inner loops.  Each entry still sums its terms in the order m = 0, 1, ... */
+    double PA[NX * NX], PB[NX * NU], Pn[NX * NX], Pt[NX * NX], L[NU * NU], Hux[NU * NX], Kt[NU * NX];
+    memcpy(Pn, QN, sizeof Pn);
+    memcpy(P + N * NX * NX, QN, sizeof Pn);
+    for (int i = N - 1; i >= 0; --i) {
+        double Ai[NX * NX], Bi[NX * NU];
+        memcpy(Ai, A + i * NX * NX, sizeof Ai);
+        memcpy(Bi, B + i * NX * NU, sizeof Bi);
+        /* PA = P A, PB = P B */
+        for (int a = 0; a < NX; ++a) {
+            double *PAa = PA + a * NX, *PBa = PB + a * NU;
+            for (int b = 0; b < NX; ++b) PAa[b] = 0.0;
+            for (int b = 0; b < NU; ++b) PBa[b] = 0.0;
+            for (int m = 0; m < NX; ++m) {
+                const double pam = Pn[a * NX + m];
+                for (int b = 0; b < NX; ++b) PAa[b] += pam * Ai[m * NX + b];
+                for (int b = 0; b < NU; ++b) PBa[b] += pam * Bi[m * NU + b];
+            }
+        }
+        /* Huu = R + B' P B, Hux = S' + B' P A, accumulated over m as outer products */
+        for (int a = 0; a < NU; ++a) {
+            for (int b = 0; b < NU; ++b) L[a * NU + b] = R[a * NU + b];
+            for (int b = 0; b < NX; ++b) Hux[a * NX + b] = S[b * NU + a];
+        }
+        for (int m = 0; m < NX; ++m)
+            for (int a = 0; a < NU; ++a) {
+                const double bma = Bi[m * NU + a];
+                for (int b = 0; b < NU; ++b) L[a * NU + b] += bma * PB[m * NU + b];
+                for (int b = 0; b < NX; ++b) Hux[a * NX + b] += bma * PA[m * NX + b];
+            }
+        for (int a = 0; a < NU; ++a) /* symmetric by construction; average the rounding away */
+            for (int b = a + 1; b < NU; ++b) L[a * NU + b] = L[b * NU + a] = 0.5 * (L[a * NU + b] + L[b * NU + a]);
+        if (chol(L)) return 2;
+        /* K = -Huu^-1 Hux */
+        memcpy(Kt, Hux, sizeof Kt);
+        chol_solve(L, Kt, NX);
+        for (int a = 0; a < NU * NX; ++a) Kt[a] = -Kt[a];
+        /* P = Q + A' P A + Hux' K; the upper triangle is kept and mirrored, so that P stays exactly symmetric */
+        memcpy(Pt, Q, sizeof Pt);
+        for (int m = 0; m < NX; ++m)
+            for (int a = 0; a < NX; ++a) {
+                const double ama = Ai[m * NX + a];
+                for (int b = 0; b < NX; ++b) Pt[a * NX + b] += ama * PA[m * NX + b];
+            }
+        for (int m = 0; m < NU; ++m)
+            for (int a = 0; a < NX; ++a) {
+                const double hma = Hux[m * NX + a];
+                for (int b = 0; b < NX; ++b) Pt[a * NX + b] += hma * Kt[m * NX + b];
+            }
+        for (int a = 0; a < NX; ++a)
+            for (int b = 0; b < a; ++b) Pt[a * NX + b] = Pt[b * NX + a];
+        memcpy(Pn, Pt, sizeof Pn);
+        memcpy(P + i * NX * NX, Pt, sizeof Pt);
+        memcpy(Lst + i * NU * NU, L, sizeof L);
+        memcpy(Huxst + i * NU * NX, Hux, sizeof Hux);
+        memcpy(K + i * NU * NX, Kt, sizeof Kt);
+    }
+    return 0;
+}
+
 /*
- * Minimize  Σ_i ½[x;u]'[Q S; S' R][x;u] + q_i'x + r_i'u  +  ½ x_N'QN x_N + qN'x_N
- * subject to x_0 = x0, x_{i+1} = A_i x_i + B_i u_i + c_i, by the Riccati
- * recursion; the solution goes into w_out.  Then every entry of w_out but x0
- * is checked against [lbw, ubw].
+ * The vector part and the forward pass with the factors of mpc_factor; the
+ * solution goes into w_out.  Then every entry of w_out but x0 is checked
+ * against [lbw, ubw].
  * Returns 0 (solved, inside the bounds), 1 (solved, some bound violated: the
- * caller solves the inequality-constrained QP instead), 2 (a Huu not
- * positive definite), 3 (a non-finite value).
- * K (N x NU x NX) and k (N x NU) are workspace.
+ * caller solves the inequality-constrained QP instead), 3 (a non-finite value).
  */
-int mpc_riccati(int N, const double *A, const double *B, const double *c, const double *Q, const double *S,
-                const double *R, const double *QN, const double *q, const double *r, const double *qN,
-                const double *x0, const double *lbw, const double *ubw, double *K, double *k, double *w_out) {
-    double P[NX * NX], p[NX], PA[NX * NX], PB[NX * NU], v[NX];
-    double Hux[NU * NX], L[NU * NU], hu[NU], Pn[NX * NX], pn[NX];
-    memcpy(P, QN, sizeof P);
+int mpc_solve(int N, const double *A, const double *B, const double *c, const double *P, const double *Lst,
+              const double *Huxst, const double *K, const double *q, const double *r, const double *qN,
+              const double *x0, const double *lbw, const double *ubw, double *k, double *w_out) {
+    double p[NX], v[NX], hu[NU], pn[NX];
     memcpy(p, qN, sizeof p);
     for (int i = N - 1; i >= 0; --i) {
         const double *Ai = A + i * NX * NX, *Bi = B + i * NX * NU, *ci = c + i * NX;
-        /* PA = P A, PB = P B, v = P c + p */
+        const double *Pn = P + (i + 1) * NX * NX, *L = Lst + i * NU * NU, *Hux = Huxst + i * NU * NX;
+        /* v = P c + p */
         for (int a = 0; a < NX; ++a) {
-            const double *Pa = P + a * NX;
-            for (int b = 0; b < NX; ++b) PA[a * NX + b] = 0.0;
-            for (int b = 0; b < NU; ++b) PB[a * NU + b] = 0.0;
+            const double *Pa = Pn + a * NX;
             double s = p[a];
-            for (int m = 0; m < NX; ++m) {
-                const double pam = Pa[m];
-                const double *Am = Ai + m * NX, *Bm = Bi + m * NU;
-                for (int b = 0; b < NX; ++b) PA[a * NX + b] += pam * Am[b];
-                for (int b = 0; b < NU; ++b) PB[a * NU + b] += pam * Bm[b];
-                s += pam * ci[m];
-            }
+            for (int m = 0; m < NX; ++m) s += Pa[m] * ci[m];
             v[a] = s;
         }
-        /* Huu = R + B' P B, Hux = S' + B' P A, hu = r + B' v */
+        /* hu = r + B' v, k = -Huu^-1 hu */
         for (int a = 0; a < NU; ++a) {
-            for (int b = 0; b < NU; ++b) {
-                double s = R[a * NU + b];
-                for (int m = 0; m < NX; ++m) s += Bi[m * NU + a] * PB[m * NU + b];
-                L[a * NU + b] = s;
-            }
-            for (int b = 0; b < NX; ++b) {
-                double s = S[b * NU + a];
-                for (int m = 0; m < NX; ++m) s += Bi[m * NU + a] * PA[m * NX + b];
-                Hux[a * NX + b] = s;
-            }
             double s = r[i * NU + a];
             for (int m = 0; m < NX; ++m) s += Bi[m * NU + a] * v[m];
             hu[a] = s;
         }
-        for (int a = 0; a < NU; ++a) /* symmetric by construction; average the rounding away */
-            for (int b = a + 1; b < NU; ++b) L[a * NU + b] = L[b * NU + a] = 0.5 * (L[a * NU + b] + L[b * NU + a]);
-        if (chol(L)) return 2;
-        /* K = -Huu^-1 Hux, k = -Huu^-1 hu */
-        double *Ki = K + i * NU * NX, *ki = k + i * NU;
-        memcpy(Ki, Hux, sizeof Hux);
-        chol_solve(L, Ki, NX);
+        double *ki = k + i * NU;
         memcpy(ki, hu, sizeof hu);
         chol_solve(L, ki, 1);
-        for (int a = 0; a < NU * NX; ++a) Ki[a] = -Ki[a];
         for (int a = 0; a < NU; ++a) ki[a] = -ki[a];
-        /* P = Q + A' P A + Hux' K, p = q + A' v + Hux' k */
+        /* p = q + A' v + Hux' k */
         for (int a = 0; a < NX; ++a) {
-            for (int b = a; b < NX; ++b) {
-                double s = Q[a * NX + b];
-                for (int m = 0; m < NX; ++m) s += Ai[m * NX + a] * PA[m * NX + b];
-                for (int m = 0; m < NU; ++m) s += Hux[m * NX + a] * Ki[m * NX + b];
-                Pn[a * NX + b] = s;
-            }
             double s = q[i * NX + a];
             for (int m = 0; m < NX; ++m) s += Ai[m * NX + a] * v[m];
             for (int m = 0; m < NU; ++m) s += Hux[m * NX + a] * ki[m];
             pn[a] = s;
         }
-        for (int a = 0; a < NX; ++a) /* the upper triangle is computed; the lower is its mirror */
-            for (int b = 0; b < a; ++b) Pn[a * NX + b] = Pn[b * NX + a];
-        memcpy(P, Pn, sizeof P);
         memcpy(p, pn, sizeof p);
     }
     /* forward: u_i = K_i x_i + k_i, x_{i+1} = A_i x_i + B_i u_i + c_i */
