@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import Callable
 
 import numpy as np
 import pytest
@@ -405,8 +406,12 @@ def _emulated(profile: PilotProfile) -> EmulatedPilot:
     return _PILOTS[key]
 
 
-def _fly(pilot: EmulatedPilot, ctl: MixedInitiativeController, steps: int = STEPS) -> dict:
-    """Closed loop: the pilot's νʳ through the MI controller at fixed λ; the plant at 1 ms RK4."""
+def _fly(pilot: EmulatedPilot, ctl: MixedInitiativeController, steps: int = STEPS,
+         ahead: Callable[[int, float], float | None] | None = None) -> dict:
+    """Closed loop: the pilot's νʳ through the MI controller at fixed λ; the plant at 1 ms RK4.
+
+    ``ahead(k, t)`` returns the instant to call ``pilot.prepare_next`` for after step k (or None: no call).
+    """
     xi0 = hover_state(PARAMS, HELIX.position_m(0.0))
     plant = QuadrotorPlant(MODEL, xi0, DT, 0.001)
     ctl.initialize(xi0)
@@ -416,23 +421,46 @@ def _fly(pilot: EmulatedPilot, ctl: MixedInitiativeController, steps: int = STEP
         t = k * DT
         xi = plant.state
         cmd = pilot.command(t, xi)
+        if ahead is not None and (t_next := ahead(k, t)) is not None:
+            pilot.prepare_next(t_next)
         res = ctl.feedback(xi, LAMBDA, HELIX.horizon(t, N + 1, DT), cmd.nu_ref())
         statuses.add(res.status.value)
         dev.append(np.linalg.norm(xi[StateIndex.POS] - HELIX.position_m(t)))
-        att.append((cmd.roll_rad, cmd.pitch_rad))
+        att.append((cmd.roll_rad, cmd.pitch_rad, cmd.omega_khz))
         plant.advance(res.tau_nm)
         ctl.shift()
     dev = np.array(dev)
     att = np.array(att)
-    rate = np.diff(att, axis=0) / DT
+    rate = np.diff(att[:, :2], axis=0) / DT
     return {"rms_dev_m": float(np.sqrt(np.mean(dev ** 2))), "max_dev_m": float(dev.max()),
             "att_rate_rms_radps": float(np.sqrt(np.mean(np.sum(rate ** 2, axis=1)))),
-            "statuses": statuses, "final_xi": plant.state}
+            "statuses": statuses, "final_xi": plant.state, "commands": att}
 
 
 @pytest.fixture(scope="module")
 def flights(controller):
     return {name: _fly(_emulated(PILOT_PROFILES[name]), controller) for name in ("novice", "experienced")}
+
+
+@pytest.mark.parametrize("name", ["novice", "experienced"])
+def test_prepare_next_changes_no_command(controller, name):
+    """The SITL pilot works between steps (``prepare_next``): the novice's 90 ms reaction delay lets it
+    solve the next step in advance, the experienced pilot only linearizes and factorizes ahead.  The
+    commands are the same to rounding, with right guesses (as in lockstep) and with wrong ones (every
+    7th step here: the advance answer is undone and the step solved as usual from a restored copy of
+    the iterate).  Same operations on the same numbers, but NumPy's SIMD loops may round differently
+    when an array sits at another address: measured up to 1.3e-15, so 1e-12 rad / kHz."""
+    pilot = _emulated(PILOT_PROFILES[name])
+    steps = 60
+    plain = _fly(pilot, controller, steps)["commands"]
+    right = _fly(pilot, controller, steps, ahead=lambda k, t: t + DT)["commands"]
+    print(f"{name}: max |difference| with right guesses {np.max(np.abs(right - plain)):.1e}")
+    np.testing.assert_allclose(right, plain, rtol=0, atol=1e-12)
+    wrong = lambda k, t: t + (2 if k % 7 == 3 else 1) * DT  # noqa: E731
+    undone = _fly(pilot, controller, steps, ahead=wrong)["commands"]
+    print(f"{name}: max |difference| with undone guesses {np.max(np.abs(undone - plain)):.1e}")
+    np.testing.assert_allclose(undone, plain, rtol=0, atol=1e-12)
+    assert len(np.unique(plain[:, 0])) > 10  # the pilot really moved the sticks
 
 
 def test_emulated_pilots_conform_to_protocol():

@@ -119,6 +119,11 @@ class Pilot(Protocol):
 
     def command(self, t_s: float, xi: np.ndarray) -> PilotCommand: ...
 
+    def prepare_next(self, t_next_s: float) -> None:
+        """Between two steps: the next :meth:`command`'s work that does not need its state (optional
+        speed-up; the next command is the same with or without it)."""
+        ...
+
 
 @dataclass(frozen=True)
 class PilotProfile:
@@ -216,6 +221,8 @@ class EmulatedPilot:
         self._history: deque[np.ndarray] = deque(maxlen=self._delay_steps + 1)
         self._k = 0
         self._last: PilotCommand | None = None
+        # prepare_next's answer: (step, t_s, command, the iterate before it was computed)
+        self._ahead: tuple[int, float, PilotCommand, np.ndarray] | None = None
 
     def build(self) -> "EmulatedPilot":
         self.ocp.build()
@@ -226,6 +233,7 @@ class EmulatedPilot:
         self._history.clear()
         self._k = 0
         self._last = None
+        self._ahead = None
 
     def _solve(self, t_s: float, xi_seen: np.ndarray) -> PilotCommand:
         N = self.ocp.horizon_steps
@@ -235,7 +243,8 @@ class EmulatedPilot:
         yref[:, 0:3] = ref[:N]
         yterm = self._y_const[: len(PILOT_STAGE)].copy()
         yterm[0:3] = ref[N]
-        self.ocp.prepare()
+        if not self.ocp.prepared:
+            self._prepare()
         res = self.ocp.feedback(xi_seen, yref, yterm, self._w_stage, self._w_term)
         self.ocp.shift()
         x1 = res.x_pred[min(self.profile.lead_stage, N)]
@@ -245,13 +254,42 @@ class EmulatedPilot:
         st = self.sticks.to_sticks(float(x1[StateIndex.ROLL]), float(x1[StateIndex.PITCH]), thrust)
         return self.sticks.to_command(st)
 
+    def _prepare(self) -> None:
+        self.ocp.prepare()
+        self.ocp.prepare_weights(self._w_stage, self._w_term)
+
     def command(self, t_s: float, xi: np.ndarray) -> PilotCommand:
         self._history.append(np.asarray(xi, float).copy())
+        ahead, self._ahead = self._ahead, None
+        if ahead is not None:
+            k, t_ahead, cmd, w_before = ahead
+            if k == self._k and abs(t_ahead - t_s) <= 1e-6:  # telemetry times are whole ms
+                self._last = cmd
+                self._k += 1
+                return cmd
+            self.ocp.restore_iterate(w_before)  # computed for another instant: undone, solved below
         if self._last is None or self._k % self._hold_steps == 0:
             seen = self._history[0]  # oldest kept = reaction_delay ago (or the first state)
             self._last = self._solve(t_s, seen)
         self._k += 1
         return self._last
+
+    def prepare_next(self, t_next_s: float) -> None:
+        """Between steps: with a reaction delay the next command depends only on states already seen,
+        so it is computed now, exactly as :meth:`command` would (and used if the next state is for
+        ``t_next_s``); without one, the linearization and factorization are done now."""
+        if self._ahead is not None or not self._history:
+            return
+        if not (self._last is None or self._k % self._hold_steps == 0):
+            return  # the next command holds the sticks: nothing to compute
+        if self._delay_steps >= 1:
+            h = self._history
+            # history[0] after the next append: the next state pushes the oldest out once the deque is full
+            seen = h[1] if len(h) == h.maxlen else h[0]
+            w_before = self.ocp.iterate()
+            self._ahead = (self._k, float(t_next_s), self._solve(float(t_next_s), seen), w_before)
+        elif not self.ocp.prepared:
+            self._prepare()
 
 
 @dataclass(frozen=True)
@@ -333,3 +371,6 @@ class ReplayPilot:
     def command(self, t_s: float, xi: np.ndarray) -> PilotCommand:
         i = int(np.searchsorted(self._t, t_s, side="right")) - 1
         return self._cmds[max(i, 0)]
+
+    def prepare_next(self, t_next_s: float) -> None:
+        return None  # a table look-up: nothing to do ahead

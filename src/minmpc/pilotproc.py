@@ -88,13 +88,14 @@ def make_pilot(profile: str, replay: Path | None, scenario_path: Path, mapping: 
 
 class PilotBridge:
     def __init__(self, link: MavlinkUdp, pilot: Pilot, mapping: StickMapping, *, target_system: int = 1,
-                 lockstep: bool = False, rate_hz: float = 50.0) -> None:
+                 lockstep: bool = False, rate_hz: float = 50.0, step_s: float = OcpSettings().dt_s) -> None:
         self.link = link
         self.pilot = pilot
         self.mapping = mapping
         self.target = target_system
         self.lockstep = lockstep
         self.period_s = 1.0 / rate_hz
+        self.step_s = step_s  # lockstep: simulated time between two states (the controller period)
         self.sent = 0
         self.states = 0
         self.repeats = 0  # lockstep: repeated states answered with the stored MANUAL_CONTROL
@@ -121,6 +122,9 @@ class PilotBridge:
         self._answer = (t_s, msg)
         self.link.send(msg)
         self.sent += 1
+        if self.lockstep:
+            # the next state comes one controller period later; the service works meanwhile
+            self.pilot.prepare_next(t_s + self.step_s)
 
     def _answer_lockstep(self, t_s: float, xi: np.ndarray) -> None:
         if self._answer is not None and self._answer[0] == t_s:
