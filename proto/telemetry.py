@@ -32,6 +32,7 @@ from typing import Any
 
 import jsonschema
 
+from minmpc.proto import jsonwire
 from minmpc.proto.logschema import describe_error, non_finite_paths
 
 SCHEMA_VERSION = 1
@@ -181,12 +182,6 @@ validate = validate_payload
 # ------------------------------------------------------------------ encode/decode
 
 
-def _json_default(obj: Any) -> Any:
-    if hasattr(obj, "tolist"):  # numpy arrays and numpy scalars
-        return obj.tolist()
-    raise TypeError(f"{type(obj).__name__} is not JSON serializable")
-
-
 def message(topic: str, t_s: float, step: int, **fields: Any) -> dict[str, Any]:
     """Build a full payload dict: envelope (schema, version, t_s, step) + topic fields."""
     return {"schema": schema_name(topic), "version": SCHEMA_VERSION, "t_s": t_s, "step": step, **fields}
@@ -211,16 +206,14 @@ def encode(topic: str, payload: Mapping[str, Any], *, validate: bool = True) -> 
     if "schema" not in payload or "version" not in payload:
         msg = {"schema": name, "version": SCHEMA_VERSION, **payload}
     try:
-        text = json.dumps(msg, separators=(",", ":"), allow_nan=False, ensure_ascii=False, default=_json_default)
-    except ValueError:
-        errors: list[tuple[str, str]] = []
-        errors.extend(non_finite_paths(msg))
-        raise TelemetrySchemaError(topic, errors or [("", "not JSON serializable")]) from None
+        data = jsonwire.dumps(msg)
+    except jsonwire.NonFiniteError as e:
+        raise TelemetrySchemaError(topic, e.paths) from None
     except TypeError as e:
         raise TelemetrySchemaError(topic, [("", str(e))]) from None
     if validate:
-        validate_payload(topic, json.loads(text))
-    return text.encode("utf-8")
+        validate_payload(topic, json.loads(data))
+    return data
 
 
 def decode(topic: str, data: bytes | bytearray | memoryview | str | Any) -> dict[str, Any]:

@@ -38,13 +38,13 @@ from mcap.reader import NonSeekingReader, make_reader
 from mcap.records import Message
 from mcap.writer import CompressionType, Writer
 
+from minmpc.proto import jsonwire
 from minmpc.proto.logschema import (
     NO_OBSTACLES_CLEARANCE_M,
     SCHEMA_VERSION,
     STEP_SCHEMA_NAME,
     SUMMARY_SCHEMA_NAME,
     LogSchemaError,
-    non_finite_paths,
     schema_bytes,
     validate_step,
     validate_summary,
@@ -77,32 +77,11 @@ def _minmpc_version() -> str:
         return "unknown"
 
 
-def _json_default(obj: Any) -> Any:
-    """Let numpy arrays and scalars through ``json.dumps`` (no numpy import needed)."""
-    tolist = getattr(obj, "tolist", None)
-    if callable(tolist):
-        return tolist()
-    raise TypeError(f"object of type {type(obj).__name__} is not JSON serializable")
-
-
 def _encode(kind: str, msg: Mapping[str, Any]) -> bytes:
     try:
-        text = json.dumps(msg, separators=(",", ":"), allow_nan=False, default=_json_default)
-    except ValueError:  # NaN or inf somewhere: say where
-        bad = non_finite_paths(_plain(msg))
-        if bad:
-            raise LogSchemaError(kind, bad) from None
-        raise
-    return text.encode("utf-8")
-
-
-def _plain(obj: Any) -> Any:
-    if isinstance(obj, Mapping):
-        return {k: _plain(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_plain(v) for v in obj]
-    tolist = getattr(obj, "tolist", None)
-    return _plain(tolist()) if callable(tolist) else obj
+        return jsonwire.dumps(msg)
+    except jsonwire.NonFiniteError as exc:  # NaN or inf somewhere: say where
+        raise LogSchemaError(kind, exc.paths) from None
 
 
 def _time_ns(t_s: float) -> int:
