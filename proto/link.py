@@ -35,6 +35,12 @@ the socket buffer, which the kernel bounds).
 Only loopback hosts are accepted unless ``allow_remote=True`` is passed
 explicitly (docs/sitl.md explains when that is appropriate).
 
+:meth:`MavlinkUdp.batch` sends the frames of one instant as one datagram
+(several MAVLink frames back to back, as PX4 does; every MAVLink parser
+reads them in turn): one system call and one wake-up of the receiver instead
+of one per frame, which is most of what a frame costs on loopback.  A batch
+never exceeds :data:`MAX_BATCH_BYTES` (more frames start another datagram).
+
 MAVLink 2 signing is layered on by :class:`minmpc.service.signing.LinkSigning`
 (it replaces ``mav`` and sets ``peer_filter``); frames its policy refuses are
 counted here as ``signature`` rejections, not as bad frames.
@@ -43,6 +49,7 @@ counted here as ``signature`` rejections, not as bad frames.
 from __future__ import annotations
 
 import collections
+import contextlib
 import dataclasses
 import ipaddress
 import logging
@@ -51,6 +58,7 @@ import select
 import socket
 import time
 from dataclasses import dataclass
+from collections.abc import Iterator
 from typing import Callable
 
 from minmpc.proto import mavlink_minmpc as mavlink
@@ -68,6 +76,9 @@ PEER_TAKEOVER_S = 2.0
 """peer_mode "sticky": another address may become the peer after the peer was silent this long."""
 MAX_DATAGRAMS_PER_PUMP = 256
 """Datagrams read per receive call at most (bounded work under a flood)."""
+MAX_BATCH_BYTES = 1200
+"""A batched datagram stays below this: safely inside a 1280-byte IPv6 / typical 1500-byte Ethernet MTU
+for the day a link leaves loopback (a MAVLink 2 frame is at most 280 bytes)."""
 
 
 class LinkError(ValueError):
@@ -172,6 +183,7 @@ class MavlinkUdp:
         # udpin: only a message this accepts makes its sender the peer (None: any valid frame)
         self.peer_filter: Callable[[mavlink.MAVLink_message], bool] | None = None
         self._queue: collections.deque = collections.deque()
+        self._batch: bytearray | None = None  # inside batch(): the frames not sent yet
         self.closed = False
 
     @property
@@ -189,7 +201,31 @@ class MavlinkUdp:
             del self._peers[a]
         return [self.peer, *(a for a in self._peers if a != self.peer)]
 
+    @contextlib.contextmanager
+    def batch(self) -> Iterator[None]:
+        """Frames sent inside the ``with`` block leave as one datagram at its end (nested: the outermost)."""
+        if self._batch is not None:
+            yield
+            return
+        self._batch = bytearray()
+        try:
+            yield
+        finally:
+            data, self._batch = bytes(self._batch), None
+            if data:
+                self._sendto_peers(data)
+
     def _send_bytes(self, data: bytes) -> None:
+        b = self._batch
+        if b is None:
+            self._sendto_peers(data)
+            return
+        if b and len(b) + len(data) > MAX_BATCH_BYTES:
+            self._sendto_peers(bytes(b))
+            b.clear()
+        b += data
+
+    def _sendto_peers(self, data: bytes) -> None:
         for peer in self.peers():  # udpin with nobody talking to us yet: nothing to answer
             try:
                 self.sock.sendto(data, peer)

@@ -146,7 +146,7 @@ import numpy as np
 from minmpc import __version__
 from minmpc.pilot import StickInput, StickMapping
 from minmpc.proto import mavlink_minmpc as mavlink
-from minmpc.proto.frames import state_to_ned
+from minmpc.proto.frames import NedState, state_to_ned
 from minmpc.proto.link import MavlinkUdp
 from minmpc.proto.manual import InputStatus, decode_manual_control, decode_rc_override, neutral_sticks
 from minmpc.service.params import ParamSetResult, ParamStatus, ParamTable
@@ -155,7 +155,8 @@ from minmpc.service.signing import REASON_TEXT, LinkSigning
 log = logging.getLogger(__name__)
 
 __all__ = [
-    "ArmEvent", "GcsEvent", "GroundStationLink", "ManualInputEvent", "ParamChangedEvent", "STREAMED",
+    "ArmEvent", "GcsEvent", "GroundStationLink", "ManualInputEvent", "OTHER_STREAMS", "PILOT_STATE_STREAMS",
+    "ParamChangedEvent", "STREAMED",
     "decode_param_value", "encode_param_value", "firmware_version",
 ]
 
@@ -174,9 +175,10 @@ STREAMED: dict[int, tuple[str, float]] = {
     mavlink.MAVLINK_MSG_ID_SYS_STATUS: ("SYS_STATUS", 1.0),
 }
 
-_PILOT_STATE_IDS = frozenset({mavlink.MAVLINK_MSG_ID_ATTITUDE, mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
-                              mavlink.MAVLINK_MSG_ID_MINMPC_ROTOR_SPEED})
+PILOT_STATE_STREAMS = frozenset({mavlink.MAVLINK_MSG_ID_ATTITUDE, mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
+                                 mavlink.MAVLINK_MSG_ID_MINMPC_ROTOR_SPEED})
 """What a pilot bridge assembles its state from (minmpc.pilotproc.TelemetryAssembler)."""
+OTHER_STREAMS = frozenset(STREAMED) - PILOT_STATE_STREAMS
 
 CAPABILITIES = (mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
                 | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
@@ -788,7 +790,7 @@ class GroundStationLink:
 
     def publish(self, t_s: float, xi: np.ndarray, blend: Mapping, solver: Mapping, armed: bool, step: int, *,
                 tau_nm: np.ndarray | None = None, force_all: bool | None = None,
-                force_state: bool = False) -> list[str]:
+                force_state: bool = False, streams: frozenset[int] | None = None) -> list[str]:
         """Send the step's telemetry that is due; returns the names sent.
 
         ``xi`` the model state (16,) ENU/FLU (converted by ``frames.state_to_ned``);
@@ -816,7 +818,10 @@ class GroundStationLink:
         ``force_all`` sends every enabled stream now whatever its rate;
         ``force_state`` only the pilot's view of the state (ATTITUDE,
         LOCAL_POSITION_NED, MINMPC_ROTOR_SPEED), the others at their rates: a
-        lockstep pilot needs the state of every step, not the rest.
+        lockstep pilot needs the state of every step, not the rest.  ``streams``
+        (message ids, e.g. :data:`PILOT_STATE_STREAMS`) limits this call to those
+        streams: a lockstep service sends the pilot's state before the feedback
+        phase and the rest (:data:`OTHER_STREAMS`) once the command is out.
         """
         force = self.force_all if force_all is None else force_all
         self._armed = bool(armed)
@@ -826,7 +831,13 @@ class GroundStationLink:
         R = mavlink
         mav = self.link.mav
         sent: list[str] = []
-        ned = state_to_ned(xi)
+        ned_cache: list[NedState] = []
+
+        def ned() -> NedState:  # converted once, and only if a state stream is due
+            if not ned_cache:
+                ned_cache.append(state_to_ned(xi))
+            return ned_cache[0]
+
         t_ms = _uint(t_s * 1e3, 32)
         t_us = _uint(t_s * 1e6, 64)
         step = _uint(step, 32)
@@ -847,28 +858,33 @@ class GroundStationLink:
             total_us = prep_us + fb_us
 
         def emit(mid: int, build: Callable[[], object]) -> None:
-            if self._due(mid, t_s, force or (force_state and mid in _PILOT_STATE_IDS)):
+            if streams is not None and mid not in streams:
+                return
+            if self._due(mid, t_s, force or (force_state and mid in PILOT_STATE_STREAMS)):
                 self._stream_send(mid, build())
                 sent.append(STREAMED[mid][0])
 
-        emit(R.MAVLINK_MSG_ID_ATTITUDE, lambda: mav.attitude_encode(t_ms, *ned.euler_ned_rad, *ned.rate_frd_radps))
-        emit(R.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
-             lambda: mav.local_position_ned_encode(t_ms, *ned.pos_ned_m, *ned.vel_ned_mps))
-        tau = [math.nan] * 4 if tau_nm is None else [float(v) for v in np.asarray(tau_nm, float).reshape(4)]
-        emit(R.MAVLINK_MSG_ID_MINMPC_ROTOR_SPEED, lambda: mav.minmpc_rotor_speed_encode(t_us, ned.omega_khz, tau))
+        with self.link.batch():  # the step's streams leave as one datagram
+            emit(R.MAVLINK_MSG_ID_ATTITUDE,
+                 lambda: mav.attitude_encode(t_ms, *ned().euler_ned_rad, *ned().rate_frd_radps))
+            emit(R.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
+                 lambda: mav.local_position_ned_encode(t_ms, *ned().pos_ned_m, *ned().vel_ned_mps))
+            tau = [math.nan] * 4 if tau_nm is None else [float(v) for v in np.asarray(tau_nm, float).reshape(4)]
+            emit(R.MAVLINK_MSG_ID_MINMPC_ROTOR_SPEED,
+                 lambda: mav.minmpc_rotor_speed_encode(t_us, ned().omega_khz, tau))
 
-        def blend_msg():
-            lam = blend.get("lambda", blend.get("ph_lambda", blend.get("lam", math.nan)))
-            return mav.minmpc_blend_encode(t_us, step, float(lam), float(blend.get("d_res_m", math.nan)),
-                                           float(blend.get("d_max_m", math.nan)),
-                                           float(blend.get("d_sat_m", math.nan)))
+            def blend_msg():
+                lam = blend.get("lambda", blend.get("ph_lambda", blend.get("lam", math.nan)))
+                return mav.minmpc_blend_encode(t_us, step, float(lam), float(blend.get("d_res_m", math.nan)),
+                                               float(blend.get("d_max_m", math.nan)),
+                                               float(blend.get("d_sat_m", math.nan)))
 
-        emit(R.MAVLINK_MSG_ID_MINMPC_BLEND, blend_msg)
-        emit(R.MAVLINK_MSG_ID_MINMPC_SOLVER, lambda: mav.minmpc_solver_encode(
-            t_us, step, _uint(prep_us, 32), _uint(fb_us, 32), _uint(qp_code, 8),
-            _uint(float(solver.get("qp_iter", 0)), 8), _uint(self._last_failures, 32),
-            _uint(self._last_overruns, 32)))
-        emit(R.MAVLINK_MSG_ID_SYS_STATUS, lambda: self._sys_status(total_us))
+            emit(R.MAVLINK_MSG_ID_MINMPC_BLEND, blend_msg)
+            emit(R.MAVLINK_MSG_ID_MINMPC_SOLVER, lambda: mav.minmpc_solver_encode(
+                t_us, step, _uint(prep_us, 32), _uint(fb_us, 32), _uint(qp_code, 8),
+                _uint(float(solver.get("qp_iter", 0)), 8), _uint(self._last_failures, 32),
+                _uint(self._last_overruns, 32)))
+            emit(R.MAVLINK_MSG_ID_SYS_STATUS, lambda: self._sys_status(total_us))
         return sent
 
     def _sys_status(self, total_us: float):

@@ -460,8 +460,9 @@ class Simulator:
 
     def _send(self, msgs: list[mavlink.MAVLink_message]) -> None:
         assert self.link is not None
-        for m in msgs:
-            self.link.send(m)
+        with self.link.batch():  # one datagram per instant
+            for m in msgs:
+                self.link.send(m)
 
     def _publish(self) -> None:
         self._send(self.state_messages(self.sim_state))

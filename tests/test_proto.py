@@ -26,7 +26,7 @@ import pytest
 
 from minmpc.proto import mavlink_minmpc as mavlink
 from minmpc.proto import regen
-from minmpc.proto.link import LinkCounters, LinkError, LinkTimeout, LinkUrl, MavlinkUdp
+from minmpc.proto.link import MAX_BATCH_BYTES, LinkCounters, LinkError, LinkTimeout, LinkUrl, MavlinkUdp
 
 XML_DIR = regen.XML.parent
 
@@ -420,6 +420,31 @@ def test_recv_timeout_returns_none_within_bound(pair):
     assert srv.recv(0.2) is None
     dt = time.monotonic() - t0
     assert 0.19 <= dt < 0.2 + 0.3  # at least the timeout; 0.3 s slack for a loaded machine
+
+
+def test_a_batch_leaves_as_one_datagram_and_parses_frame_by_frame(pair):
+    """batch(): the frames of one instant in one datagram (fewer system calls and wake-ups); the receiver
+    gets every frame, in order; a batch larger than MAX_BATCH_BYTES is cut between frames."""
+    srv, cli = pair
+    cli.send(_heartbeat(cli))
+    assert srv.recv_match(("HEARTBEAT",), WAIT_S)
+    before = srv.counters.datagrams
+    with cli.batch():
+        with cli.batch():  # nested: still the outer batch
+            for i in range(3):
+                cli.send(cli.mav.attitude_encode(i, 0.1 * i, 0.0, 0.0, 0.0, 0.0, 0.0))
+        assert srv.recv(0.05) is None  # nothing left before the end of the outer block
+    got = [srv.recv_match(("ATTITUDE",), WAIT_S).time_boot_ms for _ in range(3)]
+    assert got == [0, 1, 2] and srv.counters.datagrams == before + 1
+    assert srv.counters.bad_frames == 0
+    frame = len(cli.mav.attitude_encode(0, 0, 0, 0, 0, 0, 0).pack(cli.mav))
+    n = MAX_BATCH_BYTES // frame + 2  # one frame more than fits, and one more
+    before = srv.counters.datagrams
+    with cli.batch():
+        for i in range(n):
+            cli.send(cli.mav.attitude_encode(100 + i, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+    got = [srv.recv_match(("ATTITUDE",), WAIT_S).time_boot_ms for _ in range(n)]
+    assert got == list(range(100, 100 + n)) and srv.counters.datagrams == before + 2
 
 
 def test_recv_match_raises_link_timeout_naming_the_type(pair):
