@@ -79,7 +79,8 @@ from minmpc.proto.link import MavlinkUdp
 from minmpc.proto.manual import neutral_sticks
 from minmpc.service.blender import PhBlender
 from minmpc.service.controller import MiSettings, MixedInitiativeController
-from minmpc.service.gcs import ArmEvent, GroundStationLink, ManualInputEvent, ParamChangedEvent
+from minmpc.service.gcs import (OTHER_STREAMS, PILOT_STATE_STREAMS, ArmEvent, GroundStationLink, ManualInputEvent,
+                                ParamChangedEvent)
 from minmpc.service.linkloss import SIM_STALE_S, PilotAuthority, SimLinkWatch
 from minmpc.service.mistep import BlendMode, MiStep
 from minmpc.service.params import ParamTable
@@ -218,7 +219,6 @@ class ControlService:
         self._last_rec: StepRecord | None = None
         self._summary = SummaryAccumulator(tube_radius_m=self.stepper.blender.settings.radius_m)
         self._overhead = TimingStats()  # per-step work besides the RTI (summary service_overhead_ms)
-        self._deferred: tuple | None = None  # lockstep: the last step's bookkeeping, done while the pilot computes
         self.stale_commands = 0
         self.pilot_timeouts = 0
         self.pilot_resends = 0
@@ -227,6 +227,7 @@ class ControlService:
         self._assembler = _StateAssembler()
         self._last_cmd: tuple[int, object] | None = None
         self._last_state_t: int | None = None
+        self._deferred: tuple | None = None  # lockstep: the last step's bookkeeping, done while the pilot answers
         self._writer: RunLogWriter | None = None
         self._warned_disarmed = False
         self.authority = PilotAuthority()
@@ -384,11 +385,10 @@ class ControlService:
 
             def publish_state() -> None:
                 self.gcs.publish(t_s, xi, self._blend_payload(), self._solver_payload(), self.armed,
-                                 self.steps, tau_nm=self._last_tau(), force_state=True)
+                                 self.steps, tau_nm=self._last_tau(), force_state=True,
+                                 streams=PILOT_STATE_STREAMS)
 
-            # The pilot gets the state first; the previous step's bookkeeping and this step's preparation
-            # run while it computes its answer (they do not depend on it).
-            publish_state()
+            publish_state()  # the pilot's view of the state first: it answers while we do the last step's books
             self._flush_deferred()
         if self._last_state_t is None:
             k0 = int(round(t_s / dt))
@@ -401,8 +401,7 @@ class ControlService:
                          "doubling every %d steps)",
                          t_s, np.array2string(held, precision=6, floatmode="fixed"),
                          self.takeover.settings.slew_nm_per_step, self.takeover.settings.doubling_steps)
-        if self._last_state_t is None or lockstep:  # (in real time the last step prepared this one)
-            prep_s += self._timed_prepare(t_s)
+            prep_s += self._timed_prepare(t_s)  # (otherwise the last step prepared this one)
         self._last_state_t = t_us
         if lockstep:
             t_w = time.perf_counter()
@@ -414,52 +413,58 @@ class ControlService:
         # input lost: the stale sticks are not used, hover-neutral ones stand in for them
         sticks = neutral_sticks(self.gcs.hover_thrust) if self.authority.input_lost else self.gcs.sticks()
         nu = self.mapping.to_command(sticks).nu_ref()
-        res, rec = self.stepper.feedback(t_s, xi, nu, lam_cap=cap, tau_box_nm=self.takeover.box())
+        res = self.stepper.command(xi, nu, lam_cap=cap, tau_box_nm=self.takeover.box())
+        tau = res.tau_nm
+        event = None
         if self.takeover.active:
             tau = self.takeover.clip(res.tau_nm)
-            if not np.array_equal(tau, res.tau_nm):
-                rec = dataclasses.replace(rec, tau_nm=tau)
             event = self.takeover.update(tau)
-            if event is not None:
-                log.info("takeover slew limit %s at t=%.3f s (%d steps on the limit so far)", event.value, t_s,
-                         self.takeover.limited_steps)
-        self._send_command(t_us, rec.tau_nm)
+        self._send_command(t_us, tau)
+        # The command is out: the bookkeeping and the next preparation run while the simulator steps.
+        if event is not None:
+            log.info("takeover slew limit %s at t=%.3f s (%d steps on the limit so far)", event.value, t_s,
+                     self.takeover.limited_steps)
         stale = (time.monotonic() - arrived) > dt and not lockstep
         if stale:
             self.stale_commands += 1
             log.warning("command for t=%.3f s left %.1f ms after its state", t_s,
                         1e3 * (time.monotonic() - arrived))
+        rec = self.stepper.record(t_s, xi, nu, res)
+        if tau is not res.tau_nm and not np.array_equal(tau, res.tau_nm):
+            rec = dataclasses.replace(rec, tau_nm=tau)
         k = self.steps
         self.steps += 1
         self._last_rec = rec
-        self._deferred = (k, rec, res, sticks, stale, self.stepper.reference_horizon)
+        # lockstep: the step's bookkeeping waits for the next state and runs while the pilot answers it
+        # (the preparation below runs while the simulator steps); in real time it runs now
+        self._deferred = (k, rec, res, sticks, stale, self.stepper.reference_horizon, xi, tau)
         if not lockstep:
             self._flush_deferred()
-            self.gcs.publish(t_s, xi, self._blend_payload(), self._solver_payload(), self.armed, k,
-                             tau_nm=res.tau_nm)
         self.stepper.advance()
         self._apply_params_if_changed()
-        if not lockstep:
-            prep_s += self._timed_prepare(t_s + dt)  # the next sample's preparation, before its state arrives
+        prep_s += self._timed_prepare(t_s + dt)  # the next sample's preparation, before its state arrives
         busy = time.perf_counter() - t_busy - wait_s
         self._overhead.add(max(busy - prep_s - res.feedback_s, 0.0))
+
+    def _flush_deferred(self) -> None:
+        """The bookkeeping of the last step: summary, step log, Zenoh telemetry, the other GCS streams."""
+        if self._deferred is None:
+            return
+        k, rec, res, sticks, stale, href, xi, tau = self._deferred
+        self._deferred = None
+        self._summary.add(rec)
+        if self._writer is not None:
+            self._writer.write_step(step_message(k, rec))
+        self._publish_telemetry(k, rec, res, sticks, stale, href)
+        # (lockstep: the pilot's state streams went out before the feedback phase)
+        self.gcs.publish(rec.t_s, xi, self._blend_payload(rec), self._solver_payload(rec), self.armed, k,
+                         tau_nm=tau, streams=OTHER_STREAMS if self.settings.lockstep_pilot else None)
 
     def _timed_prepare(self, t_s: float) -> float:
         """The preparation phase for the sample at ``t_s``; returns its wall time (s)."""
         t0 = time.perf_counter()
         self.stepper.prepare(t_s)
         return time.perf_counter() - t0
-
-    def _flush_deferred(self) -> None:
-        """The bookkeeping of the last step: summary, step log, Zenoh telemetry."""
-        if self._deferred is None:
-            return
-        k, rec, res, sticks, stale, href = self._deferred
-        self._deferred = None
-        self._summary.add(rec)
-        if self._writer is not None:
-            self._writer.write_step(step_message(k, rec))
-        self._publish_telemetry(k, rec, res, sticks, stale, href)
 
     def _warm_up(self) -> None:
         """One throwaway RTI step at hover before the loop: the QP solver's first call allocates its
@@ -483,14 +488,14 @@ class ControlService:
             return self._last_rec.tau_nm
         return np.full(4, self.model.params.tau_hover_nm)
 
-    def _blend_payload(self) -> dict:
-        r = self._last_rec
+    def _blend_payload(self, rec: StepRecord | None = None) -> dict:
+        r = self._last_rec if rec is None else rec
         if r is None:
             return {"lambda": self.params.get("MI_LAMBDA0"), "d_res_m": 0.0, "d_max_m": 0.0, "d_sat_m": 0.0}
         return {"lambda": r.lam, "d_res_m": r.d_res_m, "d_max_m": r.d_max_m, "d_sat_m": r.d_sat_m}
 
-    def _solver_payload(self) -> dict:
-        r = self._last_rec
+    def _solver_payload(self, rec: StepRecord | None = None) -> dict:
+        r = self._last_rec if rec is None else rec
         if r is None:
             return {"prep_us": 0, "feedback_us": 0, "total_us": 0, "qp_status": "ok", "qp_iter": 0,
                     "failures": 0, "overruns": 0}
