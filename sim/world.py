@@ -58,6 +58,28 @@ def _box_sdf(pts: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     return outside + inside
 
 
+def _cylinder_sdf(pts: np.ndarray, cx: np.ndarray, cy: np.ndarray, zc: np.ndarray, h: np.ndarray,
+                  r: np.ndarray) -> np.ndarray:
+    """Exact signed distance of points (..., 3) to k solid vertical cylinders: (..., k).
+
+    Axis (cx, cy), mid-height zc, half-height h, radius r, each (k,).  The 2-D box
+    distance in the (ρ, z) half-plane through the axis (exact for a solid of revolution).
+    """
+    q = pts[..., None, :]
+    d_r = np.hypot(q[..., 0] - cx, q[..., 1] - cy) - r
+    d_z = np.abs(q[..., 2] - zc) - h
+    outside = np.hypot(np.maximum(d_r, 0.0), np.maximum(d_z, 0.0))
+    inside = np.minimum(np.maximum(d_r, d_z), 0.0)
+    return outside + inside
+
+
+def _cylinder_params(cyls: list["Cylinder"]) -> tuple[np.ndarray, ...]:
+    """(cx, cy, zc, h, r), each (k,), of :func:`_cylinder_sdf` for the cylinders ``cyls``."""
+    return (np.array([c.center_xy_m[0] for c in cyls]), np.array([c.center_xy_m[1] for c in cyls]),
+            np.array([0.5 * (c.z_min_m + c.z_max_m) for c in cyls]),
+            np.array([0.5 * (c.z_max_m - c.z_min_m) for c in cyls]), np.array([c.radius_m for c in cyls]))
+
+
 @dataclass(frozen=True)
 class Cylinder:
     """Solid vertical cylinder: axis through ``center_xy_m`` (m), ``radius_m`` > 0,
@@ -82,16 +104,7 @@ class Cylinder:
 
     def signed_distance_m(self, p: np.ndarray) -> float | np.ndarray:
         """Exact Euclidean signed distance (m) of points (..., 3) to the solid; < 0 inside."""
-        pts = _points(p)
-        cx, cy = self.center_xy_m
-        zc = 0.5 * (self.z_min_m + self.z_max_m)
-        h = 0.5 * (self.z_max_m - self.z_min_m)
-        # 2-D box distance in the (ρ, z) half-plane through the axis (exact for a solid of revolution).
-        d_r = np.hypot(pts[..., 0] - cx, pts[..., 1] - cy) - self.radius_m
-        d_z = np.abs(pts[..., 2] - zc) - h
-        outside = np.hypot(np.maximum(d_r, 0.0), np.maximum(d_z, 0.0))
-        inside = np.minimum(np.maximum(d_r, d_z), 0.0)
-        return _out(outside + inside)
+        return _out(_cylinder_sdf(_points(p), *_cylinder_params([self]))[..., 0])
 
 
 def _set_corners(obj: object, owner: str) -> None:
@@ -178,13 +191,23 @@ class World:
         if not (_finite(self.vehicle_radius_m) and self.vehicle_radius_m >= 0):
             raise ValueError(f"World.vehicle_radius_m must be a finite number >= 0, got {self.vehicle_radius_m!r}")
         object.__setattr__(self, "vehicle_radius_m", float(self.vehicle_radius_m))
+        # All cylinders, and all boxes, in one vectorized evaluation each (a check runs every step).
+        cyl = [i for i, ob in enumerate(self.obstacles) if isinstance(ob, Cylinder)]
+        box = [i for i, ob in enumerate(self.obstacles) if isinstance(ob, Box)]
+        object.__setattr__(self, "_cyl_index", np.array(cyl, dtype=int))
+        object.__setattr__(self, "_cyl_params", _cylinder_params([self.obstacles[i] for i in cyl]))
+        object.__setattr__(self, "_box_index", np.array(box, dtype=int))
+        object.__setattr__(self, "_box_lo", np.array([self.obstacles[i].min_m for i in box]).reshape(-1, 3))
+        object.__setattr__(self, "_box_hi", np.array([self.obstacles[i].max_m for i in box]).reshape(-1, 3))
 
     def obstacle_clearances_m(self, p: np.ndarray) -> np.ndarray:
         """Per-obstacle clearance (signed distance minus vehicle radius), m; shape (..., n_obstacles)."""
         pts = _points(p)
-        if not self.obstacles:
-            return np.zeros(pts.shape[:-1] + (0,))
-        d = np.stack([np.asarray(ob.signed_distance_m(pts), dtype=float) for ob in self.obstacles], axis=-1)
+        d = np.empty(pts.shape[:-1] + (len(self.obstacles),))
+        if self._cyl_index.size:
+            d[..., self._cyl_index] = _cylinder_sdf(pts, *self._cyl_params)
+        if self._box_index.size:
+            d[..., self._box_index] = _box_sdf(pts[..., None, :], self._box_lo, self._box_hi)
         return d - self.vehicle_radius_m
 
     def clearance_m(self, p: np.ndarray) -> float | np.ndarray:
