@@ -219,6 +219,7 @@ class ControlService:
         self._last_rec: StepRecord | None = None
         self._summary = SummaryAccumulator(tube_radius_m=self.stepper.blender.settings.radius_m)
         self._overhead = TimingStats()  # per-step work besides the RTI (summary service_overhead_ms)
+        self._overhead_cpu = TimingStats()  # the same in this thread's CPU time (service_overhead_cpu_ms)
         self.stale_commands = 0
         self.pilot_timeouts = 0
         self.pilot_resends = 0
@@ -376,7 +377,9 @@ class ControlService:
             return
         arrived = time.monotonic()
         t_busy = time.perf_counter()
+        cpu_busy = time.thread_time()
         wait_s = prep_s = 0.0
+        cpu_rti = 0.0  # thread CPU of the wait, the preparations and the feedback phase (not overhead)
         t_s = t_us * 1e-6
         dt = self.stepper.dt_s
         lockstep = self.settings.lockstep_pilot
@@ -401,19 +404,24 @@ class ControlService:
                          "doubling every %d steps)",
                          t_s, np.array2string(held, precision=6, floatmode="fixed"),
                          self.takeover.settings.slew_nm_per_step, self.takeover.settings.doubling_steps)
+            c0 = time.thread_time()
             prep_s += self._timed_prepare(t_s)  # (otherwise the last step prepared this one)
+            cpu_rti += time.thread_time() - c0
         self._last_state_t = t_us
         if lockstep:
-            t_w = time.perf_counter()
+            t_w, c0 = time.perf_counter(), time.thread_time()
             got = self._wait_pilot_input(publish_state)
             wait_s = time.perf_counter() - t_w
+            cpu_rti += time.thread_time() - c0
             if got:
                 self._input_sim_t = t_s
         cap = self._pilot_authority(t_s)
         # input lost: the stale sticks are not used, hover-neutral ones stand in for them
         sticks = neutral_sticks(self.gcs.hover_thrust) if self.authority.input_lost else self.gcs.sticks()
         nu = self.mapping.to_command(sticks).nu_ref()
+        c0 = time.thread_time()
         res = self.stepper.command(xi, nu, lam_cap=cap, tau_box_nm=self.takeover.box())
+        cpu_rti += time.thread_time() - c0
         tau = res.tau_nm
         event = None
         if self.takeover.active:
@@ -442,9 +450,12 @@ class ControlService:
             self._flush_deferred()
         self.stepper.advance()
         self._apply_params_if_changed()
+        c0 = time.thread_time()
         prep_s += self._timed_prepare(t_s + dt)  # the next sample's preparation, before its state arrives
+        cpu_end = time.thread_time()
         busy = time.perf_counter() - t_busy - wait_s
         self._overhead.add(max(busy - prep_s - res.feedback_s, 0.0))
+        self._overhead_cpu.add(max(cpu_end - cpu_busy - cpu_rti - (cpu_end - c0), 0.0))
 
     def _flush_deferred(self) -> None:
         """The bookkeeping of the last step: summary, step log, Zenoh telemetry, the other GCS streams."""
@@ -671,6 +682,7 @@ class ControlService:
                                            mode="sitl", blend=self.stepper.mode.blend, wall_s=wall_s)
             summary["outcome"] = self.outcome
             summary["service_overhead_ms"] = self._overhead.stats_ms()
+            summary["service_overhead_cpu_ms"] = self._overhead_cpu.stats_ms()
         if self._writer is not None:
             if summary is not None:
                 self._writer.write_summary(summary)

@@ -81,7 +81,8 @@ def test_service_bench_probes_a_real_service(tmp_path):
     assert p.returncode == 0, p.stderr
     r = json.loads(p.stdout)
     assert r["steps"] == 120
-    for key in ("manual_control_to_command_ms", "service_overhead_ms", "service_rti_ms", "service_feedback_ms"):
+    for key in ("manual_control_to_command_ms", "service_overhead_ms", "service_overhead_cpu_ms", "service_rti_ms",
+                "service_feedback_ms"):
         v = r[key]
         assert 0 < v["median"] <= v["p90"] <= v["p99"] <= v["max"], key
     # the latency contains the service's feedback phase, so it cannot be shorter than its median

@@ -99,6 +99,7 @@ def run_service_bench(steps: int = 1333, scenario: Path | None = None, zenoh: bo
     return {"steps": len(lat), "scenario": sc.name,
             "manual_control_to_command_ms": percentile_stats(lat),
             "service_overhead_ms": summary["service_overhead_ms"],
+            "service_overhead_cpu_ms": summary["service_overhead_cpu_ms"],
             "service_rti_ms": summary["rti_ms"],
             "service_feedback_ms": summary["feedback_ms"],
             "service_qp_iter": summary["qp_iter"],
@@ -171,7 +172,8 @@ def _probe(sim: MavlinkUdp, gcs: MavlinkUdp, model: QuadrotorModel, sc, steps: i
 
 def format_report(r: dict) -> str:
     lines = [f"service probe: {r['steps']} lockstep steps of {r['scenario']} (ms)"]
-    for key in ("manual_control_to_command_ms", "service_overhead_ms", "service_rti_ms", "service_feedback_ms"):
+    for key in ("manual_control_to_command_ms", "service_overhead_ms", "service_overhead_cpu_ms", "service_rti_ms",
+                "service_feedback_ms"):
         v = r[key]
         lines.append(f"  {key:30s} median {v['median']:.3f}  p90 {v['p90']:.3f}  p99 {v['p99']:.3f}  "
                      f"max {v['max']:.3f}")
