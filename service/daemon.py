@@ -79,8 +79,7 @@ from minmpc.proto.link import MavlinkUdp
 from minmpc.proto.manual import neutral_sticks
 from minmpc.service.blender import PhBlender
 from minmpc.service.controller import MiSettings, MixedInitiativeController
-from minmpc.service.gcs import (OTHER_STREAMS, PILOT_STATE_STREAMS, ArmEvent, GroundStationLink, ManualInputEvent,
-                                ParamChangedEvent)
+from minmpc.service.gcs import PILOT_STATE_STREAMS, ArmEvent, GroundStationLink, ManualInputEvent, ParamChangedEvent
 from minmpc.service.linkloss import SIM_STALE_S, PilotAuthority, SimLinkWatch
 from minmpc.service.mistep import BlendMode, MiStep
 from minmpc.service.params import ParamTable
@@ -386,12 +385,14 @@ class ControlService:
         if lockstep:
             self._handle_gcs_events(self.gcs.poll(0.0))  # inputs of earlier steps are not this step's
 
-            def publish_state() -> None:
+            def publish_state(streams: frozenset[int] | None = PILOT_STATE_STREAMS) -> None:
                 self.gcs.publish(t_s, xi, self._blend_payload(), self._solver_payload(), self.armed,
-                                 self.steps, tau_nm=self._last_tau(), force_state=True,
-                                 streams=PILOT_STATE_STREAMS)
+                                 self.steps, tau_nm=self._last_tau(), force_state=True, streams=streams)
 
-            publish_state()  # the pilot's view of the state first: it answers while we do the last step's books
+            # The pilot's view of the state first, with the other streams (BLEND/SOLVER of the last step)
+            # in the same datagram; the pilot answers while we do the last step's books.  (A resend below
+            # repeats the state only.)
+            publish_state(None)
             self._flush_deferred()
         if self._last_state_t is None:
             k0 = int(round(t_s / dt))
@@ -458,7 +459,7 @@ class ControlService:
         self._overhead_cpu.add(max(cpu_end - cpu_busy - cpu_rti - (cpu_end - c0), 0.0))
 
     def _flush_deferred(self) -> None:
-        """The bookkeeping of the last step: summary, step log, Zenoh telemetry, the other GCS streams."""
+        """The bookkeeping of the last step: summary, step log, Zenoh telemetry (real time: the GCS streams)."""
         if self._deferred is None:
             return
         k, rec, res, sticks, stale, href, xi, tau = self._deferred
@@ -467,9 +468,9 @@ class ControlService:
         if self._writer is not None:
             self._writer.write_step(step_message(k, rec))
         self._publish_telemetry(k, rec, res, sticks, stale, href)
-        # (lockstep: the pilot's state streams went out before the feedback phase)
-        self.gcs.publish(rec.t_s, xi, self._blend_payload(rec), self._solver_payload(rec), self.armed, k,
-                         tau_nm=tau, streams=OTHER_STREAMS if self.settings.lockstep_pilot else None)
+        if not self.settings.lockstep_pilot:  # (lockstep: they go out with the next state)
+            self.gcs.publish(rec.t_s, xi, self._blend_payload(rec), self._solver_payload(rec), self.armed, k,
+                             tau_nm=tau)
 
     def _timed_prepare(self, t_s: float) -> float:
         """The preparation phase for the sample at ``t_s``; returns its wall time (s)."""
@@ -581,25 +582,26 @@ class ControlService:
         if self.telemetry is None:
             return
         base = {"t_s": rec.t_s, "step": k}
-        xi = rec.xi
-        tel = self.telemetry
-        tel.publish("state", {**base, "pos_m": xi[0:3].tolist(), "euler_rad": xi[3:6].tolist(),
-                              "vel_body_mps": xi[6:9].tolist(), "rate_body_radps": xi[9:12].tolist(),
-                              "omega_khz": xi[12:16].tolist()})
-        tel.publish("pilot", {**base, "roll_rad": float(rec.pilot_nu[0]), "pitch_rad": float(rec.pilot_nu[1]),
-                              "omega_khz": float(rec.pilot_nu[2]),
-                              "sticks": {"roll": sticks.roll, "pitch": sticks.pitch, "thrust": sticks.thrust},
-                              "input_age_s": (None if math.isinf(self.gcs.input_age_s())
-                                              else float(self.gcs.input_age_s()))})
-        tel.publish("command", {**base, "tau_nm": rec.tau_nm.tolist(), "mi_roll_rad": float(rec.mi_stage1[0]),
-                                "mi_pitch_rad": float(rec.mi_stage1[1]), "mi_omega_khz": rec.mi_stage1[2:].tolist(),
-                                "stale_state": bool(stale)})
-        tel.publish("blend", {**base, "lambda": rec.lam, "d_res_m": rec.d_res_m, "d_max_m": rec.d_max_m,
-                              "d_sat_m": rec.d_sat_m})
-        tel.publish("solver", {**base, **self._solver_payload()})
-        tel.publish("prediction", {**base, "pos_m": res.x_pred[:, 0:3].tolist()})
+        xi = rec.xi  # arrays go as they are (jsonwire encodes NumPy); none of them is written to again
+        age = self.gcs.input_age_s()
+        topics = [
+            ("state", {**base, "pos_m": xi[0:3], "euler_rad": xi[3:6], "vel_body_mps": xi[6:9],
+                       "rate_body_radps": xi[9:12], "omega_khz": xi[12:16]}),
+            ("pilot", {**base, "roll_rad": float(rec.pilot_nu[0]), "pitch_rad": float(rec.pilot_nu[1]),
+                       "omega_khz": float(rec.pilot_nu[2]),
+                       "sticks": {"roll": sticks.roll, "pitch": sticks.pitch, "thrust": sticks.thrust},
+                       "input_age_s": None if math.isinf(age) else float(age)}),
+            ("command", {**base, "tau_nm": rec.tau_nm, "mi_roll_rad": float(rec.mi_stage1[0]),
+                         "mi_pitch_rad": float(rec.mi_stage1[1]), "mi_omega_khz": rec.mi_stage1[2:],
+                         "stale_state": bool(stale)}),
+            ("blend", {**base, "lambda": rec.lam, "d_res_m": rec.d_res_m, "d_max_m": rec.d_max_m,
+                       "d_sat_m": rec.d_sat_m}),
+            ("solver", {**base, **self._solver_payload(rec)}),
+            ("prediction", {**base, "pos_m": np.ascontiguousarray(res.x_pred[:, 0:3])}),
+        ]
         if href is not None:
-            tel.publish("reference", {**base, "pos_m": href.tolist()})
+            topics.append(("reference", {**base, "pos_m": href}))
+        self.telemetry.publish_many(topics)  # one hand-off to the drain thread for the step
 
     def run(self) -> int:
         s = self.settings

@@ -155,7 +155,7 @@ from minmpc.service.signing import REASON_TEXT, LinkSigning
 log = logging.getLogger(__name__)
 
 __all__ = [
-    "ArmEvent", "GcsEvent", "GroundStationLink", "ManualInputEvent", "OTHER_STREAMS", "PILOT_STATE_STREAMS",
+    "ArmEvent", "GcsEvent", "GroundStationLink", "ManualInputEvent", "PILOT_STATE_STREAMS",
     "ParamChangedEvent", "STREAMED",
     "decode_param_value", "encode_param_value", "firmware_version",
 ]
@@ -178,7 +178,6 @@ STREAMED: dict[int, tuple[str, float]] = {
 PILOT_STATE_STREAMS = frozenset({mavlink.MAVLINK_MSG_ID_ATTITUDE, mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
                                  mavlink.MAVLINK_MSG_ID_MINMPC_ROTOR_SPEED})
 """What a pilot bridge assembles its state from (minmpc.pilotproc.TelemetryAssembler)."""
-OTHER_STREAMS = frozenset(STREAMED) - PILOT_STATE_STREAMS
 
 CAPABILITIES = (mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
                 | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
@@ -820,8 +819,8 @@ class GroundStationLink:
         LOCAL_POSITION_NED, MINMPC_ROTOR_SPEED), the others at their rates: a
         lockstep pilot needs the state of every step, not the rest.  ``streams``
         (message ids, e.g. :data:`PILOT_STATE_STREAMS`) limits this call to those
-        streams: a lockstep service sends the pilot's state before the feedback
-        phase and the rest (:data:`OTHER_STREAMS`) once the command is out.
+        streams: a lockstep service re-sending a state to its pilot repeats only
+        the pilot's state.
         """
         force = self.force_all if force_all is None else force_all
         self._armed = bool(armed)

@@ -336,6 +336,30 @@ class TelemetryPublisher:
             self._cond.notify()
         return not full
 
+    def publish_many(self, items: Iterable[tuple[str, Mapping[str, Any]]]) -> int:
+        """Queue several (topic, payload) at once — one lock and one wake-up of the drain thread for a
+        step's topics, instead of one per topic; never blocks.  Returns how many were dropped (older
+        messages pushed out to make room, or all of them if the publisher is closed).  Raises
+        ValueError for an unknown topic before queueing any."""
+        items = list(items)
+        for topic, _ in items:
+            if topic not in self._dropped:
+                raise ValueError(f"unknown telemetry topic {topic!r}, expected one of {', '.join(TOPICS)}")
+        dropped = 0
+        with self._cond:
+            if self._closing:
+                for topic, _ in items:
+                    self._dropped[topic] += 1
+                return len(items)
+            for item in items:
+                if len(self._queue) >= self._maxsize:
+                    old_topic, _ = self._queue.popleft()
+                    self._dropped[old_topic] += 1
+                    dropped += 1
+                self._queue.append(item)
+            self._cond.notify()
+        return dropped
+
     # -- drain thread
     def _put(self, topic: str, data: bytes) -> None:
         self._publishers[topic].put(data)

@@ -539,9 +539,10 @@ def test_publish_cost_without_subscriber():
     assert st["errors"]["state"] == 0 and st["queued"] == 0
 
 
-def test_full_queue_drops_oldest_and_counts(monkeypatch):
-    port = free_port()
-    pub = TelemetryPublisher(local_config(port), VEHICLE, queue_size=8)
+def _stuck_publisher(monkeypatch, queue_size: int = 8):
+    """A publisher whose drain thread blocks in put until ``release`` is set; ``put_steps`` records
+    (topic, step) of every put, ``entered`` is set by the first."""
+    pub = TelemetryPublisher(local_config(free_port()), VEHICLE, queue_size=queue_size)
     entered, release = threading.Event(), threading.Event()
     put_steps: list[tuple[str, int]] = []
 
@@ -551,6 +552,11 @@ def test_full_queue_drops_oldest_and_counts(monkeypatch):
         release.wait(10.0)
 
     monkeypatch.setattr(pub, "_put", slow_put)
+    return pub, put_steps, entered, release
+
+
+def test_full_queue_drops_oldest_and_counts(monkeypatch):
+    pub, put_steps, entered, release = _stuck_publisher(monkeypatch)
     try:
         assert pub.publish("blend", sample_payload("blend", 0))
         assert entered.wait(5.0)  # the drain thread is now stuck in put with message 0
@@ -571,6 +577,28 @@ def test_full_queue_drops_oldest_and_counts(monkeypatch):
     st = pub.stats()
     assert put_steps == [("blend", 0)] + [("blend", k) for k in range(13, 21)]  # the oldest were dropped
     assert st["published"]["blend"] == 9 and st["queued"] == 0
+
+
+def test_publish_many_queues_in_order_drops_the_oldest_and_refuses_unknown_topics(monkeypatch):
+    """A step's topics in one hand-off: same order and drop rule as one publish() per topic."""
+    pub, put_steps, entered, release = _stuck_publisher(monkeypatch)
+    try:
+        assert pub.publish_many([("blend", sample_payload("blend", 0))]) == 0
+        assert entered.wait(5.0)  # the drain thread is stuck in put with message 0
+        batch = [("solver" if k % 2 else "state", sample_payload("solver" if k % 2 else "state", k))
+                 for k in range(1, 11)]
+        assert pub.publish_many(batch) == 2  # 10 into a queue of 8: the two oldest go
+        with pytest.raises(ValueError, match="unknown telemetry topic 'nope'"):
+            pub.publish_many([("state", sample_payload("state", 99)), ("nope", {})])
+        st = pub.stats()
+        assert st["queued"] == 8  # nothing of the refused batch was queued
+        assert st["dropped"] == {**dict.fromkeys(T.TOPICS, 0), "solver": 1, "state": 1}
+    finally:
+        release.set()
+        pub.close()
+    assert put_steps == [("blend", 0)] + [(t, p["step"]) for t, p in batch[2:]]
+    assert pub.publish_many([("state", sample_payload("state", 100))]) == 1  # closed: dropped and counted
+    assert pub.stats()["dropped"]["state"] == 2
 
 
 def test_close_is_bounded_when_put_hangs(monkeypatch):
