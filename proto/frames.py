@@ -143,8 +143,17 @@ class NedState:
 
     @property
     def vel_ned_mps(self) -> tuple[float, float, float]:
-        v = rotation_from_quat(self.q_ned_frd) @ np.asarray(self.vel_frd_mps)
-        return float(v[0]), float(v[1]), float(v[2])
+        """The body velocity rotated into NED by ``q_ned_frd`` (scalar arithmetic: every step needs it)."""
+        w, x, y, z = (float(v) for v in self.q_ned_frd)
+        n = math.sqrt(w * w + x * x + y * y + z * z)
+        if not (math.isfinite(n) and n > 1e-6):
+            raise ValueError(f"quaternion must be finite and non-zero, got {self.q_ned_frd!r}")
+        w, x, y, z = w / n, x / n, y / n, z / n
+        a, b, c = (float(v) for v in self.vel_frd_mps)
+        # the rows of rotation_from_quat times (a, b, c)
+        return ((1 - 2 * (y * y + z * z)) * a + 2 * (x * y - w * z) * b + 2 * (x * z + w * y) * c,
+                2 * (x * y + w * z) * a + (1 - 2 * (x * x + z * z)) * b + 2 * (y * z - w * x) * c,
+                2 * (x * z - w * y) * a + 2 * (y * z + w * x) * b + (1 - 2 * (x * x + y * y)) * c)
 
 
 def _t3(v: np.ndarray) -> tuple[float, float, float]:
@@ -152,7 +161,34 @@ def _t3(v: np.ndarray) -> tuple[float, float, float]:
 
 
 def state_to_ned(xi: np.ndarray) -> NedState:
-    """ξ (16,) in ENU/FLU -> :class:`NedState`."""
+    """ξ (16,) in ENU/FLU -> :class:`NedState`.
+
+    The closed forms of the module docstring, in scalar arithmetic (2 µs; the service converts
+    the state every step): roll_ned = φ, pitch_ned = −θ, yaw_ned = π/2 − ψ (wrapped), the
+    quaternion from those angles.  Within 1e-6 of gimbal lock (cos θ) the matrix composition
+    T_NED_ENU · R · T_FLU_FRD decides (:func:`state_to_ned_by_matrices`, which the tests hold
+    this against).
+    """
+    xi = np.asarray(xi, float)
+    if xi.shape != (NX,):
+        raise ValueError(f"state must have shape ({NX},), got {xi.shape}")
+    x, y, z, phi, theta, psi, vx, vy, vz, wx, wy, wz, o1, o2, o3, o4 = xi.tolist()
+    if not (math.cos(theta) >= 1e-6):  # (also NaN) the angles are not the closed forms' any more
+        return state_to_ned_by_matrices(xi)
+    roll, pitch, yaw = _wrap(phi), -theta, _wrap(0.5 * math.pi - psi)
+    cr, sr = math.cos(0.5 * roll), math.sin(0.5 * roll)
+    cp, sp = math.cos(0.5 * pitch), math.sin(0.5 * pitch)
+    cy, sy = math.cos(0.5 * yaw), math.sin(0.5 * yaw)
+    q = (cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy, cr * sp * cy + sr * cp * sy,
+         cr * cp * sy - sr * sp * cy)  # q_z(yaw) q_y(pitch) q_x(roll), |q| = 1
+    if q[0] < 0:
+        q = (-q[0], -q[1], -q[2], -q[3])
+    return NedState(pos_ned_m=(y, x, -z), q_ned_frd=q, euler_ned_rad=(roll, pitch, yaw),
+                    vel_frd_mps=(vx, -vy, -vz), rate_frd_radps=(wx, -wy, -wz), omega_khz=(o1, o2, o3, o4))
+
+
+def state_to_ned_by_matrices(xi: np.ndarray) -> NedState:
+    """:func:`state_to_ned` by composing the rotation matrices (any attitude, gimbal lock included)."""
     xi = np.asarray(xi, float)
     if xi.shape != (NX,):
         raise ValueError(f"state must have shape ({NX},), got {xi.shape}")
@@ -184,8 +220,8 @@ def ned_to_state(s: NedState) -> np.ndarray:
 __all__ = [
     "NedState", "T_ENU_NED", "T_FLU_FRD", "T_FRD_FLU", "T_NED_ENU", "euler_enu_flu_to_ned_frd",
     "euler_ned_frd_to_enu_flu", "euler_zyx", "ned_to_state", "pos_enu_to_ned", "pos_ned_to_enu",
-    "quat_from_rotation", "rotation_from_quat", "rotation_zyx", "state_from_telemetry", "state_to_ned", "vec_flu_to_frd",
-    "vec_frd_to_flu",
+    "quat_from_rotation", "rotation_from_quat", "rotation_zyx", "state_from_telemetry", "state_to_ned",
+    "state_to_ned_by_matrices", "vec_flu_to_frd", "vec_frd_to_flu",
 ]
 
 

@@ -33,6 +33,7 @@ from minmpc.proto.frames import (
     rotation_from_quat,
     rotation_zyx,
     state_to_ned,
+    state_to_ned_by_matrices,
     vec_flu_to_frd,
     vec_frd_to_flu,
 )
@@ -188,6 +189,35 @@ def test_state_to_ned_known_state():
     assert s.rate_frd_radps == (0.1, -0.2, -0.3)  # (p, q, r)_frd = (ωx, −ωy, −ωz)
     assert s.omega_khz == (0.06, 0.061, 0.062, 0.063)
     assert all(type(v) is float for v in s.pos_ned_m + s.q_ned_frd + s.vel_frd_mps + s.omega_khz)
+
+
+def test_closed_forms_equal_the_matrix_composition():
+    """state_to_ned's scalar closed forms against T_NED_ENU · R · T_FLU_FRD, 20,000 random states with
+    angles beyond ±π (wrapping) and pitch up to 1e-5 rad short of ±π/2.  Same rotation by two
+    routes of ~20 operations each on O(1) numbers: 1e-12 for the quaternion and the angles (mod 2π);
+    positions, body vectors and rotor speeds are sign changes and swaps, so exactly equal."""
+    rng = np.random.default_rng(11)
+    worst_q = worst_e = 0.0
+    for _ in range(20_000):
+        xi = rng.normal(size=16)
+        xi[3], xi[4], xi[5] = rng.uniform(-4, 4), rng.uniform(-1.0, 1.0) * (math.pi / 2 - 1e-5), rng.uniform(-7, 7)
+        a, b = state_to_ned(xi), state_to_ned_by_matrices(xi)
+        worst_q = max(worst_q, float(np.max(np.abs(np.subtract(a.q_ned_frd, b.q_ned_frd)))))
+        de = np.remainder(np.subtract(a.euler_ned_rad, b.euler_ned_rad) + math.pi, 2 * math.pi) - math.pi
+        worst_e = max(worst_e, float(np.max(np.abs(de))))
+        assert (a.pos_ned_m, a.vel_frd_mps, a.rate_frd_radps, a.omega_khz) == \
+            (b.pos_ned_m, b.vel_frd_mps, b.rate_frd_radps, b.omega_khz)
+        assert all(-math.pi < v <= math.pi for v in a.euler_ned_rad) and a.q_ned_frd[0] >= 0
+    print(f"closed forms vs matrices: quaternion {worst_q:.1e}, angles {worst_e:.1e}")
+    assert worst_q < 1e-12 and worst_e < 1e-12
+
+
+@pytest.mark.parametrize("theta", [math.pi / 2, -math.pi / 2 + 1e-7, 2.0, float("nan")])
+def test_at_gimbal_lock_and_beyond_the_matrices_decide(theta):
+    xi = np.r_[np.zeros(3), 0.3, theta, 0.2, np.zeros(10)]
+    a, b = state_to_ned(xi), state_to_ned_by_matrices(xi)
+    np.testing.assert_array_equal(np.array(a.q_ned_frd), np.array(b.q_ned_frd))
+    np.testing.assert_array_equal(np.array(a.euler_ned_rad), np.array(b.euler_ned_rad))
 
 
 def test_state_to_ned_rejects_wrong_shape():
