@@ -42,10 +42,10 @@ from minmpc.service.runlog import read_steps
 from minmpc.sim.scenario import builtin_scenario
 from minmpc.sitl import SitlOptions, run_scenario_sitl
 
-STEPS = 1500  # ~6 s of lockstep run on 2 cores: the fuzzing (FUZZ_S from step 67 on) ends well before it
+STEPS = 1500  # ~4-5 s of lockstep run on 2 cores: the fuzzing (FUZZ_S from step 67 on) ends well before it
 SEED = 20261213
 FRAMES_PER_ENDPOINT = 10_500
-FUZZ_S = 3.0  # the fuzzing lasts this long
+FUZZ_S = 2.0  # the fuzzing lasts this long
 ENDPOINTS = ("gcs", "sim", "sim_local")
 TIMING_FIELDS = ("prep_ms", "feedback_ms", "total_ms")
 PERIOD_US = 15_000
@@ -286,7 +286,7 @@ class _FuzzThread(threading.Thread):
                                 self.replies += 1
                             except (BlockingIOError, ConnectionRefusedError):
                                 break
-                        # paced: FUZZ_S for all, ~3,500 datagrams/s per endpoint (the pilot sends ~70/s)
+                        # paced: FUZZ_S for all, ~5,000 datagrams/s per endpoint (the pilot sends ~300/s)
                         ahead = t0 + (i + 1) * FUZZ_S / FRAMES_PER_ENDPOINT - time.monotonic()
                         if ahead > 0:
                             time.sleep(ahead)
