@@ -70,6 +70,7 @@ from pathlib import Path
 import numpy as np
 
 from minmpc import __version__
+from minmpc.heap import settle_heap
 from minmpc.logsetup import configure
 from minmpc.model import QuadrotorModel, hover_state
 from minmpc.pilot import StickMapping
@@ -785,6 +786,7 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_BAD_INPUT
     signal.signal(signal.SIGINT, service.stop)
     signal.signal(signal.SIGTERM, service.stop)
+    settle_heap()  # start-up is over: no full collection walks it again (minmpc.heap)
     return service.run()
 
 

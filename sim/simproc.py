@@ -127,6 +127,7 @@ from types import FrameType
 
 import numpy as np
 
+from minmpc.heap import settle_heap
 from minmpc.logsetup import configure
 from minmpc.model import NU, QuadrotorModel, StateIndex, hover_state
 from minmpc.proto import mavlink_minmpc as mavlink
@@ -752,6 +753,7 @@ def main(argv: list[str] | None = None) -> int:
 
         for sig in (signal.SIGINT, signal.SIGTERM):
             previous[sig] = signal.signal(sig, _on_signal)
+        settle_heap()  # a process of its own: a full collection would stall a real-time step (minmpc.heap)
     try:
         outcome = sim.run()
     finally:

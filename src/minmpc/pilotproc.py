@@ -37,6 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from minmpc.gcsclient import arm_vehicle, send_gcs_heartbeat
+from minmpc.heap import settle_heap
 from minmpc.logsetup import configure
 from minmpc.model import QuadrotorModel
 from minmpc.ocp import OcpSettings
@@ -221,6 +222,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.arm:
             bridge.arm()
+        settle_heap()  # (minmpc.heap)
         return bridge.run()
     except (LinkTimeout, RuntimeError) as exc:
         print(f"minmpc pilot: {exc}", file=sys.stderr)
