@@ -93,6 +93,11 @@ from minmpc.summary import StepRecord, SummaryAccumulator, TimingStats, step_mes
 log = logging.getLogger("minmpc.service")
 
 QP_STATUS_CODES = {"ok": 0, "qp_failed": 1, "nan": 2, "overrun": 3}
+OVERHEAD_PARTS = ("mavlink", "zenoh", "log", "record")
+"""service_overhead_ms by kind (summary ``service_overhead_split_ms``, plus ``other``): MAVLink in and out on
+both links (parsing the state and the pilot's input excepted: they arrive before a step or during the wait),
+the Zenoh hand-off, the MCAP step log, the step record with its collision check and the summary; ``other`` is
+the rest (pilot authority, stick mapping, the references and weights, the takeover limit)."""
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_COLLIDED = 0, 1, 2, 3
 
 
@@ -220,6 +225,9 @@ class ControlService:
         self._summary = SummaryAccumulator(tube_radius_m=self.stepper.blender.settings.radius_m)
         self._overhead = TimingStats()  # per-step work besides the RTI (summary service_overhead_ms)
         self._overhead_cpu = TimingStats()  # the same in this thread's CPU time (service_overhead_cpu_ms)
+        # ... and its wall time by kind (service_overhead_split_ms): this step's sums, their statistics
+        self._split_s = dict.fromkeys(OVERHEAD_PARTS, 0.0)
+        self._split = {part: TimingStats() for part in (*OVERHEAD_PARTS, "other")}
         self.stale_commands = 0
         self.pilot_timeouts = 0
         self.pilot_resends = 0
@@ -384,6 +392,7 @@ class ControlService:
         dt = self.stepper.dt_s
         lockstep = self.settings.lockstep_pilot
         if lockstep:
+            t0 = time.perf_counter()
             self._handle_gcs_events(self.gcs.poll(0.0))  # inputs of earlier steps are not this step's
 
             def publish_state(streams: frozenset[int] | None = PILOT_STATE_STREAMS) -> None:
@@ -394,6 +403,7 @@ class ControlService:
             # in the same datagram; the pilot answers while we do the last step's books.  (A resend below
             # repeats the state only.)
             publish_state(None)
+            self._split_s["mavlink"] += time.perf_counter() - t0
             self._flush_deferred()
         if self._last_state_t is None:
             k0 = int(round(t_s / dt))
@@ -429,7 +439,9 @@ class ControlService:
         if self.takeover.active:
             tau = self.takeover.clip(res.tau_nm)
             event = self.takeover.update(tau)
+        t0 = time.perf_counter()
         self._send_command(t_us, tau)
+        self._split_s["mavlink"] += time.perf_counter() - t0
         # The command is out: the bookkeeping and the next preparation run while the simulator steps.
         if event is not None:
             log.info("takeover slew limit %s at t=%.3f s (%d steps on the limit so far)", event.value, t_s,
@@ -439,9 +451,11 @@ class ControlService:
             self.stale_commands += 1
             log.warning("command for t=%.3f s left %.1f ms after its state", t_s,
                         1e3 * (time.monotonic() - arrived))
+        t0 = time.perf_counter()
         rec = self.stepper.record(t_s, xi, nu, res)
         if tau is not res.tau_nm and not np.array_equal(tau, res.tau_nm):
             rec = dataclasses.replace(rec, tau_nm=tau)
+        self._split_s["record"] += time.perf_counter() - t0
         k = self.steps
         self.steps += 1
         self._last_rec = rec
@@ -456,7 +470,13 @@ class ControlService:
         prep_s += self._timed_prepare(t_s + dt)  # the next sample's preparation, before its state arrives
         cpu_end = time.thread_time()
         busy = time.perf_counter() - t_busy - wait_s
-        self._overhead.add(max(busy - prep_s - res.feedback_s, 0.0))
+        overhead = max(busy - prep_s - res.feedback_s, 0.0)
+        self._overhead.add(overhead)
+        for part, v in self._split_s.items():
+            self._split[part].add(v)
+            self._split_s[part] = 0.0
+            overhead -= v
+        self._split["other"].add(max(overhead, 0.0))
         self._overhead_cpu.add(max(cpu_end - cpu_busy - cpu_rti - (cpu_end - c0), 0.0))
 
     def _flush_deferred(self) -> None:
@@ -465,13 +485,22 @@ class ControlService:
             return
         k, rec, res, sticks, stale, href, xi, tau = self._deferred
         self._deferred = None
+        split = self._split_s
+        t0 = time.perf_counter()
         self._summary.add(rec)
+        t1 = time.perf_counter()
         if self._writer is not None:
             self._writer.write_step(step_message(k, rec))
+        t2 = time.perf_counter()
         self._publish_telemetry(k, rec, res, sticks, stale, href)
+        t3 = time.perf_counter()
         if not self.settings.lockstep_pilot:  # (lockstep: they go out with the next state)
             self.gcs.publish(rec.t_s, xi, self._blend_payload(rec), self._solver_payload(rec), self.armed, k,
                              tau_nm=tau)
+        split["record"] += t1 - t0
+        split["log"] += t2 - t1
+        split["zenoh"] += t3 - t2
+        split["mavlink"] += time.perf_counter() - t3
 
     def _timed_prepare(self, t_s: float) -> float:
         """The preparation phase for the sample at ``t_s``; returns its wall time (s)."""
@@ -686,6 +715,7 @@ class ControlService:
             summary["outcome"] = self.outcome
             summary["service_overhead_ms"] = self._overhead.stats_ms()
             summary["service_overhead_cpu_ms"] = self._overhead_cpu.stats_ms()
+            summary["service_overhead_split_ms"] = {part: st.stats_ms() for part, st in self._split.items()}
         if self._writer is not None:
             if summary is not None:
                 self._writer.write_summary(summary)

@@ -85,6 +85,11 @@ def test_service_bench_probes_a_real_service(tmp_path):
                 "service_feedback_ms"):
         v = r[key]
         assert 0 < v["median"] <= v["p90"] <= v["p99"] <= v["max"], key
+    split = r["service_overhead_split_ms"]
+    assert set(split) == {"mavlink", "zenoh", "log", "record", "other"}
+    assert all(split[k]["median"] > 0 for k in ("mavlink", "zenoh", "log", "record"))  # each ran every step
+    # the parts are pieces of one step's overhead: none can have a larger median than the whole's p99
+    assert all(v["median"] <= r["service_overhead_ms"]["p99"] for v in split.values())
     # the latency contains the service's feedback phase, so it cannot be shorter than its median
     assert r["manual_control_to_command_ms"]["median"] > r["service_feedback_ms"]["median"]
     assert r["service_qp_iter"]["max"] == 0  # the emulated novice never drives a bound: Riccati on every step

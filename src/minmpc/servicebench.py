@@ -100,6 +100,7 @@ def run_service_bench(steps: int = 1333, scenario: Path | None = None, zenoh: bo
             "manual_control_to_command_ms": percentile_stats(lat),
             "service_overhead_ms": summary["service_overhead_ms"],
             "service_overhead_cpu_ms": summary["service_overhead_cpu_ms"],
+            "service_overhead_split_ms": summary["service_overhead_split_ms"],
             "service_rti_ms": summary["rti_ms"],
             "service_feedback_ms": summary["feedback_ms"],
             "service_qp_iter": summary["qp_iter"],
@@ -177,5 +178,8 @@ def format_report(r: dict) -> str:
         v = r[key]
         lines.append(f"  {key:30s} median {v['median']:.3f}  p90 {v['p90']:.3f}  p99 {v['p99']:.3f}  "
                      f"max {v['max']:.3f}")
+        if key == "service_overhead_cpu_ms":
+            lines.append("  service_overhead_ms by kind (median): " + ", ".join(
+                f"{part} {st['median']:.3f}" for part, st in r["service_overhead_split_ms"].items()))
     return "\n".join(lines)
 
