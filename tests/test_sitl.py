@@ -82,8 +82,26 @@ def test_lockstep_agrees_with_inproc(sitl_runs, tmp_path):
 
 
 def test_dead_child_fails_the_run_naming_it(tmp_path):
+    def kill_when_flying() -> None:
+        # in flight, not after a fixed delay (a whole run can take less than 4 s): once the service's
+        # log holds its first chunk of steps
+        deadline = time.monotonic() + 60
+        mcap = tmp_path / "log.mcap"
+        size0 = 0  # the header and schemas, written at open
+        while time.monotonic() < deadline:
+            size = mcap.stat().st_size if mcap.exists() else 0
+            if size0 == 0:
+                size0 = size
+            elif size > size0 + 5000:
+                break
+            time.sleep(0.005)
+        pilot[0].kill()
+
+    pilot: list[subprocess.Popen] = []
+
     def kill_pilot(children):
-        threading.Timer(3.0, children["pilot"].kill).start()
+        pilot.append(children["pilot"])
+        threading.Thread(target=kill_when_flying, daemon=True).start()
 
     t0 = time.monotonic()
     with pytest.raises(SitlError, match="pilot exited with status -9"):
