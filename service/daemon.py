@@ -466,9 +466,8 @@ class ControlService:
             self._flush_deferred()
         self.stepper.advance()
         self._apply_params_if_changed()
-        c0 = time.thread_time()
+        cpu_work = time.thread_time() - cpu_busy - cpu_rti  # (before the next preparation, which is not overhead)
         prep_s += self._timed_prepare(t_s + dt)  # the next sample's preparation, before its state arrives
-        cpu_end = time.thread_time()
         busy = time.perf_counter() - t_busy - wait_s
         overhead = max(busy - prep_s - res.feedback_s, 0.0)
         self._overhead.add(overhead)
@@ -477,7 +476,7 @@ class ControlService:
             self._split_s[part] = 0.0
             overhead -= v
         self._split["other"].add(max(overhead, 0.0))
-        self._overhead_cpu.add(max(cpu_end - cpu_busy - cpu_rti - (cpu_end - c0), 0.0))
+        self._overhead_cpu.add(max(cpu_work, 0.0))
 
     def _flush_deferred(self) -> None:
         """The bookkeeping of the last step: summary, step log, Zenoh telemetry (real time: the GCS streams)."""

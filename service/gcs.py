@@ -132,6 +132,7 @@ the key).
 from __future__ import annotations
 
 import collections
+import functools
 import hashlib
 import logging
 import math
@@ -146,7 +147,7 @@ import numpy as np
 from minmpc import __version__
 from minmpc.pilot import StickInput, StickMapping
 from minmpc.proto import mavlink_minmpc as mavlink
-from minmpc.proto.frames import NedState, state_to_ned
+from minmpc.proto.frames import state_to_ned
 from minmpc.proto.link import MavlinkUdp
 from minmpc.proto.manual import InputStatus, decode_manual_control, decode_rc_override, neutral_sticks
 from minmpc.service.params import ParamSetResult, ParamStatus, ParamTable
@@ -830,12 +831,7 @@ class GroundStationLink:
         R = mavlink
         mav = self.link.mav
         sent: list[str] = []
-        ned_cache: list[NedState] = []
-
-        def ned() -> NedState:  # converted once, and only if a state stream is due
-            if not ned_cache:
-                ned_cache.append(state_to_ned(xi))
-            return ned_cache[0]
+        ned = functools.cache(lambda: state_to_ned(xi))  # converted once, and only if a state stream is due
 
         t_ms = _uint(t_s * 1e3, 32)
         t_us = _uint(t_s * 1e6, 64)
