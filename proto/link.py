@@ -239,8 +239,8 @@ class MavlinkUdp:
     def _pump(self, timeout_s: float) -> None:
         if self._queue:
             return
-        r, _, _ = select.select([self.sock], [], [], max(timeout_s, 0.0))
-        if not r:
+        # (a poll, timeout 0, skips select: the socket is non-blocking and recvfrom says "nothing" itself)
+        if timeout_s > 0 and not select.select([self.sock], [], [], timeout_s)[0]:
             return
         for _ in range(MAX_DATAGRAMS_PER_PUMP):
             try:

@@ -132,7 +132,6 @@ the key).
 from __future__ import annotations
 
 import collections
-import functools
 import hashlib
 import logging
 import math
@@ -147,6 +146,7 @@ import numpy as np
 from minmpc import __version__
 from minmpc.pilot import StickInput, StickMapping
 from minmpc.proto import mavlink_minmpc as mavlink
+from minmpc.proto.framepack import frame_encoder
 from minmpc.proto.frames import state_to_ned
 from minmpc.proto.link import MavlinkUdp
 from minmpc.proto.manual import InputStatus, decode_manual_control, decode_rc_override, neutral_sticks
@@ -175,6 +175,12 @@ STREAMED: dict[int, tuple[str, float]] = {
     mavlink.MAVLINK_MSG_ID_MINMPC_SOLVER: ("MINMPC_SOLVER", 0.0),
     mavlink.MAVLINK_MSG_ID_SYS_STATUS: ("SYS_STATUS", 1.0),
 }
+
+_STREAM_ENCODERS = {mid: frame_encoder(mavlink.mavlink_map[mid]) for mid in STREAMED}
+_ATT, _LPN, _ROT = (mavlink.MAVLINK_MSG_ID_ATTITUDE, mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
+                    mavlink.MAVLINK_MSG_ID_MINMPC_ROTOR_SPEED)
+_BLEND, _SOLVER, _SYS = (mavlink.MAVLINK_MSG_ID_MINMPC_BLEND, mavlink.MAVLINK_MSG_ID_MINMPC_SOLVER,
+                         mavlink.MAVLINK_MSG_ID_SYS_STATUS)
 
 PILOT_STATE_STREAMS = frozenset({mavlink.MAVLINK_MSG_ID_ATTITUDE, mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
                                  mavlink.MAVLINK_MSG_ID_MINMPC_ROTOR_SPEED})
@@ -288,8 +294,13 @@ def _param_name(raw: str | bytes) -> str:
     return str(raw).split("\x00", 1)[0]
 
 
+_UINT_MAX = {bits: (1 << bits) - 1 for bits in (8, 16, 32, 64)}
+
+
 def _uint(v: float, bits: int) -> int:
     """Clip to an unsigned field (NaN -> 0)."""
+    if 0 <= v <= _UINT_MAX[bits]:  # (the common case; NaN fails it)
+        return int(round(v))
     if not math.isfinite(v):
         return (1 << bits) - 1 if v > 0 else 0
     return int(min(max(round(v), 0), (1 << bits) - 1))
@@ -356,7 +367,7 @@ class GroundStationLink:
         self._armed = False
         self._next_heartbeat: float | None = None
         self._streams = {mid: _Stream(name, d, d) for mid, (name, d) in STREAMED.items()}
-        self._last_sent: dict[int, object] = {}
+        self._last_sent: dict[int, tuple] = {}  # message id -> the fields of its last frame
         self._received: collections.Counter = collections.Counter()
         self._sent: collections.Counter = collections.Counter()
         self._rejected: collections.Counter = collections.Counter()
@@ -627,7 +638,7 @@ class GroundStationLink:
             last = self._last_sent.get(mid)
             if last is None:
                 return R.MAV_RESULT_TEMPORARILY_REJECTED, None
-            return R.MAV_RESULT_ACCEPTED, lambda: self._send(last)
+            return R.MAV_RESULT_ACCEPTED, lambda: self._send(_STREAM_ENCODERS[mid].message(*last))
         return R.MAV_RESULT_DENIED, None
 
     # ------------------------------------------------------------------ parameters
@@ -784,9 +795,12 @@ class GroundStationLink:
             return True
         return False
 
-    def _stream_send(self, mid: int, msg) -> None:
-        self._last_sent[mid] = msg
-        self._send(msg)
+    def _stream_send(self, mid: int, fields: tuple) -> None:
+        """A stream's frame straight from its fields (:mod:`minmpc.proto.framepack`), kept for REQUEST_MESSAGE."""
+        enc = _STREAM_ENCODERS[mid]
+        self._last_sent[mid] = fields
+        self._sent[enc.msgname] += 1
+        enc.send(self.link.mav, *fields)
 
     def publish(self, t_s: float, xi: np.ndarray, blend: Mapping, solver: Mapping, armed: bool, step: int, *,
                 tau_nm: np.ndarray | None = None, force_all: bool | None = None,
@@ -829,9 +843,7 @@ class GroundStationLink:
             return []  # nobody to send to: build nothing (intervals start with the first ground station)
         t_s = float(t_s)
         R = mavlink
-        mav = self.link.mav
         sent: list[str] = []
-        ned = functools.cache(lambda: state_to_ned(xi))  # converted once, and only if a state stream is due
 
         t_ms = _uint(t_s * 1e3, 32)
         t_us = _uint(t_s * 1e6, 64)
@@ -852,34 +864,40 @@ class GroundStationLink:
         else:
             total_us = prep_us + fb_us
 
-        def emit(mid: int, build: Callable[[], object]) -> None:
+        def due(mid: int) -> bool:
             if streams is not None and mid not in streams:
-                return
-            if self._due(mid, t_s, force or (force_state and mid in PILOT_STATE_STREAMS)):
-                self._stream_send(mid, build())
-                sent.append(STREAMED[mid][0])
+                return False
+            return self._due(mid, t_s, force or (force_state and mid in PILOT_STATE_STREAMS))
 
+        send = self._stream_send
+        # (each due() call advances its stream's schedule: asked once per stream, in this order)
+        att, lpn, rot = due(_ATT), due(_LPN), due(_ROT)
         with self.link.batch():  # the step's streams leave as one datagram
-            emit(R.MAVLINK_MSG_ID_ATTITUDE,
-                 lambda: mav.attitude_encode(t_ms, *ned().euler_ned_rad, *ned().rate_frd_radps))
-            emit(R.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
-                 lambda: mav.local_position_ned_encode(t_ms, *ned().pos_ned_m, *ned().vel_ned_mps))
-            tau = [math.nan] * 4 if tau_nm is None else [float(v) for v in np.asarray(tau_nm, float).reshape(4)]
-            emit(R.MAVLINK_MSG_ID_MINMPC_ROTOR_SPEED,
-                 lambda: mav.minmpc_rotor_speed_encode(t_us, ned().omega_khz, tau))
-
-            def blend_msg():
+            if att or lpn or rot:
+                ned = state_to_ned(xi)  # converted once, and only if a state stream is due
+                if att:
+                    send(_ATT, (t_ms, *ned.euler_ned_rad, *ned.rate_frd_radps))
+                    sent.append("ATTITUDE")
+                if lpn:
+                    send(_LPN, (t_ms, *ned.pos_ned_m, *ned.vel_ned_mps))
+                    sent.append("LOCAL_POSITION_NED")
+                if rot:
+                    tau = (math.nan,) * 4 if tau_nm is None else tuple(np.asarray(tau_nm, float).reshape(4).tolist())
+                    send(_ROT, (t_us, ned.omega_khz, tau))
+                    sent.append("MINMPC_ROTOR_SPEED")
+            if due(_BLEND):
                 lam = blend.get("lambda", blend.get("ph_lambda", blend.get("lam", math.nan)))
-                return mav.minmpc_blend_encode(t_us, step, float(lam), float(blend.get("d_res_m", math.nan)),
-                                               float(blend.get("d_max_m", math.nan)),
-                                               float(blend.get("d_sat_m", math.nan)))
-
-            emit(R.MAVLINK_MSG_ID_MINMPC_BLEND, blend_msg)
-            emit(R.MAVLINK_MSG_ID_MINMPC_SOLVER, lambda: mav.minmpc_solver_encode(
-                t_us, step, _uint(prep_us, 32), _uint(fb_us, 32), _uint(qp_code, 8),
-                _uint(float(solver.get("qp_iter", 0)), 8), _uint(self._last_failures, 32),
-                _uint(self._last_overruns, 32)))
-            emit(R.MAVLINK_MSG_ID_SYS_STATUS, lambda: self._sys_status(total_us))
+                send(_BLEND, (t_us, step, float(lam), float(blend.get("d_res_m", math.nan)),
+                              float(blend.get("d_max_m", math.nan)), float(blend.get("d_sat_m", math.nan))))
+                sent.append("MINMPC_BLEND")
+            if due(_SOLVER):
+                send(_SOLVER, (t_us, step, _uint(prep_us, 32), _uint(fb_us, 32), _uint(qp_code, 8),
+                               _uint(float(solver.get("qp_iter", 0)), 8), _uint(self._last_failures, 32),
+                               _uint(self._last_overruns, 32)))
+                sent.append("MINMPC_SOLVER")
+            if due(_SYS):
+                send(_SYS, self._sys_status(total_us))
+                sent.append("SYS_STATUS")
         return sent
 
     def _sys_status(self, total_us: float):
@@ -892,10 +910,9 @@ class GroundStationLink:
         lc = self.link.counters
         frames = lc.frames_ok + lc.bad_frames
         drop = _uint(lc.bad_frames / frames * 10000.0, 16) if frames else 0
-        return self.link.mav.sys_status_encode(
-            present, enabled, health, load, 65535, -1, -1, min(drop, 10000), _uint(lc.bad_frames, 16),
-            _uint(self._rejected_inputs, 16), _uint(self._last_failures, 16), _uint(self._last_overruns, 16),
-            _uint(0 if self.signing is None else self.signing.rejected_total, 16))
+        return (present, enabled, health, load, 65535, -1, -1, min(drop, 10000), _uint(lc.bad_frames, 16),
+                _uint(self._rejected_inputs, 16), _uint(self._last_failures, 16), _uint(self._last_overruns, 16),
+                _uint(0 if self.signing is None else self.signing.rejected_total, 16), 0, 0, 0)
 
 
 GroundStationLink._HANDLERS = {
