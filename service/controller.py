@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -186,20 +187,25 @@ class MixedInitiativeController:
 
     def feedback(self, xi: np.ndarray, lam: float, eta_ref_m: np.ndarray, nu_ref: np.ndarray,
                  prep_s: float = 0.0, one_minus_lam: float | None = None,
-                 tau_box_nm: tuple[np.ndarray, np.ndarray] | None = None) -> RtiResult:
+                 tau_box_nm: tuple[np.ndarray, np.ndarray] | None = None,
+                 t_start_s: float | None = None) -> RtiResult:
         """Feedback phase with the newest state ``xi`` (16,), λ ∈ (0, 1) and references.
 
         ``eta_ref_m`` (N+1, 3) reference positions at t_k .. t_k+N (m, z-up);
         ``nu_ref`` (6,) the pilot's νʳ (rad, rad, kHz ×4); ``tau_box_nm`` tighter
-        torque bounds on the first stages (:meth:`minmpc.ocp.RtiOcp.feedback`).
+        torque bounds on the first stages (:meth:`minmpc.ocp.RtiOcp.feedback`);
+        ``feedback_s`` of the result is timed from ``t_start_s`` (default: this call).
         """
+        if t_start_s is None:
+            t_start_s = time.perf_counter()
         if not (0.0 < lam < 1.0):
             raise ValueError(f"lambda must lie strictly inside (0, 1), got {lam!r}")
         if one_minus_lam is not None and not (0.0 < one_minus_lam < 1.0):
             raise ValueError(f"one_minus_lam must lie strictly inside (0, 1), got {one_minus_lam!r}")
         yref, yterm = self.references(eta_ref_m, nu_ref)
         ws, wt = self.weights(lam, one_minus_lam)
-        return self.ocp.feedback(xi, yref, yterm, ws, wt, prep_s=prep_s, tau_box_nm=tau_box_nm)
+        return self.ocp.feedback(xi, yref, yterm, ws, wt, prep_s=prep_s, tau_box_nm=tau_box_nm,
+                                 t_start_s=t_start_s)
 
     def with_settings(self, **changes: object) -> MiSettings:
         return dataclasses.replace(self.settings, **changes)

@@ -265,3 +265,25 @@ def test_controller_exposes_the_ocp(ctrl):
     ctrl.initialize(xi)
     np.testing.assert_array_equal(ctrl.predicted_positions(), np.tile([1.0, 2.0, 3.0], (N + 1, 1)))
     assert ctrl.with_settings(eta_scale_m=0.3).eta_scale_m == 0.3 and ctrl.settings.eta_scale_m == 0.175
+
+
+def test_feedback_phase_is_timed_from_the_state_in_including_references_and_weights(ctrl, monkeypatch):
+    """feedback_s runs from the call (state and input in) to the result: building the references and the
+    weights belongs to the feedback phase.  A 20 ms delay injected into references() must show in
+    feedback_s; sleep never returns early, so ``>=`` cannot fail by noise."""
+    import time
+
+    pos = np.array([0.3, -0.2, 1.0])
+    xi = hover_state(P, pos_m=pos)
+    nu = np.array([0.0, 0.0, *([P.omega_hover_khz] * 4)])
+    ctrl.initialize(xi)
+    ctrl.prepare()
+    inner = ctrl.references
+    monkeypatch.setattr(ctrl, "references", lambda *a: (time.sleep(0.02), inner(*a))[1])
+    r = ctrl.feedback(xi, 0.5, np.tile(pos, (N + 1, 1)), nu)
+    assert r.feedback_s >= 0.02
+    ctrl.prepare()
+    t0 = time.perf_counter()
+    time.sleep(0.01)  # a caller that started the phase earlier passes its start
+    r = ctrl.feedback(xi, 0.5, np.tile(pos, (N + 1, 1)), nu, t_start_s=t0)
+    assert r.feedback_s >= 0.03

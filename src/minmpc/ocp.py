@@ -396,7 +396,8 @@ class RtiOcp:
 
     def feedback(self, xi: np.ndarray, yref: np.ndarray, yref_terminal: np.ndarray,
                  weights: np.ndarray, weights_terminal: np.ndarray, prep_s: float = 0.0,
-                 tau_box_nm: tuple[np.ndarray, np.ndarray] | None = None) -> RtiResult:
+                 tau_box_nm: tuple[np.ndarray, np.ndarray] | None = None,
+                 t_start_s: float | None = None) -> RtiResult:
         """Feedback phase: embed the measured state ``xi`` (16,), solve the QP.
 
         ``yref`` (N, ny) and ``yref_terminal`` (nyN,) are references in scaled
@@ -406,10 +407,15 @@ class RtiOcp:
         step only (intersected with ±τ_max; lo ≤ hi is required): the
         service's takeover slew limit.  Returns the command to apply (the
         previous solution's stage-1 input on any failure, paper IV.D).
+
+        ``feedback_s`` of the result runs from ``t_start_s`` (``time.perf_counter``;
+        default: this call) to the result: a caller that builds the references and
+        weights from the new state and input passes the time it started, so that
+        the feedback phase is timed from the newest state in to the command out.
         """
         if not self._prepared:
             prep_s += self.prepare()
-        t0 = time.perf_counter()
+        t0 = time.perf_counter() if t_start_s is None else t_start_s
         xi = np.asarray(xi, float)
         status = SolveStatus.OK
         qp_iter = 0
@@ -475,6 +481,7 @@ class RtiOcp:
         u_pred = self.predicted_inputs()
         self._prepared = False
         factor_s, self._factor_s = self._factor_s, 0.0
+        fb_s = time.perf_counter() - t0  # (the deadline above was judged at the QP's end)
         return RtiResult(tau_nm=tau, status=status, qp_iter=qp_iter, prep_s=prep_s, feedback_s=fb_s,
                          x_pred=x_pred, u_pred=u_pred, qp_status_code=code, qp_path=path, qp_s=qp_s,
                          factor_s=factor_s)

@@ -41,7 +41,7 @@ from typing import Callable, Protocol
 
 import numpy as np
 
-from .model import NU, NX, QuadrotorModel, QuadrotorParams, StateIndex, omega_ss_from_thrust
+from .model import NU, NX, QuadrotorModel, QuadrotorParams, StateIndex
 from .ocp import INPUT_NAMES, STATE_NAMES, LsqCost, OcpSettings, RtiOcp, selection
 
 
@@ -98,7 +98,7 @@ class StickMapping:
         roll = min(max(sticks.roll, -1.0), 1.0)
         pitch = min(max(sticks.pitch, -1.0), 1.0)
         thrust = min(max(sticks.thrust, 0.0), 1.0)
-        omega = float(omega_ss_from_thrust(thrust * self.thrust_max_n, self.params))
+        omega = math.sqrt(thrust * self.thrust_max_n / (4.0 * self.params.c_t))  # omega_ss_from_thrust, scalar
         return PilotCommand(roll * self.max_tilt_rad, pitch * self.max_tilt_rad, omega)
 
     def to_sticks(self, roll_rad: float, pitch_rad: float, thrust_n: float) -> StickInput:
