@@ -44,7 +44,9 @@ Zenoh topic ``health`` at 1 Hz of the wall clock and at every link-loss
 transition.
 
 Telemetry goes to Zenoh (:mod:`service.telemetry`) and, with ``--out DIR``, to
-the same MCAP step log and summary.json as an in-process run.  With ``--out DIR``
+the same MCAP step log and summary.json as an in-process run.  Both are written
+by the service's recorder, a process of its own fed over a pipe
+(:mod:`service.recorder`): the loop only hands each step over.  With ``--out DIR``
 the service also writes, at start-up, ``DIR/service-ports.json``
 (``{"gcs": port, "sim_local": port}``: the bound ground-station port and the
 local, ephemeral port of the simulator link) and, at exit,
@@ -75,6 +77,7 @@ from minmpc.logsetup import configure
 from minmpc.model import QuadrotorModel, hover_state
 from minmpc.pilot import StickMapping
 from minmpc.proto import mavlink_minmpc as mav
+from minmpc.proto.framepack import frame_encoder
 from minmpc.proto.frames import NedState, ned_to_state
 from minmpc.proto.link import MavlinkUdp
 from minmpc.proto.manual import neutral_sticks
@@ -84,21 +87,18 @@ from minmpc.service.gcs import PILOT_STATE_STREAMS, ArmEvent, GroundStationLink,
 from minmpc.service.linkloss import SIM_STALE_S, PilotAuthority, SimLinkWatch
 from minmpc.service.mistep import BlendMode, MiStep
 from minmpc.service.params import ParamTable
-from minmpc.service.runlog import RunLogWriter
+from minmpc.service.recorder import (OVERHEAD_PARTS, Recorder, RecorderError, RecorderProcess, RecorderSettings,
+                                     StepExtras, solver_payload)
 from minmpc.service.signing import load_signing_key
 from minmpc.service.takeover import TakeoverSettings, TorqueTakeover
 from minmpc.sim.scenario import Scenario, ScenarioError, load_scenario, resolve_scenario
-from minmpc.summary import StepRecord, SummaryAccumulator, TimingStats, step_message
+from minmpc.summary import StepRecord
 
 log = logging.getLogger("minmpc.service")
 
-QP_STATUS_CODES = {"ok": 0, "qp_failed": 1, "nan": 2, "overrun": 3}
-OVERHEAD_PARTS = ("mavlink", "zenoh", "log", "record")
-"""service_overhead_ms by kind (summary ``service_overhead_split_ms``, plus ``other``): MAVLink in and out on
-both links (parsing the state and the pilot's input excepted: they arrive before a step or during the wait),
-the Zenoh hand-off, the MCAP step log, the step record with its collision check and the summary; ``other`` is
-the rest (pilot authority, stick mapping, the references and weights, the takeover limit)."""
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_COLLIDED = 0, 1, 2, 3
+_COMMAND = frame_encoder(mav.MAVLink_hil_actuator_controls_message)
+_UNUSED_CONTROLS = (0.0,) * 12  # HIL_ACTUATOR_CONTROLS.controls[4:16]: four rotors only
 
 
 @dataclass(frozen=True)
@@ -125,6 +125,7 @@ class ServiceSettings:
     sim_stale_s: float = SIM_STALE_S  # real time: later states are stale, no fresh one for this long = link lost
     takeover: TakeoverSettings | None = TakeoverSettings()  # slew limit taking over a flight in progress; None: off
     signing_key_file: Path | None = None  # MAVLink 2 signing on the GCS link (service/signing.py); the path only
+    recorder_in_process: bool = False  # the recorder's work in the loop's own process (tests stepping the loop)
 
     def __post_init__(self) -> None:
         if not (1 <= self.sysid <= 255):
@@ -208,36 +209,31 @@ class ControlService:
         self.gcs = GroundStationLink(settings.gcs_url, self.params, self.mapping, sysid=settings.sysid, compid=1,
                                      signing_key=signing_key)
         self.sim = MavlinkUdp(settings.sim_url, source_system=settings.sysid, source_component=1)
-        self.telemetry = None
+        zenoh_cfg = None
         if settings.zenoh:
-            from minmpc.service.telemetry import TelemetryPublisher, load_zenoh_config
+            from minmpc.service.telemetry import load_zenoh_config
 
-            cfg = load_zenoh_config(settings.zenoh_config, settings.zenoh_listen,
-                                    None if settings.zenoh_connect is None else list(settings.zenoh_connect),
-                                    allow_multicast=settings.zenoh_allow_multicast,
-                                    allow_remote=settings.zenoh_allow_remote)
-            self.telemetry = TelemetryPublisher(cfg, settings.vehicle, config_provider=self.params.as_dict)
+            # checked here, so that a bad or non-loopback config fails the service at once
+            zenoh_cfg = load_zenoh_config(settings.zenoh_config, settings.zenoh_listen,
+                                          None if settings.zenoh_connect is None else list(settings.zenoh_connect),
+                                          allow_multicast=settings.zenoh_allow_multicast,
+                                          allow_remote=settings.zenoh_allow_remote)
         self.armed = settings.arm_on_start
         self.gcs.set_armed(self.armed)
         # Only the last step is kept: a daemon flies for hours, so the summary is reduced step by step.
         self.steps = 0
         self._last_rec: StepRecord | None = None
-        self._summary = SummaryAccumulator(tube_radius_m=self.stepper.blender.settings.radius_m)
-        self._overhead = TimingStats()  # per-step work besides the RTI (summary service_overhead_ms)
-        self._overhead_cpu = TimingStats()  # the same in this thread's CPU time (service_overhead_cpu_ms)
-        # ... and its wall time by kind (service_overhead_split_ms): this step's sums, their statistics
+        # this step's work besides the RTI by kind, s (the recorder's summary service_overhead_split_ms)
         self._split_s = dict.fromkeys(OVERHEAD_PARTS, 0.0)
-        self._split = {part: TimingStats() for part in (*OVERHEAD_PARTS, "other")}
         self.stale_commands = 0
         self.pilot_timeouts = 0
         self.pilot_resends = 0
         self.outcome = "interrupted"
         self._stop = False
         self._assembler = _StateAssembler()
-        self._last_cmd: tuple[int, object] | None = None
+        self._last_cmd: tuple[int, tuple] | None = None  # (t_us, HIL_ACTUATOR_CONTROLS fields) for a resend
         self._last_state_t: int | None = None
-        self._deferred: tuple | None = None  # lockstep: the last step's bookkeeping, done while the pilot answers
-        self._writer: RunLogWriter | None = None
+        self._deferred: tuple | None = None  # the last step for the recorder, handed over at the next state
         self._warned_disarmed = False
         self.authority = PilotAuthority()
         self.takeover = TorqueTakeover(self.mi_settings.ocp.horizon_steps, self.model.params.tau_max_nm,
@@ -248,6 +244,19 @@ class ControlService:
         self._t_last_s = 0.0
         self._warned_no_input = False
         self._stale_warned_at = -math.inf
+        self.recorder: Recorder | RecorderProcess | None = None
+        if settings.recorder_in_process:
+            telemetry = None
+            if zenoh_cfg is not None:
+                from minmpc.service.telemetry import TelemetryPublisher
+
+                telemetry = TelemetryPublisher(zenoh_cfg, settings.vehicle, config_provider=self.params.as_dict)
+            self.recorder = Recorder(self._recorder_settings(), scenario.world, scenario.pilot.profile,
+                                     scenario.name, self.stepper.blender.settings.radius_m, telemetry)
+        elif settings.zenoh or settings.out_dir is not None:
+            # started now so that its start-up overlaps the rest of ours; run() waits for it
+            self.recorder = RecorderProcess(self._recorder_args(), self.mi_settings.ocp.horizon_steps,
+                                            block_when_full=settings.lockstep_pilot)
 
     # ------------------------------------------------------------ settings
     def _apply_scenario_overrides(self) -> None:
@@ -260,6 +269,46 @@ class ControlService:
             if not res.accepted:
                 raise ValueError(f"{self.scenario.path.name}: {res.message}")
 
+    def _recorder_settings(self) -> RecorderSettings:
+        s = self.settings
+        return RecorderSettings(scenario=self.scenario.path, horizon_steps=self.mi_settings.ocp.horizon_steps,
+                                out_dir=s.out_dir, vehicle=s.vehicle, zenoh=s.zenoh, metadata=tuple(sorted({
+                                    "scenario": self.scenario.name, "mode": "sitl", "minmpc_version": __version__,
+                                    "gcs": s.gcs_url, "sim": s.sim_url}.items())),
+                                blend=self.stepper.mode.blend)
+
+    def _recorder_args(self) -> list[str]:
+        """The recorder process's command line (``python -m minmpc.service.recorder --help``)."""
+        s, r = self.settings, self._recorder_settings()
+        args = ["--scenario", str(r.scenario), "--horizon-steps", str(r.horizon_steps),
+                "--tube-radius-m", repr(self.stepper.blender.settings.radius_m),
+                "--metadata", json.dumps(dict(r.metadata)), "--vehicle", s.vehicle]
+        if s.out_dir is not None:
+            args += ["--out", str(s.out_dir)]
+        if not r.blend:
+            args.append("--no-blend")
+        if not s.zenoh:
+            args.append("--no-zenoh")
+        else:
+            if s.zenoh_config is not None:
+                args += ["--zenoh-config", str(s.zenoh_config)]
+            if s.zenoh_listen is not None:
+                args += ["--zenoh-listen", s.zenoh_listen]
+            for c in s.zenoh_connect or ():
+                args += ["--zenoh-connect", c]
+            if s.zenoh_allow_remote:
+                args.append("--zenoh-allow-remote")
+            if s.zenoh_allow_multicast:
+                args.append("--zenoh-allow-multicast")
+        args += ["-v"] * (2 if log.isEnabledFor(logging.DEBUG) else 1 if log.isEnabledFor(logging.INFO) else 0)
+        return args
+
+    def _send_config(self) -> None:
+        if self.recorder is not None:
+            t0 = time.perf_counter()
+            self.recorder.set_config(self.params.as_dict())
+            self._split_s["zenoh"] += time.perf_counter() - t0
+
     def _blend_mode(self) -> BlendMode:
         return BlendMode(blend=not bool(self.params.get("MI_NO_BLEND")),
                          no_blend_lambda=float(self.params.get("MI_NOBLEND_LAM")))
@@ -270,7 +319,7 @@ class ControlService:
             return
         self._params_version = self.params.version
         self.stepper.set_blender(self.params.blender_settings())
-        self._summary.tube_radius_m = self.stepper.blender.settings.radius_m  # later steps judged against it
+        self._send_config()  # the config queryable's answer; MI_R reaches the summary with each step
         self.stepper.mode = self._blend_mode()
         self.mapping = StickMapping(self.model.params, math.radians(self.params.get("MI_MAX_TILT")))
         self.gcs.mapping = self.mapping
@@ -360,15 +409,12 @@ class ControlService:
         return cap
 
     def _send_command(self, t_us: int, tau_nm: np.ndarray) -> None:
-        controls = [0.0] * 16
-        tau_max = self.model.params.tau_max_nm
-        for i in range(4):
-            controls[i] = float(tau_nm[i] / tau_max)
+        controls = (*(np.asarray(tau_nm, float) / self.model.params.tau_max_nm).tolist(), *_UNUSED_CONTROLS)
         mode = mav.MAV_MODE_FLAG_SAFETY_ARMED if self.armed else 0
         flags = mav.HIL_ACTUATOR_CONTROLS_FLAGS_LOCKSTEP if self.settings.lockstep_pilot else 0
-        msg = self.sim.mav.hil_actuator_controls_encode(t_us, controls, mode, flags)
-        self._last_cmd = (t_us, msg)
-        self.sim.send(msg)
+        fields = (t_us, controls, mode, flags)
+        self._last_cmd = (t_us, fields)
+        _COMMAND.send(self.sim.mav, *fields)
 
     def _on_state(self, t_us: int, xi: np.ndarray) -> None:
         self._t_last_s = t_us * 1e-6
@@ -452,54 +498,46 @@ class ControlService:
             log.warning("command for t=%.3f s left %.1f ms after its state", t_s,
                         1e3 * (time.monotonic() - arrived))
         t0 = time.perf_counter()
-        rec = self.stepper.record(t_s, xi, nu, res)
+        rec = self.stepper.record(t_s, xi, nu, res, check_world=False)  # (the recorder checks)
         if tau is not res.tau_nm and not np.array_equal(tau, res.tau_nm):
             rec = dataclasses.replace(rec, tau_nm=tau)
-        self._split_s["record"] += time.perf_counter() - t0
         k = self.steps
         self.steps += 1
         self._last_rec = rec
-        # lockstep: the step's bookkeeping waits for the next state and runs while the pilot answers it
-        # (the preparation below runs while the simulator steps); in real time it runs now
-        self._deferred = (k, rec, res, sticks, stale, self.stepper.reference_horizon, xi, tau)
-        if not lockstep:
-            self._flush_deferred()
+        href = self.stepper.reference_horizon
+        pred = res.x_pred[:, 0:3] if self.recorder is not None else None
+        age = self.gcs.input_age_s()
+        self._split_s["record"] += time.perf_counter() - t0
+        if not lockstep:  # (lockstep: they go out with the next state, to the pilot first)
+            t0 = time.perf_counter()
+            self.gcs.publish(t_s, xi, self._blend_payload(rec), solver_payload(rec), self.armed, k, tau_nm=tau)
+            self._split_s["mavlink"] += time.perf_counter() - t0
+            self._flush_deferred()  # the last step to the recorder, this one's command being out
         self.stepper.advance()
         self._apply_params_if_changed()
         cpu_work = time.thread_time() - cpu_busy - cpu_rti  # (before the next preparation, which is not overhead)
         prep_s += self._timed_prepare(t_s + dt)  # the next sample's preparation, before its state arrives
         busy = time.perf_counter() - t_busy - wait_s
         overhead = max(busy - prep_s - res.feedback_s, 0.0)
-        self._overhead.add(overhead)
-        for part, v in self._split_s.items():
-            self._split[part].add(v)
+        split = tuple(self._split_s.values())
+        for part in self._split_s:
             self._split_s[part] = 0.0
-            overhead -= v
-        self._split["other"].add(max(overhead, 0.0))
-        self._overhead_cpu.add(max(cpu_work, 0.0))
+        if self.recorder is not None:
+            # the step goes to the recorder at the next state (its hand-off is that step's work, "record")
+            self._deferred = (k, rec, StepExtras(
+                sticks=(sticks.roll, sticks.pitch, sticks.thrust), input_age_s=age, stale=stale,
+                tube_radius_m=self.stepper.blender.settings.radius_m, overhead_s=overhead,
+                overhead_cpu_s=max(cpu_work, 0.0), split_s=(*split, max(overhead - sum(split), 0.0)),
+                pred_pos_m=pred, href_pos_m=href))
 
     def _flush_deferred(self) -> None:
-        """The bookkeeping of the last step: summary, step log, Zenoh telemetry (real time: the GCS streams)."""
+        """The last step to the recorder (:mod:`minmpc.service.recorder`): log, summary, Zenoh telemetry."""
         if self._deferred is None:
             return
-        k, rec, res, sticks, stale, href, xi, tau = self._deferred
-        self._deferred = None
-        split = self._split_s
         t0 = time.perf_counter()
-        self._summary.add(rec)
-        t1 = time.perf_counter()
-        if self._writer is not None:
-            self._writer.write_step(step_message(k, rec))
-        t2 = time.perf_counter()
-        self._publish_telemetry(k, rec, res, sticks, stale, href)
-        t3 = time.perf_counter()
-        if not self.settings.lockstep_pilot:  # (lockstep: they go out with the next state)
-            self.gcs.publish(rec.t_s, xi, self._blend_payload(rec), self._solver_payload(rec), self.armed, k,
-                             tau_nm=tau)
-        split["record"] += t1 - t0
-        split["log"] += t2 - t1
-        split["zenoh"] += t3 - t2
-        split["mavlink"] += time.perf_counter() - t3
+        self.recorder.add(*self._deferred)
+        self._deferred = None
+        self._split_s["record"] += time.perf_counter() - t0
 
     def _timed_prepare(self, t_s: float) -> float:
         """The preparation phase for the sample at ``t_s``; returns its wall time (s)."""
@@ -536,13 +574,7 @@ class ControlService:
         return {"lambda": r.lam, "d_res_m": r.d_res_m, "d_max_m": r.d_max_m, "d_sat_m": r.d_sat_m}
 
     def _solver_payload(self, rec: StepRecord | None = None) -> dict:
-        r = self._last_rec if rec is None else rec
-        if r is None:
-            return {"prep_us": 0, "feedback_us": 0, "total_us": 0, "qp_status": "ok", "qp_iter": 0,
-                    "failures": 0, "overruns": 0}
-        return {"prep_us": int(r.prep_s * 1e6), "feedback_us": int(r.feedback_s * 1e6),
-                "total_us": int((r.prep_s + r.feedback_s) * 1e6), "qp_status": r.qp_status,
-                "qp_iter": int(r.qp_iter), "failures": int(r.failures), "overruns": int(r.overruns)}
+        return solver_payload(self._last_rec if rec is None else rec)
 
     def health_payload(self) -> dict:
         """The ``health`` telemetry payload: link states and the reliability counters."""
@@ -569,8 +601,10 @@ class ControlService:
                 "solver_failures": int(c.solver_failures), "overruns": int(c.overruns)}
 
     def _publish_health(self) -> None:
-        if self.telemetry is not None:
-            self.telemetry.publish("health", self.health_payload())
+        if self.recorder is not None:
+            t0 = time.perf_counter()
+            self.recorder.health(self.health_payload())
+            self._split_s["zenoh"] += time.perf_counter() - t0
 
     def _on_sim_link_lost(self) -> None:
         log.warning("simulator link lost: no current state for %.0f ms (--sim-stale-s %g) after t=%.3f s; "
@@ -606,39 +640,13 @@ class ControlService:
             self._on_sim_link_restored(t_us)
         return True
 
-    def _publish_telemetry(self, k: int, rec: StepRecord, res, sticks, stale: bool, href) -> None:
-        """The step's Zenoh topics; ``href`` (N+1, 3) m the reference horizon the step used (or None)."""
-        if self.telemetry is None:
-            return
-        base = {"t_s": rec.t_s, "step": k}
-        xi = rec.xi  # arrays go as they are (jsonwire encodes NumPy); none of them is written to again
-        age = self.gcs.input_age_s()
-        topics = [
-            ("state", {**base, "pos_m": xi[0:3], "euler_rad": xi[3:6], "vel_body_mps": xi[6:9],
-                       "rate_body_radps": xi[9:12], "omega_khz": xi[12:16]}),
-            ("pilot", {**base, "roll_rad": float(rec.pilot_nu[0]), "pitch_rad": float(rec.pilot_nu[1]),
-                       "omega_khz": float(rec.pilot_nu[2]),
-                       "sticks": {"roll": sticks.roll, "pitch": sticks.pitch, "thrust": sticks.thrust},
-                       "input_age_s": None if math.isinf(age) else float(age)}),
-            ("command", {**base, "tau_nm": rec.tau_nm, "mi_roll_rad": float(rec.mi_stage1[0]),
-                         "mi_pitch_rad": float(rec.mi_stage1[1]), "mi_omega_khz": rec.mi_stage1[2:],
-                         "stale_state": bool(stale)}),
-            ("blend", {**base, "lambda": rec.lam, "d_res_m": rec.d_res_m, "d_max_m": rec.d_max_m,
-                       "d_sat_m": rec.d_sat_m}),
-            ("solver", {**base, **self._solver_payload(rec)}),
-            ("prediction", {**base, "pos_m": np.ascontiguousarray(res.x_pred[:, 0:3])}),
-        ]
-        if href is not None:
-            topics.append(("reference", {**base, "pos_m": href}))
-        self.telemetry.publish_many(topics)  # one hand-off to the drain thread for the step
-
     def run(self) -> int:
         s = self.settings
+        if isinstance(self.recorder, RecorderProcess):
+            self.recorder.wait_ready()  # (RecorderError: main reports it)
+        self._send_config()
         if s.out_dir is not None:
             s.out_dir.mkdir(parents=True, exist_ok=True)
-            self._writer = RunLogWriter(s.out_dir / "log.mcap", validate=False, flush_every_steps=67, metadata={
-                "scenario": self.scenario.name, "mode": "sitl", "minmpc_version": __version__,
-                "gcs": s.gcs_url, "sim": s.sim_url})
             (s.out_dir / "service-ports.json").write_text(
                 json.dumps({"gcs": self.gcs.port, "sim_local": self.sim.local_port}) + "\n")
         log.info("minmpc service: ground station %s (port %d), simulator %s, vehicle %s", s.gcs_url,
@@ -683,7 +691,7 @@ class ControlService:
                     t_us = int(m.time_usec)
                     if self.armed and self._last_state_t is not None and t_us <= self._last_state_t:
                         if self._last_cmd is not None and t_us == self._last_cmd[0] and mt == "ODOMETRY":
-                            self.sim.send(self._last_cmd[1])  # the simulator re-sent: our command was lost
+                            _COMMAND.send(self.sim.mav, *self._last_cmd[1])  # the simulator re-sent: ours was lost
                         continue
                     got = self._assembler.add(m)
                     if got is not None and self._fresh_sim_state(got[0]):
@@ -707,20 +715,6 @@ class ControlService:
 
     def _finish(self, wall_s: float) -> None:
         self._flush_deferred()
-        summary = None
-        if self.steps:
-            summary = self._summary.result(pilot=self.scenario.pilot.profile, scenario=self.scenario.name,
-                                           mode="sitl", blend=self.stepper.mode.blend, wall_s=wall_s)
-            summary["outcome"] = self.outcome
-            summary["service_overhead_ms"] = self._overhead.stats_ms()
-            summary["service_overhead_cpu_ms"] = self._overhead_cpu.stats_ms()
-            summary["service_overhead_split_ms"] = {part: st.stats_ms() for part, st in self._split.items()}
-        if self._writer is not None:
-            if summary is not None:
-                self._writer.write_summary(summary)
-            self._writer.close()
-        if summary is not None and self.settings.out_dir is not None:
-            (self.settings.out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
         health = self.health_payload()
         events = health["pilot_loss_events"] + health["sim_link_loss_events"] + health["stale_states"]
         log.log(logging.WARNING if events else logging.INFO, "health at exit: %s",
@@ -731,10 +725,13 @@ class ControlService:
                         "sim_link": {"frames_ok": lc.frames_ok, "bad_frames": lc.bad_frames,
                                      "datagrams": lc.datagrams, "rejected": dict(lc.rejected)},
                         "health": health}
+            if isinstance(self.recorder, RecorderProcess):
+                counters["recorder"] = self.recorder.counters()
             (self.settings.out_dir / "service-counters.json").write_text(json.dumps(counters, indent=2) + "\n")
-        if self.telemetry is not None:
-            self.telemetry.publish("health", health)
-            self.telemetry.close()
+        if self.recorder is not None:
+            # the recorder writes the summary (and summary.json) before this returns
+            self.recorder.health(health)
+            self.recorder.finish(self.outcome, wall_s, self.stepper.mode.blend)
         self.gcs.close()
         self.sim.close()
         log.info("service stopped after %d steps (%s)", self.steps, self.outcome)
@@ -816,7 +813,11 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGINT, service.stop)
     signal.signal(signal.SIGTERM, service.stop)
     settle_heap()  # start-up is over: no full collection walks it again (minmpc.heap)
-    return service.run()
+    try:
+        return service.run()
+    except RecorderError as exc:
+        print(f"minmpc service: {exc}", file=sys.stderr)
+        return EXIT_FAILED
 
 
 if __name__ == "__main__":

@@ -16,6 +16,9 @@ are applied at the next :meth:`prepare`.
 
 from __future__ import annotations
 
+import math
+import time
+
 from dataclasses import dataclass
 
 import numpy as np
@@ -27,6 +30,9 @@ from minmpc.service.controller import MixedInitiativeController
 from minmpc.sim.reference import Reference
 from minmpc.sim.world import World
 from minmpc.summary import StepRecord
+
+_MI_STAGE1 = np.r_[StateIndex.ROLL, StateIndex.PITCH, np.arange(16)[StateIndex.OMEGA]]
+"""StepRecord.mi_stage1: the predicted φ, θ, Ω ×4 at stage 1, picked from ξ."""
 
 
 @dataclass(frozen=True)
@@ -122,6 +128,7 @@ class MiStep:
         takeover slew limit, :class:`minmpc.service.takeover.TorqueTakeover`).
         The bookkeeping (:meth:`record`) can wait until the command is out.
         """
+        t_start = time.perf_counter()  # the feedback phase: from here to the command (RtiResult.feedback_s)
         if self._ref_h is None or self._blend is None:
             raise RuntimeError("MiStep.command() before prepare()")
         lam, oml = self._mode_weights()
@@ -132,24 +139,30 @@ class MiStep:
                 lam, oml = float(lam_cap), 1.0 - float(lam_cap)
         self._lam_used = lam
         return self.controller.feedback(xi, lam, self._ref_h, nu_ref, prep_s=self._prep_s, one_minus_lam=oml,
-                                        tau_box_nm=tau_box_nm)
+                                        tau_box_nm=tau_box_nm, t_start_s=t_start)
 
-    def record(self, t_s: float, xi: np.ndarray, nu_ref: np.ndarray, res: RtiResult) -> StepRecord:
+    def record(self, t_s: float, xi: np.ndarray, nu_ref: np.ndarray, res: RtiResult, *,
+               check_world: bool = True) -> StepRecord:
         """The record of the step just commanded by :meth:`command` (before :meth:`advance`): the λ
-        the QP used, the blender's distances, timings, counters, the collision check of ``xi``."""
+        the QP used, the blender's distances, timings, counters, the collision check of ``xi``.
+
+        ``check_world`` False leaves the check to whoever records the step (the service's recorder,
+        :mod:`minmpc.service.recorder`): ``clearance_m`` NaN, ``collided`` False."""
         if self._ref_h is None or self._lam_used is None:
             raise RuntimeError("MiStep.record() before command()")
         b = self._blend
-        x1 = res.x_pred[1]
-        mi1 = np.concatenate([x1[[StateIndex.ROLL, StateIndex.PITCH]], x1[StateIndex.OMEGA]])
-        check = self.world.check(np.asarray(xi)[StateIndex.POS])
+        mi1 = res.x_pred[1, _MI_STAGE1]
+        clearance, collided = math.nan, False
+        if check_world:
+            check = self.world.check(np.asarray(xi)[StateIndex.POS])
+            clearance, collided = check.clearance_m, check.collided
         c = self.controller.counters
         return StepRecord(t_s=t_s, xi=np.array(xi, float), ref_pos_m=self._ref_h[0].copy(),
                           pilot_nu=np.array(nu_ref, float), tau_nm=res.tau_nm.copy(), mi_stage1=mi1,
                           lam=self._lam_used, d_res_m=b.d_res_m, d_max_m=b.d_max_m, d_sat_m=b.d_sat_m,
                           prep_s=res.prep_s, feedback_s=res.feedback_s, qp_status=res.status.value,
                           qp_iter=res.qp_iter, failures=c.solver_failures, overruns=c.overruns,
-                          clearance_m=check.clearance_m, collided=check.collided)
+                          clearance_m=clearance, collided=collided)
 
     def advance(self) -> None:
         """Shift the iterate; the next :meth:`prepare` is for step k + 1."""

@@ -118,13 +118,14 @@ def test_lockstep_pilot_loss_is_timed_in_sim_time_and_health_validates():
 
     sc = load_scenario(resolve_scenario("helix-novice"))
     svc = ControlService(sc, ServiceSettings(gcs_url="udpin:127.0.0.1:0", sim_url=f"udpout:127.0.0.1:{free_port()}",
-                                             zenoh=False, lockstep_pilot=True, arm_on_start=True))
+                                             zenoh=False, lockstep_pilot=True, arm_on_start=True,
+                                             recorder_in_process=True))
     try:
         svc.gcs._sticks = StickInput(ROLL_STICK, 0.0, 0.53)  # as if MANUAL_CONTROL had set them
         k_now = [0]
         recs = []  # the service keeps no steps; collect them as its summary sees them
-        add = svc._summary.add
-        svc._summary.add = lambda r: (recs.append(r), add(r))
+        add = svc.recorder.summary.add
+        svc.recorder.summary.add = lambda r: (recs.append(r), add(r))
         svc._wait_pilot_input = lambda resend=None: k_now[0] < 40 or k_now[0] >= 100  # the pilot answers these
         xi = hover_state(QuadrotorParams(), np.array(sc.start_pos_m, float))
         for k in range(250):

@@ -94,7 +94,8 @@ def _service(settings_kw: dict):
 
     sc = load_scenario(resolve_scenario("helix-novice"))
     svc = ControlService(sc, ServiceSettings(gcs_url="udpin:127.0.0.1:0", sim_url=f"udpout:127.0.0.1:{free_port()}",
-                                             zenoh=False, lockstep_pilot=True, arm_on_start=True, **settings_kw))
+                                             zenoh=False, lockstep_pilot=True, arm_on_start=True,
+                                             recorder_in_process=True, **settings_kw))
     svc.gcs._sticks = StickInput(0.15, -0.1, 0.53)  # as if MANUAL_CONTROL had set them
     svc._wait_pilot_input = lambda resend=None: True
     sent: list[np.ndarray] = []
@@ -125,8 +126,8 @@ def _handover(takeover: TakeoverSettings | None, fly_s: float = 5.0, gap_s: floa
             plant.advance(hover)
         k0 = n_fly + n_gap
         recs = []
-        add = second._summary.add
-        second._summary.add = lambda r: (recs.append(r), add(r))
+        add = second.recorder.summary.add
+        second.recorder.summary.add = lambda r: (recs.append(r), add(r))
         _fly(second, plant, sent2, k0, k0 + 300, hover)
         normal = float(np.abs(np.diff(np.array(sent1[67:]), axis=0)).max())  # after the start transient
         steps = np.abs(np.diff(np.array([hover, *sent2]), axis=0)).max(axis=1)
