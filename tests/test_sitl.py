@@ -211,5 +211,8 @@ def test_soak_reports_steps_counters_and_memory(tmp_path):
     assert r["outcome"] == "completed" and r["steps"] == 3000
     assert r["solver_failures"] == 0 and r["rejected_inputs"] == 0
     assert r["rss_mib"]["samples"] > 0 and r["rss_mib"]["peak"] >= r["rss_mib"]["start"] > 50
+    rec = r["recorder_rss_mib"]  # the recorder process, sampled beside the service
+    assert rec["samples"] > 0 and rec["peak"] >= rec["start"] > 30
+    assert r["recorder"] == {"steps_sent": r["steps"], "steps_dropped": 0, "lost": False}
     assert r["max_deviation_m"] < 0.175
     assert (tmp_path / "soak" / "soak.json").exists()

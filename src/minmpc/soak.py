@@ -8,7 +8,8 @@ service's resident memory (``VmRSS`` of ``/proc/<pid>/status``) every
 
 * steps flown, solver failures, overruns, outcome;
 * rejected inputs and bad frames (``service-counters.json``);
-* RSS at the first sample 3 s after start-up (imports and loading the
+* RSS of the service and of its recorder process (``rss_mib``,
+  ``recorder_rss_mib``) at the first sample 3 s after start-up (imports and loading the
   compiled code take ~1 s), at the end, its peak, and the slope of a
   least-squares line through the samples after the first minute, per wall
   hour and per simulated hour: memory must not grow with time;
@@ -49,23 +50,51 @@ def _rss_mib(pid: int) -> float | None:
     return None
 
 
+def _children(pid: int) -> list[int]:
+    """Child processes of ``pid`` (the service's recorder), from /proc; [] where the kernel does not say."""
+    try:
+        return [int(c) for c in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
+    except (OSError, ValueError):
+        return []
+
+
+def _rss_report(samples: list[tuple[float, float]], speed: float) -> dict:
+    """Start / end / peak RSS (MiB) after :data:`STARTUP_S`, and the slope after the first minute (MiB/h)."""
+    arr = np.array(samples) if samples else np.zeros((0, 2))
+    arr = arr[arr[:, 0] >= STARTUP_S] if len(arr) else arr  # after imports and the JIT build
+    late = arr[arr[:, 0] >= 60.0] if len(arr) else arr
+    slope = float(np.polyfit(late[:, 0] / 3600.0, late[:, 1], 1)[0]) if len(late) >= 3 else None
+    # per hour of *flight*: a lockstep run flies faster than real time, so a wall-clock slope overstates it
+    slope_sim = slope / speed if slope is not None and speed > 0 else None
+    return {"start": float(arr[0, 1]) if len(arr) else None, "end": float(arr[-1, 1]) if len(arr) else None,
+            "peak": float(arr[:, 1].max()) if len(arr) else None, "samples": len(arr),
+            "slope_mib_per_h_after_1_min": slope, "slope_mib_per_simulated_h": slope_sim}
+
+
 def run_soak(out_dir: Path, duration_s: float = 3600.0, sample_s: float = 5.0,
              scenario: Path | None = None) -> dict:
     """Fly ``duration_s`` simulated seconds in lockstep SITL; returns the soak report."""
     if not (duration_s > 0 and sample_s > 0):
         raise ValueError("run_soak: duration_s and sample_s must be positive")
     samples: list[tuple[float, float]] = []
+    recorder_samples: list[tuple[float, float]] = []
     stop = threading.Event()
 
     def watch(children) -> None:
         pid = children["service"].pid
         t0 = time.monotonic()
+        seen: dict[str, float] = {}
 
         def loop() -> None:
             while not stop.is_set() and children["service"].poll() is None:
                 rss = _rss_mib(pid)
+                now = time.monotonic() - t0
                 if rss is not None:
-                    samples.append((time.monotonic() - t0, rss))
+                    samples.append((now, rss))
+                rec = [r for r in map(_rss_mib, _children(pid)) if r is not None]
+                if rec:  # (timed from its own start: the service starts it once its controller is built)
+                    seen.setdefault("recorder", now)
+                    recorder_samples.append((now - seen["recorder"], sum(rec)))
                 stop.wait(sample_s)
 
         threading.Thread(target=loop, daemon=True).start()
@@ -80,13 +109,7 @@ def run_soak(out_dir: Path, duration_s: float = 3600.0, sample_s: float = 5.0,
         stop.set()
     wall = time.monotonic() - t_wall
     counters = json.loads((out_dir / "service-counters.json").read_text())
-    arr = np.array(samples) if samples else np.zeros((0, 2))
-    arr = arr[arr[:, 0] >= STARTUP_S] if len(arr) else arr  # after imports and the JIT build
-    late = arr[arr[:, 0] >= 60.0] if len(arr) else arr
-    slope = float(np.polyfit(late[:, 0] / 3600.0, late[:, 1], 1)[0]) if len(late) >= 3 else None
-    # per hour of *flight*: a lockstep run flies faster than real time, so a wall-clock slope overstates it
     speed = summary["duration_s"] / wall if wall > 0 else 0.0
-    slope_sim = slope / speed if slope is not None and speed > 0 else None
     report = {
         "scenario": summary["scenario"],
         "simulated_s": summary["duration_s"],
@@ -98,12 +121,9 @@ def run_soak(out_dir: Path, duration_s: float = 3600.0, sample_s: float = 5.0,
         "rejected_inputs": counters["gcs"].get("rejected_inputs", 0),
         "gcs_bad_frames": counters["gcs"]["link"]["bad_frames"],
         "sim_link_bad_frames": counters["sim_link"]["bad_frames"],
-        "rss_mib": {"start": float(arr[0, 1]) if len(arr) else None,
-                    "end": float(arr[-1, 1]) if len(arr) else None,
-                    "peak": float(arr[:, 1].max()) if len(arr) else None,
-                    "samples": len(arr),
-                    "slope_mib_per_h_after_1_min": slope,
-                    "slope_mib_per_simulated_h": slope_sim},
+        "rss_mib": _rss_report(samples, speed),
+        "recorder_rss_mib": _rss_report(recorder_samples, speed),
+        "recorder": counters.get("recorder"),
         "rti_ms_max": summary["rti_ms"]["max"],
         "rti_ms_p99": summary["rti_ms"]["p99"],
         "max_deviation_m": summary["max_deviation_m"],
