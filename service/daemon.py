@@ -513,10 +513,9 @@ class ControlService:
             self.gcs.publish(t_s, xi, self._blend_payload(rec), solver_payload(rec), self.armed, k, tau_nm=tau)
             self._split_s["mavlink"] += time.perf_counter() - t0
             self._flush_deferred()  # the last step to the recorder, this one's command being out
-        self.stepper.advance()
         self._apply_params_if_changed()
         cpu_work = time.thread_time() - cpu_busy - cpu_rti  # (before the next preparation, which is not overhead)
-        prep_s += self._timed_prepare(t_s + dt)  # the next sample's preparation, before its state arrives
+        prep_s += self._timed_prepare(t_s + dt, shift=True)  # the next sample's, before its state arrives
         busy = time.perf_counter() - t_busy - wait_s
         overhead = max(busy - prep_s - res.feedback_s, 0.0)
         split = tuple(self._split_s.values())
@@ -539,9 +538,12 @@ class ControlService:
         self._deferred = None
         self._split_s["record"] += time.perf_counter() - t0
 
-    def _timed_prepare(self, t_s: float) -> float:
-        """The preparation phase for the sample at ``t_s``; returns its wall time (s)."""
+    def _timed_prepare(self, t_s: float, shift: bool = False) -> float:
+        """The preparation phase for the sample at ``t_s`` (``shift``: first the RTI's shift of the last
+        step's iterate, :meth:`MiStep.advance`); returns its wall time (s)."""
         t0 = time.perf_counter()
+        if shift:
+            self.stepper.advance()
         self.stepper.prepare(t_s)
         return time.perf_counter() - t0
 
