@@ -15,9 +15,11 @@ telemetry and the MCAP log on, as in a SITL run):
    the service's feedback phase and its command encoding);
 4. it applies the command to its plant and goes on.
 
-The service reports, in its ``summary.json`` (``service_overhead_ms``), the
-per-step wall time of its own work besides the RTI: MAVLink in and out, the
-frame conversion, the log, the Zenoh hand-off and the summary.
+The service reports, in its ``summary.json`` (``service_overhead_ms``, written by
+its recorder), the per-step wall time of its own work besides the RTI: MAVLink
+in and out, the frame conversion, the step's hand-off to the recorder process
+(which does the log, the summary and Zenoh), the pilot authority and stick
+mapping; ``service_overhead_cpu_ms`` the same in thread CPU time.
 
 Sticks: the scenario's emulated pilot (eq 12-13) flying the probe's plant,
 computed outside the timed interval, through MANUAL_CONTROL's encoding as
