@@ -240,3 +240,26 @@ def test_a_recorder_that_cannot_start_says_why(tmp_path):
 def test_settings_name_the_field():
     with pytest.raises(ValueError, match=r"RecorderSettings\.horizon_steps must be >= 1, got 0"):
         R.RecorderSettings(scenario=SCENARIO, horizon_steps=0)
+
+
+def test_a_service_whose_recorder_cannot_start_exits_1_with_the_reason():
+    """The recorder's Zenoh listen port is taken: the service says so and exits 1, it does not fly unrecorded."""
+    import socket
+    import subprocess
+    import sys
+
+    from minmpc.sitl import free_port
+
+    holder = socket.socket()
+    holder.bind(("127.0.0.1", 0))
+    holder.listen()
+    try:
+        port = holder.getsockname()[1]
+        p = subprocess.run([sys.executable, "-m", "minmpc", "service", "--gcs", f"udpin:127.0.0.1:{free_port()}",
+                            "--sim", f"udpout:127.0.0.1:{free_port()}", "--zenoh-listen", f"tcp/127.0.0.1:{port}"],
+                           capture_output=True, text=True, timeout=120, stdin=subprocess.DEVNULL)
+    finally:
+        holder.close()
+    assert p.returncode == 1
+    assert f"minmpc service: the recorder failed to start: ZError: Can not create a new TCP listener bound to " \
+           f"tcp/127.0.0.1:{port}" in p.stderr
