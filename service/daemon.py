@@ -52,7 +52,8 @@ the service also writes, at start-up, ``DIR/service-ports.json``
 local, ephemeral port of the simulator link) and, at exit,
 ``DIR/service-counters.json``: ``{"gcs": GroundStationLink.counters(),
 "sim_link": {"frames_ok", "bad_frames", "datagrams", "rejected": {reason: n}},
-"health": the final health payload}``.  The simulator link only reads datagrams
+"health": the final health payload, "recorder": {"steps_sent", "steps_dropped", "lost"}}``
+(``recorder`` when the recorder runs as a process, :mod:`service.recorder`).  The simulator link only reads datagrams
 from the simulator's address (others: ``other_peer``).
 """
 
