@@ -89,7 +89,7 @@ from minmpc.service.linkloss import SIM_STALE_S, PilotAuthority, SimLinkWatch
 from minmpc.service.mistep import BlendMode, MiStep
 from minmpc.service.params import ParamTable
 from minmpc.service.recorder import (OVERHEAD_PARTS, Recorder, RecorderError, RecorderProcess, RecorderSettings,
-                                     StepExtras, solver_payload)
+                                     StepExtras, open_recorder, solver_payload)
 from minmpc.service.signing import load_signing_key
 from minmpc.service.takeover import TakeoverSettings, TorqueTakeover
 from minmpc.sim.scenario import Scenario, ScenarioError, load_scenario, resolve_scenario
@@ -210,12 +210,11 @@ class ControlService:
         self.gcs = GroundStationLink(settings.gcs_url, self.params, self.mapping, sysid=settings.sysid, compid=1,
                                      signing_key=signing_key)
         self.sim = MavlinkUdp(settings.sim_url, source_system=settings.sysid, source_component=1)
-        zenoh_cfg = None
         if settings.zenoh:
             from minmpc.service.telemetry import load_zenoh_config
 
-            # checked here, so that a bad or non-loopback config fails the service at once
-            zenoh_cfg = load_zenoh_config(settings.zenoh_config, settings.zenoh_listen,
+            # checked here, so that a bad or non-loopback config fails the service at once (the recorder opens it)
+            load_zenoh_config(settings.zenoh_config, settings.zenoh_listen,
                                           None if settings.zenoh_connect is None else list(settings.zenoh_connect),
                                           allow_multicast=settings.zenoh_allow_multicast,
                                           allow_remote=settings.zenoh_allow_remote)
@@ -247,17 +246,10 @@ class ControlService:
         self._stale_warned_at = -math.inf
         self.recorder: Recorder | RecorderProcess | None = None
         if settings.recorder_in_process:
-            telemetry = None
-            if zenoh_cfg is not None:
-                from minmpc.service.telemetry import TelemetryPublisher
-
-                telemetry = TelemetryPublisher(zenoh_cfg, settings.vehicle, config_provider=self.params.as_dict)
-            self.recorder = Recorder(self._recorder_settings(), scenario.world, scenario.pilot.profile,
-                                     scenario.name, self.stepper.blender.settings.radius_m, telemetry)
+            self.recorder = open_recorder(self._recorder_settings(), scenario, config_provider=self.params.as_dict)
         elif settings.zenoh or settings.out_dir is not None:
             # started now so that its start-up overlaps the rest of ours; run() waits for it
-            self.recorder = RecorderProcess(self._recorder_args(), self.mi_settings.ocp.horizon_steps,
-                                            block_when_full=settings.lockstep_pilot)
+            self.recorder = RecorderProcess(self._recorder_settings(), block_when_full=settings.lockstep_pilot)
 
     # ------------------------------------------------------------ settings
     def _apply_scenario_overrides(self) -> None:
@@ -272,37 +264,15 @@ class ControlService:
 
     def _recorder_settings(self) -> RecorderSettings:
         s = self.settings
-        return RecorderSettings(scenario=self.scenario.path, horizon_steps=self.mi_settings.ocp.horizon_steps,
-                                out_dir=s.out_dir, vehicle=s.vehicle, zenoh=s.zenoh, metadata=tuple(sorted({
-                                    "scenario": self.scenario.name, "mode": "sitl", "minmpc_version": __version__,
-                                    "gcs": s.gcs_url, "sim": s.sim_url}.items())),
-                                blend=self.stepper.mode.blend)
-
-    def _recorder_args(self) -> list[str]:
-        """The recorder process's command line (``python -m minmpc.service.recorder --help``)."""
-        s, r = self.settings, self._recorder_settings()
-        args = ["--scenario", str(r.scenario), "--horizon-steps", str(r.horizon_steps),
-                "--tube-radius-m", repr(self.stepper.blender.settings.radius_m),
-                "--metadata", json.dumps(dict(r.metadata)), "--vehicle", s.vehicle]
-        if s.out_dir is not None:
-            args += ["--out", str(s.out_dir)]
-        if not r.blend:
-            args.append("--no-blend")
-        if not s.zenoh:
-            args.append("--no-zenoh")
-        else:
-            if s.zenoh_config is not None:
-                args += ["--zenoh-config", str(s.zenoh_config)]
-            if s.zenoh_listen is not None:
-                args += ["--zenoh-listen", s.zenoh_listen]
-            for c in s.zenoh_connect or ():
-                args += ["--zenoh-connect", c]
-            if s.zenoh_allow_remote:
-                args.append("--zenoh-allow-remote")
-            if s.zenoh_allow_multicast:
-                args.append("--zenoh-allow-multicast")
-        args += ["-v"] * (2 if log.isEnabledFor(logging.DEBUG) else 1 if log.isEnabledFor(logging.INFO) else 0)
-        return args
+        return RecorderSettings(
+            scenario=self.scenario.path, horizon_steps=self.mi_settings.ocp.horizon_steps,
+            tube_radius_m=self.stepper.blender.settings.radius_m, out_dir=s.out_dir, vehicle=s.vehicle,
+            zenoh=s.zenoh, blend=self.stepper.mode.blend, metadata=tuple(sorted({
+                "scenario": self.scenario.name, "mode": "sitl", "minmpc_version": __version__,
+                "gcs": s.gcs_url, "sim": s.sim_url}.items())),
+            zenoh_config=s.zenoh_config, zenoh_listen=s.zenoh_listen, zenoh_connect=s.zenoh_connect,
+            zenoh_allow_remote=s.zenoh_allow_remote, zenoh_allow_multicast=s.zenoh_allow_multicast,
+            verbose=2 if log.isEnabledFor(logging.DEBUG) else 1 if log.isEnabledFor(logging.INFO) else 0)
 
     def _send_config(self) -> None:
         if self.recorder is not None:
@@ -722,6 +692,10 @@ class ControlService:
         events = health["pilot_loss_events"] + health["sim_link_loss_events"] + health["stale_states"]
         log.log(logging.WARNING if events else logging.INFO, "health at exit: %s",
                 json.dumps({k: v for k, v in health.items() if k not in ("t_s", "step")}, sort_keys=True))
+        if self.recorder is not None:
+            # the recorder writes the summary (and summary.json) before this returns
+            self.recorder.health(health)
+            self.recorder.finish(self.outcome, wall_s, self.stepper.mode.blend)
         if self.settings.out_dir is not None:
             lc = self.sim.counters
             counters = {"gcs": self.gcs.counters(),
@@ -729,12 +703,8 @@ class ControlService:
                                      "datagrams": lc.datagrams, "rejected": dict(lc.rejected)},
                         "health": health}
             if isinstance(self.recorder, RecorderProcess):
-                counters["recorder"] = self.recorder.counters()
+                counters["recorder"] = self.recorder.counters()  # (after finish: a recorder lost at the end counts)
             (self.settings.out_dir / "service-counters.json").write_text(json.dumps(counters, indent=2) + "\n")
-        if self.recorder is not None:
-            # the recorder writes the summary (and summary.json) before this returns
-            self.recorder.health(health)
-            self.recorder.finish(self.outcome, wall_s, self.stepper.mode.blend)
         self.gcs.close()
         self.sim.close()
         log.info("service stopped after %d steps (%s)", self.steps, self.outcome)

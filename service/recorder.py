@@ -61,6 +61,7 @@ import numpy as np
 
 from minmpc import __version__
 from minmpc.model import StateIndex
+from minmpc.ocp import SolveStatus
 from minmpc.proto import jsonwire
 from minmpc.sim.world import World
 from minmpc.summary import StepRecord, SummaryAccumulator, TimingStats, step_message
@@ -84,8 +85,8 @@ of its own (two do not fit in one), so 256 steps, 3.8 s of real time."""
 MAX_PENDING_BYTES = 4 << 20
 """Frames the service holds back while the pipe is full, at most (then steps are dropped)."""
 
-QP_STATUSES = ("ok", "qp_failed", "nan", "overrun")
-"""``StepRecord.qp_status`` by its code on the wire (the MINMPC_QP_STATUS enum's order)."""
+QP_STATUSES = tuple(s.value for s in SolveStatus)
+"""``StepRecord.qp_status`` by its code on the wire (the position in :class:`minmpc.ocp.SolveStatus`)."""
 OVERHEAD_PARTS = ("mavlink", "zenoh", "log", "record")
 """The service's per-step work besides the RTI by kind (summary ``service_overhead_split_ms``, plus ``other``):
 MAVLink in and out on both links (parsing the state and the pilot's input excepted: they arrive before a step
@@ -222,31 +223,105 @@ def frame(kind: int, payload: bytes) -> bytes:
 
 @dataclass(frozen=True)
 class RecorderSettings:
-    """What a :class:`Recorder` writes, and for which run (the recorder process's command line)."""
+    """What a :class:`Recorder` writes, and for which run.
+
+    The recorder process's command line is these settings (:meth:`to_args`,
+    :meth:`from_args`: one format, both ends here).  ``tube_radius_m`` MI_R at
+    start (each step then brings its own); the ``zenoh_*`` fields as for
+    :func:`minmpc.service.telemetry.load_zenoh_config`; ``verbose`` the log level
+    as ``-v`` counts.
+    """
 
     scenario: Path
     horizon_steps: int
+    tube_radius_m: float
     out_dir: Path | None = None
     vehicle: str = "quad1"
     zenoh: bool = False
     metadata: tuple[tuple[str, str], ...] = ()
     blend: bool = True
+    zenoh_config: Path | None = None
+    zenoh_listen: str | None = None
+    zenoh_connect: tuple[str, ...] | None = None
+    zenoh_allow_remote: bool = False
+    zenoh_allow_multicast: bool = False
+    verbose: int = 0
 
     def __post_init__(self) -> None:
         if self.horizon_steps < 1:
             raise ValueError(f"RecorderSettings.horizon_steps must be >= 1, got {self.horizon_steps}")
+        if not (math.isfinite(self.tube_radius_m) and self.tube_radius_m > 0):
+            raise ValueError(f"RecorderSettings.tube_radius_m must be positive, got {self.tube_radius_m}")
+
+    def to_args(self) -> list[str]:
+        """The recorder process's command line after ``--fd`` (:func:`build_parser`)."""
+        args = ["--scenario", str(self.scenario), "--horizon-steps", str(self.horizon_steps),
+                "--tube-radius-m", repr(self.tube_radius_m), "--metadata", json.dumps(dict(self.metadata)),
+                "--vehicle", self.vehicle, *["-v"] * self.verbose]
+        if self.out_dir is not None:
+            args += ["--out", str(self.out_dir)]
+        if not self.blend:
+            args.append("--no-blend")
+        if not self.zenoh:
+            return [*args, "--no-zenoh"]
+        if self.zenoh_config is not None:
+            args += ["--zenoh-config", str(self.zenoh_config)]
+        if self.zenoh_listen is not None:
+            args += ["--zenoh-listen", self.zenoh_listen]
+        if self.zenoh_connect == ():
+            args.append("--zenoh-connect-none")
+        for c in self.zenoh_connect or ():
+            args += ["--zenoh-connect", c]
+        if self.zenoh_allow_remote:
+            args.append("--zenoh-allow-remote")
+        if self.zenoh_allow_multicast:
+            args.append("--zenoh-allow-multicast")
+        return args
+
+    @classmethod
+    def from_args(cls, a: argparse.Namespace) -> "RecorderSettings":
+        return cls(scenario=Path(a.scenario), horizon_steps=a.horizon_steps, tube_radius_m=a.tube_radius_m,
+                   out_dir=Path(a.out) if a.out else None, vehicle=a.vehicle, zenoh=not a.no_zenoh,
+                   metadata=tuple(sorted(json.loads(a.metadata).items())), blend=not a.no_blend,
+                   zenoh_config=a.zenoh_config, zenoh_listen=a.zenoh_listen,
+                   zenoh_connect=() if a.zenoh_connect_none else None if a.zenoh_connect is None
+                   else tuple(a.zenoh_connect),
+                   zenoh_allow_remote=a.zenoh_allow_remote, zenoh_allow_multicast=a.zenoh_allow_multicast,
+                   verbose=a.verbose)
+
+
+def open_recorder(settings: RecorderSettings, scenario, config_provider: Callable[[], dict] | None = None,
+                  ) -> "Recorder":
+    """The :class:`Recorder` of ``settings`` for ``scenario`` (a loaded :class:`~minmpc.sim.scenario.Scenario`),
+    with its Zenoh session if ``settings.zenoh``; the ``config`` queryable answers ``config_provider()``
+    (default: the last :meth:`Recorder.set_config`)."""
+    telemetry = None
+    holder: list[Recorder] = []
+    if settings.zenoh:
+        from minmpc.service.telemetry import TelemetryPublisher, load_zenoh_config
+
+        cfg = load_zenoh_config(settings.zenoh_config, settings.zenoh_listen,
+                                None if settings.zenoh_connect is None else list(settings.zenoh_connect),
+                                allow_multicast=settings.zenoh_allow_multicast,
+                                allow_remote=settings.zenoh_allow_remote)
+        # (opened before the log file: a Zenoh config that fails leaves no empty log behind)
+        telemetry = TelemetryPublisher(cfg, settings.vehicle, config_provider=config_provider or (
+            lambda: holder[0].config if holder else {}))
+    holder.append(Recorder(settings, scenario.world, scenario.pilot.profile, scenario.name, telemetry))
+    return holder[0]
 
 
 class Recorder:
     """Steps in, record out: the collision check, the summary, the MCAP log, the Zenoh topics.
 
-    ``telemetry`` a :class:`~minmpc.service.telemetry.TelemetryPublisher` or None;
-    ``world`` for the collision check of each step's position; ``summary_info``
-    (pilot profile, scenario name) for the summary.
+    ``world`` for the collision check of each step's position; ``pilot`` (its
+    profile) and ``scenario_name`` for the summary; ``telemetry`` a
+    :class:`~minmpc.service.telemetry.TelemetryPublisher` or None (:func:`open_recorder`
+    builds one from the settings).
     """
 
     def __init__(self, settings: RecorderSettings, world: World, pilot: str, scenario_name: str,
-                 tube_radius_m: float, telemetry=None) -> None:
+                 telemetry=None) -> None:
         from minmpc.service.runlog import RunLogWriter
 
         self.settings = settings
@@ -254,7 +329,7 @@ class Recorder:
         self._pilot = pilot
         self._scenario_name = scenario_name
         self.telemetry = telemetry
-        self.summary = SummaryAccumulator(tube_radius_m=tube_radius_m)
+        self.summary = SummaryAccumulator(tube_radius_m=settings.tube_radius_m)
         self.overhead = TimingStats()
         self.overhead_cpu = TimingStats()
         self.split = {part: TimingStats() for part in SPLIT_PARTS}
@@ -357,14 +432,14 @@ def solver_payload(r: StepRecord | None) -> dict:
 class RecorderProcess:
     """Starts ``python -m minmpc.service.recorder`` and feeds it (the service side).
 
-    ``args`` the recorder's command line after ``--fd`` (see ``--help``);
+    ``settings`` its command line (:meth:`RecorderSettings.to_args`);
     ``block_when_full`` True (lockstep) waits up to :data:`FULL_WAIT_S` for a
     full pipe, False (real time) drops the step instead.  Counters:
     ``steps_sent``, ``steps_dropped``; ``lost`` once the recorder has gone.
     """
 
-    def __init__(self, args: list[str], horizon_steps: int, *, block_when_full: bool) -> None:
-        self.wire = StepWire(horizon_steps)
+    def __init__(self, settings: RecorderSettings, *, block_when_full: bool) -> None:
+        self.wire = StepWire(settings.horizon_steps)
         self.block_when_full = block_when_full
         self.steps_sent = 0
         self.steps_dropped = 0
@@ -381,7 +456,7 @@ class RecorderProcess:
                 log.debug("pipe size left at the default: %s", exc)
             os.set_blocking(w, False)
             self.proc = subprocess.Popen(
-                [sys.executable, "-m", "minmpc.service.recorder", "--fd", str(r), *args],
+                [sys.executable, "-m", "minmpc.service.recorder", "--fd", str(r), *settings.to_args()],
                 pass_fds=(r,), stdin=subprocess.DEVNULL, stdout=subprocess.PIPE)
         except BaseException:
             os.close(w)
@@ -611,6 +686,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--vehicle", default="quad1", help="vehicle id in Zenoh keys (default quad1)")
     p.add_argument("--no-zenoh", action="store_true", help="publish nothing on Zenoh")
     add_zenoh_arguments(p)
+    p.add_argument("--zenoh-connect-none", action="store_true",
+                   help="replace the config file's connect endpoints with none (the service's connect=())")
     p.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
     return p
 
@@ -633,30 +710,14 @@ def main(argv: list[str] | None = None) -> int:
         sys.stdout.flush()
 
     try:
-        scenario = load_scenario(Path(args.scenario))
-        settings = RecorderSettings(scenario=Path(args.scenario), horizon_steps=args.horizon_steps,
-                                    out_dir=Path(args.out) if args.out else None, vehicle=args.vehicle,
-                                    zenoh=not args.no_zenoh, blend=not args.no_blend,
-                                    metadata=tuple(sorted(json.loads(args.metadata).items())))
-        telemetry = None
-        if settings.zenoh:
-            from minmpc.service.telemetry import TelemetryPublisher, load_zenoh_config
-
-            cfg = load_zenoh_config(args.zenoh_config, args.zenoh_listen, args.zenoh_connect,
-                                    allow_multicast=args.zenoh_allow_multicast, allow_remote=args.zenoh_allow_remote)
-            box: dict[str, Recorder] = {}
-            telemetry = TelemetryPublisher(cfg, settings.vehicle,
-                                           config_provider=lambda: box["r"].config if "r" in box else {})
-        recorder = Recorder(settings, scenario.world, scenario.pilot.profile, scenario.name, args.tube_radius_m,
-                            telemetry)
-        if telemetry is not None:
-            box["r"] = recorder
+        settings = RecorderSettings.from_args(args)
+        recorder = open_recorder(settings, load_scenario(settings.scenario))
     except Exception as exc:  # noqa: BLE001 - whatever it is, the service must hear why we cannot record
         say({"ready": False, "error": f"{type(exc).__name__}: {exc}"})
         return 2
     say({"ready": True, "pid": os.getpid(), "version": __version__})
     settle_heap()
-    serve(args.fd, recorder, StepWire(args.horizon_steps))
+    serve(args.fd, recorder, StepWire(settings.horizon_steps))
     return 0
 
 

@@ -13,6 +13,7 @@ import math
 import os
 import signal
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -114,9 +115,8 @@ def test_reader_reassembles_frames_split_across_reads():
 
 
 def _recorder(tmp_path, **kw) -> R.Recorder:
-    sc = load_scenario(SCENARIO)
-    settings = R.RecorderSettings(scenario=SCENARIO, horizon_steps=N, out_dir=tmp_path, **kw)
-    return R.Recorder(settings, sc.world, sc.pilot.profile, sc.name, 0.3)
+    settings = R.RecorderSettings(scenario=SCENARIO, horizon_steps=N, tube_radius_m=0.3, out_dir=tmp_path, **kw)
+    return R.open_recorder(settings, load_scenario(SCENARIO))
 
 
 def test_serve_records_steps_checks_collisions_and_writes_the_summary(tmp_path):
@@ -161,9 +161,9 @@ def test_a_pipe_closed_without_an_outcome_is_recorded_as_interrupted_and_bad_fra
     assert "rejected (2 so far)" in caplog.text and "unknown frame kind 99" in caplog.text
 
 
-def _process(tmp_path, block: bool = True, extra: tuple[str, ...] = ()) -> R.RecorderProcess:
-    proc = R.RecorderProcess(["--scenario", str(SCENARIO), "--horizon-steps", str(N), "--tube-radius-m", "0.3",
-                              "--out", str(tmp_path), "--no-zenoh", *extra], N, block_when_full=block)
+def _process(tmp_path, block: bool = True) -> R.RecorderProcess:
+    proc = R.RecorderProcess(R.RecorderSettings(scenario=SCENARIO, horizon_steps=N, tube_radius_m=0.3,
+                                                out_dir=tmp_path), block_when_full=block)
     proc.wait_ready(60)
     return proc
 
@@ -231,15 +231,32 @@ def test_real_time_drops_and_counts_steps_when_the_recorder_stalls(tmp_path, cap
 
 
 def test_a_recorder_that_cannot_start_says_why(tmp_path):
-    proc = R.RecorderProcess(["--scenario", str(tmp_path / "nope.toml"), "--horizon-steps", str(N),
-                              "--tube-radius-m", "0.3", "--no-zenoh"], N, block_when_full=True)
+    proc = R.RecorderProcess(R.RecorderSettings(scenario=tmp_path / "nope.toml", horizon_steps=N, tube_radius_m=0.3),
+                             block_when_full=True)
     with pytest.raises(R.RecorderError, match=r"the recorder failed to start: .*nope\.toml"):
         proc.wait_ready(60)
 
 
 def test_settings_name_the_field():
     with pytest.raises(ValueError, match=r"RecorderSettings\.horizon_steps must be >= 1, got 0"):
-        R.RecorderSettings(scenario=SCENARIO, horizon_steps=0)
+        R.RecorderSettings(scenario=SCENARIO, horizon_steps=0, tube_radius_m=0.3)
+    with pytest.raises(ValueError, match=r"RecorderSettings\.tube_radius_m must be positive, got nan"):
+        R.RecorderSettings(scenario=SCENARIO, horizon_steps=N, tube_radius_m=math.nan)
+
+
+@pytest.mark.parametrize("settings", [
+    R.RecorderSettings(scenario=SCENARIO, horizon_steps=N, tube_radius_m=0.175),
+    R.RecorderSettings(scenario=SCENARIO, horizon_steps=40, tube_radius_m=0.1 + 0.2, out_dir=Path("/tmp/x y"),
+                       vehicle="v2", zenoh=True, metadata=(("gcs", "udpin:127.0.0.1:1"), ("mode", "sitl")),
+                       blend=False, zenoh_config=Path("/etc/z.json5"), zenoh_listen="tcp/127.0.0.1:7448",
+                       zenoh_connect=("tcp/127.0.0.1:1", "tcp/127.0.0.1:2"), zenoh_allow_remote=True,
+                       zenoh_allow_multicast=True, verbose=2),
+    R.RecorderSettings(scenario=SCENARIO, horizon_steps=N, tube_radius_m=0.3, zenoh=True, zenoh_connect=()),
+])
+def test_the_command_line_is_the_settings_both_ways(settings):
+    """What the service passes is what the recorder process reads: every field, floats to the last bit."""
+    args = R.build_parser().parse_args(["--fd", "9", *settings.to_args()])
+    assert R.RecorderSettings.from_args(args) == settings
 
 
 def test_a_service_whose_recorder_cannot_start_exits_1_with_the_reason():
