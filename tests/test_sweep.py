@@ -22,8 +22,8 @@ from minmpc.inproc import RunOptions, RunOutcome, run_scenario_inproc
 from minmpc.service.blender import BlenderSettings
 from minmpc.service.runlog import read_steps
 from minmpc.sim.scenario import builtin_scenario, load_scenario
-from minmpc.sweep import (CSV_COLUMNS, TIMING_KEYS, PointOutcome, SweepResult, SweepSpec, comparable_summary,
-                          fig_solve_times, main, run_sweep, scenario_variant)
+from minmpc.sweep import (CSV_COLUMNS, TIMING_KEYS, PointOutcome, PointResult, SweepResult, SweepSpec,
+                          comparable_summary, fig_solve_times, main, run_sweep, scenario_variant)
 
 SCENARIO = builtin_scenario("helix-novice")
 NB = (1, 10)
@@ -137,6 +137,30 @@ def test_fig7_violins_hold_the_solve_times(pool_sweep):
             np.testing.assert_allclose(0.5 * (verts[:, 0].min() + verts[:, 0].max()), i, atol=1e-12)
             seg = means.get_segments()[i]
             np.testing.assert_allclose(seg[:, 1], data.mean(), rtol=1e-12)  # the paper's central bar
+
+
+@pytest.mark.parametrize("pilots, nbs", [
+    (("novice",), (1,)),                          # the narrowest figure: one pilot, one point
+    (("novice",), (1, 5, 10, 20, 30, 40, 50)),    # `minmpc sweep --pilots novice`
+    (("novice", "experienced"), (1, 10)),
+    (("a", "b", "c", "d"), (1, 5, 10, 20, 30, 40, 50)),
+])
+def test_fig7_title_fits_inside_the_figure(pilots, nbs):
+    """Synthetic points (no runs): the title is laid out inside the figure and above the panels."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    rng = np.random.default_rng(1)
+    pts = [PointResult(p, nb, PointOutcome.COMPLETED, {}, rng.gamma(4.0, 0.1, 100), 1.0) for p in pilots for nb in nbs]
+    fig = fig_solve_times(pts)
+    FigureCanvasAgg(fig).draw()
+    renderer = fig.canvas.get_renderer()
+    title = fig.get_suptitle()
+    assert "RTI solution time" in title and title.replace("\n", " ").endswith("bars: mean, min, max")
+    box = fig._suptitle.get_window_extent(renderer)
+    assert 0.0 <= box.x0 and box.x1 <= fig.bbox.x1 and 0.0 <= box.y0 and box.y1 <= fig.bbox.y1, (box, fig.bbox)
+    for ax in fig.axes:  # constrained layout made room for every line of it
+        assert ax.title.get_window_extent(renderer).y1 <= box.y0 + 1e-6
+        assert ax.get_window_extent(renderer).y1 <= box.y0 + 1e-6
 
 
 def test_dask_cluster_gives_the_pool_results(pool_sweep, tmp_path):

@@ -48,8 +48,10 @@ from pathlib import Path
 
 import numpy as np
 
+from minmpc.model import ROTOR_FACTORS
 from minmpc.ocp import OcpSettings
 from minmpc.pilot import PILOT_PROFILES
+from minmpc.sim.scenario import add_rotor_factor_option
 
 log = logging.getLogger(__name__)
 
@@ -142,7 +144,8 @@ class SweepSpec:
       which makes the runs deterministic;
     * ``workers``: local process-pool size (ignored with ``scheduler``; capped at the number of points);
     * ``scheduler``: Dask scheduler address (``tcp://127.0.0.1:8786``) or None for the local pool;
-      only loopback hosts unless ``allow_remote``.
+      only loopback hosts unless ``allow_remote``;
+    * ``rotor_factor``: "jm" | "paper-literal" for every run (None: the scenario's ``[model]``).
     """
 
     scenario: Path
@@ -154,6 +157,7 @@ class SweepSpec:
     workers: int = field(default_factory=lambda: os.cpu_count() or 1)
     scheduler: str | None = None
     allow_remote: bool = False
+    rotor_factor: str | None = None
 
     def __post_init__(self) -> None:
         # normalize sequences/paths so that a spec built from lists is still hashable and comparable
@@ -178,6 +182,9 @@ class SweepSpec:
                 raise ValueError(f"SweepSpec.pilots: unknown pilot {p!r} (known: {', '.join(PILOT_PROFILES)})")
         if len(set(self.pilots)) != len(self.pilots):
             raise ValueError(f"SweepSpec.pilots has duplicates: {self.pilots}")
+        if self.rotor_factor is not None and self.rotor_factor not in ROTOR_FACTORS:
+            raise ValueError(f"SweepSpec.rotor_factor must be one of {', '.join(ROTOR_FACTORS)} or None, "
+                             f"got {self.rotor_factor!r}")
         if self.steps is not None and (isinstance(self.steps, bool) or not isinstance(self.steps, int)
                                        or self.steps < 1):
             raise ValueError(f"SweepSpec.steps must be an integer >= 1 or None, got {self.steps!r}")
@@ -202,7 +209,8 @@ class SweepSpec:
     def tasks(self) -> tuple[PointTask, ...]:
         """One :class:`PointTask` per grid point (same order as :attr:`points`)."""
         return tuple(PointTask(scenario_path=str(self.scenario.resolve()), pilot=p, nb=nb, steps=self.steps,
-                               deadline=self.deadline, out_dir=str((self.out_dir / point_dir_name(p, nb)).resolve()))
+                               deadline=self.deadline, out_dir=str((self.out_dir / point_dir_name(p, nb)).resolve()),
+                               rotor_factor=self.rotor_factor)
                      for p, nb in self.points)
 
 
@@ -246,6 +254,7 @@ class PointTask:
     steps: int | None
     deadline: bool
     out_dir: str
+    rotor_factor: str | None = None
 
     @property
     def label(self) -> str:
@@ -309,11 +318,11 @@ def run_point(task: PointTask) -> PointResult:
     scenario cannot be loaded or the run raises.
     """
     from minmpc.inproc import RunOptions, run_scenario_inproc
-    from minmpc.sim.scenario import load_scenario
+    from minmpc.sim.scenario import open_scenario
 
     t0 = time.perf_counter()
     try:
-        variant = scenario_variant(load_scenario(task.scenario_path), task.pilot, task.nb)
+        variant = scenario_variant(open_scenario(task.scenario_path, task.rotor_factor), task.pilot, task.nb)
         out = Path(task.out_dir)
         res = run_scenario_inproc(variant, out, RunOptions(
             steps=task.steps, deadline_s=None if task.deadline else math.inf))
@@ -571,9 +580,44 @@ def fig_solve_times(results: SweepResult | Iterable[PointResult]):
                     if p.pilot == pilot and float(p.solve_times_ms.max()) > top:
                         ax.text(pos[p.nb], 0.98 * top, f"max {float(p.solve_times_ms.max()):.1f}", ha="center",
                                 va="top", fontsize="x-small", gid=f"{p.label}-max")
-    fig.suptitle("RTI solution time (preparation + feedback) per virtual horizon; bars: mean, min, max",
-                 fontsize="medium")
+    # A one-pilot figure is as narrow as 4 in, narrower than the title: wrap it to the width (constrained
+    # layout then makes room for every line) instead of letting it run off both edges.
+    title_pt = 10.0
+    fig.suptitle(_wrap_to_width(("RTI solution time (preparation + feedback) per virtual horizon",
+                                 "bars: mean, min, max"), 0.92 * fig.get_figwidth() * 72.0, title_pt),
+                 fontsize=title_pt)
     return fig
+
+
+def _wrap_to_width(parts: Sequence[str], width_pt: float, fontsize_pt: float) -> str:
+    """``parts`` joined with ``"; "`` on one line if that is at most ``width_pt`` (points) wide, else one
+    part per line, each broken between words where it is still wider.
+
+    Breaking between the parts first keeps a phrase together ("bars: mean, min,
+    max" rather than an orphaned "max").  Widths are measured with matplotlib's own
+    font metrics at ``fontsize_pt`` (the default font), so the result holds at any
+    dpi; a single word wider than the width stays whole on its line.
+    """
+    from matplotlib.font_manager import FontProperties
+    from matplotlib.textpath import text_to_path
+
+    prop = FontProperties(size=fontsize_pt)
+
+    def width(s: str) -> float:
+        return text_to_path.get_text_width_height_descent(s, prop, ismath=False)[0]
+
+    one = "; ".join(parts)
+    if width(one) <= width_pt:
+        return one
+    lines: list[str] = []
+    for part in parts:
+        start = len(lines)
+        for word in part.split():
+            if len(lines) > start and width(f"{lines[-1]} {word}") <= width_pt:
+                lines[-1] = f"{lines[-1]} {word}"
+            else:
+                lines.append(word)
+    return "\n".join(lines)
 
 
 # ----------------------------------------------------------------------------- CLI
@@ -616,6 +660,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-deadline", action="store_true",
                    help="deadline ∞: no RTI step counts as an overrun, so runs are reproducible "
                         "(default: the scenario's deadline, else Δt = 15 ms)")
+    add_rotor_factor_option(p)
     p.add_argument("--quiet", action="store_true", help="no progress bar (it is also off when stderr is not a TTY)")
     p.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)")
     p.add_argument("--out", required=True, metavar="DIR",
@@ -670,7 +715,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         spec = SweepSpec(scenario=resolve_scenario(args.scenario), out_dir=Path(args.out), nb=args.nb,
                          pilots=args.pilots, steps=args.steps, deadline=not args.no_deadline,
-                         workers=args.workers, scheduler=args.scheduler, allow_remote=args.allow_remote)
+                         workers=args.workers, scheduler=args.scheduler, allow_remote=args.allow_remote,
+                         rotor_factor=args.rotor_factor)
     except ValueError as exc:
         print(f"minmpc sweep: {exc}", file=sys.stderr)
         return 2
