@@ -18,8 +18,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from matplotlib.patches import Circle, Rectangle
 
 from minmpc.inproc import RunOptions, run_scenario_inproc
+from minmpc.model import QuadrotorParams
 from minmpc.report import (
     FALLBACK_METRICS,
     FIGURE_FILES,
@@ -39,6 +41,7 @@ from minmpc.report import (
 )
 from minmpc.service.runlog import RunLogWriter, example_step, example_summary, read_steps, read_summary
 from minmpc.sim.scenario import builtin_scenario, load_scenario
+from minmpc.sim.world import Cylinder
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
@@ -169,7 +172,14 @@ def test_fig4_pilot_and_mi_commands_in_stated_units(novice_dir, experienced_dir)
     (mi_pitch,) = _by_gid(ax_pitch.lines, "mi-pitch:1")
     np.testing.assert_array_equal(mi_pitch.get_ydata(), np.degrees([s["mi"]["pitch_rad"] for s in steps]))
     (mi_omega,) = _by_gid(ax_omega.lines, "mi-omega:1")
-    np.testing.assert_array_equal(mi_omega.get_ydata(), np.mean([s["mi"]["omega_khz"] for s in steps], axis=1))
+    hover = QuadrotorParams().omega_hover_khz
+    np.testing.assert_array_equal(mi_omega.get_ydata(),
+                                  np.mean([s["mi"]["omega_khz"] for s in steps], axis=1) - hover)
+    (pilot_omega,) = _by_gid(ax_omega.lines, "pilot-omega:1")
+    np.testing.assert_array_equal(pilot_omega.get_ydata(),
+                                  np.mean([s["pilot"]["omega_khz"] for s in steps], axis=1) - hover)
+    assert r"\Omega - \Omega_\mathrm{hov}" in ax_omega.get_ylabel()
+    assert r"\bar" not in ax_omega.get_ylabel()  # Ω̄ is the upper bound of Fig 6, not a mean
     assert pilot_roll.get_linestyle() == "--" and mi_pitch.get_linestyle() == "-"
     assert "[deg]" in ax_roll.get_ylabel() and "[deg]" in ax_pitch.get_ylabel()
     assert "[kHz]" in ax_omega.get_ylabel() and "[s]" in ax_omega.get_xlabel()
@@ -178,21 +188,53 @@ def test_fig4_pilot_and_mi_commands_in_stated_units(novice_dir, experienced_dir)
     assert len(ax_roll.lines) == 4  # 2 runs x (pilot, MI), overlaid
 
 
-def test_fig6_rotor_speeds_and_bound(novice_dir, experienced_dir):
+def _hline_y(line) -> float:
+    y = np.unique(line.get_ydata())
+    assert y.size == 1, "not a horizontal line"
+    return float(y[0])
+
+
+def test_fig6_rotor_speeds_torques_and_bounds(novice_dir, experienced_dir):
     runs = [load_run(novice_dir), load_run(experienced_dir)]
+    q = QuadrotorParams()
     axes = fig_rotor_speeds(runs).axes
-    assert len(axes) == 4
-    omega = np.array([s["omega_khz"] for s in _steps(novice_dir)])
-    for k, ax in enumerate(axes):
-        (line,) = _by_gid(ax.lines, f"omega:0:{k}")
+    assert len(axes) == 8  # per rotor: speed, torque
+    steps = _steps(novice_dir)
+    omega = np.array([s["omega_khz"] for s in steps])
+    tau = np.array([s["tau_nm"] for s in steps])
+    for k in range(4):
+        ax_w, ax_t = axes[2 * k], axes[2 * k + 1]
+        (line,) = _by_gid(ax_w.lines, f"omega:0:{k}")
         np.testing.assert_array_equal(line.get_ydata(), omega[:, k])
-        (bound,) = _by_gid(ax.lines, "omega-max")
-        np.testing.assert_array_equal(bound.get_ydata(), [0.09, 0.09])
-        assert bound.get_linestyle() == "--"
-        assert "[kHz]" in ax.get_ylabel()
-        assert len(_by_gid(ax.lines, "omega:")) == 2
-    assert omega.max() < 0.09  # hover is ~0.065 kHz: the bound is above the data, as in Fig 6
-    assert "[s]" in axes[-1].get_xlabel()
+        (line,) = _by_gid(ax_t.lines, f"tau:0:{k}")
+        np.testing.assert_array_equal(line.get_ydata(), tau[:, k])
+        assert len(_by_gid(ax_w.lines, "omega:")) == 2 and len(_by_gid(ax_t.lines, "tau:")) == 2
+        (w_hi,) = _by_gid(ax_w.lines, "omega-max")
+        (w_lo,) = _by_gid(ax_w.lines, "omega-min")
+        (t_hi,) = _by_gid(ax_t.lines, "tau-max")
+        (t_lo,) = _by_gid(ax_t.lines, "tau-min")
+        assert _hline_y(w_hi) == q.omega_max_khz and _hline_y(w_lo) == q.omega_min_khz
+        assert _hline_y(t_hi) == q.tau_max_nm and _hline_y(t_lo) == -q.tau_max_nm
+        assert all(b.get_linestyle() == "--" for b in (w_hi, w_lo, t_hi, t_lo))
+        # the bounds are inside the visible range, not drawn off the frame
+        lo, hi = ax_w.get_ylim()
+        assert lo < q.omega_min_khz and hi > q.omega_max_khz
+        lo, hi = ax_t.get_ylim()
+        assert lo < -q.tau_max_nm and hi > q.tau_max_nm
+        assert "[kHz]" in ax_w.get_ylabel() and "[N·m]" in ax_t.get_ylabel()
+    assert q.omega_min_khz <= omega.min() and omega.max() < q.omega_max_khz  # inside the bounds, as in Fig 6
+    assert np.abs(tau).max() <= q.tau_max_nm
+    assert "[s]" in axes[-1].get_xlabel() and "[s]" in axes[-2].get_xlabel()
+
+
+def test_fig6_bounds_follow_the_params(novice_dir):
+    """Not hard-coded: other vehicle parameters move the drawn bounds."""
+    q = QuadrotorParams().replace(omega_min_khz=0.02, omega_max_khz=0.1, tau_max_nm=0.2)
+    axes = fig_rotor_speeds([load_run(novice_dir)], params=q).axes
+    (w_lo,) = _by_gid(axes[0].lines, "omega-min")
+    (w_hi,) = _by_gid(axes[0].lines, "omega-max")
+    (t_lo,) = _by_gid(axes[1].lines, "tau-min")
+    assert (_hline_y(w_lo), _hline_y(w_hi), _hline_y(t_lo)) == (0.02, 0.1, -0.2)
 
 
 def test_fig3_trajectories_obstacles_reference_goal(novice_dir, experienced_dir):
@@ -214,6 +256,75 @@ def test_fig3_trajectories_obstacles_reference_goal(novice_dir, experienced_dir)
     assert (ax.get_xlabel(), ax.get_ylabel(), ax.get_zlabel()) == ("x [m]", "y [m]", "z [m]")
     legend = [t.get_text() for t in ax.get_legend().get_texts()]
     assert legend[:2] == ["novice", "experienced"] and "obstacles" in legend and "tube B (r = 0.175 m)" in legend
+
+
+def _distance_to_polyline(pts: np.ndarray, line: np.ndarray) -> np.ndarray:
+    """Distance (m) of each of pts (n, 2) to the polyline line (m, 2)."""
+    a, b = line[:-1], line[1:]
+    ab = b - a
+    t = np.clip(np.einsum("pmk,mk->pm", pts[:, None, :] - a[None], ab) / np.maximum((ab * ab).sum(1), 1e-300), 0, 1)
+    closest = a[None] + t[..., None] * ab[None]
+    return np.linalg.norm(pts[:, None, :] - closest, axis=2).min(axis=1)
+
+
+def test_fig3_plan_view(novice_dir, experienced_dir):
+    runs = [load_run(novice_dir), load_run(experienced_dir)]
+    sc = load_scenario(builtin_scenario("helix-novice"))
+    fig = fig_trajectories(runs)
+    assert len(fig.axes) == 2
+    ax3, axp = fig.axes
+    assert ax3.name == "3d" and axp.name == "rectilinear"
+    assert axp.get_aspect() == 1.0  # equal aspect: the helix is a circle from above
+    assert (axp.get_xlabel(), axp.get_ylabel()) == ("x [m]", "y [m]")
+    for i, d in enumerate((novice_dir, experienced_dir)):
+        (traj,) = _by_gid(axp.lines, f"trajectory-xy:{i}")
+        np.testing.assert_array_equal(np.column_stack(traj.get_data()), [s["pos_m"][:2] for s in _steps(d)])
+
+    # obstacles at their footprints: a circle per cylinder, a rectangle per box
+    patches = {p.get_gid(): p for p in axp.patches if (p.get_gid() or "").startswith("obstacle-xy:")}
+    assert len(patches) == len(sc.world.obstacles) == 5
+    ref_z = sc.reference.position_m(np.linspace(0.0, sc.duration_s, 500))[:, 2]
+    for k, ob in enumerate(sc.world.obstacles):
+        patch = patches[f"obstacle-xy:0:{k}"]
+        if isinstance(ob, Cylinder):
+            assert isinstance(patch, Circle)
+            assert patch.center == pytest.approx(ob.center_xy_m) and patch.radius == ob.radius_m
+            z = (ob.z_min_m, ob.z_max_m)
+        else:
+            assert isinstance(patch, Rectangle)
+            assert patch.get_xy() == pytest.approx(ob.min_m[:2])
+            assert (patch.get_width(), patch.get_height()) == pytest.approx(np.subtract(ob.max_m, ob.min_m)[:2])
+            z = (ob.min_m[2], ob.max_m[2])
+        overhead = z[0] > ref_z.max() or z[1] < ref_z.min()
+        assert bool(patch.get_hatch()) == overhead, k
+    # the shipped world has one such obstacle (the beam the helix passes under), labelled with its height
+    (beam_label,) = [t for t in axp.texts if (t.get_gid() or "").startswith("obstacle-z:0:")]
+    assert beam_label.get_text() == "z 2.3–2.6 m"
+
+    # tube B's footprint: every point within r of the reference's x-y projection, nothing farther
+    r = runs[0].tube_radius_m
+    ref_xy = sc.reference.position_m(np.linspace(0.0, sc.duration_s, 2000))[:, :2]
+    (band,) = [p for p in axp.patches if p.get_gid() == "tube-xy:0"]
+    path = band.get_path()
+    d = _distance_to_polyline(path.vertices, ref_xy)  # outline vertices, some inside neighbouring capsules
+    assert d.max() == pytest.approx(r, abs=1e-4) and d.max() <= r + 1e-4
+    rng = np.random.default_rng(0)
+    ang = rng.uniform(0.0, 2.0 * np.pi, 400)
+    base = ref_xy[rng.integers(0, len(ref_xy), 400)]
+    unit = np.column_stack([np.cos(ang), np.sin(ang)])
+    inside = base + (0.95 * r) * rng.uniform(0.0, 1.0, (400, 1)) * unit
+    assert path.contains_points(inside).all()
+    far = base + 1.5 * r * unit
+    far = far[_distance_to_polyline(far, ref_xy) > 1.05 * r]
+    assert len(far) > 50 and not path.contains_points(far).any()
+
+    # start (the scenario's start position) and goal (the reference's end) marked
+    (start,) = _by_gid(axp.lines, "start-xy:0")
+    (goal,) = _by_gid(axp.lines, "goal-xy:0")
+    np.testing.assert_allclose(np.ravel(start.get_data()), sc.start_pos_m[:2], atol=1e-12)
+    np.testing.assert_allclose(np.ravel(goal.get_data()), sc.reference.position_m(sc.duration_s)[:2], atol=1e-12)
+    assert len(_by_gid(ax3.collections, "start:0")) == 1
+    assert _by_gid(axp.texts, "unresolved") == []
 
 
 def test_trend_uses_skill_section_else_fallback(novice_dir, novice2_dir, experienced_dir):

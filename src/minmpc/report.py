@@ -7,15 +7,18 @@ this module draws, overlaying every run on the same axes (as the paper overlays
 its novice and experienced pilots):
 
 * **Fig 3** (:func:`fig_trajectories`): 3-D trajectories among the obstacles,
-  the reference dashed, a translucent tube B of radius r around it, and the
-  goal (the reference's end point at the scenario's ``duration_s``) as a star;
+  the reference dashed, a translucent tube B of radius r around it, the start
+  and the goal (the reference's end point at the scenario's ``duration_s``, a
+  star); beside it the x-y plan view of the same with tube B's and the
+  obstacles' footprints, equal aspect;
 * **Fig 4** (:func:`fig_inputs`): the pilot's inputs νʳ (dashed) against the MI
   controller's stage-1 commands (solid): roll φ and pitch θ in degrees, the
-  mean of the four rotor speeds Ω in kHz;
+  mean of the four rotor speeds less the hover speed, Ω − Ω_hov, in kHz;
 * **Fig 5** (:func:`fig_distance_lambda`): left, the distance ‖p − pʳ‖ to the
   reference with r dashed; right, the healthiness index λ;
-* **Fig 6** (:func:`fig_rotor_speeds`): the four rotor speeds with the upper
-  bound Ω̄ = 0.09 kHz (Table II) dashed;
+* **Fig 6** (:func:`fig_rotor_speeds`): the four rotor speeds with the bounds
+  Ω̲ and Ω̄ and the four applied torques with ±τ̄ (Table II, from
+  :class:`minmpc.model.QuadrotorParams`) dashed;
 * a **pilot trend** (:func:`fig_trend`) of per-run skill metrics over the run
   order, drawn when several runs of the same pilot are given;
 * a table of the summary figures (:func:`summary_table`).
@@ -63,7 +66,8 @@ from typing import Any
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
-from matplotlib.patches import Patch
+from matplotlib.patches import Circle, Patch, PathPatch, Rectangle
+from matplotlib.path import Path as MplPath
 from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
 from minmpc.model import QuadrotorParams
@@ -94,12 +98,15 @@ FIGURE_FILES = {
 
 CAPTIONS = {
     "trajectories": "Fig. 3. Trajectories among the obstacles (purple); the reference is dashed, the translucent "
-                    "tube is B (radius r) around it, the star marks the goal (reference end point).",
+                    "tube is B (radius r) around it, the circle marks the start, the star the goal (reference end "
+                    "point). Right: the same from above; hatched obstacles lie wholly above or below the "
+                    "reference (their z range is written on them).",
     "inputs": "Fig. 4. Pilot inputs (dashed) and mixed-initiative NMPC stage-1 commands (solid) as a result of "
-              "the blending mechanism: roll φ, pitch θ, mean rotor speed Ω.",
+              "the blending mechanism: roll φ, pitch θ, mean rotor speed less the hover speed, Ω − Ω_hov.",
     "distance_lambda": "Fig. 5. Left: distance between the trajectories and the reference; r is dashed. "
                        "Right: healthiness index λ (the pilot's share of control authority).",
-    "rotor_speeds": "Fig. 6. Rotor speeds; the upper bound Ω̄ is dashed.",
+    "rotor_speeds": "Fig. 6. Rotor speeds (left) with the bounds Ω̲ and Ω̄ dashed, applied rotor torques (right) "
+                    "with ±τ̄ dashed.",
     "trend": "Pilot trend: per-run skill metrics over the run order (as given on the command line).",
 }
 
@@ -353,9 +360,10 @@ def _new_figure(width_in: float, height_in: float) -> Figure:
 
 @dataclass(frozen=True)
 class _Scene:
-    """What Fig 3 draws around the trajectories: reference (m, 3), goal (3,), obstacles, r (m)."""
+    """What Fig 3 draws around the trajectories: reference (m, 3), start and goal (3,), obstacles, r (m)."""
 
     reference_m: np.ndarray
+    start_m: np.ndarray
     goal_m: np.ndarray
     obstacles: tuple[Obstacle, ...]
     tube_radius_m: float
@@ -369,7 +377,8 @@ def _scenes(runs: Sequence[RunData]) -> list[_Scene]:
         sc = r.scenario
         if sc is None:
             # unresolved: the reference as flown, ending where the log ends
-            scenes.append(_Scene(np.asarray(r.ref_pos_m), np.asarray(r.ref_pos_m[-1]), (), r.tube_radius_m))
+            scenes.append(_Scene(np.asarray(r.ref_pos_m), np.asarray(r.pos_m[0]), np.asarray(r.ref_pos_m[-1]), (),
+                                 r.tube_radius_m))
             continue
         key = (sc.world, sc.reference, sc.duration_s, r.tube_radius_m)
         if key in seen:
@@ -378,8 +387,8 @@ def _scenes(runs: Sequence[RunData]) -> list[_Scene]:
         # the planned reference over the whole scenario, also for a run cut short with --steps
         n = max(2, int(math.ceil(sc.duration_s / 0.02)) + 1)
         t = np.linspace(0.0, sc.duration_s, n)
-        scenes.append(_Scene(sc.reference.position_m(t), sc.reference.position_m(sc.duration_s),
-                             sc.world.obstacles, r.tube_radius_m))
+        scenes.append(_Scene(sc.reference.position_m(t), np.asarray(sc.start_pos_m, float),
+                             sc.reference.position_m(sc.duration_s), sc.world.obstacles, r.tube_radius_m))
     return scenes
 
 
@@ -437,16 +446,79 @@ def _tube_surface(path_m: np.ndarray, radius_m: float, n_around: int = 20,
     return pts[..., 0], pts[..., 1], pts[..., 2]
 
 
-def fig_trajectories(runs: Sequence[RunData], *, draw_tube: bool = True) -> Figure:
-    """Fig 3: 3-D trajectories of ``runs`` in {I} (z up, m) with reference, tube B, goal and obstacles.
+def _band_path_xy(path_m: np.ndarray, radius_m: float, n_arc: int = 12, max_points: int = 300) -> MplPath:
+    """The x-y footprint of tube B: every point within ``radius_m`` (m) of the path's x-y projection.
 
-    Artists carry gids for tests and tools: ``trajectory:i`` (run i's Line3D,
-    data = ``pos_m``), ``reference:j``, ``goal:j``, ``tube:j`` (scene j: one per
-    distinct scenario world/reference), ``obstacle:j:k`` (one Poly3DCollection per
-    obstacle k of scene j), ``collision:i`` (a cross where run i collided).
+    ``path_m`` (m, >= 2 or 3 columns; only x, y used).  Built as one compound path
+    of counter-clockwise capsules, one per segment (a disc for a point): under
+    matplotlib's non-zero fill rule their union fills once, so a path that laps
+    itself (a helix seen from above) or turns tighter than r leaves no holes,
+    which offset curves would not guarantee.
     """
-    fig = _new_figure(8.0, 7.0)
-    ax = fig.add_subplot(projection="3d")
+    p = np.asarray(path_m, float)[:, :2]
+    if len(p) > max_points:
+        p = p[np.unique(np.linspace(0, len(p) - 1, max_points).astype(int))]
+    keep = np.concatenate([[True], np.linalg.norm(np.diff(p, axis=0), axis=1) > 1e-9])
+    p = p[keep]  # a vertical or hovering stretch projects to one point: no zero-length segments
+    half = np.linspace(-0.5 * math.pi, 0.5 * math.pi, n_arc + 1)
+    verts, codes = [], []
+
+    def ring(pts: np.ndarray) -> None:
+        verts.extend(pts)
+        verts.append(pts[0])
+        codes.extend([MplPath.MOVETO] + [MplPath.LINETO] * (len(pts) - 1) + [MplPath.CLOSEPOLY])
+
+    if len(p) == 1:
+        a = np.linspace(0.0, 2.0 * math.pi, 2 * n_arc, endpoint=False)
+        ring(p[0] + radius_m * np.column_stack([np.cos(a), np.sin(a)]))
+    for p0, p1 in zip(p[:-1], p[1:]):
+        phi = math.atan2(p1[1] - p0[1], p1[0] - p0[0])
+        a1 = phi + half            # cap around the end point, right side to left side
+        a0 = phi + math.pi + half  # cap around the start point, left side back to right side
+        ring(np.vstack([p1 + radius_m * np.column_stack([np.cos(a1), np.sin(a1)]),
+                        p0 + radius_m * np.column_stack([np.cos(a0), np.sin(a0)])]))
+    return MplPath(np.array(verts), codes)
+
+
+def _footprint_patch(ob: Obstacle, **kw: Any) -> Patch:
+    """An obstacle's x-y footprint: a Circle for a cylinder, a Rectangle for a box (m)."""
+    if isinstance(ob, Cylinder):
+        return Circle(ob.center_xy_m, ob.radius_m, **kw)
+    (x0, y0, _), (x1, y1, _) = ob.min_m, ob.max_m
+    return Rectangle((x0, y0), x1 - x0, y1 - y0, **kw)
+
+
+def _z_range_m(ob: Obstacle) -> tuple[float, float]:
+    if isinstance(ob, Cylinder):
+        return ob.z_min_m, ob.z_max_m
+    return ob.min_m[2], ob.max_m[2]
+
+
+def fig_trajectories(runs: Sequence[RunData], *, draw_tube: bool = True) -> Figure:
+    """Fig 3: trajectories of ``runs`` in {I} (z up, m): a 3-D view and an x-y plan view.
+
+    Left (``fig.axes[0]``), 3-D: the paths, the reference dashed, tube B, the
+    start, the goal and the obstacles.  Right (``fig.axes[1]``), the plan view
+    from above, equal aspect: the same paths and reference in x-y, tube B's
+    footprint (the reference's x-y projection widened by r), the obstacles'
+    footprints (cylinders as circles, boxes as rectangles; hatched and labelled
+    with their z range when they lie wholly above or below the reference, e.g. an
+    overhead beam the path passes under), the start and the goal.  In 3-D alone a
+    gentle climb on an axis scaled for the obstacles reads as a flat ring.
+
+    Artist gids, 3-D: ``trajectory:i`` (run i's Line3D, data = ``pos_m``),
+    ``reference:j``, ``start:j``, ``goal:j``, ``tube:j`` (scene j: one per distinct
+    scenario world/reference), ``obstacle:j:k`` (one Poly3DCollection per obstacle
+    k of scene j), ``collision:i`` (a cross where run i collided).  Plan view: the
+    same names with ``-xy`` (``trajectory-xy:i``, ``reference-xy:j``,
+    ``start-xy:j``, ``goal-xy:j``, ``tube-xy:j`` a PathPatch, ``obstacle-xy:j:k`` a
+    Circle or Rectangle, ``collision-xy:i``), and ``unresolved`` (a note) when some
+    run's scenario was not found, so that a figure without obstacles says why.
+    """
+    fig = _new_figure(14.0, 7.0)
+    gs = fig.add_gridspec(1, 2, width_ratios=(1.15, 1.0))
+    ax = fig.add_subplot(gs[0], projection="3d")
+    axp = fig.add_subplot(gs[1])
     # mplot3d sorts artists by depth per artist, not per pixel, so a tall obstacle
     # would hide the path passing in front of it: draw in a fixed order instead,
     # obstacles at the back, then the tube, the reference, the paths and the goal.
@@ -456,6 +528,7 @@ def fig_trajectories(runs: Sequence[RunData], *, draw_tube: bool = True) -> Figu
     for i, r in enumerate(runs):
         (line,) = ax.plot(r.pos_m[:, 0], r.pos_m[:, 1], r.pos_m[:, 2], color=_color(i), lw=1.6,
                           label=r.label, gid=f"trajectory:{i}", zorder=4)
+        axp.plot(r.pos_m[:, 0], r.pos_m[:, 1], color=_color(i), lw=1.4, gid=f"trajectory-xy:{i}", zorder=4)
         handles.append(line)
         points.append(r.pos_m)
         hit = np.flatnonzero(r.collided)
@@ -463,30 +536,62 @@ def fig_trajectories(runs: Sequence[RunData], *, draw_tube: bool = True) -> Figu
             k = hit[0]
             ax.scatter([r.pos_m[k, 0]], [r.pos_m[k, 1]], [r.pos_m[k, 2]], marker="x", s=80, color=_color(i),
                        gid=f"collision:{i}", zorder=5)
+            axp.plot([r.pos_m[k, 0]], [r.pos_m[k, 1]], "x", ms=10, mew=2, color=_color(i), gid=f"collision-xy:{i}",
+                     zorder=5)
     any_obstacles = False
+    any_hatched = False
     tube_radii = []
-    for j, s in enumerate(_scenes(runs)):
+    scenes = _scenes(runs)
+    for j, s in enumerate(scenes):
         ref = s.reference_m
         (ref_line,) = ax.plot(ref[:, 0], ref[:, 1], ref[:, 2], "k--", lw=1.0, gid=f"reference:{j}", zorder=3,
                               label="reference" if j == 0 else "_nolegend_")
+        axp.plot(ref[:, 0], ref[:, 1], "k--", lw=1.0, gid=f"reference-xy:{j}", zorder=3)
         if j == 0:
             handles.append(ref_line)
+        start = ax.scatter([s.start_m[0]], [s.start_m[1]], [s.start_m[2]], marker="o", s=70, color="limegreen",
+                           edgecolors="k", depthshade=False, gid=f"start:{j}", zorder=6,
+                           label="start" if j == 0 else "_nolegend_")
         goal = ax.scatter([s.goal_m[0]], [s.goal_m[1]], [s.goal_m[2]], marker="*", s=220, color="gold",
                           edgecolors="k", depthshade=False, gid=f"goal:{j}", zorder=6,
                           label="goal" if j == 0 else "_nolegend_")
+        axp.plot([s.start_m[0]], [s.start_m[1]], "o", ms=8, color="limegreen", mec="k", gid=f"start-xy:{j}",
+                 zorder=6)
+        axp.plot([s.goal_m[0]], [s.goal_m[1]], "*", ms=15, color="gold", mec="k", gid=f"goal-xy:{j}", zorder=6)
         if j == 0:
-            handles.append(goal)
-        points.append(ref)
+            handles += [start, goal]
+        points += [ref, s.start_m[None, :]]
         if draw_tube and s.tube_radius_m > 0:
             X, Y, Z = _tube_surface(ref, s.tube_radius_m)
             ax.plot_surface(X, Y, Z, color="0.5", alpha=0.12, linewidth=0, shade=False, gid=f"tube:{j}",
                             zorder=2)
+            band = _band_path_xy(ref, s.tube_radius_m)
+            axp.add_patch(PathPatch(band, facecolor="0.5", alpha=0.25, edgecolor="none", gid=f"tube-xy:{j}",
+                                    zorder=2))
+            points.append(np.column_stack([band.vertices, np.full(len(band.vertices), ref[0, 2])]))
             tube_radii.append(s.tube_radius_m)
+        z_lo, z_hi = float(ref[:, 2].min()), float(ref[:, 2].max())
         for k, ob in enumerate(s.obstacles):
             faces = _cylinder_faces(ob) if isinstance(ob, Cylinder) else _box_faces(ob)
             pc = Poly3DCollection(faces, facecolor=_OBSTACLE_COLOR, edgecolor="none", alpha=0.3,
                                   gid=f"obstacle:{j}:{k}", zorder=1)
             ax.add_collection3d(pc)
+            ob_lo, ob_hi = _z_range_m(ob)
+            # An obstacle wholly above or below the reference (an overhead beam) is one the
+            # path passes under or over: hatch its footprint and give its height, else
+            # the plan view would show the path running through it.
+            apart = ob_lo > z_hi or ob_hi < z_lo
+            patch = _footprint_patch(ob, facecolor=_OBSTACLE_COLOR, alpha=0.2 if apart else 0.45,
+                                     edgecolor=_OBSTACLE_COLOR, hatch="///" if apart else None,
+                                     gid=f"obstacle-xy:{j}:{k}", zorder=1)
+            axp.add_patch(patch)
+            if apart:
+                any_hatched = True
+                lo, hi = _obstacle_bounds(ob)
+                # at the footprint's bottom edge: its centre is where the path crosses a beam
+                axp.text(0.5 * (lo[0] + hi[0]), lo[1] + 0.03, f"z {ob_lo:g}–{ob_hi:g} m", ha="center",
+                         va="bottom", fontsize="x-small", color="k", zorder=7, gid=f"obstacle-z:{j}:{k}",
+                         bbox=dict(boxstyle="round,pad=0.15", facecolor="white", alpha=0.7, edgecolor="none"))
             points.append(_obstacle_bounds(ob))
             any_obstacles = True
     if tube_radii:
@@ -494,6 +599,14 @@ def fig_trajectories(runs: Sequence[RunData], *, draw_tube: bool = True) -> Figu
         handles.append(Patch(facecolor="0.5", alpha=0.3, label=f"tube B (r = {radii} m)"))
     if any_obstacles:
         handles.append(Patch(facecolor=_OBSTACLE_COLOR, alpha=0.5, label="obstacles"))
+    if any_hatched:
+        handles.append(Patch(facecolor=_OBSTACLE_COLOR, alpha=0.2, hatch="///", edgecolor=_OBSTACLE_COLOR,
+                             label="obstacle above/below the reference"))
+    unresolved = [r.label for r in runs if r.scenario is None]
+    if unresolved:
+        axp.text(0.02, 0.98, f"scenario not found for {', '.join(unresolved)}: obstacles not drawn",
+                 transform=axp.transAxes, ha="left", va="top", fontsize="small", color="tab:red", gid="unresolved",
+                 wrap=True)
     # Collections added with add_collection3d do not autoscale: set limits from
     # everything drawn, with equal scale on all axes (a helix must look round).
     allp = np.vstack(points)
@@ -507,29 +620,41 @@ def fig_trajectories(runs: Sequence[RunData], *, draw_tube: bool = True) -> Figu
     ax.set_zlabel("z [m]")
     ax.set_title("Trajectories (frame {I}, z up)")
     ax.legend(handles=handles, loc="upper left", fontsize="small")
+    axp.set_xlim(lo[0], hi[0])
+    axp.set_ylim(lo[1], hi[1])
+    axp.set_aspect("equal")
+    axp.set_xlabel("x [m]")
+    axp.set_ylabel("y [m]")
+    axp.set_title("Plan view (from above)")
+    axp.grid(True, alpha=0.3)
     return fig
 
 
 # ----------------------------------------------------------------------------- Fig 4, 5, 6
 
 
-def fig_inputs(runs: Sequence[RunData]) -> Figure:
+def fig_inputs(runs: Sequence[RunData], *, omega_hover_khz: float | None = None) -> Figure:
     """Fig 4: pilot inputs (dashed) vs MI stage-1 commands (solid) over time (s).
 
     Three rows sharing the time axis: roll φ [deg], pitch θ [deg] (converted with
-    ``np.degrees`` from the logged rad) and Ω̄ [kHz], the mean of the four rotor
-    speeds (the pilot's four are equal: its thrust command).  Line gids:
-    ``pilot-roll:i``, ``mi-roll:i``, ``pilot-pitch:i``, ``mi-pitch:i``,
-    ``pilot-omega:i``, ``mi-omega:i``.
+    ``np.degrees`` from the logged rad) and the mean of the four rotor speeds less
+    the hover speed, Ω − Ω_hov [kHz] (the pilot's four are equal: its thrust
+    command).  The deviation, not Ω itself, because the commands move by a few
+    per cent around hover, and not labelled Ω̄, which is the upper bound in Fig 6.
+    ``omega_hover_khz`` defaults to :class:`minmpc.model.QuadrotorParams`'s
+    ``omega_hover_khz`` (the log does not record the vehicle parameters).  Line
+    gids: ``pilot-roll:i``, ``mi-roll:i``, ``pilot-pitch:i``, ``mi-pitch:i``,
+    ``pilot-omega:i``, ``mi-omega:i`` (the last two in kHz from hover).
     """
+    hover = QuadrotorParams().omega_hover_khz if omega_hover_khz is None else float(omega_hover_khz)
     fig = _new_figure(9.0, 8.0)
     axes = fig.subplots(3, 1, sharex=True)
     rows = (
         ("roll", r"roll $\varphi$ [deg]", lambda r: np.degrees(r.pilot_roll_rad), lambda r: np.degrees(r.mi_roll_rad)),
         ("pitch", r"pitch $\theta$ [deg]", lambda r: np.degrees(r.pilot_pitch_rad),
          lambda r: np.degrees(r.mi_pitch_rad)),
-        ("omega", r"$\bar\Omega$ (mean of 4 rotors) [kHz]", lambda r: r.pilot_omega_khz.mean(axis=1),
-         lambda r: r.mi_omega_khz.mean(axis=1)),
+        ("omega", "mean rotor speed from hover\n" + r"$\Omega - \Omega_\mathrm{hov}$ [kHz]",
+         lambda r: r.pilot_omega_khz.mean(axis=1) - hover, lambda r: r.mi_omega_khz.mean(axis=1) - hover),
     )
     for ax, (key, ylabel, pilot_of, mi_of) in zip(axes, rows):
         for i, r in enumerate(runs):
@@ -538,6 +663,11 @@ def fig_inputs(runs: Sequence[RunData]) -> Figure:
             ax.plot(r.t_s, mi_of(r), "-", color=_color(i), lw=1.4, label=f"{r.label}: MI", gid=f"mi-{key}:{i}")
         ax.set_ylabel(ylabel)
         ax.grid(True, alpha=0.3)
+    # Deviations of a few 1e-4 kHz: a common power of ten above the axis instead of 0.00015-style ticks.
+    axes[2].ticklabel_format(axis="y", style="sci", scilimits=(-2, 3), useMathText=True)
+    axes[2].axhline(0.0, color="k", lw=0.8, gid="omega-hover")
+    axes[2].text(0.995, 0.03, rf"$\Omega_\mathrm{{hov}}$ = {hover:.4g} kHz", transform=axes[2].transAxes,
+                 ha="right", va="bottom", fontsize="small", gid="omega-hover-label")
     axes[0].legend(loc="upper right", fontsize="small", ncol=max(1, len(runs)))
     axes[0].set_title("Pilot inputs vs mixed-initiative commands")
     axes[-1].set_xlabel("t [s]")
@@ -572,27 +702,48 @@ def fig_distance_lambda(runs: Sequence[RunData]) -> Figure:
     return fig
 
 
-def fig_rotor_speeds(runs: Sequence[RunData], *, omega_max_khz: float | None = None) -> Figure:
-    """Fig 6: rotor speeds Ω_1..Ω_4 [kHz] over t [s], one panel per rotor, bound Ω̄ dashed.
+def fig_rotor_speeds(runs: Sequence[RunData], *, params: QuadrotorParams | None = None) -> Figure:
+    """Fig 6: per rotor k (one row each), the speed Ω_k [kHz] and the applied torque τ_k [N·m] over t [s].
 
-    ``omega_max_khz`` defaults to :class:`minmpc.model.QuadrotorParams`'s 0.09 kHz
-    (Table II; the log does not record the vehicle parameters).  Line gids:
-    ``omega:i:k`` (run i, rotor k = 0..3, data = ``omega_khz[:, k]``),
-    ``omega-max:k`` (the bound in panel k).
+    Left column: Ω_k with the bounds Ω̲ (``omega_min_khz``) and Ω̄
+    (``omega_max_khz``) dashed; right column: τ_k with ±``tau_max_nm`` dashed
+    (the input set U of eq 9).  The bounds come from ``params``, by default
+    :class:`minmpc.model.QuadrotorParams` (Table II; the log does not record the
+    vehicle parameters).  The y axes span the admissible sets, so the figure
+    shows how far from its limits each rotor ran.  Line gids: ``omega:i:k``
+    (run i, rotor k = 0..3, data = ``omega_khz[:, k]``), ``omega-max:k``,
+    ``omega-min:k``, ``tau:i:k`` (data = ``tau_nm[:, k]``), ``tau-max:k``,
+    ``tau-min:k``.  ``fig.axes`` is row-major: Ω_1, τ_1, Ω_2, τ_2, ...
     """
-    bound = QuadrotorParams().omega_max_khz if omega_max_khz is None else float(omega_max_khz)
-    fig = _new_figure(10.0, 6.5)
-    axes = fig.subplots(2, 2, sharex=True, sharey=True).ravel()
-    for k, ax in enumerate(axes):
+    q = QuadrotorParams() if params is None else params
+    w_lo, w_hi, tau_max = q.omega_min_khz, q.omega_max_khz, q.tau_max_nm
+    fig = _new_figure(11.0, 8.5)
+    axes = fig.subplots(4, 2, sharex=True)
+    for k in range(4):
+        ax_w, ax_t = axes[k]
         for i, r in enumerate(runs):
-            ax.plot(r.t_s, r.omega_khz[:, k], color=_color(i), lw=1.2, label=r.label, gid=f"omega:{i}:{k}")
-        ax.axhline(bound, color="k", ls="--", lw=1.0, label=rf"$\bar\Omega$ = {bound:g} kHz", gid=f"omega-max:{k}")
-        ax.set_title(f"rotor {k + 1}")
-        ax.set_ylabel(rf"$\Omega_{k + 1}$ [kHz]")
-        ax.grid(True, alpha=0.3)
-    for ax in axes[2:]:
+            ax_w.plot(r.t_s, r.omega_khz[:, k], color=_color(i), lw=1.2, label=r.label, gid=f"omega:{i}:{k}")
+            ax_t.plot(r.t_s, r.tau_nm[:, k], color=_color(i), lw=1.2, label=r.label, gid=f"tau:{i}:{k}")
+        ax_w.axhline(w_hi, color="k", ls="--", lw=1.0, label=rf"$\bar\Omega$ = {w_hi:g} kHz", gid=f"omega-max:{k}")
+        ax_w.axhline(w_lo, color="0.4", ls="--", lw=1.0, label=rf"$\underline{{\Omega}}$ = {w_lo:g} kHz",
+                     gid=f"omega-min:{k}")
+        ax_t.axhline(tau_max, color="k", ls="--", lw=1.0, label=rf"$\pm\bar\tau$ = ±{tau_max:g} N·m",
+                     gid=f"tau-max:{k}")
+        ax_t.axhline(-tau_max, color="k", ls="--", lw=1.0, gid=f"tau-min:{k}")
+        # a margin of 8 % of the admissible range: bound lines off the frame, room for the legend
+        pad_w, pad_t = 0.08 * (w_hi - w_lo), 0.08 * 2.0 * tau_max
+        ax_w.set_ylim(w_lo - pad_w, w_hi + pad_w)
+        ax_t.set_ylim(-tau_max - pad_t, tau_max + pad_t)
+        ax_w.set_ylabel(rf"$\Omega_{k + 1}$ [kHz]")
+        ax_t.set_ylabel(rf"$\tau_{k + 1}$ [N·m]")
+        for ax in (ax_w, ax_t):
+            ax.grid(True, alpha=0.3)
+    axes[0, 0].set_title("rotor speeds")
+    axes[0, 1].set_title("applied rotor torques")
+    for ax in axes[-1]:
         ax.set_xlabel("t [s]")
-    axes[0].legend(fontsize="small")
+    axes[0, 0].legend(fontsize="small", loc="best", ncol=2)
+    axes[0, 1].legend(fontsize="small", loc="best", ncol=2)
     return fig
 
 
@@ -896,12 +1047,12 @@ def report_after_run(out_dir: Path) -> Path | None:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="minmpc report",
-        description="Draw the paper's Figs 3-6 (trajectories among obstacles with the reference, tube B and "
-                    "goal; pilot inputs vs MI commands; distance to the reference with r and λ; rotor speeds "
-                    "with Ω̄ = 0.09 kHz), a pilot trend when several runs of one pilot are given, and a summary "
-                    "table, from run directories written by 'minmpc scenario run NAME --out DIR'. Several runs "
-                    "are overlaid. Units: positions m (frame {I}, z up), time s, angles deg in the plots "
-                    "(rad in the log), rotor speeds kHz, torques N·m, solver times ms.",
+        description="Draw the paper's Figs 3-6 (trajectories among obstacles with the reference, tube B, start "
+                    "and goal, in 3-D and from above; pilot inputs vs MI commands; distance to the reference with "
+                    "r and λ; rotor speeds and torques with their bounds), a pilot trend when several runs of "
+                    "one pilot are given, and a summary table, from run directories written by 'minmpc scenario "
+                    "run NAME --out DIR'. Several runs are overlaid. Units: positions m (frame {I}, z up), time "
+                    "s, angles deg in the plots (rad in the log), rotor speeds kHz, torques N·m, solver times ms.",
         epilog="Exit codes: 0 report written, 2 bad input (missing directory, no or unreadable log.mcap, a "
                "cut run without summary). Example: minmpc report runs/novice runs/experienced --label novice "
                "experienced --out runs/compare")
