@@ -39,7 +39,8 @@ from minmpc.report import (
     trend_metrics,
     write_report,
 )
-from minmpc.service.runlog import RunLogWriter, example_step, example_summary, read_steps, read_summary
+from minmpc.service.runlog import (RunLogWriter, example_step, example_summary, read_metadata, read_steps,
+                                  read_summary)
 from minmpc.sim.scenario import builtin_scenario, load_scenario
 from minmpc.sim.world import Cylinder
 
@@ -135,6 +136,98 @@ def test_scenario_that_does_not_match_the_log_is_rejected(novice_dir, caplog):
         run = load_run(novice_dir, scenario="soak-circle")
     assert run.scenario is None
     assert "does not match" in caplog.text
+
+
+# A scenario given as a file (not a built-in name): its TOML ``name`` is neither a
+# built-in name nor a file anywhere, so only the recorded path (or a search beside
+# the run) can find it again.
+CUSTOM_NAME = "my-arena"
+
+
+@pytest.fixture(scope="module")
+def custom_run(tmp_path_factory) -> tuple[Path, Path]:
+    """(scenario file, run directory) in unrelated folders: helix-novice renamed, 60 steps."""
+    scen_dir = tmp_path_factory.mktemp("scenarios")
+    text = builtin_scenario("helix-novice").read_text(encoding="utf-8")
+    assert 'name = "helix-novice"' in text
+    toml = scen_dir / "arena-file.toml"
+    toml.write_text(text.replace('name = "helix-novice"', f'name = "{CUSTOM_NAME}"'), encoding="utf-8")
+    out = tmp_path_factory.mktemp("runs") / "run"
+    run_scenario_inproc(load_scenario(toml), out, RunOptions(steps=60, deadline_s=math.inf))
+    return toml, out
+
+
+def _with_metadata(src: Path, dst: Path, **extra: str) -> Path:
+    """A copy of run directory ``src`` at ``dst`` whose log's metadata also holds ``extra``."""
+    dst.mkdir(parents=True)
+    shutil.copy(src / "summary.json", dst / "summary.json")
+    log_path = src / "log.mcap"
+    meta = {**read_metadata(log_path), **extra}
+    with RunLogWriter(dst / "log.mcap", metadata=meta, validate=False) as w:
+        for step in read_steps(log_path):
+            w.write_step(step)
+        w.write_summary(read_summary(log_path))
+    return dst
+
+
+def _obstacle_artists(fig) -> tuple[list, list]:
+    ax3, axp = fig.axes
+    return _by_gid(ax3.collections, "obstacle:"), _by_gid(axp.patches, "obstacle-xy:")
+
+
+def test_recorded_scenario_path_is_found_from_another_cwd(custom_run, tmp_path, monkeypatch, caplog):
+    toml, run_dir = custom_run
+    d = _with_metadata(run_dir, tmp_path / "recorded", scenario_path=str(toml))
+    (tmp_path / "elsewhere").mkdir()
+    monkeypatch.chdir(tmp_path / "elsewhere")
+    with caplog.at_level(logging.WARNING, logger="minmpc.report"):
+        run = load_run(d)
+    assert caplog.text == ""
+    assert run.scenario is not None and run.scenario.name == CUSTOM_NAME and run.scenario.path == toml
+    in_3d, in_plan = _obstacle_artists(fig_trajectories([run]))
+    assert len(in_3d) == len(in_plan) == len(run.scenario.world.obstacles) == 5
+    # the figure's obstacles are the file's: the first cylinder's footprint
+    (c0,) = [p for p in in_plan if p.get_gid() == "obstacle-xy:0:0"]
+    assert c0.center == pytest.approx(run.scenario.world.obstacles[0].center_xy_m)
+
+
+def test_scenario_file_beside_the_run_is_found_by_name(custom_run, tmp_path, monkeypatch):
+    """Logs without a recorded path: the usual ``minmpc scenario run FILE --out DIR`` layout still works."""
+    toml, run_dir = custom_run
+    d = _copy(run_dir, tmp_path / "runs" / "run")
+    shutil.copy(toml, tmp_path / "runs" / "renamed-on-disk.toml")  # found by its name field, not the file name
+    (tmp_path / "elsewhere").mkdir()
+    monkeypatch.chdir(tmp_path / "elsewhere")
+    run = load_run(d)
+    assert run.scenario is not None and run.scenario.path == tmp_path / "runs" / "renamed-on-disk.toml"
+    assert len(_obstacle_artists(fig_trajectories([run]))[1]) == 5
+
+
+def test_scenario_not_found_is_a_warning_and_shown_in_the_figure(custom_run, tmp_path, monkeypatch, caplog):
+    _, run_dir = custom_run
+    d = _copy(run_dir, tmp_path / "run")  # neither a recorded path nor the file beside it
+    (tmp_path / "elsewhere").mkdir()
+    monkeypatch.chdir(tmp_path / "elsewhere")
+    with caplog.at_level(logging.WARNING, logger="minmpc.report"):
+        run = load_run(d)
+    assert run.scenario is None
+    (rec,) = [r for r in caplog.records if r.name == "minmpc.report"]
+    assert rec.levelno == logging.WARNING
+    msg = rec.getMessage()
+    assert CUSTOM_NAME in msg and "without obstacles" in msg and "--scenario" in msg
+    assert str(tmp_path / "elsewhere") in msg  # says where it looked
+    fig = fig_trajectories([run])
+    assert _obstacle_artists(fig) == ([], [])
+    (note,) = _by_gid(fig.axes[1].texts, "unresolved")
+    assert "not found" in note.get_text()
+
+
+def test_recorded_path_that_does_not_match_falls_back_to_the_name(novice_dir, tmp_path, caplog):
+    d = _with_metadata(novice_dir, tmp_path / "run", scenario_path=str(builtin_scenario("soak-circle")))
+    with caplog.at_level(logging.WARNING, logger="minmpc.report"):
+        run = load_run(d)
+    assert run.scenario is not None and run.scenario.name == "helix-novice"  # the built-in name, verified
+    assert caplog.text == ""
 
 
 # ----------------------------------------------------------------------------- figures

@@ -41,10 +41,12 @@ canvas: no pyplot, no global backend switch, no display needed.
 Where the data come from: the steps from the log; the summary from the log's
 summary record, updated with ``summary.json`` (which may carry figures added
 after the run, e.g. the SITL run's ``realtime_factor`` or a ``skill`` section);
-the scenario (obstacles, full reference, goal) from the log's metadata name,
-resolved as a built-in name or a TOML path, and accepted only if its reference
-and obstacle clearances reproduce the logged ones (otherwise a warning, and the
-figures show the logged reference without obstacles).
+the scenario (obstacles, full reference, start, goal) from the path the run
+recorded (metadata or summary ``scenario_path``), else the logged scenario name
+as a built-in scenario, a path, or a TOML file of that name beside the run or in
+the working directory, and accepted only if its reference and obstacle
+clearances reproduce the logged ones (otherwise a warning naming where it
+looked, and the figures show the logged reference without obstacles and say so).
 """
 
 from __future__ import annotations
@@ -57,6 +59,7 @@ import json
 import logging
 import math
 import sys
+import tomllib
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from datetime import datetime, timezone
@@ -245,6 +248,76 @@ def _find_scenario(name: str) -> Scenario:
     return load_scenario(resolve_scenario(name))
 
 
+# Metadata / summary key of the scenario file's absolute path, as a run records it
+# (the ``scenario`` key is the TOML's ``name``, which need not be a file name).
+SCENARIO_PATH_KEY = "scenario_path"
+
+
+def _toml_named(directory: Path, name: str) -> list[Path]:
+    """The ``*.toml`` files directly in ``directory`` whose top-level ``name`` is ``name``, sorted."""
+    found = []
+    try:
+        files = sorted(directory.glob("*.toml"))
+    except OSError:
+        return []
+    for f in files:
+        try:
+            with f.open("rb") as fh:
+                data = tomllib.load(fh)
+        except (OSError, ValueError):  # not ours to report: an unrelated or broken TOML file
+            continue
+        if data.get("name") == name:
+            found.append(f)
+    return found
+
+
+def _scenario_candidates(name: str, recorded_path: str, run_dir: Path) -> tuple[list[tuple[str, Path]], list[str]]:
+    """Where a run's scenario may be: ([(how found, TOML path), ...] in order of trust, [places looked]).
+
+    1. the path the run recorded (absolute; a relative one is taken relative to
+       the run directory, the only place it can be relative to now);
+    2. the logged ``name`` as a built-in scenario;
+    3. the logged ``name`` as a path (absolute, or relative to the working directory);
+    4. a TOML file whose ``name`` is the logged one in the run directory, its
+       parent and the working directory: where ``minmpc scenario run FILE --out
+       DIR`` usually leaves the file, for logs that predate the recorded path.
+    """
+    out: list[tuple[str, Path]] = []
+    looked: list[str] = []
+    if recorded_path:
+        p = Path(recorded_path).expanduser()
+        p = p if p.is_absolute() else run_dir / p
+        out.append(("recorded path", p))
+        looked.append(f"the recorded path {p}")
+    else:
+        looked.append(f"no recorded {SCENARIO_PATH_KEY}")
+    if name:
+        stem = name.removesuffix(".toml")
+        if stem in list_builtin_scenarios():
+            out.append(("built-in name", builtin_scenario(stem)))
+        looked.append("the built-in names")
+        as_path = Path(name).expanduser()
+        if as_path.is_file():
+            out.append(("name as a path", as_path))
+        places = [run_dir, run_dir.parent]
+        try:
+            places.append(Path.cwd())
+        except OSError:  # a working directory removed under us: nothing to search there
+            pass
+        dirs = list(dict.fromkeys(d.resolve() for d in places))
+        for d in dirs:
+            out.extend(("a TOML file of that name", f) for f in _toml_named(d, name))
+        looked.append(f"*.toml named {name!r} in {', '.join(str(d) for d in dirs)}")
+    seen: set[Path] = set()
+    unique = []
+    for how, p in out:
+        key = p.resolve()
+        if key not in seen:
+            seen.add(key)
+            unique.append((how, p))
+    return unique, looked
+
+
 def _scenario_matches(sc: Scenario, t_s: np.ndarray, pos_m: np.ndarray, ref_pos_m: np.ndarray,
                       clearance_m: np.ndarray) -> str | None:
     """None if ``sc`` reproduces the logged reference and clearances, else why not."""
@@ -259,11 +332,50 @@ def _scenario_matches(sc: Scenario, t_s: np.ndarray, pos_m: np.ndarray, ref_pos_
     return None
 
 
+def _resolve_scenario(run_dir: Path, override: str | Path | None, metadata: Mapping[str, str],
+                      summary: Mapping[str, Any], logged: tuple[np.ndarray, ...]) -> Scenario | None:
+    """The run's scenario, verified against the ``logged`` (t_s, pos_m, ref_pos_m, clearance_m); None and a warning.
+
+    ``override`` (``--scenario``) is the only candidate when given; otherwise
+    :func:`_scenario_candidates`' in order, the first that loads and reproduces the
+    log.  A scenario not found is a warning naming every place looked, since the
+    figures then show no obstacles.
+    """
+    name = str(metadata.get("scenario") or summary.get("scenario") or "")
+    if override is not None:
+        candidates, looked = [("--scenario", None)], [f"--scenario {override}"]
+    else:
+        recorded = str(metadata.get(SCENARIO_PATH_KEY) or summary.get(SCENARIO_PATH_KEY) or "")
+        if not name and not recorded:
+            log.warning("%s: the log names no scenario: drawing the logged reference without obstacles", run_dir)
+            return None
+        candidates, looked = _scenario_candidates(name, recorded, run_dir)
+    rejected: list[str] = []
+    for how, path in candidates:
+        try:
+            sc = _find_scenario(str(override)) if path is None else load_scenario(path)
+        except (ScenarioError, OSError) as exc:
+            rejected.append(f"{how}: cannot be loaded ({exc})")
+            continue
+        why = _scenario_matches(sc, *logged)
+        if why is None:
+            log.debug("%s: scenario %r from %s (%s)", run_dir, sc.name, sc.path, how)
+            return sc
+        rejected.append(f"{how} {sc.path} does not match this run: {why}")
+    what = repr(str(override)) if override is not None else repr(name or "?")
+    log.warning("%s: scenario %s not found or not matching (looked at %s%s): drawing the logged reference "
+                "without obstacles; give the scenario file with --scenario PATH", run_dir, what, "; ".join(looked),
+                "".join(f"; {r}" for r in rejected))
+    return None
+
+
 def load_run(run_dir: Path | str, label: str | None = None, scenario: str | Path | None = None) -> RunData:
     """Read one run directory (or a ``log.mcap`` file) into a :class:`RunData`.
 
     ``label``: legend name (default: the summary's pilot name).  ``scenario``: a
-    built-in name or TOML path to use instead of the log's metadata name.  Raises
+    built-in name or TOML path to use instead of the one the log records (see
+    :func:`_scenario_candidates` for where a recorded scenario is looked for; one
+    not found or not matching the log is a logged warning and ``scenario=None``).  Raises
     :class:`ReportError` naming the path if the directory or log is missing, the log
     is unreadable, has no steps, or has no summary record (a cut or still running run).
     """
@@ -293,22 +405,7 @@ def load_run(run_dir: Path | str, label: str | None = None, scenario: str | Path
     ref_pos_m = c(lambda s: s["ref_pos_m"], "ref_pos_m")
     clearance_m = c(lambda s: s["clearance_m"], "clearance_m")
 
-    sc: Scenario | None = None
-    name = str(scenario) if scenario is not None else str(metadata.get("scenario") or summary.get("scenario") or "")
-    if name:
-        try:
-            sc = _find_scenario(name)
-        except (ScenarioError, OSError) as exc:
-            log.warning("%s: scenario %r cannot be loaded (%s): drawing the logged reference without obstacles",
-                        run_dir, name, exc)
-        else:
-            why = _scenario_matches(sc, t_s, pos_m, ref_pos_m, clearance_m)
-            if why is not None:
-                log.warning("%s: scenario %r (%s) does not match this run: %s; drawing the logged reference "
-                            "without obstacles", run_dir, name, sc.path, why)
-                sc = None
-    else:
-        log.warning("%s: the log names no scenario: drawing the logged reference without obstacles", run_dir)
+    sc = _resolve_scenario(run_dir, scenario, metadata, summary, (t_s, pos_m, ref_pos_m, clearance_m))
 
     return RunData(
         run_dir=run_dir, log_path=log_path,
@@ -1068,7 +1165,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "md: report.md referencing the PNGs by relative name")
     p.add_argument("--scenario", default=None,
                    help="scenario (built-in name or TOML file) to draw obstacles and reference from, instead of "
-                        "the name in each log's metadata")
+                        "the one each log records (its scenario_path, else its scenario name)")
     p.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)")
     return p
 
