@@ -90,6 +90,27 @@ class BlenderSettings:
         zeta: ζ ∈ (0, 1], Richards shape parameter (1: logistic, → 0: Gompertz).
         lambda_initial: λ used before any previous solution exists (the paper
             uses 0.5 "during the first iterations"), strictly in (0, 1).
+        lambda_initial_hold_steps: for how many steps after every (re)start of
+            the controller λ is held at ``lambda_initial`` instead of eqs 5-8
+            (:class:`minmpc.service.mistep.MiStep`), integer >= 1.  Eq 5 at step
+            k reads solution k − 1, and the first solutions are not yet the
+            plan: the controller starts from a guess (every stage at the start
+            state, hover or the applied torques) and one RTI step per sample is
+            one Gauss-Newton step.  Measured on the shipped helix-novice scenario
+            (in process, no deadline, both rotor factors, at the start and at
+            restarts at t = 3 s and 6 s mid-flight) as the largest distance over
+            eq 5's rows 0..N_b between the RTI iterate and the NLP iterated to
+            convergence at the same sample:
+            step 0 would read the guess itself, off by up to 46 mm at a restart
+            (the reference moves on while the guess stands still: λ 0.63
+            instead of 0.999); solution 0 is off by up to 0.24 mm, solution 1
+            by up to 0.055 mm, and from solution 2 on the error is at the level
+            the RTI keeps in flight (≤ 0.011 mm at λ = 0.5; up to 0.009 mm in
+            steady flight).  From rest at the start of a run, the easy case, the
+            first three are off by 0.045, 0.008 and 0.005 mm.  The default, 3,
+            holds steps 0-2 (45 ms at Δt = 15 ms): the first blended step reads
+            solution 2, past the warm start's transient; a longer hold would
+            only split the authority longer, with no better prediction.
         lambda_floor, lambda_ceil: clamp of the output λ. Eq 8 maps into (0, 1)
             mathematically, but in double precision λ rounds to exactly 1 for
             small residuals with many parameter choices; the controller needs a
@@ -103,6 +124,7 @@ class BlenderSettings:
     theta2: float = 55.0
     zeta: float = 1e-13
     lambda_initial: float = 0.5
+    lambda_initial_hold_steps: int = 3
     lambda_floor: float = 1e-12
     lambda_ceil: float = 1.0 - 1e-12
 
@@ -149,8 +171,16 @@ class BlenderSettings:
             self.lambda_floor <= self.lambda_initial <= self.lambda_ceil,
             "lie in [lambda_floor, lambda_ceil]",
         )
+        check(
+            "lambda_initial_hold_steps",
+            isinstance(self.lambda_initial_hold_steps, (int, np.integer))
+            and not isinstance(self.lambda_initial_hold_steps, bool)
+            and self.lambda_initial_hold_steps >= 1,
+            "be an integer >= 1",
+        )
         # Normalize numpy integers so that equality/hash/repr stay plain Python.
         object.__setattr__(self, "virtual_horizon", int(self.virtual_horizon))
+        object.__setattr__(self, "lambda_initial_hold_steps", int(self.lambda_initial_hold_steps))
 
     def validate_horizon(self, N: int) -> None:
         """Raise ValueError unless N_b <= N (the paper's requirement N_b ≤ N)."""
@@ -435,10 +465,12 @@ class Blender(Protocol):
 class PhBlender:
     """Predicted-healthiness blender (eqs 5-8) with the clamp of :class:`BlenderSettings`.
 
-    Usage per sampling instant t_k: before any solution exists use
-    :meth:`initial` (λ = lambda_initial); afterwards call :meth:`step` with the
-    previous solution's predicted positions shifted by one stage (row i at
-    t_{k+i}) and the reference positions for the same times.
+    Usage per sampling instant t_k: before any solution exists, and for the
+    first ``lambda_initial_hold_steps`` steps after a (re)start, use
+    :meth:`initial` (λ = lambda_initial; :class:`minmpc.service.mistep.MiStep`
+    does this); afterwards call :meth:`step` with the previous solution's
+    predicted positions shifted by one stage (row i at t_{k+i}) and the
+    reference positions for the same times.
     """
 
     def __init__(self, settings: BlenderSettings | None = None) -> None:

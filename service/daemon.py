@@ -254,7 +254,8 @@ class ControlService:
     # ------------------------------------------------------------ settings
     def _apply_scenario_overrides(self) -> None:
         names = {"radius_m": "MI_R", "virtual_horizon": "MI_NB", "mu1": "MI_MU1", "mu2": "MI_MU2",
-                 "theta2": "MI_THETA2", "zeta": "MI_ZETA", "lambda_initial": "MI_LAMBDA0"}
+                 "theta2": "MI_THETA2", "zeta": "MI_ZETA", "lambda_initial": "MI_LAMBDA0",
+                 "lambda_initial_hold_steps": "MI_LAMBDA0_STEPS"}
         wanted = {names[k]: v for k, v in self.scenario.blender_overrides().items()}
         wanted["MI_MAX_TILT"] = self.scenario.pilot.max_tilt_deg
         for name, value in wanted.items():

@@ -12,6 +12,12 @@ The order is the paper's (Fig. 1) and the RTI scheme's:
 
 Settings that the service may change live (blender parameters, "no blend")
 are applied at the next :meth:`prepare`.
+
+λ at the start: for the first ``BlenderSettings.lambda_initial_hold_steps``
+steps after every :meth:`MiStep.reset` (a restart of the controller holds
+again) the blender is not evaluated and λ = ``lambda_initial`` (the paper's
+λ = 0.5 "during the first iterations"): eq 5 would otherwise read the warm
+start, not a prediction.  The step's record says so (``StepRecord.lam_held``).
 """
 
 from __future__ import annotations
@@ -62,6 +68,9 @@ class MiStep:
         self._blend: BlendResult | None = None
         self._ref_h: np.ndarray | None = None
         self._lam_used: float | None = None  # the λ of the last command (for its record)
+        self._since_reset = 0  # steps prepared since the last reset (the initial hold counts these)
+        self._hold = False  # the prepared step is inside the initial hold
+        self._lam_held = False  # the last command's λ was the hold's (for its record)
 
     @property
     def dt_s(self) -> float:
@@ -77,8 +86,10 @@ class MiStep:
         self.controller.initialize(xi0, tau_nm)
         self.blender.reset()
         self._k = k0
+        self._since_reset = 0  # k0 > 0 (a restart mid-flight) holds as well: the guess is a hover guess again
         self._blend = None
         self._lam_used = None
+        self._lam_held = False
 
     def set_blender(self, settings: BlenderSettings) -> None:
         settings.validate_horizon(self.horizon_steps)
@@ -88,7 +99,9 @@ class MiStep:
         """Preparation phase for the sample at ``t_s``."""
         self._prep_s = self.controller.prepare()
         self._ref_h = self.reference.horizon(t_s, self.horizon_steps + 1, self.dt_s)
-        if self._k == 0:  # no previous solution yet: λ = λ_initial (Table II text)
+        # the first steps after a reset: λ = λ_initial (Table II text), no residual read from the warm start
+        self._hold = self._since_reset < self.blender.settings.lambda_initial_hold_steps
+        if self._hold:
             self._blend = self.blender.initial()
         else:
             self._blend = self.blender.step(self.controller.predicted_positions(), self._ref_h)
@@ -138,6 +151,8 @@ class MiStep:
             if lam_cap < lam:
                 lam, oml = float(lam_cap), 1.0 - float(lam_cap)
         self._lam_used = lam
+        # held: the λ the QP uses is the hold's (not the no-blend λ, not lowered by the cap)
+        self._lam_held = self._hold and self.mode.blend and lam == self._blend.lam
         return self.controller.feedback(xi, lam, self._ref_h, nu_ref, prep_s=self._prep_s, one_minus_lam=oml,
                                         tau_box_nm=tau_box_nm, t_start_s=t_start)
 
@@ -162,12 +177,13 @@ class MiStep:
                           lam=self._lam_used, d_res_m=b.d_res_m, d_max_m=b.d_max_m, d_sat_m=b.d_sat_m,
                           prep_s=res.prep_s, feedback_s=res.feedback_s, qp_status=res.status.value,
                           qp_iter=res.qp_iter, failures=c.solver_failures, overruns=c.overruns,
-                          clearance_m=clearance, collided=collided)
+                          clearance_m=clearance, collided=collided, lam_held=self._lam_held)
 
     def advance(self) -> None:
         """Shift the iterate; the next :meth:`prepare` is for step k + 1."""
         self.controller.shift()
         self._k += 1
+        self._since_reset += 1
         self._ref_h = None
         self._lam_used = None
 

@@ -23,6 +23,9 @@ MI_THETA2         real      1/m      (0, ∞)          θ2, growth rate of eq 7 
 MI_ZETA           real      —        (0, 1]          ζ, Richards shape parameter of eq 7 (default 1e-13)
 MI_LAMBDA0        real      —        (0, 1)          λ used before a previous solution exists
                                                      (default 0.5)
+MI_LAMBDA0_STEPS  int       —        1 .. 200        steps after a (re)start of the controller with
+                                                     λ = MI_LAMBDA0 (the paper's "first iterations";
+                                                     200 steps = 3 s) (default 3)
 MI_MAX_TILT       real      deg      (0, 60)         attitude commanded by a full roll/pitch stick
                                                      (default 25)
 COM_RC_LOSS_T     real      s        [0.05, 10]      manual-input timeout: sticks older than this are
@@ -133,6 +136,10 @@ PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("MI_LAMBDA0", 0.5, 0.0, 1.0, "real", "",
               "PH index lambda used before any previous solution exists (first iterations).",
               min_exclusive=True, max_exclusive=True),
+    ParamSpec("MI_LAMBDA0_STEPS", BlenderSettings.lambda_initial_hold_steps, 1, 200, "int", "",
+              "Steps after every (re)start of the controller with lambda held at MI_LAMBDA0 instead of "
+              "the PH index (the first predictions are the warm start's, not a plan). Applies at the "
+              "next restart or while the hold lasts."),
     ParamSpec("MI_MAX_TILT", 25.0, 0.0, 60.0, "real", "deg",
               "Roll/pitch attitude commanded by a full stick deflection.",
               min_exclusive=True, max_exclusive=True),
@@ -358,11 +365,12 @@ class ParamTable:
             theta2=float(v.get("MI_THETA2", d.theta2)),
             zeta=float(v.get("MI_ZETA", d.zeta)),
             lambda_initial=float(v.get("MI_LAMBDA0", d.lambda_initial)),
+            lambda_initial_hold_steps=int(v.get("MI_LAMBDA0_STEPS", d.lambda_initial_hold_steps)),
         )
 
     def blender_settings(self) -> BlenderSettings:
-        """:class:`BlenderSettings` from MI_R, MI_NB, MI_MU1, MI_MU2, MI_THETA2, MI_ZETA, MI_LAMBDA0
-        (the λ clamp keeps BlenderSettings' defaults)."""
+        """:class:`BlenderSettings` from MI_R, MI_NB, MI_MU1, MI_MU2, MI_THETA2, MI_ZETA, MI_LAMBDA0,
+        MI_LAMBDA0_STEPS (the λ clamp keeps BlenderSettings' defaults)."""
         return self._blender_settings_from(self._values)
 
     @property

@@ -385,7 +385,7 @@ def example_step(step: int, *, dt_s: float = EXAMPLE_DT_S) -> dict:
         "pilot": {"roll_rad": 0.06 * s, "pitch_rad": -0.05 * c, "omega_khz": [hover] * 4},
         "tau_nm": [0.01 + 1e-4 * i + 1e-5 * s for i in range(4)],
         "mi": {"roll_rad": 0.055 * s, "pitch_rad": -0.045 * c, "omega_khz": [hover - 0.002 * i for i in range(4)]},
-        "blend": {"lambda": lam, "d_res_m": 0.1 * abs(s), "d_max_m": 0.5, "d_sat_m": 0.8},
+        "blend": {"lambda": lam, "lambda_held": step == 0, "d_res_m": 0.1 * abs(s), "d_max_m": 0.5, "d_sat_m": 0.8},
         "solver": {
             "prep_ms": 1.0 + 0.1 * abs(s),
             "feedback_ms": 0.5 + 0.05 * abs(c),
@@ -417,6 +417,7 @@ def example_summary(steps: int = 200, *, dt_s: float = EXAMPLE_DT_S) -> dict:
         "collided": False,
         "lambda_mean": 0.62,
         "lambda_min": 0.5,
+        "lambda_initial_hold": {"steps": 3, "lambda": 0.5},
         "rotor_speed_max_khz": 1.513,
         "rotor_speed_min_khz": 1.484,
         "torque_abs_max_nm": 0.0103,

@@ -35,6 +35,7 @@ Schema (``#`` marks optional keys; everything else is required)::
     theta2 = 55.0                    # > 0
     zeta = 1e-13                     # in (0, 1]
     lambda_initial = 0.5             # in (0, 1)
+    lambda_initial_hold_steps = 3    # steps after a (re)start with λ = lambda_initial, int >= 1
 
     [vehicle]                        # optional section
     radius_m = 0.3                   # collision sphere radius >= 0, default 0.3
@@ -94,7 +95,8 @@ SAFETY_CHECK_DT_S = 0.01
 """Sampling step of the reference safety check in :func:`load_scenario`, s."""
 
 PILOT_PROFILES = ("novice", "experienced", "replay")
-BLENDER_KEYS = ("radius_m", "virtual_horizon", "mu1", "mu2", "theta2", "zeta", "lambda_initial")
+BLENDER_KEYS = ("radius_m", "virtual_horizon", "mu1", "mu2", "theta2", "zeta", "lambda_initial",
+                "lambda_initial_hold_steps")
 
 SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
 """Folder of the shipped scenarios."""
@@ -360,6 +362,7 @@ def _parse_blender(t: _Table | None) -> tuple[tuple[str, float], ...]:
         "theta2": lambda k: t.number(k, None, gt=0),
         "zeta": lambda k: t.number(k, None, gt=0, le=1),
         "lambda_initial": lambda k: t.number(k, None, gt=0, lt=1),
+        "lambda_initial_hold_steps": lambda k: t.integer(k, None, ge=1),
     }
     for key in BLENDER_KEYS:
         value = checks[key](key)

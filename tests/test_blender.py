@@ -402,6 +402,7 @@ def test_settings_defaults_are_table_ii():
     assert (S.radius_m, S.virtual_horizon, S.mu1, S.mu2, S.theta2, S.zeta) == (
         0.175, 10, 0.99, 0.3, 55.0, 1e-13)
     assert S.lambda_initial == 0.5 and 0 < S.lambda_floor < S.lambda_ceil < 1
+    assert S.lambda_initial_hold_steps == 3  # measured on helix-novice (the field's docstring)
 
 
 @pytest.mark.parametrize(
@@ -424,6 +425,10 @@ def test_settings_defaults_are_table_ii():
         ("zeta", 1.0000001),
         ("lambda_initial", 0.0),
         ("lambda_initial", 1.0),
+        ("lambda_initial_hold_steps", 0),
+        ("lambda_initial_hold_steps", -3),
+        ("lambda_initial_hold_steps", 2.0),
+        ("lambda_initial_hold_steps", True),
         ("lambda_floor", 0.0),
         ("lambda_ceil", 1.0),
         ("lambda_ceil", 1e-13),  # below the default floor
@@ -440,8 +445,15 @@ def test_settings_initial_must_lie_within_clamp():
 
 
 def test_settings_accepts_numpy_int_and_edge_values():
-    s = BlenderSettings(virtual_horizon=np.int64(0), zeta=1.0)
+    s = BlenderSettings(virtual_horizon=np.int64(0), zeta=1.0, lambda_initial_hold_steps=np.int32(1))
     assert type(s.virtual_horizon) is int and s.virtual_horizon == 0
+    assert type(s.lambda_initial_hold_steps) is int and s.lambda_initial_hold_steps == 1
+
+
+def test_settings_hold_steps_message():
+    with pytest.raises(ValueError, match=r"BlenderSettings.lambda_initial_hold_steps must be an integer >= 1, "
+                                         r"got 0"):
+        BlenderSettings(lambda_initial_hold_steps=0)
 
 
 def test_validate_horizon():

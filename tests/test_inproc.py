@@ -7,6 +7,7 @@ stage-1 input, paper IV.D); timing is `minmpc bench`'s job, not a test's.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -14,6 +15,10 @@ import numpy as np
 import pytest
 
 from minmpc.inproc import ClosedLoop, RunOptions, RunOutcome, run_scenario_inproc
+from minmpc.model import hover_state
+from minmpc.service.blender import BlenderSettings
+from minmpc.service.mistep import BlendMode
+from minmpc.sim.plant import QuadrotorPlant
 from minmpc.proto.logschema import validate_summary
 from minmpc.service.runlog import export_csv, read_steps, read_summary
 from minmpc.sim.scenario import builtin_scenario, load_scenario
@@ -139,11 +144,55 @@ def test_replayed_sticks_reproduce_the_emulated_run(experienced, tmp_path):
 
 def test_first_steps_start_at_hover_and_lambda_initial(tmp_path):
     sc = load_scenario(builtin_scenario("helix-experienced"))
-    res = ClosedLoop(sc, RunOptions(steps=5, deadline_s=math.inf)).run(tmp_path)
-    assert res.summary["steps"] == 5
-    assert res.records[0].lam == 0.5
+    res = ClosedLoop(sc, RunOptions(steps=6, deadline_s=math.inf)).run(tmp_path)
+    hold = BlenderSettings().lambda_initial_hold_steps
+    assert res.summary["steps"] == 6 and hold == 3
+    assert [r.lam for r in res.records[:hold]] == [0.5] * hold  # λ = 0.5 "during the first iterations"
+    assert [r.lam_held for r in res.records] == [True] * hold + [False] * (6 - hold)
+    assert all(r.d_res_m == 0.0 for r in res.records[:hold]) and res.records[hold].d_res_m > 0
+    assert min(r.lam for r in res.records[hold:]) > 0.99  # from rest on the reference: the pilot flies
+    s = res.summary
+    assert s["lambda_initial_hold"] == {"steps": hold, "lambda": 0.5} and s["lambda_min"] > 0.99
+    assert [m["blend"]["lambda_held"] for m in read_steps(tmp_path / "log.mcap")] == [r.lam_held for r in res.records]
     np.testing.assert_allclose(res.records[0].xi[:3], sc.start_pos_m, atol=0)
     assert all(r.qp_status == "ok" for r in res.records)
+
+
+def test_the_hold_is_a_setting_and_a_restart_holds_again():
+    """MiStep holds λ for the scenario's lambda_initial_hold_steps after every reset, k0 > 0 included (the
+    service's restart mid-flight: its guess is the current state at every stage, not a plan); no-blend runs
+    fly their fixed λ and are never "held"."""
+    base = load_scenario(builtin_scenario("helix-experienced"))
+    sc = dataclasses.replace(base, blender=(("lambda_initial_hold_steps", 5), ("lambda_initial", 0.4)))
+    loop = ClosedLoop(sc, RunOptions(steps=1, deadline_s=math.inf, write_log=False))
+    st, dt = loop.stepper, loop.dt_s
+    plant = QuadrotorPlant(loop.model, hover_state(loop.model.params, np.array(sc.start_pos_m)), dt, 0.001)
+
+    def fly(k0: int, n: int, restart: bool) -> list:
+        if restart:
+            st.reset(plant.state, k0=k0, tau_nm=None if k0 == 0 else res_tau[-1])
+        recs = []
+        for k in range(k0, k0 + n):
+            st.prepare(k * dt)
+            xi = plant.state
+            res, rec = st.feedback(k * dt, xi, loop.pilot.command(k * dt, xi).nu_ref())
+            recs.append(rec)
+            res_tau.append(res.tau_nm)
+            plant.advance(res.tau_nm)
+            st.advance()
+        return recs
+
+    res_tau: list = []
+    loop.pilot.reset(0.0, plant.state)
+    first = fly(0, 8, restart=True)
+    assert [r.lam_held for r in first] == [True] * 5 + [False] * 3
+    assert [r.lam for r in first[:5]] == [0.4] * 5 and all(r.lam > 0.99 for r in first[5:])
+    again = fly(8, 7, restart=True)  # a restart at k0 = 8 holds again, for the same 5 steps
+    assert [r.lam_held for r in again] == [True] * 5 + [False] * 2
+    assert [r.lam for r in again[:5]] == [0.4] * 5
+    st.mode = BlendMode(blend=False)
+    alone = fly(15, 2, restart=True)
+    assert [r.lam for r in alone] == [1.0 - 1e-4] * 2 and not any(r.lam_held for r in alone)
 
 
 def test_run_options_are_validated():

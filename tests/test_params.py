@@ -19,6 +19,7 @@ REQUIRED = {
     "MI_THETA2": ("real", 55.0),
     "MI_ZETA": ("real", 1e-13),
     "MI_LAMBDA0": ("real", 0.5),
+    "MI_LAMBDA0_STEPS": ("int", 3),
     "MI_MAX_TILT": ("real", 25.0),
     "COM_RC_LOSS_T": ("real", 0.5),
     "MI_NO_BLEND": ("int", 0),
@@ -87,6 +88,8 @@ def test_accepted_change_bumps_version():
     assert t.set("MI_NB", 20.0).value == 20 and isinstance(t.get("MI_NB"), int)
     assert t.version == 2
     assert t.blender_settings().virtual_horizon == 20
+    assert t.set("MI_LAMBDA0_STEPS", 10).accepted and t.version == 3
+    assert t.blender_settings().lambda_initial_hold_steps == 10
 
 
 @pytest.mark.parametrize("name, value, fragment", [
@@ -98,6 +101,9 @@ def test_accepted_change_bumps_version():
     ("MI_NB", 60, "<= 50"),
     ("MI_NB", -1, ">= 0"),
     ("MI_NB", 10.5, "integer"),
+    ("MI_LAMBDA0_STEPS", 0, ">= 1"),
+    ("MI_LAMBDA0_STEPS", 201, "<= 200"),
+    ("MI_LAMBDA0_STEPS", 2.5, "integer"),
     ("MI_NO_BLEND", 2, "<= 1"),
     ("MI_ZETA", 1.5, "<= 1"),
     ("MI_MAX_TILT", 60.0, "< 60"),

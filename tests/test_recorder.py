@@ -34,7 +34,7 @@ def _record(k: int, rng: np.random.Generator) -> StepRecord:
                       lam=float(rng.uniform(0.01, 0.99)), d_res_m=float(rng.uniform()), d_max_m=float(rng.uniform()),
                       d_sat_m=float(rng.uniform()), prep_s=float(rng.uniform(1e-4, 1e-3)),
                       feedback_s=float(rng.uniform(1e-4, 1e-3)), qp_status=R.QP_STATUSES[k % 4], qp_iter=k % 7,
-                      failures=k // 3, overruns=k // 5, clearance_m=math.nan, collided=False)
+                      failures=k // 3, overruns=k // 5, clearance_m=math.nan, collided=False, lam_held=k % 2 == 0)
 
 
 def _extras(rng: np.random.Generator, href: bool = True) -> R.StepExtras:
@@ -54,7 +54,7 @@ def _flying_record(k: int) -> StepRecord:
     return StepRecord(t_s=k * 0.015, xi=xi, ref_pos_m=np.asarray(sc.start_pos_m, float), pilot_nu=np.ones(6),
                       tau_nm=np.full(4, 0.05), mi_stage1=np.ones(6), lam=0.5, d_res_m=0.1, d_max_m=0.2, d_sat_m=0.3,
                       prep_s=3e-4, feedback_s=1e-4, qp_status="ok", qp_iter=0, failures=0, overruns=0,
-                      clearance_m=math.nan, collided=False)
+                      clearance_m=math.nan, collided=False, lam_held=k < 3)
 
 
 def test_step_frame_round_trip_is_exact():
@@ -68,7 +68,7 @@ def test_step_frame_round_trip_is_exact():
         for f in ("xi", "ref_pos_m", "pilot_nu", "tau_nm", "mi_stage1"):
             np.testing.assert_array_equal(getattr(rec2, f), getattr(rec, f))
         for f in ("t_s", "lam", "d_res_m", "d_max_m", "d_sat_m", "prep_s", "feedback_s", "qp_status", "qp_iter",
-                  "failures", "overruns"):
+                  "failures", "overruns", "lam_held"):
             assert getattr(rec2, f) == getattr(rec, f), f
         assert math.isnan(rec2.clearance_m) and rec2.collided is False  # the recorder's to fill in
         assert ex2.sticks == ex.sticks and ex2.split_s == ex.split_s and ex2.stale == ex.stale
@@ -140,7 +140,9 @@ def test_serve_records_steps_checks_collisions_and_writes_the_summary(tmp_path):
     for k in (0, 19):  # the recorder's collision check of each step's position, as the in-process run's
         want = sc.world.check(np.asarray(sc.start_pos_m, float) + [0.001 * k, 0.0, 0.0]).clearance_m
         assert steps[k]["clearance_m"] == min(want, NO_OBSTACLES_CLEARANCE_M) and not steps[k]["collided"]
-    assert read_summary(tmp_path / "log.mcap")["steps"] == 20
+    assert [s["blend"]["lambda_held"] for s in steps[:4]] == [True, True, True, False]  # the hold flag crossed
+    logged = read_summary(tmp_path / "log.mcap")
+    assert logged["steps"] == 20 and logged["lambda_initial_hold"] == {"steps": 3, "lambda": 0.5}
     assert json.loads((tmp_path / "summary.json").read_text())["service_overhead_split_ms"].keys() == set(
         R.SPLIT_PARTS)
 

@@ -178,6 +178,8 @@ BAD_STEPS = [
     ("lambda out of range", lambda m: m["blend"].__setitem__("lambda", 1.5), "blend.lambda"),
     ("nan", lambda m: m["vel_body_mps"].__setitem__(2, float("nan")), "vel_body_mps[2]"),
     ("collided not bool", lambda m: m.__setitem__("collided", 0), "collided"),
+    ("missing hold flag", lambda m: m["blend"].pop("lambda_held"), "blend.lambda_held"),
+    ("hold flag not bool", lambda m: m["blend"].__setitem__("lambda_held", 1), "blend.lambda_held"),
 ]
 
 
@@ -230,6 +232,8 @@ def test_validate_summary_rejects():
         (lambda d: d["pilot_metrics"].__setitem__("name", "x"), "pilot_metrics.name"),
         (lambda d: d["qp_iter"].__setitem__("max", 7.5), "qp_iter.max"),
         (lambda d: d.__setitem__("blend", "yes"), "blend"),
+        (lambda d: d["lambda_initial_hold"].__setitem__("steps", 4.5), "lambda_initial_hold.steps"),
+        (lambda d: d.__setitem__("lambda_min", "none"), "lambda_min"),
     ]:
         d = example_summary()
         mutate(d)
@@ -246,7 +250,8 @@ def test_flatten():
     assert flat["mi_omega_khz_3"] == example_step(7)["mi"]["omega_khz"][3]
     assert flat["solver_qp_status"] == "ok"
     assert "pos_m" not in flat and "pilot" not in flat
-    assert len(flat) == 2 + 1 + 3 * 5 + 4 * 2 + 1 + 6 * 2 + 4 + 7 + 2  # schema_version..collided
+    assert len(flat) == 2 + 1 + 3 * 5 + 4 * 2 + 1 + 6 * 2 + 5 + 7 + 2  # schema_version..collided
+    assert flat["blend_lambda_held"] is False  # (step 7: only the example's step 0 is held)
     with pytest.raises(ValueError, match="twice"):
         flatten({"a_b": 1, "a": {"b": 2}})
 

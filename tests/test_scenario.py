@@ -142,14 +142,16 @@ def test_optional_sections(tmp_path):
 radius_m = 0.2
 virtual_horizon = 12
 mu1 = 0.95
+lambda_initial_hold_steps = 7
 
 [controller]
 deadline_s = 0.015
 """
     text = _edit('[vehicle]\nradius_m = 0.3\n', '[vehicle]\nradius_m = 0.25\nstart_pos_m = [1.0, 0.1, 1.0]\n', text)
     sc = load_scenario(_write(tmp_path, text))
-    assert sc.blender == (("mu1", 0.95), ("radius_m", 0.2), ("virtual_horizon", 12))
-    assert sc.blender_overrides() == {"mu1": 0.95, "radius_m": 0.2, "virtual_horizon": 12}
+    assert sc.blender == (("lambda_initial_hold_steps", 7), ("mu1", 0.95), ("radius_m", 0.2), ("virtual_horizon", 12))
+    assert sc.blender_overrides() == {"lambda_initial_hold_steps": 7, "mu1": 0.95, "radius_m": 0.2,
+                                      "virtual_horizon": 12}
     assert sc.tube_radius_m == 0.2
     assert sc.controller_deadline_s == 0.015
     assert sc.world.vehicle_radius_m == 0.25
@@ -258,6 +260,10 @@ def test_blender_override_tightens_tube(tmp_path):
         load_scenario(_write(tmp_path, BASE + "\n[blender]\nmu1 = 1.0\n"))
     with pytest.raises(ScenarioError, match=r"\[blender\]\.virtual_horizon must be an integer"):
         load_scenario(_write(tmp_path, BASE + "\n[blender]\nvirtual_horizon = 2.5\n"))
+    with pytest.raises(ScenarioError, match=r"\[blender\]\.lambda_initial_hold_steps must be >= 1, got 0"):
+        load_scenario(_write(tmp_path, BASE + "\n[blender]\nlambda_initial_hold_steps = 0\n"))
+    with pytest.raises(ScenarioError, match=r"\[blender\]\.lambda_initial_hold_steps must be an integer"):
+        load_scenario(_write(tmp_path, BASE + "\n[blender]\nlambda_initial_hold_steps = 2.0\n"))
     with pytest.raises(ScenarioError, match=r"\[blender\]\.radius is not a known key"):
         load_scenario(_write(tmp_path, BASE + "\n[blender]\nradius = 0.2\n"))
     with pytest.raises(ScenarioError, match=r"\[controller\]\.deadline_s must be > 0"):

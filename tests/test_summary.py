@@ -11,11 +11,14 @@ since the synthetic timings are dense).
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import tracemalloc
 
 import numpy as np
 import pytest
 
+from minmpc.proto.logschema import validate_summary
 from minmpc.summary import StepRecord, SummaryAccumulator, summarize
 
 R = 0.175
@@ -142,6 +145,41 @@ def test_skill_metrics_equal_a_direct_computation():
     assert sk["tracking_max_m"] == pytest.approx(ref["max_deviation_m"], rel=1e-12)
     assert sk["time_inside_tube_fraction"] == pytest.approx(1 - ref["fraction_outside_tube"], rel=1e-12)
     assert sk["time_inside_tube_s"] == pytest.approx((1 - ref["fraction_outside_tube"]) * 3000 * DT, rel=1e-12)
-    from minmpc.proto.logschema import validate_summary
-
     validate_summary({**s, "outcome": "completed"})
+
+
+def _rec(k: int, *, lam=0.9, held=False, d_max=0.0) -> StepRecord:
+    xi = np.zeros(16)
+    xi[12:16] = 0.0655
+    return StepRecord(
+        t_s=k * DT, xi=xi, ref_pos_m=np.zeros(3), pilot_nu=np.array([0.1, -0.05, 0.0655, 0.0655, 0.0655, 0.0655]),
+        tau_nm=np.full(4, 0.09), mi_stage1=np.array([0.05, -0.025, 0.0655, 0.0655, 0.0655, 0.0655]), lam=lam,
+        d_res_m=d_max, d_max_m=d_max, d_sat_m=0.0, prep_s=1e-3, feedback_s=1e-3, qp_status="ok", qp_iter=1,
+        failures=0, overruns=0, clearance_m=1.0, collided=False, lam_held=held)
+
+
+def _summary(recs: list[StepRecord]) -> dict:
+    s = summarize(recs, pilot="p", scenario="s", mode="inproc", blend=True, tube_radius_m=R, wall_s=1.0)
+    s["outcome"] = "completed"
+    validate_summary(s)
+    json.dumps(s, allow_nan=False)  # strict JSON: no NaN anywhere
+    return s
+
+
+def test_held_steps_do_not_set_lambda_min():
+    recs = [_rec(k, lam=0.5, held=True) for k in range(4)]
+    recs += [_rec(4 + k, lam=0.8 + 0.01 * k, d_max=0.01) for k in range(6)]
+    s = _summary(recs)
+    assert s["lambda_min"] == pytest.approx(0.8, rel=1e-15)
+    assert s["lambda_initial_hold"] == {"steps": 4, "lambda": 0.5}
+    assert s["lambda_mean"] == pytest.approx(np.mean([r.lam for r in recs]), rel=1e-12)  # every step
+    assert s["follow"]["steps"] == 6  # held steps have no residual: not "far from the tube"
+    # a blended step below the hold is the minimum, as it should be
+    s = _summary([*recs, _rec(10, lam=0.3)])
+    assert s["lambda_min"] == 0.3
+    # nothing blended (a run shorter than the hold): no minimum to report, and still strict JSON
+    s = _summary(recs[:3])
+    assert s["lambda_min"] is None and s["lambda_initial_hold"] == {"steps": 3, "lambda": 0.5}
+    # no hold (e.g. no blending): the minimum over every step
+    s = _summary([dataclasses.replace(r, lam_held=False) for r in recs])
+    assert s["lambda_min"] == 0.5 and s["lambda_initial_hold"] == {"steps": 0, "lambda": None}

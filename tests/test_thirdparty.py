@@ -221,7 +221,7 @@ def check_session(s: dict) -> None:
     assert "MI_R rejected" in logs["mavsdk"].read_text()  # the service's STATUSTEXT, as MAVSDK logged it
     assert r["get_unknown"] != "SUCCESS"
     assert set(r["all_params"]) == {"MI_NB", "MI_R", "MI_MU1", "MI_MU2", "MI_THETA2", "MI_ZETA", "MI_LAMBDA0",
-                                    "MI_MAX_TILT", "COM_RC_LOSS_T", "MI_NO_BLEND", "MI_NOBLEND_LAM",
+                                    "MI_LAMBDA0_STEPS", "MI_MAX_TILT", "COM_RC_LOSS_T", "MI_NO_BLEND", "MI_NOBLEND_LAM",
                                     "MI_DEADLINE_MS"}
     assert r["all_params"]["MI_NB"] == 12 and r["all_params"]["MI_MAX_TILT"] == MAX_TILT_DEG
     assert "parameter MI_R set to 0.2 by" in service_log and "parameter MI_NB set to 12 by" in service_log
@@ -385,7 +385,7 @@ def test_mavproxy_fetches_and_sets_params_arms_and_overrides_rc(tmp_path):
                        tmp_path, logs["mavproxy"])
         mp.wait_for(r"Detected vehicle 1:1 on link 0", 20)
         t_connect = time.monotonic() - t0
-        mp.wait_for(r"Received 12 parameters", 20)  # the param module's PARAM_REQUEST_LIST on connect
+        mp.wait_for(r"Received 13 parameters", 20)  # the param module's PARAM_REQUEST_LIST on connect
         t_list = time.monotonic() - t0
 
         k = mp.mark()
@@ -458,5 +458,5 @@ def test_mavproxy_fetches_and_sets_params_arms_and_overrides_rc(tmp_path):
     on_final = sum(v == pytest.approx(allowed[-1], rel=1e-12) for v in seen)
     assert on_final > 100 and seen[-1] == pytest.approx(allowed[-1], rel=1e-12)
     print(f"\nMAVProxy {mavproxy_version} on udpout:127.0.0.1:{gcs}: vehicle detected in {t_connect:.2f} s, "
-          f"12 parameters listed after {t_list:.2f} s, param set applied within {1e3 * t_set:.0f} ms; "
+          f"13 parameters listed after {t_list:.2f} s, param set applied within {1e3 * t_set:.0f} ms; "
           f"{on_final} of {len(seen)} steps on the RC override")

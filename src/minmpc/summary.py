@@ -8,14 +8,22 @@ report identical figures.  Definitions:
   and the fraction of steps where it exceeds r (eq 3);
 * ``min_obstacle_clearance_m``: smallest obstacle clearance (vehicle radius
   already subtracted; 1e9 when the world has no obstacles);
-* ``lambda_mean`` / ``lambda_min``: the PH index over the run;
+* ``lambda_mean``: the PH index over the run (every step);
+* ``lambda_min``: the smallest λ the blender chose, over the blended steps
+  only: the first steps after a (re)start hold λ = λ_initial
+  (``BlenderSettings.lambda_initial_hold_steps``, ``StepRecord.lam_held``), and
+  that hold is no minimum of the blender's; it is reported on its own as
+  ``lambda_initial_hold`` {``steps``, ``lambda``} (the number of held steps and
+  the held λ, the smallest if it changed; null when none was held).
+  ``lambda_min`` is null when every step was held;
 * ``rti_ms``: prep + feedback wall time of the MI controller per step;
 * ``follow``: "where the tube is far, the MI commands follow the pilot".  Over
   the steps with d_max ≤ ``follow_dmax_fraction`` · r we compare the MI
   controller's predicted stage-1 attitude with the pilot's (φ_h, θ_h):
   ``attitude_rms_diff_rad`` against the pilot's own ``pilot_attitude_rms_rad``
   and their ratio ``relative_attitude_diff`` (0 = identical, 1 = as large as
-  the pilot's input itself);
+  the pilot's input itself).  Held steps are left out of ``follow``: they
+  show the hold, not the blending;
 * ``pilot_metrics``: the pilot's own figures in this run: RMS deviation from
   the reference, RMS of its attitude inputs and of their rate of change.
 * ``skill`` (pilot-skill metrics, the paper's future work; one flight of one
@@ -71,6 +79,7 @@ class StepRecord:
     overruns: int
     clearance_m: float
     collided: bool
+    lam_held: bool = False    # λ was the initial hold (λ_initial, no residual read), not the blender's
 
 
 TIMING_SIGNIFICANT_DIGITS = 3
@@ -121,6 +130,8 @@ class SummaryAccumulator:
     def __init__(self, *, tube_radius_m: float, follow_dmax_fraction: float = 0.5) -> None:
         self.tube_radius_m = float(tube_radius_m)
         self.follow_dmax_fraction = float(follow_dmax_fraction)
+        self._held = 0
+        self._held_lam_min = math.inf
         self.steps = 0
         self._t0 = self._t1 = self._t_last = 0.0
         self._prev_pilot_att: np.ndarray | None = None
@@ -170,8 +181,13 @@ class SummaryAccumulator:
         self._outside += dev > self.tube_radius_m
         self._clear_min = min(self._clear_min, float(r.clearance_m))
         self._collided = self._collided or bool(r.collided)
+        held = bool(r.lam_held)
         self._lam_sum += float(r.lam)
-        self._lam_min = min(self._lam_min, float(r.lam))
+        if held:  # the initial hold is no minimum of the blender's (module docstring)
+            self._held += 1
+            self._held_lam_min = min(self._held_lam_min, float(r.lam))
+        else:
+            self._lam_min = min(self._lam_min, float(r.lam))
         omega = r.xi[12:16]
         self._omega_max = max(self._omega_max, float(omega.max()))
         self._omega_min = min(self._omega_min, float(omega.min()))
@@ -195,8 +211,8 @@ class SummaryAccumulator:
             self._takeover_longest = max(self._takeover_longest, self._takeover_run)
         else:
             self._takeover_run = 0
-        # the first step has no previous solution: its d fields are 0 by convention
-        if k > 0 and r.d_max_m <= self.follow_dmax_fraction * self.tube_radius_m:
+        # the first step has no previous solution and held steps no residual: their d fields are 0 by convention
+        if k > 0 and not held and r.d_max_m <= self.follow_dmax_fraction * self.tube_radius_m:
             diff = np.asarray(r.mi_stage1[0:2], float) - att
             self._far_steps += 1
             self._far_diff_sq += float(diff @ diff)
@@ -250,7 +266,9 @@ class SummaryAccumulator:
             "min_obstacle_clearance_m": float(min(self._clear_min, NO_OBSTACLES_CLEARANCE_M)),
             "collided": self._collided,
             "lambda_mean": self._lam_sum / n,
-            "lambda_min": self._lam_min,
+            "lambda_min": self._lam_min if self._held < n else None,
+            "lambda_initial_hold": {"steps": self._held,
+                                    "lambda": self._held_lam_min if self._held else None},
             "rotor_speed_max_khz": self._omega_max,
             "rotor_speed_min_khz": self._omega_min,
             "torque_abs_max_nm": self._tau_abs_max,
@@ -300,8 +318,8 @@ def step_message(k: int, r: StepRecord) -> dict:
         "tau_nm": np.asarray(r.tau_nm).tolist(),
         "mi": {"roll_rad": float(r.mi_stage1[0]), "pitch_rad": float(r.mi_stage1[1]),
                "omega_khz": np.asarray(r.mi_stage1[2:6]).tolist()},
-        "blend": {"lambda": float(r.lam), "d_res_m": float(r.d_res_m), "d_max_m": float(r.d_max_m),
-                  "d_sat_m": float(r.d_sat_m)},
+        "blend": {"lambda": float(r.lam), "lambda_held": bool(r.lam_held), "d_res_m": float(r.d_res_m),
+                  "d_max_m": float(r.d_max_m), "d_sat_m": float(r.d_sat_m)},
         "solver": {"prep_ms": r.prep_s * 1e3, "feedback_ms": r.feedback_s * 1e3,
                    "total_ms": (r.prep_s + r.feedback_s) * 1e3, "qp_status": r.qp_status,
                    "qp_iter": int(r.qp_iter), "failures": int(r.failures), "overruns": int(r.overruns)},
