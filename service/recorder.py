@@ -228,7 +228,9 @@ class RecorderSettings:
 
     The recorder process's command line is these settings (:meth:`to_args`,
     :meth:`from_args`: one format, both ends here).  ``tube_radius_m`` MI_R at
-    start (each step then brings its own); the ``zenoh_*`` fields as for
+    start (each step then brings its own); ``omega_min_khz``, ``omega_max_khz``,
+    ``tau_max_nm`` the flying model's rotor-speed and torque bounds (kHz, N·m;
+    its :class:`~minmpc.model.QuadrotorParams`) for the summary's ``bounds``; the ``zenoh_*`` fields as for
     :func:`minmpc.service.telemetry.load_zenoh_config`; ``verbose`` the log level
     as ``-v`` counts.
     """
@@ -236,6 +238,9 @@ class RecorderSettings:
     scenario: Path
     horizon_steps: int
     tube_radius_m: float
+    omega_min_khz: float
+    omega_max_khz: float
+    tau_max_nm: float
     out_dir: Path | None = None
     vehicle: str = "quad1"
     zenoh: bool = False
@@ -253,11 +258,19 @@ class RecorderSettings:
             raise ValueError(f"RecorderSettings.horizon_steps must be >= 1, got {self.horizon_steps}")
         if not (math.isfinite(self.tube_radius_m) and self.tube_radius_m > 0):
             raise ValueError(f"RecorderSettings.tube_radius_m must be positive, got {self.tube_radius_m}")
+        for name in ("omega_max_khz", "tau_max_nm"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"RecorderSettings.{name} must be positive, got {v}")
+        if not (math.isfinite(self.omega_min_khz) and 0 <= self.omega_min_khz < self.omega_max_khz):
+            raise ValueError(f"RecorderSettings.omega_min_khz must lie in [0, omega_max_khz), got {self.omega_min_khz}")
 
     def to_args(self) -> list[str]:
         """The recorder process's command line after ``--fd`` (:func:`build_parser`)."""
         args = ["--scenario", str(self.scenario), "--horizon-steps", str(self.horizon_steps),
-                "--tube-radius-m", repr(self.tube_radius_m), "--metadata", json.dumps(dict(self.metadata)),
+                "--tube-radius-m", repr(self.tube_radius_m), "--omega-min-khz", repr(self.omega_min_khz),
+                "--omega-max-khz", repr(self.omega_max_khz), "--tau-max-nm", repr(self.tau_max_nm),
+                "--metadata", json.dumps(dict(self.metadata)),
                 "--vehicle", self.vehicle, *["-v"] * self.verbose]
         if self.out_dir is not None:
             args += ["--out", str(self.out_dir)]
@@ -282,6 +295,7 @@ class RecorderSettings:
     @classmethod
     def from_args(cls, a: argparse.Namespace) -> "RecorderSettings":
         return cls(scenario=Path(a.scenario), horizon_steps=a.horizon_steps, tube_radius_m=a.tube_radius_m,
+                   omega_min_khz=a.omega_min_khz, omega_max_khz=a.omega_max_khz, tau_max_nm=a.tau_max_nm,
                    out_dir=Path(a.out) if a.out else None, vehicle=a.vehicle, zenoh=not a.no_zenoh,
                    metadata=tuple(sorted(json.loads(a.metadata).items())), blend=not a.no_blend,
                    zenoh_config=a.zenoh_config, zenoh_listen=a.zenoh_listen,
@@ -330,7 +344,8 @@ class Recorder:
         self._pilot = pilot
         self._scenario_name = scenario_name
         self.telemetry = telemetry
-        self.summary = SummaryAccumulator(tube_radius_m=settings.tube_radius_m)
+        self.summary = SummaryAccumulator(tube_radius_m=settings.tube_radius_m, omega_min_khz=settings.omega_min_khz,
+                                          omega_max_khz=settings.omega_max_khz, tau_max_nm=settings.tau_max_nm)
         self.overhead = TimingStats()
         self.overhead_cpu = TimingStats()
         self.split = {part: TimingStats() for part in SPLIT_PARTS}
@@ -681,6 +696,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scenario", required=True, help="scenario file (its world for the collision check)")
     p.add_argument("--horizon-steps", type=int, required=True, help="the controller's N (the step frame's size)")
     p.add_argument("--tube-radius-m", type=float, required=True, help="MI_R at start, m")
+    p.add_argument("--omega-min-khz", type=float, required=True, help="the model's lower rotor-speed bound, kHz")
+    p.add_argument("--omega-max-khz", type=float, required=True, help="the model's upper rotor-speed bound, kHz")
+    p.add_argument("--tau-max-nm", type=float, required=True, help="the model's rotor-torque bound, N·m")
     p.add_argument("--out", default=None, help="write log.mcap and summary.json here (default: neither)")
     p.add_argument("--metadata", default="{}", help="MCAP metadata, a JSON object of strings")
     p.add_argument("--no-blend", action="store_true", help="the run starts with MI_NO_BLEND = 1")

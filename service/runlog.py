@@ -421,6 +421,9 @@ def example_summary(steps: int = 200, *, dt_s: float = EXAMPLE_DT_S) -> dict:
         "rotor_speed_max_khz": 1.513,
         "rotor_speed_min_khz": 1.484,
         "torque_abs_max_nm": 0.0103,
+        "bounds": {"omega_min_khz": 0.0, "omega_max_khz": 0.09, "tau_max_nm": 0.1285, "tolerance_fraction": 0.001,
+                   "rotor_speed_max_fraction": 0.74, "rotor_at_bound_fraction": 0.0,
+                   "torque_at_bound_fraction": 0.01, "torque_abs_max_fraction": 0.9975},
         "rti_ms": stats,
         "prep_ms": {"median": 1.05, "p90": 1.09, "p99": 1.1, "max": 1.1},
         "feedback_ms": {"median": 0.52, "p90": 0.54, "p99": 0.55, "max": 0.55},
@@ -431,7 +434,11 @@ def example_summary(steps: int = 200, *, dt_s: float = EXAMPLE_DT_S) -> dict:
         "realtime_factor": 9.5,
         "outcome": "completed",
         "pilot_metrics": {"max_deviation_m": 0.3, "fraction_outside_tube": 0.25},
-        "follow": {"rms_error_m": 0.02},
+        "follow": {"rms_error_m": 0.02, "by_boundary_distance": [
+            {"deviation_fraction_lo": 0.0, "deviation_fraction_hi": 0.25, "steps": 150, "mi_attitude_rms_rad": 0.05,
+             "pilot_attitude_rms_rad": 0.052, "magnitude_ratio": 0.96, "correlation": 0.99},
+            {"deviation_fraction_lo": 1.0, "deviation_fraction_hi": None, "steps": 1, "mi_attitude_rms_rad": 0.01,
+             "pilot_attitude_rms_rad": 0.1, "magnitude_ratio": 0.1, "correlation": None}]},
     }
 
 

@@ -232,8 +232,15 @@ def test_validate_summary_rejects():
         (lambda d: d["pilot_metrics"].__setitem__("name", "x"), "pilot_metrics.name"),
         (lambda d: d["qp_iter"].__setitem__("max", 7.5), "qp_iter.max"),
         (lambda d: d.__setitem__("blend", "yes"), "blend"),
+        (lambda d: d["bounds"].pop("tau_max_nm"), "bounds.tau_max_nm"),
+        (lambda d: d["bounds"].__setitem__("rotor_at_bound_fraction", 1.5), "bounds.rotor_at_bound_fraction"),
         (lambda d: d["lambda_initial_hold"].__setitem__("steps", 4.5), "lambda_initial_hold.steps"),
         (lambda d: d.__setitem__("lambda_min", "none"), "lambda_min"),
+        (lambda d: d["follow"]["by_boundary_distance"][0].__setitem__("correlation", 1.5),
+         "follow.by_boundary_distance[0].correlation"),
+        (lambda d: d["follow"]["by_boundary_distance"][1].pop("steps"), "follow.by_boundary_distance[1].steps"),
+        (lambda d: d["follow"]["by_boundary_distance"][0].__setitem__("magnitude_ratio", float("nan")),
+         "follow.by_boundary_distance[0].magnitude_ratio"),
     ]:
         d = example_summary()
         mutate(d)

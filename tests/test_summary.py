@@ -13,16 +13,19 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import tracemalloc
 
 import numpy as np
 import pytest
 
 from minmpc.proto.logschema import validate_summary
-from minmpc.summary import StepRecord, SummaryAccumulator, summarize
+from minmpc.summary import BOUND_TOLERANCE_FRACTION, BOUNDARY_BINS, StepRecord, SummaryAccumulator, summarize
 
 R = 0.175
 DT = 0.015
+OMEGA_MIN, OMEGA_MAX, TAU_MAX = 0.0, 0.09, 0.1285
+BOUNDS = {"omega_min_khz": OMEGA_MIN, "omega_max_khz": OMEGA_MAX, "tau_max_nm": TAU_MAX}  # Table II
 
 
 def _records(n: int, seed: int = 3) -> list[StepRecord]:
@@ -71,7 +74,7 @@ def _reference(recs: list[StepRecord]) -> dict:
 def test_streaming_summary_equals_the_whole_array_reduction():
     recs = _records(5000)
     s = summarize(recs, pilot="novice", scenario="synthetic", mode="inproc", blend=True, tube_radius_m=R,
-                  wall_s=15.0)
+                  wall_s=15.0, **BOUNDS)
     ref = _reference(recs)
     for key in ("max_deviation_m", "fraction_outside_tube", "lambda_mean", "lambda_min", "rotor_speed_max_khz",
                 "torque_abs_max_nm"):
@@ -97,7 +100,7 @@ def test_accumulator_memory_does_not_grow_with_steps():
     created and dropped inside the loop, so what stays is the accumulator's.
     """
     recs = _records(200)
-    acc = SummaryAccumulator(tube_radius_m=R)
+    acc = SummaryAccumulator(tube_radius_m=R, **BOUNDS)
     for r in recs:
         acc.add(r)
     tracemalloc.start()
@@ -113,7 +116,7 @@ def test_accumulator_memory_does_not_grow_with_steps():
 
 
 def test_accumulator_rejects_bad_timings_and_empty_runs():
-    acc = SummaryAccumulator(tube_radius_m=R)
+    acc = SummaryAccumulator(tube_radius_m=R, **BOUNDS)
     with pytest.raises(ValueError, match="no steps recorded"):
         acc.result(pilot="p", scenario="s", mode="inproc", blend=True, wall_s=1.0)
     bad = _records(1)[0]
@@ -127,7 +130,7 @@ def test_accumulator_rejects_bad_timings_and_empty_runs():
 def test_skill_metrics_equal_a_direct_computation():
     recs = _records(3000, seed=11)
     s = summarize(recs, pilot="novice", scenario="synthetic", mode="inproc", blend=True, tube_radius_m=R,
-                  wall_s=1.0)
+                  wall_s=1.0, **BOUNDS)
     sk = s["skill"]
     lam = np.array([r.lam for r in recs])
     below = lam < 0.5
@@ -148,22 +151,117 @@ def test_skill_metrics_equal_a_direct_computation():
     validate_summary({**s, "outcome": "completed"})
 
 
-def _rec(k: int, *, lam=0.9, held=False, d_max=0.0) -> StepRecord:
+def test_streaming_bins_and_bounds_equal_the_whole_array_reduction():
+    recs = _records(5000, seed=5)
+    s = summarize(recs, pilot="novice", scenario="synthetic", mode="inproc", blend=True, tube_radius_m=R,
+                  wall_s=1.0, **BOUNDS)
+    dev = np.array([np.linalg.norm(r.xi[0:3] - r.ref_pos_m) for r in recs]) / R
+    mi = np.array([r.mi_stage1[0:2] for r in recs])
+    pil = np.array([r.pilot_nu[0:2] for r in recs])
+    bins = s["follow"]["by_boundary_distance"]
+    assert [b["deviation_fraction_lo"] for b in bins] == list(BOUNDARY_BINS[:-1])
+    assert [b["deviation_fraction_hi"] for b in bins] == [0.25, 0.5, 0.75, 1.0, None]
+    for b, lo, hi in zip(bins, BOUNDARY_BINS[:-1], BOUNDARY_BINS[1:]):
+        sel = (dev >= lo) & (dev < hi)
+        assert b["steps"] == int(sel.sum()) > 100
+        ratio = np.sqrt(np.mean(np.sum(mi[sel] ** 2, axis=1)) / np.mean(np.sum(pil[sel] ** 2, axis=1)))
+        assert b["magnitude_ratio"] == pytest.approx(ratio, rel=1e-12)
+        corr = np.corrcoef(mi[sel].ravel(), pil[sel].ravel())[0, 1]
+        assert b["correlation"] == pytest.approx(corr, rel=1e-9, abs=1e-12)
+    om = np.array([r.xi[12:16] for r in recs])
+    tau = np.abs(np.array([r.tau_nm for r in recs]))
+    tol = BOUND_TOLERANCE_FRACTION
+    bd = s["bounds"]
+    assert bd["rotor_speed_max_fraction"] == pytest.approx(om.max() / OMEGA_MAX, rel=1e-12)
+    assert bd["torque_abs_max_fraction"] == pytest.approx(tau.max() / TAU_MAX, rel=1e-12)
+    at_tau = (tau >= TAU_MAX * (1 - 2 * tol)).any(axis=1)
+    assert bd["torque_at_bound_fraction"] == pytest.approx(at_tau.mean(), rel=1e-12)
+    assert bd["rotor_at_bound_fraction"] == 0.0  # hover ± 1e-3 kHz: far from both bounds
+
+
+def _rec(k: int, *, pilot_att=(0.1, -0.05), mi_att=(0.05, -0.025), dev_fraction=0.1, lam=0.9, held=False,
+         omega=0.0655, tau=0.09, d_max=0.0) -> StepRecord:
     xi = np.zeros(16)
-    xi[12:16] = 0.0655
+    xi[0] = dev_fraction * R  # the reference is at the origin: deviation = dev_fraction * r
+    xi[12:16] = omega
     return StepRecord(
-        t_s=k * DT, xi=xi, ref_pos_m=np.zeros(3), pilot_nu=np.array([0.1, -0.05, 0.0655, 0.0655, 0.0655, 0.0655]),
-        tau_nm=np.full(4, 0.09), mi_stage1=np.array([0.05, -0.025, 0.0655, 0.0655, 0.0655, 0.0655]), lam=lam,
+        t_s=k * DT, xi=xi, ref_pos_m=np.zeros(3), pilot_nu=np.array([*pilot_att, 0.0655, 0.0655, 0.0655, 0.0655]),
+        tau_nm=np.full(4, tau), mi_stage1=np.array([*mi_att, 0.0655, 0.0655, 0.0655, 0.0655]), lam=lam,
         d_res_m=d_max, d_max_m=d_max, d_sat_m=0.0, prep_s=1e-3, feedback_s=1e-3, qp_status="ok", qp_iter=1,
         failures=0, overruns=0, clearance_m=1.0, collided=False, lam_held=held)
 
 
 def _summary(recs: list[StepRecord]) -> dict:
-    s = summarize(recs, pilot="p", scenario="s", mode="inproc", blend=True, tube_radius_m=R, wall_s=1.0)
+    s = summarize(recs, pilot="p", scenario="s", mode="inproc", blend=True, tube_radius_m=R, wall_s=1.0, **BOUNDS)
     s["outcome"] = "completed"
     validate_summary(s)
     json.dumps(s, allow_nan=False)  # strict JSON: no NaN anywhere
     return s
+
+
+def test_boundary_bins_known_answers():
+    rng = np.random.default_rng(7)
+    recs = []
+    for k in range(40):  # bin [0, .25): MI = 0.5 pilot -> ratio 0.5, correlation 1
+        p = rng.normal(0.0, 0.1, 2)
+        recs.append(_rec(len(recs), pilot_att=p, mi_att=0.5 * p, dev_fraction=0.1))
+    for k in range(30):  # bin [.5, .75): MI = -2 pilot -> ratio 2, correlation -1
+        p = rng.normal(0.0, 0.1, 2)
+        recs.append(_rec(len(recs), pilot_att=p, mi_att=-2.0 * p, dev_fraction=0.6))
+    for k in range(5):  # bin [.75, 1): the pilot holds neutral sticks -> no ratio, no correlation
+        recs.append(_rec(len(recs), pilot_att=(0.0, 0.0), mi_att=(0.01 * k, 0.0), dev_fraction=0.8))
+    recs.append(_rec(len(recs), pilot_att=(0.2, 0.0), mi_att=(0.05, 0.0), dev_fraction=1.5))  # outside, 1 step
+    recs.append(_rec(len(recs), pilot_att=(0.2, 0.0), mi_att=(0.05, 0.0), dev_fraction=1.0))  # the edge: outside
+    recs.append(_rec(len(recs), pilot_att=(9.0, 9.0), mi_att=(-9.0, 9.0), dev_fraction=0.1, held=True))  # left out
+    b0, b1, b2, b3, b4 = _summary(recs)["follow"]["by_boundary_distance"]
+    assert b0["steps"] == 40 and b0["magnitude_ratio"] == pytest.approx(0.5, rel=1e-12)
+    assert b0["correlation"] == pytest.approx(1.0, abs=1e-12)
+    assert b1 == {"deviation_fraction_lo": 0.25, "deviation_fraction_hi": 0.5, "steps": 0, "mi_attitude_rms_rad": None,
+                  "pilot_attitude_rms_rad": None, "magnitude_ratio": None, "correlation": None}
+    assert b2["steps"] == 30 and b2["magnitude_ratio"] == pytest.approx(2.0, rel=1e-12)
+    assert b2["correlation"] == pytest.approx(-1.0, abs=1e-12)
+    assert b3["steps"] == 5 and b3["pilot_attitude_rms_rad"] == 0.0
+    assert b3["magnitude_ratio"] is None and b3["correlation"] is None  # zero pilot input: undefined, not NaN
+    assert b4["steps"] == 2 and b4["deviation_fraction_hi"] is None
+    assert b4["magnitude_ratio"] == pytest.approx(0.25, rel=1e-12)
+    assert b4["correlation"] == pytest.approx(1.0, abs=1e-12)  # (0.2, 0), (0.05, 0) twice: proportional
+
+
+def test_boundary_bin_with_one_step_has_no_correlation():
+    b0 = _summary([_rec(0, dev_fraction=0.0)])["follow"]["by_boundary_distance"][0]
+    assert b0["steps"] == 1 and b0["magnitude_ratio"] == pytest.approx(0.5, rel=1e-12)
+    assert b0["correlation"] is None
+
+
+def test_bounds_known_answers():
+    tol = BOUND_TOLERANCE_FRACTION
+    span = OMEGA_MAX - OMEGA_MIN
+    recs = [
+        _rec(0, omega=OMEGA_MAX),                                # exactly at Ω̄: counts
+        _rec(1, omega=OMEGA_MAX - 0.9 * tol * span),             # inside the tolerance: counts
+        _rec(2, omega=OMEGA_MAX - 1.1 * tol * span),             # just outside it: does not
+        _rec(3, omega=OMEGA_MIN),                                # at the lower bound: counts
+        _rec(4, tau=-TAU_MAX),                                   # exactly at -τ̄: counts
+        _rec(5, tau=TAU_MAX * (1 - 2 * tol * 0.9)),              # within 0.5 % of the range 2 τ̄: counts
+        _rec(6, tau=TAU_MAX * (1 - 2 * tol * 1.1)),              # does not
+        _rec(7),                                                 # hover: neither
+    ]
+    b = _summary(recs)["bounds"]
+    assert b["omega_min_khz"] == OMEGA_MIN and b["omega_max_khz"] == OMEGA_MAX and b["tau_max_nm"] == TAU_MAX
+    assert b["tolerance_fraction"] == tol
+    assert b["rotor_at_bound_fraction"] == 3 / 8
+    assert b["torque_at_bound_fraction"] == 2 / 8
+    assert b["rotor_speed_max_fraction"] == 1.0
+    assert b["torque_abs_max_fraction"] == 1.0
+
+
+def test_accumulator_validates_the_bounds():
+    with pytest.raises(ValueError, match=r"SummaryAccumulator omega_max_khz must be finite and > 0, got 0.0"):
+        SummaryAccumulator(tube_radius_m=R, omega_min_khz=0.0, omega_max_khz=0.0, tau_max_nm=TAU_MAX)
+    with pytest.raises(ValueError, match=r"SummaryAccumulator tau_max_nm must be finite and > 0, got nan"):
+        SummaryAccumulator(tube_radius_m=R, omega_min_khz=0.0, omega_max_khz=OMEGA_MAX, tau_max_nm=math.nan)
+    with pytest.raises(ValueError, match=r"SummaryAccumulator omega_min_khz must lie in \[0, omega_max_khz=0.09\)"):
+        SummaryAccumulator(tube_radius_m=R, omega_min_khz=0.09, omega_max_khz=OMEGA_MAX, tau_max_nm=TAU_MAX)
 
 
 def test_held_steps_do_not_set_lambda_min():
@@ -174,6 +272,7 @@ def test_held_steps_do_not_set_lambda_min():
     assert s["lambda_initial_hold"] == {"steps": 4, "lambda": 0.5}
     assert s["lambda_mean"] == pytest.approx(np.mean([r.lam for r in recs]), rel=1e-12)  # every step
     assert s["follow"]["steps"] == 6  # held steps have no residual: not "far from the tube"
+    assert s["follow"]["by_boundary_distance"][0]["steps"] == 6
     # a blended step below the hold is the minimum, as it should be
     s = _summary([*recs, _rec(10, lam=0.3)])
     assert s["lambda_min"] == 0.3

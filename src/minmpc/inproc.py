@@ -179,7 +179,9 @@ class ClosedLoop:
             log.warning("interrupted after %d steps", len(records))
         wall = time.perf_counter() - t_wall
         summary = summarize(records, pilot=self.pilot.name, scenario=sc.name, mode="inproc", blend=opt.blend,
-                            tube_radius_m=self.blender_settings.radius_m, wall_s=wall)
+                            tube_radius_m=self.blender_settings.radius_m, wall_s=wall,
+                            omega_min_khz=self.model.params.omega_min_khz,
+                            omega_max_khz=self.model.params.omega_max_khz, tau_max_nm=self.model.params.tau_max_nm)
         summary["outcome"] = outcome.value
         if writer is not None:
             writer.write_summary(summary)

@@ -23,7 +23,24 @@ report identical figures.  Definitions:
   ``attitude_rms_diff_rad`` against the pilot's own ``pilot_attitude_rms_rad``
   and their ratio ``relative_attitude_diff`` (0 = identical, 1 = as large as
   the pilot's input itself).  Held steps are left out of ``follow``: they
-  show the hold, not the blending;
+  show the hold, not the blending.
+  ``follow.by_boundary_distance`` is Fig 4 as numbers: the steps binned by
+  their distance to the tube's boundary, r − ‖p − pʳ‖, as the deviation
+  fraction ‖p − pʳ‖ / r in [0, .25), [.25, .5), [.5, .75), [.75, 1) and
+  [1, ∞) (outside B; ``deviation_fraction_hi`` null), each with its
+  ``steps``, ``magnitude_ratio`` = RMS‖MI stage-1 (φ, θ)‖ / RMS‖pilot
+  (φ_h, θ_h)‖ (< 1: the MI commands attenuate the pilot's), and the Pearson
+  ``correlation`` of the MI and pilot attitude components (φ and θ stacked as
+  two samples per step; 1: the MI commands keep the pilot's pattern).  A
+  figure that is undefined is null: the ratio with no steps or a zero pilot
+  input, the correlation with fewer than 2 steps or zero variance;
+* ``bounds``: Fig 6 as numbers, against the model's bounds the caller passes
+  (``omega_min_khz``/``omega_max_khz`` Ω and Ω̄, ``tau_max_nm`` τ̄, from
+  :class:`minmpc.model.QuadrotorParams`): ``rotor_speed_max_fraction`` max Ω / Ω̄,
+  ``rotor_at_bound_fraction`` the share of steps with any rotor at Ω or Ω̄,
+  ``torque_at_bound_fraction`` with any |τ| at τ̄, ``torque_abs_max_fraction``
+  max |τ| / τ̄.  "At a bound" is within ``tolerance_fraction``
+  (:data:`BOUND_TOLERANCE_FRACTION`) of the bound's range, or beyond it;
 * ``pilot_metrics``: the pilot's own figures in this run: RMS deviation from
   the reference, RMS of its attitude inputs and of their rate of change.
 * ``skill`` (pilot-skill metrics, the paper's future work; one flight of one
@@ -44,6 +61,7 @@ report identical figures.  Definitions:
 
 from __future__ import annotations
 
+import bisect
 import math
 from dataclasses import dataclass
 
@@ -55,6 +73,21 @@ SUMMARY_SCHEMA_VERSION = 1
 
 TAKEOVER_LAMBDA = 0.5
 """λ below this: the automatic controller has more weight than the pilot (a "takeover", ``skill``)."""
+
+BOUNDARY_BINS = (0.0, 0.25, 0.5, 0.75, 1.0, math.inf)
+"""Edges of ``follow.by_boundary_distance``'s bins in deviation ‖p − pʳ‖ / r (the last bin is outside B)."""
+
+BOUND_TOLERANCE_FRACTION = 1e-3
+"""A rotor speed or torque is "at a bound" (``bounds``) within this fraction of the bound's range
+(Ω̄ − Ω: 0.09 Hz; 2 τ̄: 2.6e-4 N·m), or beyond it.  A binding bound is met only to the interior-point
+QP's tolerance, and the rotor speed is the plant's (1 ms sub-steps) where the controller's model takes
+one 15 ms RK4 step.  Measured with three adversarial stick replays (full stick held, bang-bang
+sticks, thrust cuts with full swings) on helix-replay, both rotor factors: a rotor whose planned
+stage-1 speed sits on Ω̄ is found 2e-6 of the range beyond or below it a sample later, a torque on τ̄
+within 5e-8 (HPIPM's tolerance).  The count of steps at a bound hardly depends on the tolerance from
+1e-5 to 1e-3 (the same, or up to 2 steps of 250 more), and grows beyond with steps that merely approach
+a bound (thrust cuts, jm: 16 rotor steps at 0.1 %, 21 at 0.5 %).  0.1 % is 500 times the offset
+measured and still counts binding steps, not near misses."""
 
 
 @dataclass(frozen=True)
@@ -116,6 +149,54 @@ class TimingStats:
                 "max": self._max_s * 1e3}
 
 
+class _BinStats:
+    """Running figures of one ``follow.by_boundary_distance`` bin: sums of squares for the magnitude
+    ratio, Welford's co-moments for the correlation (stable where a raw Σxy − ΣxΣy/n would cancel)."""
+
+    __slots__ = ("steps", "mi_sq", "pilot_sq", "n", "mean_x", "mean_y", "m2_x", "m2_y", "c_xy")
+
+    def __init__(self) -> None:
+        self.steps = 0
+        self.mi_sq = self.pilot_sq = 0.0
+        self.n = 0
+        self.mean_x = self.mean_y = self.m2_x = self.m2_y = self.c_xy = 0.0
+
+    def add(self, mi: tuple[float, float], pilot: tuple[float, float]) -> None:
+        self.steps += 1
+        for x, y in zip(mi, pilot):  # φ and θ: two samples per step
+            self.mi_sq += x * x
+            self.pilot_sq += y * y
+            self.n += 1
+            dx = x - self.mean_x
+            self.mean_x += dx / self.n
+            dy = y - self.mean_y
+            self.mean_y += dy / self.n
+            self.m2_x += dx * (x - self.mean_x)
+            self.m2_y += dy * (y - self.mean_y)
+            self.c_xy += dx * (y - self.mean_y)
+
+    def result(self, lo: float, hi: float) -> dict:
+        ratio = corr = mi_rms = pilot_rms = None
+        if self.steps:
+            mi_rms = math.sqrt(self.mi_sq / self.steps)
+            pilot_rms = math.sqrt(self.pilot_sq / self.steps)
+            if pilot_rms > 0:
+                ratio = mi_rms / pilot_rms
+        if self.steps >= 2 and self.m2_x > 0 and self.m2_y > 0:
+            # (rounding may put |r| a hair above 1 for exactly proportional inputs)
+            corr = min(max(self.c_xy / math.sqrt(self.m2_x * self.m2_y), -1.0), 1.0)
+        return {"deviation_fraction_lo": lo, "deviation_fraction_hi": None if math.isinf(hi) else hi,
+                "steps": self.steps, "mi_attitude_rms_rad": mi_rms, "pilot_attitude_rms_rad": pilot_rms,
+                "magnitude_ratio": ratio, "correlation": corr}
+
+
+def _positive_finite(name: str, value: float) -> float:
+    v = float(value)
+    if not (math.isfinite(v) and v > 0):
+        raise ValueError(f"SummaryAccumulator {name} must be finite and > 0, got {value!r}")
+    return v
+
+
 class SummaryAccumulator:
     """The summary of a run, reduced step by step in constant memory.
 
@@ -125,11 +206,31 @@ class SummaryAccumulator:
     per controller step in time order, then ``result``.  ``tube_radius_m`` may be
     changed between steps (the service's MI_R set live): each step is judged
     against the radius of its time, and the summary reports the latest.
+
+    ``omega_min_khz``, ``omega_max_khz`` (Ω, Ω̄, kHz) and ``tau_max_nm`` (τ̄, N·m)
+    are the bounds of the model that flew (its
+    :class:`~minmpc.model.QuadrotorParams`), for the ``bounds`` section; they
+    are arguments so that this module needs no model.
     """
 
-    def __init__(self, *, tube_radius_m: float, follow_dmax_fraction: float = 0.5) -> None:
+    def __init__(self, *, tube_radius_m: float, omega_min_khz: float, omega_max_khz: float, tau_max_nm: float,
+                 follow_dmax_fraction: float = 0.5) -> None:
         self.tube_radius_m = float(tube_radius_m)
         self.follow_dmax_fraction = float(follow_dmax_fraction)
+        self.omega_max_khz = _positive_finite("omega_max_khz", omega_max_khz)
+        self.tau_max_nm = _positive_finite("tau_max_nm", tau_max_nm)
+        self.omega_min_khz = float(omega_min_khz)
+        if not (math.isfinite(self.omega_min_khz) and 0.0 <= self.omega_min_khz < self.omega_max_khz):
+            raise ValueError(f"SummaryAccumulator omega_min_khz must lie in [0, omega_max_khz="
+                             f"{self.omega_max_khz!r}), got {omega_min_khz!r}")
+        tol = BOUND_TOLERANCE_FRACTION
+        # a step is "at a bound" at or beyond these (``bounds``; BOUND_TOLERANCE_FRACTION says why)
+        self._omega_hi_at = self.omega_max_khz - tol * (self.omega_max_khz - self.omega_min_khz)
+        self._omega_lo_at = self.omega_min_khz + tol * (self.omega_max_khz - self.omega_min_khz)
+        self._tau_at = self.tau_max_nm - tol * 2.0 * self.tau_max_nm
+        self._rotor_at_bound = 0
+        self._torque_at_bound = 0
+        self._bins = [_BinStats() for _ in BOUNDARY_BINS[:-1]]
         self._held = 0
         self._held_lam_min = math.inf
         self.steps = 0
@@ -189,9 +290,13 @@ class SummaryAccumulator:
         else:
             self._lam_min = min(self._lam_min, float(r.lam))
         omega = r.xi[12:16]
-        self._omega_max = max(self._omega_max, float(omega.max()))
-        self._omega_min = min(self._omega_min, float(omega.min()))
-        self._tau_abs_max = max(self._tau_abs_max, float(np.abs(r.tau_nm).max()))
+        om_hi, om_lo = float(omega.max()), float(omega.min())
+        self._omega_max = max(self._omega_max, om_hi)
+        self._omega_min = min(self._omega_min, om_lo)
+        self._rotor_at_bound += om_hi >= self._omega_hi_at or om_lo <= self._omega_lo_at
+        tau_abs = float(np.abs(r.tau_nm).max())
+        self._tau_abs_max = max(self._tau_abs_max, tau_abs)
+        self._torque_at_bound += tau_abs >= self._tau_at
         self._iter_sum += int(r.qp_iter)
         self._iter_max = max(self._iter_max, int(r.qp_iter))
         att = np.asarray(r.pilot_nu[0:2], float)
@@ -217,6 +322,11 @@ class SummaryAccumulator:
             self._far_steps += 1
             self._far_diff_sq += float(diff @ diff)
             self._far_pilot_sq += float(att @ att)
+        if not held:
+            frac = dev / self.tube_radius_m
+            i = bisect.bisect_right(BOUNDARY_BINS, frac) - 1  # frac >= 0, so 0 <= i < len(bins)
+            self._bins[min(i, len(self._bins) - 1)].add((float(r.mi_stage1[0]), float(r.mi_stage1[1])),
+                                                        (float(att[0]), float(att[1])))
         self._failures = int(r.failures)
         self._overruns = int(r.overruns)
         self._rti.add(r.prep_s + r.feedback_s)
@@ -231,12 +341,24 @@ class SummaryAccumulator:
             raise ValueError("summarize(): no steps recorded")
         dt = self._t1 - self._t0 if n > 1 else 0.015
         duration = self._t_last - self._t0 + dt
-        follow: dict[str, float] = {"dmax_fraction": self.follow_dmax_fraction, "steps": float(self._far_steps)}
+        follow: dict = {"dmax_fraction": self.follow_dmax_fraction, "steps": float(self._far_steps)}
         if self._far_steps:
             diff = math.sqrt(self._far_diff_sq / self._far_steps)
             prms = math.sqrt(self._far_pilot_sq / self._far_steps)
             follow.update(attitude_rms_diff_rad=diff, pilot_attitude_rms_rad=prms,
                           relative_attitude_diff=diff / prms if prms > 0 else 0.0)
+        follow["by_boundary_distance"] = [b.result(lo, hi) for b, lo, hi in
+                                          zip(self._bins, BOUNDARY_BINS[:-1], BOUNDARY_BINS[1:])]
+        bounds = {
+            "omega_min_khz": self.omega_min_khz,
+            "omega_max_khz": self.omega_max_khz,
+            "tau_max_nm": self.tau_max_nm,
+            "tolerance_fraction": BOUND_TOLERANCE_FRACTION,
+            "rotor_speed_max_fraction": self._omega_max / self.omega_max_khz,
+            "rotor_at_bound_fraction": self._rotor_at_bound / n,
+            "torque_at_bound_fraction": self._torque_at_bound / n,
+            "torque_abs_max_fraction": self._tau_abs_max / self.tau_max_nm,
+        }
         rate_rms = math.sqrt(self._rate_sq / (n - 1)) / dt if n > 1 else 0.0
         thrust_rate_rms = math.sqrt(self._thrust_rate_sq / (n - 1)) / dt if n > 1 else 0.0
         inside = n - self._outside
@@ -286,14 +408,17 @@ class SummaryAccumulator:
                 "attitude_rate_rms_radps": rate_rms,
             },
             "follow": follow,
+            "bounds": bounds,
             "skill": skill,
         }
 
 
 def summarize(records: list[StepRecord], *, pilot: str, scenario: str, mode: str, blend: bool,
-              tube_radius_m: float, wall_s: float, follow_dmax_fraction: float = 0.5) -> dict:
+              tube_radius_m: float, wall_s: float, omega_min_khz: float, omega_max_khz: float,
+              tau_max_nm: float, follow_dmax_fraction: float = 0.5) -> dict:
     """Reduce a list of steps to the summary dict (a :class:`SummaryAccumulator` fed in one go)."""
-    acc = SummaryAccumulator(tube_radius_m=tube_radius_m, follow_dmax_fraction=follow_dmax_fraction)
+    acc = SummaryAccumulator(tube_radius_m=tube_radius_m, omega_min_khz=omega_min_khz, omega_max_khz=omega_max_khz,
+                             tau_max_nm=tau_max_nm, follow_dmax_fraction=follow_dmax_fraction)
     for r in records:
         acc.add(r)
     return acc.result(pilot=pilot, scenario=scenario, mode=mode, blend=blend, wall_s=wall_s)
