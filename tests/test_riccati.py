@@ -33,9 +33,9 @@ NX, NU = 16, 4
 DT = 0.015
 
 
-def _controller(fast: bool) -> MixedInitiativeController:
-    return MixedInitiativeController(MODEL, MiSettings(ocp=OcpSettings(deadline_s=math.inf,
-                                                                       qp_fast_path=fast))).build()
+def _controller(fast: bool, qp_solver: str = "ipm") -> MixedInitiativeController:
+    return MixedInitiativeController(MODEL, MiSettings(ocp=OcpSettings(deadline_s=math.inf, qp_fast_path=fast,
+                                                                       qp_solver=qp_solver))).build()
 
 
 @pytest.fixture(scope="module")
@@ -148,9 +148,14 @@ def test_riccati_solves_the_equality_qp_exactly_and_matches_hpipm(pair):
     np.testing.assert_allclose(r_fast.tau_nm, r_slow.tau_nm, rtol=0, atol=1e-5 * P.tau_max_nm)
 
 
-def test_an_active_bound_hands_the_step_to_hpipm(pair):
-    """A torque box that the unconstrained solution violates: HPIPM solves, with the same result as HPIPM alone."""
+@pytest.mark.parametrize("qp_solver", ["hpipm", "ipm"])
+def test_an_active_bound_hands_the_step_over(pair, qp_solver):
+    """A torque box that the unconstrained solution violates: with ``qp_solver="hpipm"`` HPIPM solves, with
+    the same result as HPIPM alone; with ``"ipm"`` the interior point does, within 1e-5 of HPIPM (which stops at its 1e-6
+    residual tolerance, as above; tests/test_boxqp.py compares with a tight HPIPM)."""
     fast, slow = pair
+    if qp_solver == "hpipm":
+        fast = _controller(True, "hpipm")
     lam, eta, nu = _refs()
     _warm(fast)
     _warm(slow)
@@ -163,9 +168,14 @@ def test_an_active_bound_hands_the_step_to_hpipm(pair):
     slow.prepare()
     r_fast = fast.feedback(xi, lam, eta, nu, tau_box_nm=box)
     r_slow = slow.feedback(xi, lam, eta, nu, tau_box_nm=box)
-    assert r_fast.qp_path is QpPath.HPIPM and fast.ocp.counters.fast_path_fallbacks == before + 1
+    assert fast.ocp.counters.fast_path_fallbacks == before + 1
     assert np.all(np.abs(r_fast.tau_nm - hover) <= 0.001 + 1e-6 * P.tau_max_nm)
-    np.testing.assert_array_equal(fast.ocp._w, slow.ocp._w)  # the same HPIPM call on the same data
+    if qp_solver == "hpipm":
+        assert r_fast.qp_path is QpPath.HPIPM
+        np.testing.assert_array_equal(fast.ocp._w, slow.ocp._w)  # the same HPIPM call on the same data
+    else:
+        assert r_fast.qp_path is QpPath.IPM and fast.ocp.counters.ipm_solves >= 1
+        assert float(np.max(np.abs(fast.ocp._w - slow.ocp._w))) < 1e-5
 
 
 @pytest.mark.parametrize("part, status", [("factorize", RiccatiStatus.NOT_CONVEX),

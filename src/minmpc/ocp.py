@@ -18,9 +18,12 @@ Transcription (paper IV.A.5 and IV.B.1)
   needs neither the newest state nor the newest references; the **feedback
   phase** fixes ``x̃0`` to the measured state (initial-value embedding), writes
   the references and weights into the QP gradient/Hessian and solves the QP;
-* the QP is solved by HPIPM through CasADi's ``conic`` plugin with the OCP
-  structure (options N, nx, nu, ng); the QP is posed in absolute variables, so
-  its primal solution is the next iterate.
+* the QP is solved first without its bounds by a compiled Riccati recursion
+  (exact; kept when it satisfies every bound), otherwise by a compiled
+  Riccati-based interior point (``OcpSettings.qp_solver = "ipm"``,
+  :mod:`minmpc.riccati`, csrc/rti_ipm.c) or by HPIPM through CasADi's ``conic``
+  plugin with the OCP structure (``"hpipm"``, the reference); the QP is posed
+  in absolute variables, so its primal solution is the next iterate.
 """
 
 from __future__ import annotations
@@ -37,7 +40,7 @@ import casadi as ca
 import numpy as np
 
 from .jitcache import compiled
-from .riccati import RiccatiSolver, RiccatiStatus
+from .riccati import IpmSettings, IpmStatus, RiccatiSolver, RiccatiStatus
 from .model import NU, NX, QuadrotorModel, Scaling, StateIndex
 
 log = logging.getLogger(__name__)
@@ -56,7 +59,12 @@ class QpPath(enum.Enum):
     """Which solver produced a step's QP solution."""
 
     RICCATI = "riccati"   # the fast path: no bound active, exact Riccati solve (minmpc.riccati)
-    HPIPM = "hpipm"       # the interior-point QP with its bounds
+    IPM = "ipm"           # a bound active: the compiled Riccati-based interior point (csrc/rti_ipm.c)
+    HPIPM = "hpipm"       # HPIPM through CasADi: the reference, or the fast path off, or a failed IPM
+
+
+QP_SOLVERS = ("ipm", "hpipm")
+"""``OcpSettings.qp_solver``: who solves the QPs with an active bound (the fast path hands them over)."""
 
 
 class SettingsLocked(RuntimeError):
@@ -73,7 +81,12 @@ class OcpSettings:
     ``jit`` compiles the linearization with the system C compiler;
     ``qp_fast_path`` (needs ``jit``) solves each QP first without its bounds by
     a compiled Riccati recursion and keeps that exact solution when it
-    satisfies every bound, HPIPM otherwise (:mod:`minmpc.riccati`);
+    satisfies every bound (:mod:`minmpc.riccati`); ``qp_solver`` solves the
+    steps where it does not (a bound active): ``"ipm"`` the compiled
+    Riccati-based interior point with ``ipm``'s settings (its KKT residuals
+    below ``ipm.tol``, warm-started from the shifted previous solution and
+    multipliers; a step it fails goes to HPIPM, counted), ``"hpipm"`` HPIPM
+    through CasADi (the reference);
     ``deadline_s`` an RTI step slower than this counts as an overrun and its
     result is replaced by the previous solution's stage-1 input (paper IV.D;
     ``math.inf`` disables the check for reproducible offline runs);
@@ -87,6 +100,8 @@ class OcpSettings:
     qp_mode: str = "speed"
     jit: bool = True
     qp_fast_path: bool = True
+    qp_solver: str = "ipm"
+    ipm: IpmSettings = IpmSettings()
     deadline_s: float = 0.015
     max_consecutive_failures: int = 3
 
@@ -101,6 +116,10 @@ class OcpSettings:
             raise ValueError(f"OcpSettings.qp_tol must be positive, got {self.qp_tol!r}")
         if self.qp_mode not in ("speed_abs", "speed", "balance", "robust"):
             raise ValueError(f"OcpSettings.qp_mode must be speed_abs, speed, balance or robust, got {self.qp_mode!r}")
+        if self.qp_solver not in QP_SOLVERS:
+            raise ValueError(f"OcpSettings.qp_solver must be one of {', '.join(QP_SOLVERS)}, got {self.qp_solver!r}")
+        if not isinstance(self.ipm, IpmSettings):
+            raise ValueError(f"OcpSettings.ipm must be an IpmSettings, got {self.ipm!r}")
         if self.qp_fast_path and not self.jit:
             raise ValueError("OcpSettings.qp_fast_path needs jit=True (the Riccati fast path is compiled C)")
         if not (self.deadline_s > 0):
@@ -167,7 +186,9 @@ class FailureCounters:
     overruns: int = 0
     reinitializations: int = 0
     consecutive: int = 0
-    fast_path_fallbacks: int = 0  # steps the Riccati fast path handed to HPIPM (a bound active)
+    fast_path_fallbacks: int = 0  # steps the Riccati fast path handed over (a bound active, or it failed)
+    ipm_solves: int = 0  # of those, solved by the compiled interior point (QpPath.IPM)
+    ipm_failures: int = 0  # interior-point solves that did not converge: HPIPM took the step
 
     @property
     def solver_failures(self) -> int:
@@ -309,6 +330,11 @@ class RtiOcp:
 
         self._w = np.zeros(self._nw)
         self._w_fast = np.zeros(self._nw)  # the fast path's solution buffer
+        self._w_ipm = np.zeros(self._nw)  # the interior point's solution buffer
+        # the bounds' multipliers of the last solution (lower at [0, nw), upper at [nw, 2 nw)), shifted with
+        # the iterate: the interior point's warm start
+        self._lam = np.zeros(2 * self._nw)
+        self._hess: tuple[np.ndarray, ...] | None = None  # Q, S, R, QN of the current factorization
         self._fact_w: tuple[np.ndarray, np.ndarray] | None = None  # weights of the current factorization
         self.late_factorizations = 0  # feedback phases that had to factorize (weights unknown at preparation)
         self._factor_s = 0.0  # the last prepare_weights' time
@@ -339,6 +365,7 @@ class RtiOcp:
             self._w[self._ix[i]] = xt
         for i in range(self.horizon_steps):
             self._w[self._iu[i]] = ut
+        self._lam[:] = 0.0
         self._have_guess = True
         self._prepared = False
 
@@ -377,6 +404,10 @@ class RtiOcp:
         Z = self._w[: N * nz].reshape(N, nz)  # row i = (x_i, u_i), a view
         Z[:-1] = Z[1:].copy()
         Z[-1, :NX] = self._w[N * nz:]  # x_{N-1} <- x_N; u_{N-1} and x_N stay (the duplicated last stage)
+        for half in (self._lam[: self._nw], self._lam[self._nw:]):  # the multipliers shift with their entries
+            L = half[: N * nz].reshape(N, nz)
+            L[:-1] = L[1:].copy()
+            L[-1, :NX] = half[N * nz:]
         self._prepared = False
 
     # ----------------------------------------------------------------- phases
@@ -446,18 +477,44 @@ class RtiOcp:
             qp_s = time.perf_counter() - t_qp
             if fast is not RiccatiStatus.SOLVED:
                 self.counters.fast_path_fallbacks += 1
-                if self._A is None:
-                    self._A, self._lba = self._prep_fn(self._w)
+            if fast is RiccatiStatus.BOUND_VIOLATED and self.settings.qp_solver == "ipm":
+                t_qp = time.perf_counter()
+                ipm = self._solve_ipm(q, r, qN, x0, lbw, ubw)
+                qp_s += time.perf_counter() - t_qp
+                qp_iter = ipm.iterations
+                code = ipm.status.value
+                if ipm.status is IpmStatus.SOLVED:
+                    path = QpPath.IPM
+                    self.counters.ipm_solves += 1
+                else:
+                    log.warning("interior point %s after %d iterations (residuals %.1e %.1e %.1e %.1e): HPIPM "
+                                "takes the step", ipm.status.name, ipm.iterations, ipm.stationarity, ipm.equality,
+                                ipm.inequality, ipm.complementarity)
+                    self.counters.ipm_failures += 1
+            if fast is not RiccatiStatus.SOLVED and path is not QpPath.IPM and self._A is None:
+                self._A, self._lba = self._prep_fn(self._w)
         if fast is RiccatiStatus.SOLVED:
             path = QpPath.RICCATI
             w_new = self._w_fast.copy()
+            lam_new = None  # no bound active: zero multipliers
+        elif path is QpPath.IPM:
+            w_new = self._w_ipm.copy()
+            lam_new = self._fast.lam
         else:
+            lam_new = None  # (HPIPM's multipliers are not kept: the next bounded step starts the IPM cold)
             t_qp = time.perf_counter()
-            status, qp_iter, code, w_new = self._solve_hpipm(yref, yref_terminal, weights, weights_terminal, lbw, ubw)
+            status, qp_iter_h, code, w_new = self._solve_hpipm(yref, yref_terminal, weights, weights_terminal,
+                                                               lbw, ubw)
+            qp_iter += qp_iter_h  # (after a failed interior point: both counts)
             qp_s += time.perf_counter() - t_qp
         fb_s = time.perf_counter() - t0
         if status is SolveStatus.OK and prep_s + fb_s > self.deadline_s:
             status = SolveStatus.OVERRUN
+        if status is SolveStatus.OK or status is SolveStatus.OVERRUN:
+            if lam_new is None:
+                self._lam[:] = 0.0
+            else:
+                self._lam[:] = lam_new
         if status is SolveStatus.OK:
             self._w = w_new
             self.counters.consecutive = 0
@@ -485,6 +542,17 @@ class RtiOcp:
         return RtiResult(tau_nm=tau, status=status, qp_iter=qp_iter, prep_s=prep_s, feedback_s=fb_s,
                          x_pred=x_pred, u_pred=u_pred, qp_status_code=code, qp_path=path, qp_s=qp_s,
                          factor_s=factor_s)
+
+    def _solve_ipm(self, q: np.ndarray, r: np.ndarray, qN: np.ndarray, x0: np.ndarray, lbw: np.ndarray,
+                   ubw: np.ndarray):
+        """The QP with its bounds by the compiled interior point, into ``self._w_ipm`` (an IpmResult).
+
+        Warm start: the primal from the shifted previous solution (the guess, which is also the
+        linearization point), the multipliers from the shifted previous ones (``settings.ipm.warm_dual``).
+        """
+        self._w_ipm[:] = self._w
+        return self._fast.solve_bounded(*self._hess, q, r, qN, x0, lbw, ubw, self._w_ipm,
+                                        self.settings.ipm, lam_in=self._lam)
 
     def _solve_hpipm(self, yref: np.ndarray, yref_terminal: np.ndarray, weights: np.ndarray,
                      weights_terminal: np.ndarray, lbw: np.ndarray,
@@ -524,7 +592,8 @@ class RtiOcp:
 
     def _factorize(self, W: np.ndarray, WN: np.ndarray) -> RiccatiStatus | None:
         """Factorize for weights W, WN; None on success, else the failed status (the step goes to HPIPM)."""
-        status = self._fast.factorize(*self._cost_hessian(W, WN))
+        self._hess = self._cost_hessian(W, WN)
+        status = self._fast.factorize(*self._hess)
         if status is RiccatiStatus.SOLVED:
             self._fact_w = (W.copy(), WN.copy())
             return None

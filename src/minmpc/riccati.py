@@ -38,6 +38,8 @@ from __future__ import annotations
 import ctypes
 import enum
 import logging
+import math
+from dataclasses import dataclass
 from importlib import resources
 
 import casadi as ca
@@ -61,9 +63,67 @@ class RiccatiStatus(enum.Enum):
     NON_FINITE = 3        # NaN or Inf in the solution
 
 
+class IpmStatus(enum.Enum):
+    """Outcome of :meth:`RiccatiSolver.solve_bounded` (the codes of ``mpc_ipm`` in csrc/rti_ipm.c)."""
+
+    SOLVED = 0            # every KKT residual at or below the tolerance
+    MAX_ITER = 1          # the iteration limit came first (the iterate is the last one, not a solution)
+    NOT_CONVEX = 2        # a reduced Hessian of a Newton system was not positive definite
+    NON_FINITE = 3        # NaN or Inf in a residual
+
+
+@dataclass(frozen=True)
+class IpmSettings:
+    """The bounded QP's interior point (csrc/rti_ipm.c).
+
+    ``tol`` bounds every KKT residual at the solution, in the scaled units of w: stationarity
+    (the Lagrangian's gradient), the dynamics, the bounds' slack equations and the
+    complementarity products s·λ; ``max_iter`` Newton iterations (each one Riccati
+    factorization and two solves); ``warm_dual`` starts the multipliers from the previous
+    solution's (shifted) instead of ``mu0 / s``; ``mu0`` the barrier parameter the
+    multipliers start from; ``s_floor`` the smallest starting slack (a guess on or beyond a
+    bound starts that far inside it).
+    """
+
+    tol: float = 1e-8
+    max_iter: int = 50
+    warm_dual: bool = True
+    mu0: float = 1e-2
+    s_floor: float = 1e-2
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.tol) and self.tol > 0):
+            raise ValueError(f"IpmSettings.tol must be positive, got {self.tol!r}")
+        if isinstance(self.max_iter, bool) or not (isinstance(self.max_iter, int) and self.max_iter >= 1):
+            raise ValueError(f"IpmSettings.max_iter must be an integer >= 1, got {self.max_iter!r}")
+        if not isinstance(self.warm_dual, bool):
+            raise ValueError(f"IpmSettings.warm_dual must be a bool, got {self.warm_dual!r}")
+        if not (math.isfinite(self.mu0) and self.mu0 > 0):
+            raise ValueError(f"IpmSettings.mu0 must be positive, got {self.mu0!r}")
+        if not (math.isfinite(self.s_floor) and self.s_floor > 0):
+            raise ValueError(f"IpmSettings.s_floor must be positive, got {self.s_floor!r}")
+
+
+@dataclass(frozen=True)
+class IpmResult:
+    """One bounded solve: ``status``, ``iterations`` and the final KKT residuals (scaled, max norms):
+    ``stationarity``, ``equality`` (dynamics and x0), ``inequality`` (slack equations),
+    ``complementarity`` (max s·λ); ``mu`` the mean s·λ."""
+
+    status: IpmStatus
+    iterations: int
+    stationarity: float
+    equality: float
+    inequality: float
+    complementarity: float
+    mu: float
+
+
 def _source(lin: ca.Function, nx: int, nu: int) -> str:
-    body = resources.files("minmpc").joinpath("csrc/rti_riccati.c").read_text()
-    return f"{generate_c(lin)}\n#define NX {nx}\n#define NU {nu}\n{body}"
+    csrc = resources.files("minmpc").joinpath("csrc")
+    body = csrc.joinpath("rti_riccati.c").read_text()
+    ipm = csrc.joinpath("rti_ipm.c").read_text()  # uses rti_riccati.c's static helpers: one translation unit
+    return f"{generate_c(lin)}\n#define NX {nx}\n#define NU {nu}\n{body}\n{ipm}"
 
 
 class RiccatiSolver:
@@ -87,7 +147,11 @@ class RiccatiSolver:
         self._lib.mpc_lin.argtypes = [ctypes.c_int, dp, dp, dp, dp, lp, dp]
         self._lib.mpc_factor.argtypes = [ctypes.c_int] + [dp] * 10
         self._lib.mpc_solve.argtypes = [ctypes.c_int] + [dp] * 15
-        for f in (self._lib.mpc_lin_work, self._lib.mpc_lin, self._lib.mpc_factor, self._lib.mpc_solve):
+        ip = ctypes.POINTER(ctypes.c_int)
+        self._lib.mpc_ipm_work.argtypes = [ctypes.c_int, lp, lp]
+        self._lib.mpc_ipm.argtypes = [ctypes.c_int] + [dp] * 21 + [ip, dp]
+        for f in (self._lib.mpc_lin_work, self._lib.mpc_lin, self._lib.mpc_factor, self._lib.mpc_solve,
+                  self._lib.mpc_ipm_work, self._lib.mpc_ipm):
             f.restype = ctypes.c_int
         sz_iw, sz_w = ctypes.c_longlong(), ctypes.c_longlong()
         if self._lib.mpc_lin_work(ctypes.byref(sz_iw), ctypes.byref(sz_w)) != 0:
@@ -105,6 +169,19 @@ class RiccatiSolver:
         self._work = np.zeros(max(int(sz_w.value), 1))
         self._linearized = False
         self._factorized = False
+        # the interior point's own factors and workspace: the fast path's factors stay valid beside it
+        nd, ni = ctypes.c_longlong(), ctypes.c_longlong()
+        self._lib.mpc_ipm_work(N, ctypes.byref(nd), ctypes.byref(ni))
+        self._ipm_P = np.zeros((N + 1, nx, nx))
+        self._ipm_L = np.zeros((N, nu, nu))
+        self._ipm_Hux = np.zeros((N, nu, nx))
+        self._ipm_K = np.zeros((N, nu, nx))
+        self._ipm_work = np.zeros(int(nd.value))
+        self._ipm_iwork = np.zeros(int(ni.value), dtype=np.intc)
+        self._ipm_stats = np.zeros(6)
+        self._ipm_opt = np.zeros(5)
+        self.lam = np.zeros(2 * (N * (nx + nu) + nx))
+        """The last :meth:`solve_bounded`'s multipliers: lower bounds of w at [0, nw), upper at [nw, 2 nw)."""
 
         def ptr(a: np.ndarray):
             return a.ctypes.data_as(dp)
@@ -115,6 +192,8 @@ class RiccatiSolver:
         self._p_fac_out = (ptr(self.P), ptr(self.L), ptr(self.Hux), ptr(self.K))
         self._p_sol = (ptr(self.A), ptr(self.B), ptr(self.c), ptr(self.P), ptr(self.L), ptr(self.Hux),
                        ptr(self.K))
+        self._p_ipm_fac = (ptr(self._ipm_P), ptr(self._ipm_L), ptr(self._ipm_Hux), ptr(self._ipm_K),
+                           ptr(self._ipm_work), self._ipm_iwork.ctypes.data_as(ip), ptr(self._ipm_stats))
 
     def linearize(self, w: np.ndarray) -> None:
         """Preparation: A_i, B_i, c_i at the iterate ``w`` (N (nx+nu) + nx,) scaled; fills :attr:`A`, :attr:`B`, :attr:`c`."""
@@ -170,3 +249,31 @@ class RiccatiSolver:
         if status is not RiccatiStatus.SOLVED:
             return status
         return self.solve_factored(q, r, qN, x0, lbw, ubw, w_out)
+
+    def solve_bounded(self, Q: np.ndarray, S: np.ndarray, R: np.ndarray, QN: np.ndarray, q: np.ndarray,
+                      r: np.ndarray, qN: np.ndarray, x0: np.ndarray, lbw: np.ndarray, ubw: np.ndarray,
+                      w_io: np.ndarray, settings: IpmSettings = IpmSettings(),
+                      lam_in: np.ndarray | None = None) -> IpmResult:
+        """The QP with its bounds by the Riccati-based interior point (csrc/rti_ipm.c).
+
+        Cost and dynamics as for :meth:`solve`; ``lbw``/``ubw`` (nw,) the bounds of every entry of w
+        (±inf: none; those of x0 are ignored, x0 is fixed).  ``w_io`` (nw,): in, the primal guess
+        (any point: the slacks absorb a violated bound); out, the solution (or the last iterate
+        if not SOLVED).  ``lam_in`` (2 nw,) the multipliers to start from when
+        ``settings.warm_dual``.  The solution's multipliers are left in :attr:`lam`.
+        """
+        if not self._linearized:
+            raise RuntimeError("RiccatiSolver.solve_bounded() before linearize()")
+        if w_io.dtype != np.float64 or not w_io.flags.c_contiguous:
+            raise ValueError("solve_bounded: w_io must be a contiguous float64 array")
+        st = settings
+        self._ipm_opt[:] = (st.tol, st.max_iter, 1.0 if st.warm_dual else 0.0, st.mu0, st.s_floor)
+        if st.warm_dual and lam_in is not None:
+            self.lam[:] = lam_in
+        arrs = [np.ascontiguousarray(a, dtype=float) for a in (Q, S, R, QN, q, r, qN, x0, lbw, ubw)]
+        code = self._lib.mpc_ipm(self.N, self._ptr(self.A), self._ptr(self.B), self._ptr(self.c),
+                                 *(self._ptr(a) for a in arrs), self._ptr(self._ipm_opt), self._ptr(w_io),
+                                 self._ptr(self.lam), *self._p_ipm_fac)
+        s = self._ipm_stats
+        return IpmResult(IpmStatus(code), int(s[0]), float(s[1]), float(s[2]), float(s[3]), float(s[4]),
+                         float(s[5]))

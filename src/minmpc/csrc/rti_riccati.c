@@ -113,14 +113,19 @@ static void chol_solve(const double *L, double *Bm, int m) {
     }
 }
 
-/* The matrix part of the recursion.  Returns 0, or 2 if some Huu_i is not positive definite. */
-int mpc_factor(int N, const double *A, const double *B, const double *Q, const double *S, const double *R,
-               const double *QN, double *P, double *Lst, double *Huxst, double *K) {
+/* The matrix part of the recursion for the Hessian blocks plus an optional diagonal: sig (N+1) x NZ
+ * in the layout of w (stage N: its first NX entries), or NULL.  The interior point of rti_ipm.c
+ * adds its barrier terms there; with NULL the arithmetic is exactly mpc_factor's. */
+static int factor_core(int N, const double *A, const double *B, const double *Q, const double *S,
+                       const double *R, const double *QN, const double *sig, double *P, double *Lst,
+                       double *Huxst, double *K) {
     /* Locals for every product: the compiler then knows that nothing aliases and vectorizes the
      * contiguous inner loops.  Each entry still sums its terms in the order m = 0, 1, ... */
     double PA[NX * NX], PB[NX * NU], Pn[NX * NX], Pt[NX * NX], L[NU * NU], Hux[NU * NX], Kt[NU * NX];
     memcpy(Pn, QN, sizeof Pn);
-    memcpy(P + N * NX * NX, QN, sizeof Pn);
+    if (sig)
+        for (int a = 0; a < NX; ++a) Pn[a * NX + a] += sig[N * NZ + a];
+    memcpy(P + N * NX * NX, Pn, sizeof Pn);
     for (int i = N - 1; i >= 0; --i) {
         double Ai[NX * NX], Bi[NX * NU];
         memcpy(Ai, A + i * NX * NX, sizeof Ai);
@@ -141,6 +146,8 @@ int mpc_factor(int N, const double *A, const double *B, const double *Q, const d
             for (int b = 0; b < NU; ++b) L[a * NU + b] = R[a * NU + b];
             for (int b = 0; b < NX; ++b) Hux[a * NX + b] = S[b * NU + a];
         }
+        if (sig)
+            for (int a = 0; a < NU; ++a) L[a * NU + a] += sig[i * NZ + NX + a];
         for (int m = 0; m < NX; ++m)
             for (int a = 0; a < NU; ++a) {
                 const double bma = Bi[m * NU + a];
@@ -156,6 +163,8 @@ int mpc_factor(int N, const double *A, const double *B, const double *Q, const d
         for (int a = 0; a < NU * NX; ++a) Kt[a] = -Kt[a];
         /* P = Q + A' P A + Hux' K; the upper triangle is kept and mirrored, so that P stays exactly symmetric */
         memcpy(Pt, Q, sizeof Pt);
+        if (sig)
+            for (int a = 0; a < NX; ++a) Pt[a * NX + a] += sig[i * NZ + a];
         for (int m = 0; m < NX; ++m)
             for (int a = 0; a < NX; ++a) {
                 const double ama = Ai[m * NX + a];
@@ -177,6 +186,12 @@ int mpc_factor(int N, const double *A, const double *B, const double *Q, const d
     return 0;
 }
 
+/* The matrix part of the recursion.  Returns 0, or 2 if some Huu_i is not positive definite. */
+int mpc_factor(int N, const double *A, const double *B, const double *Q, const double *S, const double *R,
+               const double *QN, double *P, double *Lst, double *Huxst, double *K) {
+    return factor_core(N, A, B, Q, S, R, QN, NULL, P, Lst, Huxst, K);
+}
+
 /*
  * The vector part and the forward pass with the factors of mpc_factor; the
  * solution goes into w_out.  Then every entry of w_out but x0 is checked
@@ -184,9 +199,11 @@ int mpc_factor(int N, const double *A, const double *B, const double *Q, const d
  * Returns 0 (solved, inside the bounds), 1 (solved, some bound violated: the
  * caller solves the inequality-constrained QP instead), 3 (a non-finite value).
  */
-int mpc_solve(int N, const double *A, const double *B, const double *c, const double *P, const double *Lst,
-              const double *Huxst, const double *K, const double *q, const double *r, const double *qN,
-              const double *x0, const double *lbw, const double *ubw, double *k, double *w_out) {
+/* The vector part and the forward pass alone.  The gradients are read with strides (q_i = q + i qs,
+ * r_i = r + i rs), so that the interior point can pass one in the layout of w. */
+static void lq_solve(int N, const double *A, const double *B, const double *c, const double *P,
+                     const double *Lst, const double *Huxst, const double *K, const double *q, int qs,
+                     const double *r, int rs, const double *qN, const double *x0, double *k, double *w_out) {
     double p[NX], v[NX], hu[NU], pn[NX];
     memcpy(p, qN, sizeof p);
     for (int i = N - 1; i >= 0; --i) {
@@ -201,7 +218,7 @@ int mpc_solve(int N, const double *A, const double *B, const double *c, const do
         }
         /* hu = r + B' v, k = -Huu^-1 hu */
         for (int a = 0; a < NU; ++a) {
-            double s = r[i * NU + a];
+            double s = r[i * rs + a];
             for (int m = 0; m < NX; ++m) s += Bi[m * NU + a] * v[m];
             hu[a] = s;
         }
@@ -211,7 +228,7 @@ int mpc_solve(int N, const double *A, const double *B, const double *c, const do
         for (int a = 0; a < NU; ++a) ki[a] = -ki[a];
         /* p = q + A' v + Hux' k */
         for (int a = 0; a < NX; ++a) {
-            double s = q[i * NX + a];
+            double s = q[i * qs + a];
             for (int m = 0; m < NX; ++m) s += Ai[m * NX + a] * v[m];
             for (int m = 0; m < NU; ++m) s += Hux[m * NX + a] * ki[m];
             pn[a] = s;
@@ -240,6 +257,12 @@ int mpc_solve(int N, const double *A, const double *B, const double *c, const do
         memcpy(x, xn, sizeof x);
     }
     memcpy(w_out + N * NZ, x, sizeof x);
+}
+
+int mpc_solve(int N, const double *A, const double *B, const double *c, const double *P, const double *Lst,
+              const double *Huxst, const double *K, const double *q, const double *r, const double *qN,
+              const double *x0, const double *lbw, const double *ubw, double *k, double *w_out) {
+    lq_solve(N, A, B, c, P, Lst, Huxst, K, q, NX, r, NU, qN, x0, k, w_out);
     const int nw = N * NZ + NX;
     int violated = 0;
     for (int j = 0; j < nw; ++j) {

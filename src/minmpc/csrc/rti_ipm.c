@@ -1,0 +1,244 @@
+/*
+ * The RTI QP with its inequality constraints: a primal-dual interior point
+ * whose Newton systems are solved by the Riccati recursion (HPIPM's method,
+ * Frison & Diehl 2020; Mehrotra's predictor-corrector, Rao, Wright & Rawlings
+ * 1998 for the Riccati form).  Appended to rti_riccati.c by minmpc.riccati:
+ * it uses factor_core, lq_solve, NX, NU and NZ from there.
+ *
+ * The QP (scaled variables, w = [x0, u0, x1, u1, ..., xN] as in rti_riccati.c):
+ *   minimize   Σ_i ½ z_i'H z_i + g_i'z_i + ½ x_N'QN x_N + qN'x_N,   z_i = [x_i; u_i], H = [Q S; S' R]
+ *   subject to x_0 = x0,  x_{i+1} = A_i x_i + B_i u_i + c_i,
+ *              lbw_j ≤ w_j ≤ ubw_j  for every j past x0 whose bound is finite.
+ *
+ * Inequality rows.  Each finite bound is one row  s = σ (d'z − b) ≥ 0  with
+ * sign σ = +1 (lower bound b = lbw_j) or −1 (upper bound b = ubw_j), slack s
+ * and multiplier λ ≥ 0; for a box row d is the unit vector e_j, stored as the
+ * index j.  The three places a row enters — its value, its Σ = λ/s in the
+ * Hessian (d Σ d'), its term in the gradient (d ·) — are each one loop over
+ * the rows below; a general per-stage row C x_i + D u_i ∈ [lg, ug] (the tube
+ * constraint to come) is the same row with a dense d over z_i, whose d Σ d'
+ * is a rank-one update of stage i's Hessian instead of a diagonal entry.
+ * Nothing else in the method changes.
+ *
+ * Iteration (all residuals in the scaled units of w):
+ *   r_d   = H z + g − Σ σ λ d          (the gradient of the Lagrangian without the dynamics' term)
+ *   r_s   = σ (d'z − b) − s             (slack residual: the start may violate the bounds)
+ *   Newton on the KKT conditions with s λ = target eliminates Δs and Δλ row by row:
+ *     Δs = σ d'Δz + r_s,   Δλ = (rc − λ r_s)/s − (λ/s) σ d'Δz,   rc = target − s λ,
+ *   and leaves an LQ problem in Δz with Hessian H + Σ_rows (λ/s) d d', gradient
+ *     r_d − Σ σ (rc − λ r_s)/s d, and the dynamics' residuals as affine terms,
+ *   whose multipliers are the new co-states directly: one Riccati factorization
+ *   (factor_core with the diagonal Σ) and two vector solves (lq_solve) per
+ *   iteration — the predictor (target 0) and the corrector (target σ_c μ with
+ *   σ_c = (μ_aff/μ)³ and Mehrotra's second-order term −Δs_aff Δλ_aff).
+ *   One step length for primal and dual, 0.995 of the way to the boundary.
+ *
+ * Convergence, every one ≤ tol:
+ *   stationarity  max_i |r_d(u_i) + B_i'π_i|, with the co-states π from the
+ *                 backward sweep that makes the x-rows of the gradient exact
+ *                 (π_{N−1} = r_d(x_N), π_{i−1} = r_d(x_i) + A_i'π_i);
+ *   equality      max |A_i x_i + B_i u_i + c_i − x_{i+1}| and |x_0 − x0|;
+ *   inequality    max |r_s|;
+ *   complementarity  max s λ.
+ */
+
+#define IPM_TAU 0.995 /* fraction to the boundary */
+
+/* Doubles and ints of work for mpc_ipm with N stages. */
+int mpc_ipm_work(int N, long long *nd, long long *ni) {
+    const long long nw = (long long)N * NZ + NX, m = 2 * nw;
+    *nd = 5 * nw + (long long)(N + 1) * NX + (long long)N * NU + 8 * m;
+    *ni = m;
+    return 0;
+}
+
+/* Cost gradient H z + g in the layout of w. */
+static void cost_gradient(int N, const double *Q, const double *S, const double *R, const double *QN,
+                          const double *q, const double *r, const double *qN, const double *z, double *G) {
+    for (int i = 0; i < N; ++i) {
+        const double *x = z + i * NZ, *u = x + NX;
+        double *gx = G + i * NZ, *gu = gx + NX;
+        for (int a = 0; a < NX; ++a) {
+            double s = q[i * NX + a];
+            for (int b = 0; b < NX; ++b) s += Q[a * NX + b] * x[b];
+            for (int b = 0; b < NU; ++b) s += S[a * NU + b] * u[b];
+            gx[a] = s;
+        }
+        for (int a = 0; a < NU; ++a) {
+            double s = r[i * NU + a];
+            for (int b = 0; b < NX; ++b) s += S[b * NU + a] * x[b];
+            for (int b = 0; b < NU; ++b) s += R[a * NU + b] * u[b];
+            gu[a] = s;
+        }
+    }
+    const double *x = z + N * NZ;
+    for (int a = 0; a < NX; ++a) {
+        double s = qN[a];
+        for (int b = 0; b < NX; ++b) s += QN[a * NX + b] * x[b];
+        G[N * NZ + a] = s;
+    }
+}
+
+/* Dynamics residuals e_0 = x0 − z_x0, e_{i+1} = A_i x_i + B_i u_i + c_i − x_{i+1}; returns max |e|. */
+static double dyn_residual(int N, const double *A, const double *B, const double *c, const double *x0,
+                           const double *z, double *e) {
+    double mx = 0.0;
+    for (int a = 0; a < NX; ++a) {
+        e[a] = x0[a] - z[a];
+        mx = fmax(mx, fabs(e[a]));
+    }
+    for (int i = 0; i < N; ++i) {
+        const double *Ai = A + i * NX * NX, *Bi = B + i * NX * NU, *x = z + i * NZ, *u = x + NX;
+        const double *xn = z + (i + 1) * NZ;
+        double *ei = e + (i + 1) * NX;
+        for (int a = 0; a < NX; ++a) {
+            double s = c[i * NX + a] - xn[a];
+            for (int b = 0; b < NX; ++b) s += Ai[a * NX + b] * x[b];
+            for (int b = 0; b < NU; ++b) s += Bi[a * NU + b] * u[b];
+            ei[a] = s;
+            mx = fmax(mx, fabs(s));
+        }
+    }
+    return mx;
+}
+
+/* The stationarity residual (header): co-states by the backward sweep over the x-rows of rd. */
+static double stat_residual(int N, const double *A, const double *B, const double *rd, double *pi) {
+    double mx = 0.0, pn[NX];
+    memcpy(pi + (N - 1) * NX, rd + N * NZ, sizeof pn);
+    for (int i = N - 1; i >= 0; --i) {
+        const double *Bi = B + i * NX * NU, *pii = pi + i * NX;
+        for (int a = 0; a < NU; ++a) {
+            double s = rd[i * NZ + NX + a];
+            for (int m = 0; m < NX; ++m) s += Bi[m * NU + a] * pii[m];
+            mx = fmax(mx, fabs(s));
+        }
+        if (i > 0) {
+            const double *Ai = A + i * NX * NX;
+            for (int a = 0; a < NX; ++a) {
+                double s = rd[i * NZ + a];
+                for (int m = 0; m < NX; ++m) s += Ai[m * NX + a] * pii[m];
+                pn[a] = s;
+            }
+            memcpy(pi + (i - 1) * NX, pn, sizeof pn);
+        }
+    }
+    return mx;
+}
+
+/* Largest α ≤ 1 keeping v + α dv ≥ (1 − IPM_TAU) v on every row. */
+static double max_step(int m, const double *v, const double *dv, double alpha) {
+    for (int k = 0; k < m; ++k)
+        if (dv[k] < 0.0) alpha = fmin(alpha, -IPM_TAU * v[k] / dv[k]);
+    return alpha;
+}
+
+/*
+ * opt:   [tol, max_iter, warm_dual, mu0, s_floor]
+ *   warm_dual = 1 starts the multipliers from lam (clipped below at mu0 / s),
+ *   else λ = mu0 / s; the slacks start at max(σ (d'z − b), s_floor) from the primal guess in w.
+ * w:     in, the primal guess (its x0 part is replaced by x0); out, the solution.
+ * lam:   2 nw, multipliers of the lower bounds at [0, nw) and the upper at [nw, 2 nw) (0 where
+ *        no bound); in with warm_dual, out always.
+ * P, Lst, Huxst, K: factor storage as for mpc_factor (the caller's, apart from the fast path's).
+ * stats: out, [iterations, stationarity, equality, inequality, complementarity, μ].
+ * Returns 0 converged, 1 the iteration limit, 2 a reduced Hessian not positive definite,
+ * 3 a non-finite value.
+ */
+int mpc_ipm(int N, const double *A, const double *B, const double *c, const double *Q, const double *S,
+            const double *R, const double *QN, const double *q, const double *r, const double *qN,
+            const double *x0, const double *lbw, const double *ubw, const double *opt, double *w, double *lam,
+            double *P, double *Lst, double *Huxst, double *K, double *work, int *iwork, double *stats) {
+    const int nw = N * NZ + NX;
+    const double tol = opt[0], mu0 = opt[3], s_floor = opt[4];
+    const int max_iter = (int)opt[1], warm_dual = opt[2] != 0.0;
+    double *sig = work, *G = sig + nw, *rd = G + nw, *gh = rd + nw, *dz = gh + nw;
+    double *e = dz + nw, *pi = e + (N + 1) * NX, *kk = pi + N * NX;
+    const int mmax = 2 * nw;
+    double *sg = kk + N * NU, *bb = sg + mmax, *s = bb + mmax, *l = s + mmax, *ds = l + mmax;
+    double *dl = ds + mmax, *rs = dl + mmax, *rc = rs + mmax;
+    int *idx = iwork;
+
+    /* the rows: every finite bound past x0 (lower rows first at each index, then upper) */
+    int m = 0;
+    for (int j = NX; j < nw; ++j) {
+        if (isfinite(lbw[j])) { idx[m] = j; sg[m] = 1.0; bb[m] = lbw[j]; ++m; }
+        if (isfinite(ubw[j])) { idx[m] = j; sg[m] = -1.0; bb[m] = ubw[j]; ++m; }
+    }
+    memcpy(w, x0, NX * sizeof(double));
+    for (int k = 0; k < m; ++k) {
+        const int j = idx[k];
+        s[k] = fmax(sg[k] * (w[j] - bb[k]), s_floor);
+        const double lw = warm_dual ? lam[(sg[k] > 0 ? 0 : nw) + j] : 0.0;
+        l[k] = fmax(lw, mu0 / s[k]);
+    }
+
+    int it = 0, code = 1;
+    double res_st = 0, res_eq = 0, res_in = 0, res_cp = 0, mu = 0;
+    for (;; ++it) {
+        /* residuals at the current iterate */
+        cost_gradient(N, Q, S, R, QN, q, r, qN, w, G);
+        memcpy(rd, G, nw * sizeof(double));
+        res_in = 0.0, res_cp = 0.0, mu = 0.0;
+        for (int k = 0; k < m; ++k) {
+            const int j = idx[k];
+            rd[j] -= sg[k] * l[k];
+            rs[k] = sg[k] * (w[j] - bb[k]) - s[k];
+            res_in = fmax(res_in, fabs(rs[k]));
+            res_cp = fmax(res_cp, s[k] * l[k]);
+            mu += s[k] * l[k];
+        }
+        mu = m > 0 ? mu / m : 0.0;
+        res_eq = dyn_residual(N, A, B, c, x0, w, e);
+        res_st = stat_residual(N, A, B, rd, pi);
+        if (!(isfinite(res_st) && isfinite(res_eq) && isfinite(res_in) && isfinite(res_cp))) { code = 3; break; }
+        if (res_st <= tol && res_eq <= tol && res_in <= tol && res_cp <= tol) { code = 0; break; }
+        if (it >= max_iter) { code = 1; break; }
+
+        /* the Newton system's Hessian: one factorization for both solves */
+        memset(sig, 0, nw * sizeof(double));
+        for (int k = 0; k < m; ++k) sig[idx[k]] += l[k] / s[k];
+        if (factor_core(N, A, B, Q, S, R, QN, sig, P, Lst, Huxst, K)) { code = 2; break; }
+
+        /* predictor (affine scaling): target s λ = 0 */
+        for (int pass = 0; pass < 2; ++pass) {
+            if (pass == 0) {
+                for (int k = 0; k < m; ++k) rc[k] = -s[k] * l[k];
+            } else {
+                /* corrector: centring σ_c μ and Mehrotra's second-order term, from the predictor's step */
+                double alpha = max_step(m, s, ds, 1.0);
+                alpha = max_step(m, l, dl, alpha);
+                double mu_aff = 0.0;
+                for (int k = 0; k < m; ++k) mu_aff += (s[k] + alpha * ds[k]) * (l[k] + alpha * dl[k]);
+                mu_aff = m > 0 ? mu_aff / m : 0.0;
+                const double ratio = mu > 0.0 ? mu_aff / mu : 0.0, sigma = ratio * ratio * ratio;
+                for (int k = 0; k < m; ++k) rc[k] = sigma * mu - s[k] * l[k] - ds[k] * dl[k];
+            }
+            memcpy(gh, rd, nw * sizeof(double));
+            for (int k = 0; k < m; ++k) gh[idx[k]] -= sg[k] * (rc[k] - l[k] * rs[k]) / s[k];
+            /* LQ in Δz: affine terms e_{i+1} and Δx_0 = e_0 */
+            lq_solve(N, A, B, e + NX, P, Lst, Huxst, K, gh, NZ, gh + NX, NZ, gh + N * NZ, e, kk, dz);
+            for (int k = 0; k < m; ++k) {
+                const double dd = sg[k] * dz[idx[k]];
+                ds[k] = dd + rs[k];
+                dl[k] = (rc[k] - l[k] * rs[k]) / s[k] - l[k] / s[k] * dd;
+            }
+        }
+        double alpha = max_step(m, s, ds, 1.0);
+        alpha = max_step(m, l, dl, alpha);
+        for (int j = 0; j < nw; ++j) w[j] += alpha * dz[j];
+        for (int k = 0; k < m; ++k) {
+            s[k] += alpha * ds[k];
+            l[k] += alpha * dl[k];
+        }
+    }
+    memset(lam, 0, 2 * nw * sizeof(double));
+    for (int k = 0; k < m; ++k) lam[(sg[k] > 0 ? 0 : nw) + idx[k]] = l[k];
+    stats[0] = it;
+    stats[1] = res_st;
+    stats[2] = res_eq;
+    stats[3] = res_in;
+    stats[4] = res_cp;
+    stats[5] = mu;
+    return code;
+}
