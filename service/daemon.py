@@ -92,7 +92,7 @@ from minmpc.service.recorder import (OVERHEAD_PARTS, Recorder, RecorderError, Re
                                      StepExtras, open_recorder, solver_payload)
 from minmpc.service.signing import load_signing_key
 from minmpc.service.takeover import TakeoverSettings, TorqueTakeover
-from minmpc.sim.scenario import Scenario, ScenarioError, load_scenario, resolve_scenario
+from minmpc.sim.scenario import Scenario, ScenarioError, add_rotor_factor_option, open_scenario
 from minmpc.summary import StepRecord
 
 log = logging.getLogger("minmpc.service")
@@ -194,7 +194,7 @@ class ControlService:
         signing_key = None if settings.signing_key_file is None else load_signing_key(settings.signing_key_file)
         self.scenario = scenario
         self.settings = settings
-        self.model = model or QuadrotorModel()
+        self.model = scenario.model(model)
         self.params = ParamTable(horizon_steps=MiSettings().ocp.horizon_steps)
         self._apply_scenario_overrides()
         self._params_version = self.params.version
@@ -271,7 +271,8 @@ class ControlService:
             omega_max_khz=self.model.params.omega_max_khz, tau_max_nm=self.model.params.tau_max_nm,
             out_dir=s.out_dir, vehicle=s.vehicle,
             zenoh=s.zenoh, blend=self.stepper.mode.blend, metadata=tuple(sorted({
-                "scenario": self.scenario.name, "mode": "sitl", "minmpc_version": __version__,
+                "scenario": self.scenario.name, "scenario_path": str(self.scenario.path),
+                "rotor_factor": self.model.params.rotor_factor.value, "mode": "sitl", "minmpc_version": __version__,
                 "gcs": s.gcs_url, "sim": s.sim_url}.items())),
             zenoh_config=s.zenoh_config, zenoh_listen=s.zenoh_listen, zenoh_connect=s.zenoh_connect,
             zenoh_allow_remote=s.zenoh_allow_remote, zenoh_allow_multicast=s.zenoh_allow_multicast,
@@ -754,6 +755,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="MAVLink 2 signing on the ground-station link: PATH holds the 32-byte key as 64 hex "
                         "characters; everything sent is signed, unsigned input (except HEARTBEAT, RADIO_STATUS) "
                         "is rejected (docs/sitl.md, Message signing)")
+    add_rotor_factor_option(p)
     from minmpc.service.telemetry import add_zenoh_arguments
 
     add_zenoh_arguments(p)
@@ -765,7 +767,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     configure(args.verbose)
     try:
-        scenario = load_scenario(resolve_scenario(args.scenario))
+        scenario = open_scenario(args.scenario, args.rotor_factor)
         settings = ServiceSettings(gcs_url=args.gcs, sim_url=args.sim, vehicle=args.vehicle, sysid=args.sysid,
                                    lockstep_pilot=args.lockstep_pilot, pilot_timeout_s=args.pilot_timeout_s,
                                    pilot_resend_s=args.pilot_resend_s,

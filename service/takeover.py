@@ -4,10 +4,11 @@ When the controller (re)starts while the vehicle is already flying — a service
 restarted during a real-time flight, arming again after a disarm, the
 simulator link coming back — its first plan is built from scratch: one RTI
 iteration from a guess at the current state.  That plan is optimal for the
-cost, and the cost wants the rotors (time constant ~0.57 s) back where the
-references are at once: measured in process after a 0.6 s failsafe, the first
-commands step by up to 0.07–0.2 N·m (up to 1.6 τ_max) from the torque the
-simulator was holding, where normal flight steps by at most 0.002–0.008 N·m.
+cost, and the cost wants the rotors back where the references are at once:
+measured in process after a 0.6 s failsafe, the first command steps by
+0.015 N·m from the torque the simulator was holding with the 44 ms ``jm``
+rotor (10× a normal flight step of 0.0015 N·m), and by 0.07–0.2 N·m (up to
+1.6 τ_max) with the 0.57 s ``paper-literal`` one.
 
 :class:`TorqueTakeover` is a slew limit applied *inside* the QP, as
 tightened input bounds, so that the plan knows it: at the k-th step of a
@@ -28,7 +29,8 @@ rate-limited loop can oscillate — a constant 0.01 N·m limit that stayed activ
 for seconds under CPU load ended in a wall.  Even the widening limit costs
 tracking when the outage was long enough for the vehicle to fall or slide
 (in-process handovers, helix-novice, fixed roll stick 0.15/0.3, takeover after
-4 or 9.5 s of flight; the harness of tests/test_takeover.py):
+4 or 9.5 s of flight; the harness of tests/test_takeover.py; measured with the
+``paper-literal`` rotor):
 
 =================  ========================  ===========================
 outage (failsafe)  largest step: limit/none  worst deviation: limit/none

@@ -53,6 +53,9 @@ Schema (``#`` marks optional keys; everything else is required)::
     [controller]                     # optional section
     deadline_s = 0.015               # optional, > 0; omit for no deadline
 
+    [model]                          # optional section: the one model setting every role uses
+    rotor_factor = "jm"              # "jm" (default: 1/(1000 J_m)) | "paper-literal" (1/m as eq 9 prints)
+
 Unknown keys are errors (a typo must not be silently ignored).  Every error is a
 :class:`ScenarioError` whose message starts with the file name and names the
 field, e.g. ``helix-novice.toml: [reference].radius_m must be > 0, got -1``.
@@ -66,6 +69,7 @@ position inside the ball B of eq (4) is collision-free.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import tomllib
@@ -74,6 +78,8 @@ from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
+
+from minmpc.model import QuadrotorModel, QuadrotorParams, RotorFactor, ROTOR_FACTORS
 
 from .reference import HelixReference
 from .world import Arena, Box, Cylinder, Obstacle, World
@@ -146,7 +152,10 @@ class Scenario:
       (keys from :data:`BLENDER_KEYS`); use :meth:`blender_overrides` for a dict;
     * ``world``: arena, obstacles and vehicle radius;
     * ``start_pos_m``: initial hover position of the vehicle, m, frame {I};
-    * ``controller_deadline_s``: per-step compute deadline, s, or None for none.
+    * ``controller_deadline_s``: per-step compute deadline, s, or None for none;
+    * ``rotor_factor``: the factor of eq (9)'s rotor row (:class:`minmpc.model.RotorFactor`);
+      simulator, controller and pilot emulator all build their model from
+      :meth:`quadrotor_params`, so they cannot disagree.
     """
 
     name: str
@@ -159,6 +168,7 @@ class Scenario:
     world: World
     start_pos_m: tuple[float, float, float]
     controller_deadline_s: float | None = None
+    rotor_factor: RotorFactor = RotorFactor.JM
 
     def __post_init__(self) -> None:
         if not (isinstance(self.name, str) and self.name):
@@ -173,6 +183,30 @@ class Scenario:
         if self.controller_deadline_s is not None and not (
                 _is_number(self.controller_deadline_s) and self.controller_deadline_s > 0):
             raise ValueError(f"Scenario.controller_deadline_s must be > 0 or None, got {self.controller_deadline_s!r}")
+        if not isinstance(self.rotor_factor, RotorFactor):
+            raise ValueError(f"Scenario.rotor_factor must be a RotorFactor, got {self.rotor_factor!r}")
+
+    def quadrotor_params(self) -> QuadrotorParams:
+        """The vehicle's parameters for this run (Table I, with this scenario's rotor factor)."""
+        return QuadrotorParams(rotor_factor=self.rotor_factor)
+
+    def model(self, given: QuadrotorModel | None = None) -> QuadrotorModel:
+        """The model every role of this run builds on: ``given`` if it agrees with
+        :meth:`quadrotor_params`' rotor factor (a role handed another model is refused,
+        ValueError), else a new one."""
+        if given is None:
+            return QuadrotorModel(self.quadrotor_params())
+        if given.params.rotor_factor is not self.rotor_factor:
+            raise ValueError(f"model rotor factor {given.params.rotor_factor.value!r} differs from the rotor factor "
+                             f"{self.rotor_factor.value!r} of scenario {self.name!r}: the roles of one run share "
+                             f"one model")
+        return given
+
+    def with_rotor_factor(self, rotor_factor: RotorFactor | None) -> "Scenario":
+        """This scenario with another rotor factor (None: unchanged), e.g. a ``--rotor-factor`` option."""
+        if rotor_factor is None or rotor_factor is self.rotor_factor:
+            return self
+        return dataclasses.replace(self, rotor_factor=rotor_factor)
 
     def blender_overrides(self) -> dict[str, float]:
         """The ``[blender]`` overrides as a fresh dict (empty if none were given)."""
@@ -465,6 +499,9 @@ def load_scenario(path: str | Path) -> Scenario:
     ct = top.table("controller", required=False) or _Table(file, "[controller]", {})
     deadline = ct.number("deadline_s", None, gt=0)
     ct.finish()
+    mt = top.table("model", required=False) or _Table(file, "[model]", {})
+    rotor_factor = RotorFactor(mt.string("rotor_factor", RotorFactor.JM.value, choices=ROTOR_FACTORS))
+    mt.finish()
     top.finish()
 
     world = top.build(lambda: World(arena=arena, obstacles=obstacles, vehicle_radius_m=vehicle_radius))
@@ -473,6 +510,7 @@ def load_scenario(path: str | Path) -> Scenario:
     scenario = top.build(lambda: Scenario(
         name=name, path=p, duration_s=duration_s, seed=seed, reference=reference, pilot=pilot,
         blender=blender, world=world, start_pos_m=start_pos, controller_deadline_s=deadline,
+        rotor_factor=rotor_factor,
     ))
     _check_reference_safety(file, scenario)
     logger.info("loaded scenario %r from %s: %.1f s, pilot %s, %d obstacles, reference clearance %.3f m",
@@ -506,3 +544,20 @@ def resolve_scenario(arg: str) -> Path:
     if arg.removesuffix(".toml") in list_builtin_scenarios():
         return builtin_scenario(arg)
     return p
+
+
+def add_rotor_factor_option(parser: Any) -> None:
+    """``--rotor-factor {jm,paper-literal}`` on an argparse parser: the same option, the same words, on
+    every command that builds a model from a scenario (sim, service, pilot, scenario run, sweep, bench)."""
+    parser.add_argument(
+        "--rotor-factor", choices=ROTOR_FACTORS, default=None,
+        help="the factor of eq 9's rotor row: 'jm' = 1/(1000 J_m), rotor time constant ~44 ms; "
+             "'paper-literal' = 1/m as printed, ~0.57 s (default: the scenario's [model].rotor_factor, "
+             "itself 'jm' by default). Simulator, service and pilot of one run must agree")
+
+
+def open_scenario(arg: str, rotor_factor: str | None = None) -> Scenario:
+    """A command line's scenario: :func:`resolve_scenario` then :func:`load_scenario`, with the
+    ``--rotor-factor`` override (None: the file's)."""
+    sc = load_scenario(resolve_scenario(arg))
+    return sc.with_rotor_factor(None if rotor_factor is None else RotorFactor.parse(rotor_factor))

@@ -134,7 +134,7 @@ from minmpc.proto import mavlink_minmpc as mavlink
 from minmpc.proto.frames import state_to_ned
 from minmpc.proto.link import LinkError, LinkUrl, MavlinkUdp
 from minmpc.sim.plant import QuadrotorPlant
-from minmpc.sim.scenario import Scenario, ScenarioError, load_scenario, resolve_scenario
+from minmpc.sim.scenario import Scenario, ScenarioError, add_rotor_factor_option, open_scenario
 from minmpc.sim.world import CollisionCheck
 
 __all__ = [
@@ -342,7 +342,7 @@ class Simulator:
                  model: QuadrotorModel | None = None) -> None:
         self.scenario = scenario
         self.settings = settings or SimSettings()
-        self.model = model or QuadrotorModel()
+        self.model = scenario.model(model)
         p = self.model.params
         self.tau_max_nm = p.tau_max_nm
         self.tau_hover_nm = np.full(NU, p.tau_hover_nm)
@@ -721,6 +721,7 @@ def build_parser(prog: str = "minmpc sim") -> argparse.ArgumentParser:
     parser.add_argument("--start-timeout-s", type=float, default=d.start_timeout_s,
                         help=f"exit {EXIT_TIMEOUT} if no frame from a peer arrives within this time, s "
                              f"(default {d.start_timeout_s:g})")
+    add_rotor_factor_option(parser)
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more logging (-v: DEBUG)")
     parser.add_argument("-q", "--quiet", action="store_true", help="log warnings and errors only")
     return parser
@@ -731,7 +732,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     configure(0, logging.WARNING if args.quiet else (logging.DEBUG if args.verbose else logging.INFO))
     try:
-        scenario = load_scenario(resolve_scenario(args.scenario))
+        scenario = open_scenario(args.scenario, args.rotor_factor)
         settings = SimSettings(link=args.link, lockstep=args.lockstep, period_s=args.period_s,
                                plant_dt_s=args.plant_dt_s, duration_s=args.duration_s, steps=args.steps,
                                resend_s=args.resend_s, lockstep_timeout_s=args.lockstep_timeout_s,

@@ -278,7 +278,11 @@ def test_links_lost_and_recovered_in_real_time(tmp_path):
           f"at lambda {LAMBDA_LOSS:g}, authority back {(i_hand - i_back) * DT:.2f} s after input at lambda "
           f"{lam[i_hand]:.3f}; max deviation {dev[: i_gap + 1].max():.3f} m (r = {r} m)")
     assert len(normal) > 100 and len(recovery) > 100
-    assert x <= y, (x, y)  # measured 0.0035-0.0037 vs 0.0081-0.0084 N·m on an idle machine
+    # No spike at the hand-back: a λ jumping back at once would step the torque by about what the
+    # loss entry did (0.03-0.04 N·m).  Measured with the 44 ms rotor: 0.0027 at recovery vs 0.0023
+    # N·m in normal flight, whose steps are small now (0.0035-0.0037 vs 0.0081-0.0084 with the
+    # 0.57 s paper-literal rotor); 1.5x normal flight and a quarter of the entry keep both margins.
+    assert x <= 1.5 * y and x < 0.25 * entry, (x, y, entry)
     # --- the vehicle kept tracking the reference: inside the tube
     assert dev[: i_gap + 1].max() < r
 

@@ -21,6 +21,7 @@ from minmpc.model import (
     NX,
     QuadrotorModel,
     QuadrotorParams,
+    RotorFactor,
     StateIndex,
     hover_state,
     omega_ss_from_thrust,
@@ -35,6 +36,7 @@ C_T = 595.0  # N/kHz^2
 C_D = 10.0  # N*m/kHz^2
 D_ROT = 0.5  # N*m/kHz  (0.5 mN*m*s with Omega in kHz)
 ARM = 0.23  # m
+J_M = 0.08e-3  # kg*m^2, Table I's 0.08 g*m^2
 J_DIAG = np.array([0.01, 0.01, 0.07])  # kg*m^2
 OMEGA_MAX = 0.09  # kHz (Table II)
 TAU_MAX = 0.1285  # N*m (Table II)
@@ -293,8 +295,8 @@ def test_inertial_accel_by_finite_differences_along_trajectory(model: QuadrotorM
     """p_ddot from a second central difference of p along an accurate RK4 trajectory equals
     R(gamma) (0, 0, F_z/m) - (0, 0, g) evaluated at the middle sample."""
     rng = np.random.default_rng(5)
-    h = 2e-3
-    step = model.discrete(h, 8)  # RK4 with 0.25 ms substeps: local error ~ (2.5e-4)^5 * |f^(5)| << 1e-12
+    h = 5e-4
+    step = model.discrete(h, 2)  # RK4 with 0.25 ms substeps: local error ~ (2.5e-4)^5 * |f^(5)| << 1e-12
     for _ in range(5):
         xi0, tau = random_state(rng, angle=0.6)
         x1 = ev(step, xi0, tau)
@@ -303,7 +305,8 @@ def test_inertial_accel_by_finite_differences_along_trajectory(model: QuadrotorM
         fz = C_T * np.sum(x1[I_OM] ** 2)
         expected = R_np(x1[I_EUL]) @ np.array([0.0, 0.0, fz / M]) - np.array([0.0, 0.0, G])
         # Second central difference: truncation h^2/12 |p''''| with |p''''| ~ |d^2/dt^2 (R e3 F/m)|
-        # ~ (omega^2 + omega_dot) * 10 ~ 1e3  -> ~3e-4; roundoff eps*|p|/h^2 ~ 1e-16*3/4e-6 ~ 1e-10.
+        # with the 1/J_m rotor (Ω̇ ~ 1 kHz/s, Ω̈ ~ 16 kHz/s² at these states) ~1e4 -> ~2e-4;
+        # roundoff eps*|p|/h^2 ~ 1e-16*3/2.5e-7 ~ 1e-9.
         # 2e-3 m/s^2 (1e-4 of the O(10) signal) bounds both; a frame/sign error would be O(1).
         np.testing.assert_allclose(pdd_fd, expected, rtol=0, atol=2e-3)
 
@@ -383,18 +386,19 @@ def test_rk4_is_fourth_order(model: QuadrotorModel, params: QuadrotorParams) -> 
     xi0[I_OM] = params.omega_hover_khz * np.array([1.05, 0.97, 1.02, 0.93])
     tau = np.array([0.09, 0.06, 0.10, 0.05])  # off-equilibrium: rotors accelerate / decelerate
     T = 0.3
-    # Reference: 4096 RK4 substeps (h = 73 us), evaluated as 16 calls of a 256-substep step to keep
-    # the symbolic graph small.  Its error is ~(32/4096)^4 ~ 4e-9 times that of the finest
-    # test grid: negligible.
+    # Test grids of 9.4, 4.7 and 2.3 ms: below the 44 ms rotor time constant, where RK4 is in its
+    # asymptotic range.  Reference: 4096 RK4 substeps (h = 73 us), evaluated as 16 calls of a
+    # 256-substep step to keep the symbolic graph small.  Its error is ~(128/4096)^4 ~ 1e-6 times
+    # that of the finest test grid: negligible.
     ref_step = model.discrete(T / 16, 256)
     x_ref = xi0.copy()
     for _ in range(16):
         x_ref = ev(ref_step, x_ref, tau)
-    errs = [float(np.max(np.abs(ev(model.discrete(T, n), xi0, tau) - x_ref))) for n in (8, 16, 32)]
+    errs = [float(np.max(np.abs(ev(model.discrete(T, n), xi0, tau) - x_ref))) for n in (32, 64, 128)]
     ratios = [errs[0] / errs[1], errs[1] / errs[2]]
     RK4_RESULTS.update(errors=errs, ratios=ratios)
-    # Smallest error is ~1e-8, far above roundoff (~1e-14), so the ratios are clean: 2^4 = 16 for a
-    # 4th-order method, up to higher-order terms (measured ~16.6 and ~16.3).  [12, 20] rejects
+    # Smallest error is ~2e-9, far above roundoff (~1e-14), so the ratios are clean: 2^4 = 16 for a
+    # 4th-order method, up to higher-order terms (measured ~17.1 and ~16.6).  [12, 20] rejects
     # orders 3 (8) and 5 (32).
     for r in ratios:
         assert 12.0 <= r <= 20.0, f"RK4 error ratios {ratios} (errors {errs})"
@@ -409,22 +413,23 @@ def test_discrete_rejects_bad_arguments(model: QuadrotorModel) -> None:
         model.discrete(0.015, 0)
 
 
-# ------------------------------------------------------------------ 5. rotor_accel_gain
+# ------------------------------------------------------------------ 5. rotor factor (eq 9's last row)
 
-
-def test_rotor_accel_gain_default_is_one_over_m(params: QuadrotorParams, f: ca.Function) -> None:
-    assert params.rotor_accel_gain is None
-    assert params.rotor_gain == pytest.approx(1.0 / M, rel=1e-15)  # same division
+def test_rotor_factor_default_is_one_over_jm_in_khz(params: QuadrotorParams, f: ca.Function) -> None:
+    """J_m dΩ_rad/dt = τ − …, with Ω_rad = 1000 Ω_kHz: dΩ/dt = (τ − …) / (1000 J_m) = 12.5 (τ − …)."""
+    assert params.rotor_factor is RotorFactor.JM
+    assert params.rotor_gain == pytest.approx(12.5, rel=1e-15)
     xi = hover_state(params)
     tau = np.array([0.1, 0.05, 0.0, -0.05])
     om_dot = ev(f, xi, tau)[I_OM]
-    expected = (tau - C_D * xi[I_OM] ** 2 - D_ROT * xi[I_OM]) / M  # eq (9) last row, literally 1/m
+    expected = (tau - C_D * xi[I_OM] ** 2 - D_ROT * xi[I_OM]) / (1000.0 * J_M)
     np.testing.assert_allclose(om_dot, expected, rtol=1e-13, atol=1e-15)  # rounding only
 
 
-def test_custom_rotor_accel_gain_scales_only_omega_dot(params: QuadrotorParams, f: ca.Function) -> None:
-    gain = 1.0 / 0.08e-3  # the physical 1/J_m, 12500
-    f2 = QuadrotorModel(params.replace(rotor_accel_gain=gain)).rhs()
+def test_paper_literal_rotor_factor_is_one_over_m(params: QuadrotorParams, f: ca.Function) -> None:
+    lit = params.replace(rotor_factor=RotorFactor.PAPER_LITERAL)
+    assert lit.rotor_gain == pytest.approx(1.0 / M, rel=1e-15)
+    f2 = QuadrotorModel(lit).rhs()
     rng = np.random.default_rng(7)
     for _ in range(5):
         xi, tau = random_state(rng)
@@ -432,8 +437,60 @@ def test_custom_rotor_accel_gain_scales_only_omega_dot(params: QuadrotorParams, 
         b = ev(f2, xi, tau)
         # Components 0..11 are the identical expression graph: bitwise equal.
         np.testing.assert_array_equal(a[:12], b[:12])
-        # Omega_dot scales by gain / (1/m) = gain * m; rounding of two products only.
-        np.testing.assert_allclose(b[I_OM], a[I_OM] * gain * M, rtol=1e-12, atol=1e-15)
+        # Ω̇ scales by (1/m) / (1/(1000 J_m)); rounding of two products only.
+        np.testing.assert_allclose(b[I_OM], a[I_OM] * (1000.0 * J_M) / M, rtol=1e-12, atol=1e-15)
+
+
+@pytest.mark.parametrize("factor, tau_s", [(RotorFactor.JM, 0.0442), (RotorFactor.PAPER_LITERAL, 0.575)])
+def test_single_rotor_step_response_has_the_linearized_time_constant(factor: RotorFactor, tau_s: float) -> None:
+    """A small torque step from hover: one rotor's speed follows 1 − e^(−t/T) with
+    T = 1 / (k_Ω (2 C_D Ω_hov + d)), the linearization of eq 9's last row at hover.
+
+    The plant's own integrator (1 ms RK4) flies it; the step is 1 % of the hover torque, so
+    the quadratic drag's curvature moves the response by < 1 % of itself, and the time
+    at which 63.2 % of the final change is reached equals T to within 1 %."""
+    p = QuadrotorParams(rotor_factor=factor)
+    # the value the docs quote (44 ms, 0.57 s), from Table I: pins the property too
+    assert p.rotor_time_constant_s == pytest.approx(tau_s, rel=2e-3)
+    T = p.rotor_time_constant_s
+    F = QuadrotorModel(p).discrete(1e-3, 1)
+    dtau = 0.01 * p.tau_hover_nm
+    u = np.full(4, p.tau_hover_nm)
+    u[0] += dtau
+    xi = hover_state(p)
+    n = int(round(8 * T / 1e-3))
+    om1 = np.empty(n + 1)
+    om1[0] = xi[12]
+    for k in range(n):
+        xi = np.asarray(F(xi, u)).ravel()
+        om1[k + 1] = xi[12]
+    rise = om1 - om1[0]
+    final = rise[-1] / (1 - math.exp(-8))  # 8 T: within 0.03 % of the asymptote
+    # the linear model's final change, dτ / (2 C_D Ω_hov + d): the nonlinear one is within 1 %
+    assert final == pytest.approx(dtau / (2 * C_D * p.omega_hover_khz + D_ROT), rel=1e-2)
+    t63 = float(np.interp(1 - math.exp(-1), rise / final, np.arange(n + 1) * 1e-3))
+    assert t63 == pytest.approx(T, rel=1e-2)
+    # the other rotors did not move (their torque balance holds at hover)
+    np.testing.assert_allclose(xi[13:16], p.omega_hover_khz, rtol=0, atol=1e-12)
+
+
+def test_jm_rotor_is_13_times_faster_than_the_printed_one() -> None:
+    jm = QuadrotorParams()
+    lit = QuadrotorParams(rotor_factor=RotorFactor.PAPER_LITERAL)
+    # (1/(1000 J_m)) / (1/m) = m / (1000 J_m) = 1.04 / 0.08 = 13
+    assert lit.rotor_time_constant_s / jm.rotor_time_constant_s == pytest.approx(13.0, rel=1e-12)
+
+
+def test_rotor_factor_parse_names_the_choices() -> None:
+    assert RotorFactor.parse("jm") is RotorFactor.JM
+    assert RotorFactor.parse("paper-literal") is RotorFactor.PAPER_LITERAL
+    with pytest.raises(ValueError, match="rotor factor must be one of 'jm', 'paper-literal', got '1/m'"):
+        RotorFactor.parse("1/m")
+
+
+def test_params_refuse_a_rotor_factor_that_is_not_the_enum() -> None:
+    with pytest.raises(ValueError, match="QuadrotorParams.rotor_factor must be a RotorFactor"):
+        QuadrotorParams(rotor_factor="jm")  # type: ignore[arg-type]
 
 
 # ------------------------------------------------------------------ 6. params validation
@@ -457,9 +514,6 @@ def test_custom_rotor_accel_gain_scales_only_omega_dot(params: QuadrotorParams, 
         ("inertia_kgm2", (0.01, 0.01)),
         ("inertia_kgm2", (0.01, -0.01, 0.07)),
         ("inertia_kgm2", (0.01, 0.01, float("nan"))),
-        ("rotor_accel_gain", 0.0),
-        ("rotor_accel_gain", -1.0),
-        ("rotor_accel_gain", float("inf")),
         ("omega_min_khz", -0.01),
     ],
 )
@@ -545,7 +599,7 @@ def f_numpy(xi: np.ndarray, tau: np.ndarray) -> np.ndarray:
             _E_np(gam) @ w,
             Fb / M - S @ Gv - np.cross(w, v),
             np.linalg.solve(Jm, Mb - np.cross(w, Jm @ w)),
-            (tau - C_D * om * om - D_ROT * om) / M,
+            (tau - C_D * om * om - D_ROT * om) / (1000.0 * J_M),  # 1/J_m, Ω in kHz (docs/model.md)
         ]
     )
 

@@ -159,9 +159,10 @@ IPOPT_CASES = {
     # name: (state, λ, η reference, νʳ)
     "helix_lam0.5": (displaced_state, 0.5, helix_arc, pilot_nu),
     "helix_lam0.9": (displaced_state, 0.9, helix_arc, pilot_nu),
-    # 1 m step at λ = 0.1: ~90 torque bounds active, so the comparison also
-    # covers HPIPM's and IPOPT's handling of active bounds
-    "step_active_tau": (lambda: hover_state(P), 0.1, lambda: np.tile([1.0, 0.0, 0.0], (N + 1, 1)), hover_nu),
+    # 0.5 m step at λ = 0.1: 21 torque bounds active, so the comparison also
+    # covers HPIPM's and IPOPT's handling of active bounds (with the 44 ms rotor
+    # a 1 m step has the undamped full-step SQP cycle instead of converging)
+    "step_active_tau": (lambda: hover_state(P), 0.1, lambda: np.tile([0.5, 0.0, 0.0], (N + 1, 1)), hover_nu),
 }
 
 
@@ -180,7 +181,7 @@ def test_rti_converges_to_ipopt_optimum(ctrl, ipopt_reference, case):
     # A full-step Gauss-Newton SQP and IPOPT's exact-Hessian interior point
     # share the KKT point of the same NLP; the RTI fixed point is that point up
     # to HPIPM's tolerances (residuals <= 1e-6, scaled, all O(1) variables).
-    # Measured: 5e-10 / 5e-11 (no bound active) and 9e-9 (87 torque bounds active).
+    # Measured: 5e-10 / 5e-11 (no bound active) and 3e-7 (21 torque bounds active).
     assert dw < 1e-6
     # Objective: with no bound active the cost is stationary along the feasible
     # set, so its error is second order in dw; with active bounds it is first
@@ -234,10 +235,11 @@ def test_prepare_depends_only_on_the_iterate_and_feedback_embeds_the_state(ctrl_
         assert r.status is SolveStatus.OK
         # feedback never touches the prepared linearization
         assert float(ca.mmax(ca.fabs(ocp._A - A0))) == 0.0 and float(ca.mmax(ca.fabs(ocp._lba - lba0))) == 0.0
-        # eq (2b) by initial-value embedding: x̃0 enters the QP as lbx = ubx, and
-        # HPIPM eliminates it exactly (measured 1e-16); 1e-12 allows rounding of
-        # the scale-and-unscale of Ω by 0.09.
-        np.testing.assert_allclose(r.x_pred[0], x, rtol=0, atol=1e-12)
+        # eq (2b) by initial-value embedding: x̃0 enters the QP as lbx = ubx, a
+        # two-sided bound HPIPM's interior point holds to far below its 1e-6
+        # tolerances (measured 4e-11 with the 44 ms rotor's stiffer A_i, 1e-16
+        # with the slow one); 1e-9 is 25x that and 1e6x below any wrong embedding.
+        np.testing.assert_allclose(r.x_pred[0], x, rtol=0, atol=1e-9)
         # the new iterate satisfies the *prepared* linearized dynamics A w = lba
         # to HPIPM's equality tolerance res_b_max = 1e-6 (measured 1e-15)
         res = np.asarray(A0 @ ca.DM(ocp._w)).ravel() - np.asarray(lba0).ravel()

@@ -298,3 +298,49 @@ def test_a_folder_named_like_a_builtin_does_not_shadow_it(tmp_path, monkeypatch)
     (tmp_path / "helix-novice").mkdir()  # e.g. a run directory from `minmpc scenario run helix-novice --out helix-novice`
     monkeypatch.chdir(tmp_path)
     assert resolve_scenario("helix-novice") == builtin_scenario("helix-novice")
+
+
+# ----------------------------------------------------------------------------- [model]: the rotor factor
+
+
+def test_model_section_selects_the_rotor_factor(tmp_path):
+    from minmpc.model import RotorFactor
+
+    assert load_scenario(_write(tmp_path, BASE)).rotor_factor is RotorFactor.JM  # default: 1/(1000 J_m)
+    sc = load_scenario(_write(tmp_path, BASE + '\n[model]\nrotor_factor = "paper-literal"\n'))
+    assert sc.rotor_factor is RotorFactor.PAPER_LITERAL
+    assert sc.quadrotor_params().rotor_gain == pytest.approx(1 / 1.04, rel=1e-15)  # 1/m as printed
+    assert sc.model().params == sc.quadrotor_params()
+    with pytest.raises(ScenarioError, match=r"case.toml: \[model\].rotor_factor must be one of 'jm', "
+                                            r"'paper-literal', got '1/m'"):
+        load_scenario(_write(tmp_path, BASE + '\n[model]\nrotor_factor = "1/m"\n'))
+    with pytest.raises(ScenarioError, match=r"\[model\].mass_kg is not a known key"):
+        load_scenario(_write(tmp_path, BASE + '\n[model]\nmass_kg = 2.0\n'))
+
+
+def test_every_role_of_a_run_gets_the_scenario_model(tmp_path):
+    from minmpc.model import QuadrotorModel, QuadrotorParams, RotorFactor
+    from minmpc.sim.scenario import open_scenario
+
+    sc = load_scenario(_write(tmp_path, BASE))
+    lit = open_scenario(str(sc.path), "paper-literal")
+    assert lit.rotor_factor is RotorFactor.PAPER_LITERAL and sc.rotor_factor is RotorFactor.JM
+    assert open_scenario(str(sc.path)).rotor_factor is RotorFactor.JM  # no option: the file's
+    with pytest.raises(ValueError, match="model rotor factor 'jm' differs from the rotor factor 'paper-literal' of scenario 'test'"):
+        lit.model(QuadrotorModel(QuadrotorParams()))
+    with pytest.raises(ValueError, match="rotor factor must be one of"):
+        open_scenario(str(sc.path), "slow")
+
+
+def test_simulator_and_controller_build_the_scenario_model():
+    """The simulator process and the in-process loop fly the model of the scenario they were given."""
+    from minmpc.inproc import ClosedLoop, RunOptions
+    from minmpc.model import RotorFactor
+    from minmpc.sim.scenario import open_scenario
+    from minmpc.sim.simproc import Simulator
+
+    lit = open_scenario("helix-novice", "paper-literal")
+    assert Simulator(lit).model.params.rotor_factor is RotorFactor.PAPER_LITERAL
+    loop = ClosedLoop(lit, RunOptions(steps=1, write_log=False))
+    assert loop.model.params.rotor_factor is RotorFactor.PAPER_LITERAL
+    assert loop.controller.model is loop.model and loop.pilot.model is loop.model

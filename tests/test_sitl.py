@@ -18,7 +18,7 @@ import pytest
 
 from minmpc.inproc import ClosedLoop, RunOptions
 from minmpc.service.runlog import read_steps, read_summary
-from minmpc.sim.scenario import builtin_scenario, load_scenario
+from minmpc.sim.scenario import builtin_scenario, load_scenario, open_scenario
 from minmpc.sitl import SitlError, SitlOptions, free_port, run_scenario_sitl
 
 STEPS = 200
@@ -216,3 +216,23 @@ def test_soak_reports_steps_counters_and_memory(tmp_path):
     assert r["recorder"] == {"steps_sent": r["steps"], "steps_dropped": 0, "lost": False}
     assert r["max_deviation_m"] < 0.175
     assert (tmp_path / "soak" / "soak.json").exists()
+
+
+def test_rotor_factor_reaches_all_three_processes(tmp_path):
+    """``--rotor-factor paper-literal`` flies the simulator, the service and the pilot on 1/m: the lockstep
+    run equals the in-process paper-literal run and not the default (1/J_m) one."""
+    steps = 120
+    sc = builtin_scenario("helix-novice")
+    s = run_scenario_sitl(sc, tmp_path / "sitl", SitlOptions(steps=steps, zenoh=False, rotor_factor="paper-literal"))
+    assert s["outcome"] == "completed"
+    pos_s = np.array([m["pos_m"] for m in read_steps(tmp_path / "sitl" / "log.mcap")])
+    runs = {}
+    for rf in ("paper-literal", "jm"):
+        loop = ClosedLoop(open_scenario(str(sc), rf), RunOptions(steps=steps, deadline_s=math.inf,
+                                                                 wire_sticks=True, write_log=False))
+        runs[rf] = np.array([r.xi[:3] for r in loop.run(None).records])
+    same = float(np.abs(pos_s - runs["paper-literal"]).max())
+    other = float(np.abs(pos_s - runs["jm"]).max())
+    print(f"paper-literal SITL vs in-process: {same:.2e} m; vs the jm model: {other:.2e} m")
+    assert same < 1e-6  # the float32 wire, as in test_lockstep_agrees_with_inproc
+    assert other > 1e-4  # the two models part by far more than the wire's rounding

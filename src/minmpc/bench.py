@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from minmpc.model import NU, NX
-from minmpc.sim.scenario import builtin_scenario, load_scenario
+from minmpc.sim.scenario import builtin_scenario, open_scenario
 
 
 def percentile_stats(ms: np.ndarray) -> dict[str, float]:
@@ -59,7 +59,8 @@ ACADOS_PYTHON_MS = (1.1, 1.9)
 """The same as a Python user of acados sees it (feeding references and weights costs 0.5-1.3 ms)."""
 
 
-def run_bench(steps: int = 1333, scenario: Path | None = None, compare: bool = True) -> dict:
+def run_bench(steps: int = 1333, scenario: Path | None = None, compare: bool = True,
+              rotor_factor: str | None = None) -> dict:
     """Fly ``steps`` RTI steps (>= 1) and return the figures ``minmpc bench --json`` prints.
 
     The MI controller's steps are timed as Python sees them (``prep`` = linearization and the Riccati
@@ -71,7 +72,7 @@ def run_bench(steps: int = 1333, scenario: Path | None = None, compare: bool = T
     from minmpc.cli import cpu_name
     from minmpc.ocp import QpPath
 
-    sc = load_scenario(scenario or builtin_scenario("helix-novice"))
+    sc = open_scenario(str(scenario or builtin_scenario("helix-novice")), rotor_factor)
     info, res = _fly(sc, steps, fast=True)
     prep = np.array([r.prep_s for r in res]) * 1e3
     fb = np.array([r.feedback_s for r in res]) * 1e3

@@ -41,11 +41,11 @@ def cpu_name() -> str:
 
 def _cmd_scenario_run(args: argparse.Namespace) -> int:
     from minmpc.inproc import RunOptions, RunOutcome, run_scenario_inproc
-    from minmpc.sim.scenario import ScenarioError, load_scenario
+    from minmpc.sim.scenario import ScenarioError, open_scenario
 
     try:
-        sc = load_scenario(_resolve_scenario(args.path))
-    except ScenarioError as exc:
+        sc = open_scenario(args.path, args.rotor_factor)
+    except (ScenarioError, ValueError) as exc:
         print(f"minmpc: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     if args.sitl:
@@ -53,7 +53,7 @@ def _cmd_scenario_run(args: argparse.Namespace) -> int:
 
         try:
             summary = run_scenario_sitl(sc.path, Path(args.out), SitlOptions(
-                realtime=args.realtime, blend=not args.no_blend, steps=args.steps))
+                realtime=args.realtime, blend=not args.no_blend, steps=args.steps, rotor_factor=args.rotor_factor))
         except SitlError as exc:
             print(f"minmpc: SITL run failed: {exc}", file=sys.stderr)
             return EXIT_RUN_FAILED
@@ -106,14 +106,16 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         from minmpc.servicebench import ServiceBenchError, format_report, run_service_bench
 
         try:
-            r = run_service_bench(steps=args.steps, scenario=_resolve_scenario(args.scenario))
+            r = run_service_bench(steps=args.steps, scenario=_resolve_scenario(args.scenario),
+                                  rotor_factor=args.rotor_factor)
         except ServiceBenchError as exc:
             print(f"minmpc bench --service: {exc}", file=sys.stderr)
             return EXIT_RUN_FAILED
         print(json.dumps(r, indent=2) if args.json else format_report(r))
         return EXIT_OK
 
-    result = run_bench(steps=args.steps, scenario=_resolve_scenario(args.scenario), compare=not args.no_compare)
+    result = run_bench(steps=args.steps, scenario=_resolve_scenario(args.scenario), compare=not args.no_compare,
+                       rotor_factor=args.rotor_factor)
     if args.json:
         print(json.dumps(result, indent=2))
         return EXIT_OK
@@ -183,6 +185,8 @@ def _cmd_log_sticks(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from minmpc.sim.scenario import add_rotor_factor_option
+
     parser = argparse.ArgumentParser(
         prog="minmpc",
         description="Mixed-initiative real-time NMPC for a human-piloted quadrotor (Carlos, Franchi, Oriolo, "
@@ -229,6 +233,7 @@ def build_parser() -> argparse.ArgumentParser:
                      help="keep flying after a collision (default: stop the run there)")
     run.add_argument("--no-report", action="store_true",
                      help="do not draw the figures and report at the end (default: as 'minmpc report DIR')")
+    add_rotor_factor_option(run)
     run.set_defaults(func=_cmd_scenario_run)
     lst = scs.add_parser("list", help="list the built-in scenarios")
     lst.set_defaults(func=_cmd_scenario_list)
@@ -242,6 +247,7 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--steps", type=int, default=1333, help="RTI steps (default 1333 = 20 s; minimum 1)")
     bench.add_argument("--scenario", default="helix-novice", help="scenario to fly (default helix-novice)")
     bench.add_argument("--json", action="store_true", help="print the figures as JSON")
+    add_rotor_factor_option(bench)
     bench.add_argument("--service", action="store_true",
                        help="instead: start a lockstep-pilot service process and time MANUAL_CONTROL arrival -> "
                             "rotor command out from a loopback probe playing simulator and pilot, plus the "

@@ -112,7 +112,7 @@ class ClosedLoop:
                  model: QuadrotorModel | None = None, mi_settings: MiSettings | None = None) -> None:
         self.scenario = scenario
         self.options = options
-        self.model = model or QuadrotorModel()
+        self.model = scenario.model(model)
         base = mi_settings or MiSettings()
         deadline = options.deadline_s or scenario.controller_deadline_s or base.ocp.dt_s
         self.mi_settings = dataclasses.replace(base, ocp=dataclasses.replace(base.ocp, deadline_s=deadline))
@@ -149,7 +149,8 @@ class ClosedLoop:
             out_dir.mkdir(parents=True, exist_ok=True)
             log_path = out_dir / "log.mcap"
             writer = RunLogWriter(log_path, validate=opt.validate_log, metadata={
-                "scenario": sc.name, "pilot": self.pilot.name, "mode": "inproc", "blend": str(opt.blend),
+                "scenario": sc.name, "scenario_path": str(sc.path), "rotor_factor": self.model.params.rotor_factor.value,
+                "pilot": self.pilot.name, "mode": "inproc", "blend": str(opt.blend),
                 "minmpc_version": __version__, "dt_s": repr(dt), "horizon_steps": str(N)})
         records: list[StepRecord] = []
         outcome = RunOutcome.COMPLETED

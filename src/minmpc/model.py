@@ -19,15 +19,18 @@ State ξ (16, SI units except rotor speeds in kHz)::
 
 Input u (4): rotor torques ``tau_nm``.
 
-Eq (9)'s last row is printed with 1/m.  We take it literally by default (the
-paper's scaled rotor model) and expose the factor as
-:attr:`QuadrotorParams.rotor_accel_gain` (1/kg·m² in effect: kHz/s per N·m);
-the physical value would be ``1 / J_m``.  See docs/model.md.
+Eq (9)'s last row is printed with 1/m in front of the rotor torque balance;
+J_m, "the rotor whose scalar inertia is J_m" (Table I), appears in no equation,
+so the 1/m is read as a misprint of 1/J_m.  :class:`RotorFactor` selects the
+factor (:attr:`QuadrotorParams.rotor_factor`): ``jm`` (default), the
+units-consistent 1/(1000 J_m) = 12.5 kHz/s per N·m, or ``paper-literal``, the
+printed 1/m = 0.96.  See docs/model.md for the unit derivation.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import enum
 import math
 from dataclasses import dataclass
 from typing import Protocol
@@ -52,14 +55,47 @@ class StateIndex:
     OMEGA = slice(12, 16)
 
 
+KHZ_TO_RAD_PER_S = 1000.0
+"""Rotor speeds are in kHz as Table I's units imply (C_T in N/kHz²): 1 kHz = 1000 s⁻¹ (rad/s)."""
+
+
+class RotorFactor(enum.Enum):
+    """The factor in front of eq (9)'s rotor row, Ω̇ = k_Ω (τ − C_D Ω⊙Ω − d Ω).
+
+    * ``JM`` (``"jm"``, the default): k_Ω = 1 / (1000 J_m).  The rotor's torque
+      balance J_m dΩ_rad/dt = τ − …, with Ω in kHz (Ω_rad = 1000 Ω), gives
+      dΩ/dt [kHz/s] = (τ − …) [N·m] / (1000 J_m) [kg·m²·(rad/s)/kHz]:
+      12.5 kHz/s per N·m for J_m = 0.08 g·m²; rotor time constant ≈ 44 ms at hover.
+    * ``PAPER_LITERAL`` (``"paper-literal"``): k_Ω = 1/m as eq (9) is printed,
+      0.96 kHz/s per N·m; time constant ≈ 0.57 s (13× slower).
+    """
+
+    JM = "jm"
+    PAPER_LITERAL = "paper-literal"
+
+    @classmethod
+    def parse(cls, text: str) -> "RotorFactor":
+        """``"jm"`` or ``"paper-literal"`` -> the member; ValueError naming the choices otherwise."""
+        try:
+            return cls(text)
+        except ValueError:
+            raise ValueError(f"rotor factor must be one of {', '.join(repr(m.value) for m in cls)}, "
+                             f"got {text!r}") from None
+
+
+ROTOR_FACTORS = tuple(m.value for m in RotorFactor)
+"""The spellings :meth:`RotorFactor.parse` accepts (command lines, scenario files)."""
+
+
 @dataclass(frozen=True)
 class QuadrotorParams:
     """Physical parameters (Table I, MikroKopter) and actuator bounds (Table II).
 
     Units: ``mass_kg``; ``arm_m``; ``c_t`` N/kHz²; ``c_d`` N·m/kHz²;
     ``d_rotor`` N·m/kHz (Table I prints 0.5 mN·m·s; with Ω in kHz this is
-    0.5 N·m/kHz); ``inertia_kgm2`` diagonal of J; ``rotor_accel_gain`` the factor
-    in front of the last row of eq (9) (default 1/m, see module docstring).
+    0.5 N·m/kHz); ``rotor_inertia_kgm2`` J_m; ``inertia_kgm2`` diagonal of J;
+    ``rotor_factor`` which factor stands in front of the last row of eq (9)
+    (:class:`RotorFactor`, default 1/(1000 J_m)).
     """
 
     mass_kg: float = 1.04
@@ -70,7 +106,7 @@ class QuadrotorParams:
     rotor_inertia_kgm2: float = 0.08e-3
     inertia_kgm2: tuple[float, float, float] = (0.01, 0.01, 0.07)
     gravity_mps2: float = 9.81
-    rotor_accel_gain: float | None = None
+    rotor_factor: RotorFactor = RotorFactor.JM
     omega_min_khz: float = 0.0
     omega_max_khz: float = 0.09
     tau_max_nm: float = 0.1285
@@ -87,13 +123,21 @@ class QuadrotorParams:
             raise ValueError(f"QuadrotorParams.inertia_kgm2 must be 3 positive numbers, got {self.inertia_kgm2!r}")
         if not (0 <= self.omega_min_khz < self.omega_max_khz):
             raise ValueError("QuadrotorParams.omega_min_khz must satisfy 0 <= omega_min_khz < omega_max_khz")
-        if self.rotor_accel_gain is not None and not (math.isfinite(self.rotor_accel_gain) and self.rotor_accel_gain > 0):
-            raise ValueError(f"QuadrotorParams.rotor_accel_gain must be positive, got {self.rotor_accel_gain!r}")
+        if not isinstance(self.rotor_factor, RotorFactor):
+            raise ValueError(f"QuadrotorParams.rotor_factor must be a RotorFactor "
+                             f"({', '.join(ROTOR_FACTORS)}), got {self.rotor_factor!r}")
 
     @property
     def rotor_gain(self) -> float:
-        """Factor of eq (9)'s last row, kHz/s per N·m (default 1/m as printed)."""
-        return 1.0 / self.mass_kg if self.rotor_accel_gain is None else self.rotor_accel_gain
+        """k_Ω, the factor of eq (9)'s last row, kHz/s per N·m (:class:`RotorFactor`)."""
+        if self.rotor_factor is RotorFactor.PAPER_LITERAL:
+            return 1.0 / self.mass_kg
+        return 1.0 / (KHZ_TO_RAD_PER_S * self.rotor_inertia_kgm2)
+
+    @property
+    def rotor_time_constant_s(self) -> float:
+        """Time constant of one rotor linearized at hover, 1 / (k_Ω (2 C_D Ω_hov + d)), s."""
+        return 1.0 / (self.rotor_gain * (2.0 * self.c_d * self.omega_hover_khz + self.d_rotor))
 
     @property
     def omega_hover_khz(self) -> float:

@@ -39,13 +39,12 @@ import numpy as np
 from minmpc.gcsclient import arm_vehicle, send_gcs_heartbeat
 from minmpc.heap import settle_heap
 from minmpc.logsetup import configure
-from minmpc.model import QuadrotorModel
 from minmpc.ocp import OcpSettings
 from minmpc.pilot import PILOT_PROFILES, EmulatedPilot, Pilot, PilotError, ReplayPilot, StickMapping
 from minmpc.proto.frames import state_from_telemetry
 from minmpc.proto.link import LinkTimeout, MavlinkUdp
 from minmpc.proto.manual import encode_manual_control
-from minmpc.sim.scenario import ScenarioError, load_scenario, resolve_scenario
+from minmpc.sim.scenario import Scenario, ScenarioError, add_rotor_factor_option, open_scenario
 
 log = logging.getLogger("minmpc.pilot")
 
@@ -75,15 +74,14 @@ class TelemetryAssembler:
         return t_ms / 1000.0, xi
 
 
-def make_pilot(profile: str, replay: Path | None, scenario_path: Path, mapping: StickMapping) -> Pilot:
-    sc = load_scenario(scenario_path)
+def make_pilot(profile: str, replay: Path | None, sc: Scenario, mapping: StickMapping) -> Pilot:
     if profile == "replay":
         if replay is None:
             raise PilotError("--profile replay needs --replay FILE")
         return ReplayPilot.from_file(replay, mapping)
     if profile not in PILOT_PROFILES:
         raise PilotError(f"unknown pilot profile {profile!r} (known: {', '.join(PILOT_PROFILES)}, replay)")
-    return EmulatedPilot(QuadrotorModel(mapping.params), PILOT_PROFILES[profile], sc.reference.position_m,
+    return EmulatedPilot(sc.model(), PILOT_PROFILES[profile], sc.reference.position_m,
                          mapping, OcpSettings(deadline_s=math.inf)).build()
 
 
@@ -195,6 +193,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sysid", type=int, default=255, help="our MAVLink system id (default 255, compid 190)")
     p.add_argument("--target-system", type=int, default=1, help="the vehicle's system id (default 1)")
     p.add_argument("--max-tilt-deg", type=float, default=None, help="full-stick tilt (default: the scenario's)")
+    add_rotor_factor_option(p)
     p.add_argument("-v", "--verbose", action="count", default=0)
     return p
 
@@ -203,12 +202,11 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     configure(args.verbose)
     try:
-        sc_path = resolve_scenario(args.scenario)
-        sc = load_scenario(sc_path)
-        mapping = StickMapping(QuadrotorModel().params, math.radians(args.max_tilt_deg or sc.pilot.max_tilt_deg))
+        sc = open_scenario(args.scenario, args.rotor_factor)
+        mapping = StickMapping(sc.quadrotor_params(), math.radians(args.max_tilt_deg or sc.pilot.max_tilt_deg))
         profile = args.profile or sc.pilot.profile
         replay = Path(args.replay) if args.replay else sc.pilot.replay_file
-        pilot = make_pilot(profile, replay, sc_path, mapping)
+        pilot = make_pilot(profile, replay, sc, mapping)
         if args.rate_hz <= 0:
             raise ValueError("--rate-hz must be positive")
         link = MavlinkUdp(args.gcs, source_system=args.sysid, source_component=190)

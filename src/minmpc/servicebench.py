@@ -46,7 +46,7 @@ from minmpc.model import QuadrotorModel, hover_state
 from minmpc.proto.link import MavlinkUdp
 from minmpc.proto.manual import encode_manual_control
 from minmpc.sim.plant import QuadrotorPlant
-from minmpc.sim.scenario import builtin_scenario, load_scenario
+from minmpc.sim.scenario import builtin_scenario, open_scenario
 from minmpc.sim.simproc import encode_state_messages
 from minmpc.sitl import free_port
 
@@ -58,14 +58,15 @@ class ServiceBenchError(RuntimeError):
     """The service did not start, or stopped answering the probe."""
 
 
-def run_service_bench(steps: int = 1333, scenario: Path | None = None, zenoh: bool = True) -> dict:
+def run_service_bench(steps: int = 1333, scenario: Path | None = None, zenoh: bool = True,
+                      rotor_factor: str | None = None) -> dict:
     """Run the probe for ``steps`` lockstep steps against a fresh service process; returns the figures.
 
     ``zenoh`` False runs the service with ``--no-zenoh`` (to see what the telemetry costs)."""
     if steps < 1:
         raise ValueError(f"steps must be >= 1, got {steps!r}")
-    sc = load_scenario(scenario or builtin_scenario("helix-novice"))
-    model = QuadrotorModel()
+    sc = open_scenario(str(scenario or builtin_scenario("helix-novice")), rotor_factor)
+    model = sc.model()
     p = model.params
     sim_port, gcs_port, z_port = free_port(), free_port(), free_port(socket.SOCK_STREAM)
     with tempfile.TemporaryDirectory(prefix="minmpc-servicebench-") as tmp:
@@ -77,7 +78,7 @@ def run_service_bench(steps: int = 1333, scenario: Path | None = None, zenoh: bo
             proc = subprocess.Popen(
                 [sys.executable, "-m", "minmpc", "service", "--scenario", str(sc.path), "--gcs",
                  f"udpin:127.0.0.1:{gcs_port}", "--sim", f"udpout:127.0.0.1:{sim_port}", "--lockstep-pilot",
-                 "--arm", "--out", str(out),
+                 "--arm", "--out", str(out), "--rotor-factor", sc.rotor_factor.value,
                  *(["--zenoh-listen", f"tcp/127.0.0.1:{z_port}"] if zenoh else ["--no-zenoh"])],
                 stdout=logf, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
         try:

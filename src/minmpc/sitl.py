@@ -49,7 +49,8 @@ class SitlOptions:
     service's Zenoh listen port on 127.0.0.1 (default: a free one); ``zenoh_connect``: endpoints the service connects to (a subscriber that listens);
     ``steps``: override the scenario's duration; ``on_started``: called with the children {name: Popen} once all
     three are started (tests use it to inject faults); ``pilot_port``: called with the service's ground-station
-    port before the pilot starts, returns the port the pilot sends to (a relay in between, for loss tests)."""
+    port before the pilot starts, returns the port the pilot sends to (a relay in between, for loss tests);
+    ``rotor_factor``: ``--rotor-factor`` for all three processes ("jm" | "paper-literal"; None: the scenario's)."""
 
     realtime: bool = False
     blend: bool = True
@@ -61,6 +62,7 @@ class SitlOptions:
     steps: int | None = None
     on_started: Callable[[dict[str, subprocess.Popen]], None] | None = None
     pilot_port: Callable[[int], int] | None = None
+    rotor_factor: str | None = None
 
 
 @dataclass
@@ -127,6 +129,9 @@ def run_scenario_sitl(scenario: Path, out_dir: Path, options: SitlOptions = Sitl
     pilot_args = ["pilot", "--gcs", f"udpout:127.0.0.1:{pilot_gcs}", "--scenario", sc]
     if not options.realtime:
         pilot_args.append("--lockstep")
+    if options.rotor_factor is not None:  # one model for all three: each builds it from the scenario and this
+        for args in (sim_args, svc_args, pilot_args):
+            args += ["--rotor-factor", options.rotor_factor]
     children: list[_Child] = []
     t0 = time.monotonic()
     try:
