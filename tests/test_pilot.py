@@ -354,9 +354,41 @@ def test_shipped_profiles():
     for name, prof in PILOT_PROFILES.items():
         assert prof.name == name
     nov, exp = PILOT_PROFILES["novice"], PILOT_PROFILES["experienced"]
-    # the paper: experienced = heavily weighted tracking, novice = small weights
+    # the paper: experienced = heavily weighted tracking, novice = small weights; skill lives
+    # in the weights of eq 12 alone (same look-ahead stage, no delay, same stick period)
     assert all(n < e for n, e in zip(nov.q_pos, exp.q_pos))
-    assert nov.reaction_delay_s > exp.reaction_delay_s
+    assert all(n < e for n, e in zip(nov.q_vel, exp.q_vel))
+    assert (nov.lead_stage, nov.reaction_delay_s, nov.update_period_s) == \
+        (exp.lead_stage, exp.reaction_delay_s, exp.update_period_s) == (3, 0.0, 0.015)
+
+
+@pytest.mark.slow
+def test_the_novice_needs_the_assistance_and_the_experienced_pilot_does_not():
+    """The skill levels as the paper describes them, on the shipped helix (in process, no deadline):
+    the novice alone (λ fixed at 1 − 1e-4) leaves the tube and collides, with the PH blender it
+    stays inside and λ drops; the experienced pilot stays inside alone and keeps λ ≈ 1.
+    Bounds are set halfway between the measured figures (docs/pilots.md) and the claim's edge."""
+    from minmpc.inproc import ClosedLoop, RunOptions
+    from minmpc.sim.scenario import open_scenario
+
+    def fly(name: str, blend: bool) -> dict:
+        loop = ClosedLoop(open_scenario(f"helix-{name}"), RunOptions(blend=blend, deadline_s=math.inf,
+                                                                     write_log=False))
+        return loop.run(None).summary
+
+    r = 0.175
+    nov_alone, nov_mi = fly("novice", False), fly("novice", True)
+    exp_alone, exp_mi = fly("experienced", False), fly("experienced", True)
+    print({k: (v["max_deviation_m"], v["fraction_outside_tube"], v["lambda_mean"]) for k, v in
+           dict(nov_alone=nov_alone, nov_mi=nov_mi, exp_alone=exp_alone, exp_mi=exp_mi).items()})
+    assert nov_alone["collided"] and nov_alone["max_deviation_m"] > 1.5 * r  # measured 0.37 m
+    assert not nov_mi["collided"] and nov_mi["fraction_outside_tube"] == 0.0
+    assert nov_mi["max_deviation_m"] < 0.5 * r  # measured 0.066 m
+    assert nov_mi["lambda_mean"] < 0.97  # measured 0.94: the assistance acts
+    assert not exp_alone["collided"] and exp_alone["max_deviation_m"] < 0.3 * r  # measured 0.031 m
+    assert exp_mi["lambda_mean"] > 0.99  # measured 0.999: the pilot keeps the authority
+    # oscillatory novice inputs: their rate is several times the experienced pilot's (measured 8x)
+    assert nov_mi["pilot_metrics"]["attitude_rate_rms_radps"] > 3 * exp_mi["pilot_metrics"]["attitude_rate_rms_radps"]
 
 
 @pytest.mark.parametrize("field, value", [

@@ -6,19 +6,22 @@ protocol:
 
 * :class:`EmulatedPilot` — a second NMPC (eq 12) with the same constraints
   tracks the same reference; its predicted φ, θ and Ω (eq 13) become the stick
-  inputs.  Eq 13 takes stage 1; :attr:`PilotProfile.lead_stage` lets a profile
-  look further ahead, and both shipped profiles do (5 and 7 stages, 75 and
-  105 ms): with eq 9's rotor dynamics (time constant ≈ 0.57 s) the stage-1
-  attitude differs from the current one by < 1e-3 rad, so a stage-1 pilot
-  only ever asks for the attitude the vehicle already has and the MI
-  controller, tracking it, freezes the vehicle (docs/pilots.md has the figures).  The thrust those Ω imply (eq 11a) maps back to
+  inputs.  Eq 13 takes stage 1; :attr:`PilotProfile.lead_stage` says which
+  stage a profile reads, and both shipped profiles read stage 3 (45 ms, about
+  one rotor time constant, 44 ms with the ``jm`` rotor factor): a stage-1
+  pilot asks only for the attitude the vehicle is about to have anyway, the
+  MI controller holds that request over its horizon (Assumption 1) and brakes
+  towards it, and the vehicle drifts off — measured, the experienced weights
+  read at stage 1 collide at 4.2 s, at stage 3 they fly the helix within
+  0.031 m (docs/pilots.md).  The thrust those Ω imply (eq 11a) maps back to
   ``Ω_ss·1₄`` through Remark 1, exactly as a real thrust stick would, and the
   attitude goes through the same stick limits (maximum tilt).
-* profiles ``novice`` and ``experienced`` (:data:`PILOT_PROFILES`) differ in the
-  weights of eq 12 and in two human traits the paper attributes to skill: a
-  reaction delay (the novice acts on what the vehicle did a while ago) and a
-  stick update period (the novice corrects in jerks).  Low weights plus delay
-  give the oscillatory, larger-deviation novice the paper describes.
+* profiles ``novice`` and ``experienced`` (:data:`PILOT_PROFILES`) differ only in
+  the weights of eq 12, as in the paper: heavy tracking weights for the
+  experienced pilot, small position and velocity weights and light damping
+  (Q₃, Q₄) for the novice, whose inputs then oscillate and stray.  Two human
+  traits can be added per profile (a reaction delay and a stick update
+  period); the shipped profiles use neither.
 * :class:`ReplayPilot` — plays a recorded stick file.
 
 Stick normalization (the one the MAVLink input uses too): ``roll`` and
@@ -165,19 +168,19 @@ class PilotProfile:
 
 
 PILOT_PROFILES: dict[str, PilotProfile] = {
-    # Heavily weighted tracking, continuous corrections, no reaction delay.
+    # "A heavily weighted sum of squares": tracks within 0.031 m alone, λ stays ≈ 1 (docs/pilots.md).
     "experienced": PilotProfile(
         name="experienced", q_pos=(300.0, 300.0, 400.0), q_att=(5.0, 5.0, 10.0), q_vel=(20.0, 20.0, 20.0),
         q_rate=(2.0, 2.0, 5.0), q_omega=5.0, r_tau=5.0, reaction_delay_s=0.0, update_period_s=0.015,
-        lead_stage=5),
-    # Small tracking weights allow larger deviations, and acting 90 ms late on
-    # what the vehicle did makes the corrections overshoot: flown alone this
-    # pilot's pitching-rolling oscillation grows (the paper's novice, who
-    # struggles with damping), see docs/pilots.md for the measured figures.
+        lead_stage=3),
+    # "Relatively small weights that allow for larger reference deviations": Q1 15x and Q3 100x
+    # below the experienced pilot's, so the position error is corrected late and barely damped;
+    # flown alone its inputs swing and it leaves the tube and hits the wall, with the MI
+    # controller it stays inside and λ drops (docs/pilots.md has the figures).
     "novice": PilotProfile(
-        name="novice", q_pos=(30.0, 30.0, 60.0), q_att=(20.0, 20.0, 10.0), q_vel=(2.0, 2.0, 5.0),
-        q_rate=(5.0, 5.0, 5.0), q_omega=5.0, r_tau=5.0, reaction_delay_s=0.09, update_period_s=0.015,
-        lead_stage=7),
+        name="novice", q_pos=(20.0, 20.0, 40.0), q_att=(20.0, 20.0, 10.0), q_vel=(0.2, 0.2, 2.0),
+        q_rate=(5.0, 5.0, 5.0), q_omega=5.0, r_tau=5.0, reaction_delay_s=0.0, update_period_s=0.015,
+        lead_stage=3),
 }
 
 PILOT_STAGE = ("x", "y", "z", "phi", "theta", "psi", "vx", "vy", "vz", "wx", "wy", "wz",
