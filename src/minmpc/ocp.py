@@ -59,7 +59,8 @@ class QpPath(enum.Enum):
     """Which solver produced a step's QP solution."""
 
     RICCATI = "riccati"   # the fast path: no bound active, exact Riccati solve (minmpc.riccati)
-    IPM = "ipm"           # a bound active: the compiled Riccati-based interior point (csrc/rti_ipm.c)
+    ACTIVE_SET = "active-set"  # a bound active: the compiled warm-started active-set method (csrc/rti_ipm.c)
+    IPM = "ipm"           # a bound active, the active-set method did not settle: the compiled interior point
     HPIPM = "hpipm"       # HPIPM through CasADi: the reference, or the fast path off, or a failed IPM
 
 
@@ -187,7 +188,8 @@ class FailureCounters:
     reinitializations: int = 0
     consecutive: int = 0
     fast_path_fallbacks: int = 0  # steps the Riccati fast path handed over (a bound active, or it failed)
-    ipm_solves: int = 0  # of those, solved by the compiled interior point (QpPath.IPM)
+    active_set_solves: int = 0  # steps with a bound active solved by the compiled active-set method (ACTIVE_SET)
+    ipm_solves: int = 0  # ... by the compiled interior point (QpPath.IPM)
     ipm_failures: int = 0  # interior-point solves that did not converge: HPIPM took the step
 
     @property
@@ -472,32 +474,40 @@ class RtiOcp:
             if not self._factorized_for(W, WN):  # λ changed since the preparation (or it did not factorize)
                 self.late_factorizations += 1
                 fast = self._factorize(W, WN)
-            if fast is None:
+            held = fast is None and self._fast.active_set_prepared > 0
+            if held:
+                # the factors hold the previous active set: the bounded solver goes first, no plain solve
+                fast = RiccatiStatus.BOUND_VIOLATED
+            elif fast is None:
                 fast = self._fast.solve_factored(q, r, qN, x0, lbw, ubw, self._w_fast)
             qp_s = time.perf_counter() - t_qp
             if fast is not RiccatiStatus.SOLVED:
                 self.counters.fast_path_fallbacks += 1
             if fast is RiccatiStatus.BOUND_VIOLATED and self.settings.qp_solver == "ipm":
                 t_qp = time.perf_counter()
-                ipm = self._solve_ipm(q, r, qN, x0, lbw, ubw)
+                ipm = self._solve_ipm(q, r, qN, x0, lbw, ubw, held)
                 qp_s += time.perf_counter() - t_qp
                 qp_iter = ipm.iterations
                 code = ipm.status.value
                 if ipm.status is IpmStatus.SOLVED:
-                    path = QpPath.IPM
-                    self.counters.ipm_solves += 1
+                    if ipm.method == "active-set":
+                        path = QpPath.ACTIVE_SET
+                        self.counters.active_set_solves += 1
+                    else:
+                        path = QpPath.IPM
+                        self.counters.ipm_solves += 1
                 else:
                     log.warning("interior point %s after %d iterations (residuals %.1e %.1e %.1e %.1e): HPIPM "
                                 "takes the step", ipm.status.name, ipm.iterations, ipm.stationarity, ipm.equality,
                                 ipm.inequality, ipm.complementarity)
                     self.counters.ipm_failures += 1
-            if fast is not RiccatiStatus.SOLVED and path is not QpPath.IPM and self._A is None:
+            if fast is not RiccatiStatus.SOLVED and path is QpPath.HPIPM and self._A is None:
                 self._A, self._lba = self._prep_fn(self._w)
         if fast is RiccatiStatus.SOLVED:
             path = QpPath.RICCATI
             w_new = self._w_fast.copy()
             lam_new = None  # no bound active: zero multipliers
-        elif path is QpPath.IPM:
+        elif path is QpPath.IPM or path is QpPath.ACTIVE_SET:
             w_new = self._w_ipm.copy()
             lam_new = self._fast.lam
         else:
@@ -544,15 +554,19 @@ class RtiOcp:
                          factor_s=factor_s)
 
     def _solve_ipm(self, q: np.ndarray, r: np.ndarray, qN: np.ndarray, x0: np.ndarray, lbw: np.ndarray,
-                   ubw: np.ndarray):
-        """The QP with its bounds by the compiled interior point, into ``self._w_ipm`` (an IpmResult).
+                   ubw: np.ndarray, held: bool):
+        """The QP with its bounds by the compiled active-set method / interior point, into ``self._w_ipm``
+        (a :class:`minmpc.riccati.BoundedQpResult`).
 
-        Warm start: the primal from the shifted previous solution (the guess, which is also the
-        linearization point), the multipliers from the shifted previous ones (``settings.ipm.warm_dual``).
+        Warm start: the active set from the shifted previous multipliers, factorized in the
+        preparation (``held``), else with the fast path's violations; for the interior point, the primal from the shifted previous solution (the
+        guess, which is also the linearization point) and the shifted multipliers
+        (``settings.ipm.warm_dual``).
         """
         self._w_ipm[:] = self._w
         return self._fast.solve_bounded(*self._hess, q, r, qN, x0, lbw, ubw, self._w_ipm,
-                                        self.settings.ipm, lam_in=self._lam)
+                                        self.settings.ipm, lam_in=self._lam,
+                                        w_free=None if held else self._w_fast, prepared=held)
 
     def _solve_hpipm(self, yref: np.ndarray, yref_terminal: np.ndarray, weights: np.ndarray,
                      weights_terminal: np.ndarray, lbw: np.ndarray,
@@ -593,6 +607,12 @@ class RtiOcp:
     def _factorize(self, W: np.ndarray, WN: np.ndarray) -> RiccatiStatus | None:
         """Factorize for weights W, WN; None on success, else the failed status (the step goes to HPIPM)."""
         self._hess = self._cost_hessian(W, WN)
+        if self.settings.qp_solver == "ipm" and self._lam.any():
+            # the previous sample had a bound active: factorize for its active set, shifted, so that a
+            # sample whose active set stays needs only vector solves in the feedback phase
+            if self._fast.prepare_active_set(*self._hess, self._lbw, self._ubw, self._lam, self.settings.ipm):
+                self._fact_w = (W.copy(), WN.copy())
+                return None
         status = self._fast.factorize(*self._hess)
         if status is RiccatiStatus.SOLVED:
             self._fact_w = (W.copy(), WN.copy())
@@ -602,7 +622,8 @@ class RtiOcp:
 
     def _factorized_for(self, W: np.ndarray, WN: np.ndarray) -> bool:
         f = self._fact_w
-        return (self._fast.factorized and f is not None and np.array_equal(f[0], W)
+        return ((self._fast.factorized or self._fast.active_set_prepared > 0) and f is not None
+                and np.array_equal(f[0], W)
                 and np.array_equal(f[1], WN))
 
     def prepare_weights(self, weights: np.ndarray, weights_terminal: np.ndarray) -> float:

@@ -83,6 +83,12 @@ class IpmSettings:
     solution's (shifted) instead of ``mu0 / s``; ``mu0`` the barrier parameter the
     multipliers start from; ``s_floor`` the smallest starting slack (a guess on or beyond a
     bound starts that far inside it).
+    
+    Before the interior point, a warm-started primal-dual active-set method (csrc/rti_ipm.c)
+    is given ``active_set_factorizations`` factorizations (0: never tried): it starts from the
+    previous solution's active set, holds its rows by an augmented Lagrangian with penalty
+    ``active_set_rho`` (scaled units) and at most ``active_set_solves`` vector solves per
+    factorization, and hands the QP to the interior point if it has not met ``tol`` by then.
     """
 
     tol: float = 1e-8
@@ -90,6 +96,9 @@ class IpmSettings:
     warm_dual: bool = True
     mu0: float = 1e-2
     s_floor: float = 1e-2
+    active_set_factorizations: int = 4
+    active_set_rho: float = 1e7
+    active_set_solves: int = 8
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.tol) and self.tol > 0):
@@ -102,13 +111,23 @@ class IpmSettings:
             raise ValueError(f"IpmSettings.mu0 must be positive, got {self.mu0!r}")
         if not (math.isfinite(self.s_floor) and self.s_floor > 0):
             raise ValueError(f"IpmSettings.s_floor must be positive, got {self.s_floor!r}")
+        for name in ("active_set_factorizations", "active_set_solves"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not (isinstance(v, int) and v >= 0):
+                raise ValueError(f"IpmSettings.{name} must be an integer >= 0, got {v!r}")
+        if self.active_set_solves < 1:
+            raise ValueError(f"IpmSettings.active_set_solves must be >= 1, got {self.active_set_solves!r}")
+        if not (math.isfinite(self.active_set_rho) and self.active_set_rho > 0):
+            raise ValueError(f"IpmSettings.active_set_rho must be positive, got {self.active_set_rho!r}")
 
 
 @dataclass(frozen=True)
-class IpmResult:
-    """One bounded solve: ``status``, ``iterations`` and the final KKT residuals (scaled, max norms):
-    ``stationarity``, ``equality`` (dynamics and x0), ``inequality`` (slack equations),
-    ``complementarity`` (max s·λ); ``mu`` the mean s·λ."""
+class BoundedQpResult:
+    """One bounded solve: ``status``, ``iterations`` (factorizations: the interior point's Newton
+    iterations plus the active-set method's), the final KKT residuals (scaled, max norms):
+    ``stationarity``, ``equality`` (dynamics and x0), ``inequality`` (slack equations, or the
+    bounds' violation for the active-set method), ``complementarity`` (max s·λ); ``method``
+    which solved it, ``"active-set"`` or ``"ipm"``."""
 
     status: IpmStatus
     iterations: int
@@ -116,7 +135,8 @@ class IpmResult:
     equality: float
     inequality: float
     complementarity: float
-    mu: float
+    method: str = "ipm"
+    active_set_iterations: int = 0
 
 
 def _source(lin: ca.Function, nx: int, nu: int) -> str:
@@ -150,8 +170,11 @@ class RiccatiSolver:
         ip = ctypes.POINTER(ctypes.c_int)
         self._lib.mpc_ipm_work.argtypes = [ctypes.c_int, lp, lp]
         self._lib.mpc_ipm.argtypes = [ctypes.c_int] + [dp] * 21 + [ip, dp]
+        self._lib.mpc_pdas.argtypes = [ctypes.c_int] + [dp] * 21 + [ip, dp]
+        self._lib.mpc_pdas_prepare.argtypes = [ctypes.c_int] + [dp] * 15 + [ip]
         for f in (self._lib.mpc_lin_work, self._lib.mpc_lin, self._lib.mpc_factor, self._lib.mpc_solve,
-                  self._lib.mpc_ipm_work, self._lib.mpc_ipm):
+                  self._lib.mpc_ipm_work, self._lib.mpc_ipm, self._lib.mpc_pdas,
+                  self._lib.mpc_pdas_prepare):
             f.restype = ctypes.c_int
         sz_iw, sz_w = ctypes.c_longlong(), ctypes.c_longlong()
         if self._lib.mpc_lin_work(ctypes.byref(sz_iw), ctypes.byref(sz_w)) != 0:
@@ -180,6 +203,9 @@ class RiccatiSolver:
         self._ipm_iwork = np.zeros(int(ni.value), dtype=np.intc)
         self._ipm_stats = np.zeros(6)
         self._ipm_opt = np.zeros(5)
+        self._w_as = np.zeros(N * (nx + nu) + nx)
+        self._held = 0  # rows of the active set factorized by prepare_active_set for this linearization
+        self._lam_warm = np.zeros(2 * (N * (nx + nu) + nx))
         self.lam = np.zeros(2 * (N * (nx + nu) + nx))
         """The last :meth:`solve_bounded`'s multipliers: lower bounds of w at [0, nw), upper at [nw, 2 nw)."""
 
@@ -199,6 +225,7 @@ class RiccatiSolver:
         """Preparation: A_i, B_i, c_i at the iterate ``w`` (N (nx+nu) + nx,) scaled; fills :attr:`A`, :attr:`B`, :attr:`c`."""
         w = np.ascontiguousarray(w, dtype=float)
         self._factorized = False  # the factors belong to the previous linearization
+        self._held = 0
         if self._lib.mpc_lin(self.N, self._ptr(w), *self._p_lin) != 0:
             self._linearized = False
             raise RuntimeError("rti_lin failed")
@@ -250,30 +277,80 @@ class RiccatiSolver:
             return status
         return self.solve_factored(q, r, qN, x0, lbw, ubw, w_out)
 
+    @property
+    def active_set_prepared(self) -> int:
+        """The size of the active set :meth:`prepare_active_set` factorized for (0: none)."""
+        return self._held
+
+    def prepare_active_set(self, Q: np.ndarray, S: np.ndarray, R: np.ndarray, QN: np.ndarray, lbw: np.ndarray,
+                           ubw: np.ndarray, lam: np.ndarray, settings: IpmSettings = IpmSettings()) -> int:
+        """Preparation: factorize for the active set of the multipliers ``lam`` (2 nw,), held by the
+        active-set method's penalty (``settings.active_set_rho``).
+
+        Returns its size; 0 (``lam`` has no active row, or a reduced Hessian was not positive
+        definite) means nothing was prepared and the plain :meth:`factorize` applies.
+        :meth:`solve_bounded` with ``prepared=True`` then starts from these factors.
+        """
+        if not self._linearized:
+            raise RuntimeError("RiccatiSolver.prepare_active_set() before linearize()")
+        st = settings
+        self._ipm_opt[:] = (st.tol, st.active_set_factorizations, st.active_set_rho, st.active_set_solves, 1.0)
+        arrs = [np.ascontiguousarray(a, dtype=float) for a in (Q, S, R, QN, lbw, ubw, lam)]
+        n = self._lib.mpc_pdas_prepare(self.N, self._ptr(self.A), self._ptr(self.B), *(self._ptr(a) for a in arrs),
+                                       self._ptr(self._ipm_opt), *self._p_ipm_fac[:6])
+        self._held = max(int(n), 0)
+        return self._held
+
     def solve_bounded(self, Q: np.ndarray, S: np.ndarray, R: np.ndarray, QN: np.ndarray, q: np.ndarray,
                       r: np.ndarray, qN: np.ndarray, x0: np.ndarray, lbw: np.ndarray, ubw: np.ndarray,
                       w_io: np.ndarray, settings: IpmSettings = IpmSettings(),
-                      lam_in: np.ndarray | None = None) -> IpmResult:
-        """The QP with its bounds by the Riccati-based interior point (csrc/rti_ipm.c).
+                      lam_in: np.ndarray | None = None, w_free: np.ndarray | None = None,
+                      prepared: bool = False) -> BoundedQpResult:
+        """The QP with its bounds: the active-set method, then if needed the interior point (csrc/rti_ipm.c).
 
         Cost and dynamics as for :meth:`solve`; ``lbw``/``ubw`` (nw,) the bounds of every entry of w
-        (±inf: none; those of x0 are ignored, x0 is fixed).  ``w_io`` (nw,): in, the primal guess
-        (any point: the slacks absorb a violated bound); out, the solution (or the last iterate
-        if not SOLVED).  ``lam_in`` (2 nw,) the multipliers to start from when
-        ``settings.warm_dual``.  The solution's multipliers are left in :attr:`lam`.
+        (±inf: none; those of x0 are ignored, x0 is fixed).  ``w_io`` (nw,): in, the interior
+        point's primal guess (any point: the slacks absorb a violated bound); out, the solution
+        (or the last iterate if not SOLVED).  ``lam_in`` (2 nw,) the multipliers of the previous
+        solution, shifted (lower bounds at [0, nw), upper at [nw, 2 nw)): the active set to start
+        from, and the interior point's start when ``settings.warm_dual``.  ``w_free`` (nw,) the
+        unconstrained solution (the fast path's), whose violations join the starting active set;
+        ``prepared`` starts instead from :meth:`prepare_active_set`'s set and factors (its
+        ``lam_in`` must be the one given there); with neither the active-set method is not
+        tried.  The solution's multipliers are left in :attr:`lam`.
         """
         if not self._linearized:
             raise RuntimeError("RiccatiSolver.solve_bounded() before linearize()")
         if w_io.dtype != np.float64 or not w_io.flags.c_contiguous:
             raise ValueError("solve_bounded: w_io must be a contiguous float64 array")
         st = settings
-        self._ipm_opt[:] = (st.tol, st.max_iter, 1.0 if st.warm_dual else 0.0, st.mu0, st.s_floor)
-        if st.warm_dual and lam_in is not None:
-            self.lam[:] = lam_in
+        if lam_in is None:
+            self._lam_warm[:] = 0.0
+        else:
+            self._lam_warm[:] = lam_in
         arrs = [np.ascontiguousarray(a, dtype=float) for a in (Q, S, R, QN, q, r, qN, x0, lbw, ubw)]
-        code = self._lib.mpc_ipm(self.N, self._ptr(self.A), self._ptr(self.B), self._ptr(self.c),
-                                 *(self._ptr(a) for a in arrs), self._ptr(self._ipm_opt), self._ptr(w_io),
-                                 self._ptr(self.lam), *self._p_ipm_fac)
+        head = (self.N, self._ptr(self.A), self._ptr(self.B), self._ptr(self.c), *(self._ptr(a) for a in arrs),
+                self._ptr(self._ipm_opt))
         s = self._ipm_stats
-        return IpmResult(IpmStatus(code), int(s[0]), float(s[1]), float(s[2]), float(s[3]), float(s[4]),
-                         float(s[5]))
+        n_as = 0
+        if prepared and not self._held:
+            raise RuntimeError("solve_bounded(prepared=True) without a prepared active set")
+        if prepared or (w_free is not None and st.active_set_factorizations > 0):
+            self._ipm_opt[:] = (st.tol, st.active_set_factorizations, st.active_set_rho, st.active_set_solves,
+                                1.0 if prepared else 0.0)
+            self.lam[:] = self._lam_warm
+            w_as = self._w_as
+            if not prepared:
+                w_as[:] = w_free
+            self._held = 0  # the factors change from here on
+            code = self._lib.mpc_pdas(*head, self._ptr(w_as), self._ptr(self.lam), *self._p_ipm_fac)
+            n_as = int(s[0])
+            if code == 0:
+                w_io[:] = w_as
+                return BoundedQpResult(IpmStatus.SOLVED, n_as, float(s[1]), float(s[2]), float(s[3]),
+                                       float(s[4]), "active-set", n_as)
+        self._ipm_opt[:] = (st.tol, st.max_iter, 1.0 if st.warm_dual else 0.0, st.mu0, st.s_floor)
+        self.lam[:] = self._lam_warm
+        code = self._lib.mpc_ipm(*head, self._ptr(w_io), self._ptr(self.lam), *self._p_ipm_fac)
+        return BoundedQpResult(IpmStatus(code), n_as + int(s[0]), float(s[1]), float(s[2]), float(s[3]),
+                               float(s[4]), "ipm", n_as)

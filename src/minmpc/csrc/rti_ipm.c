@@ -232,13 +232,181 @@ int mpc_ipm(int N, const double *A, const double *B, const double *c, const doub
             l[k] += alpha * dl[k];
         }
     }
+    /* rows with λ < s are inactive at the solution (their λ → 0 with μ): stored as 0, so that the
+     * active-set method's next warm start reads only the active set */
     memset(lam, 0, 2 * nw * sizeof(double));
-    for (int k = 0; k < m; ++k) lam[(sg[k] > 0 ? 0 : nw) + idx[k]] = l[k];
+    for (int k = 0; k < m; ++k)
+        if (l[k] > s[k]) lam[(sg[k] > 0 ? 0 : nw) + idx[k]] = l[k];
     stats[0] = it;
     stats[1] = res_st;
     stats[2] = res_eq;
     stats[3] = res_in;
     stats[4] = res_cp;
     stats[5] = mu;
+    return code;
+}
+
+/*
+ * A warm-started primal-dual active-set method (Hintermüller, Ito & Kunisch
+ * 2002: the semismooth Newton method on the complementarity conditions) on
+ * the same Riccati recursion, tried before the interior point.  In the RTI
+ * the active set of one sample is nearly the active set of the last one,
+ * shifted: then one or two factorizations solve the QP where the interior
+ * point needs 5-10.
+ *
+ * Working set W (a sign per row: the lower or the upper bound held as an
+ * equality).  For a fixed W the equality-constrained QP is solved by the
+ * augmented Lagrangian on its rows: the factorization carries ρ on the
+ * diagonal of each held entry (a general row: ρ d d'), and each vector solve
+ * with the multiplier estimates λ gives  λ ← λ − σ ρ (d'z − b),  which
+ * leaves the Lagrangian's stationarity exact and shrinks the rows' residual
+ * by about h/(h + ρ) per solve (h the curvature along the row); the solves
+ * repeat, on the same factors, until every held row is met to the
+ * tolerance and its complementarity product λ |d'z − b| too.  Then:
+ * every row outside W within its bound and every λ in W ≥ 0 → solved, with
+ * the same residuals as the interior point reports; else W gains the
+ * violated rows and loses the negative multipliers, all at once (that
+ * simultaneous update is what makes it Newton's method), and factorizes
+ * again.  It may cycle on a degenerate QP, so it is given few
+ * factorizations, and the interior point takes the QP if they run out.
+ *
+ * W starts as the rows with a positive shifted multiplier (the previous
+ * solution's active set) and the rows the unconstrained solution violates.
+ * That first W is known before the state arrives when it is the previous
+ * active set alone: mpc_pdas_prepare then factorizes for it in the
+ * preparation phase, and a sample whose active set did not change costs the
+ * feedback phase only vector solves, as an unbounded one does.
+ *
+ * opt:   [tol, max_factorizations, rho, max_solves_per_factorization, prefactored]
+ *        prefactored = 1: W, its multipliers and the factors are mpc_pdas_prepare's (w in is unused)
+ * w:     in, the unconstrained (fast-path) solution; out, the solution when 0 is returned.
+ * lam:   in, the shifted multipliers (layout of mpc_ipm); out, the solution's when 0 is returned.
+ * stats: [factorizations, stationarity, equality, inequality, complementarity, vector solves].
+ * Returns 0 solved, 1 the factorizations ran out, 2 not positive definite, 3 non-finite.
+ */
+
+/* W from the multipliers (and the violations of w_free unless NULL) into act, its multipliers into mu;
+ * returns the size of W. */
+static int pdas_init(int nw, const double *lbw, const double *ubw, const double *lam, const double *w_free,
+                     int *act, double *mu) {
+    int n = 0;
+    for (int j = 0; j < nw; ++j) {
+        act[j] = 0;
+        mu[j] = 0.0;
+        if (j < NX) continue;
+        if (isfinite(lbw[j]) && (lam[j] > 0.0 || (w_free && w_free[j] < lbw[j]))) { act[j] = 1; mu[j] = lam[j]; }
+        else if (isfinite(ubw[j]) && (lam[nw + j] > 0.0 || (w_free && w_free[j] > ubw[j]))) {
+            act[j] = -1;
+            mu[j] = lam[nw + j];
+        }
+        n += act[j] != 0;
+    }
+    return n;
+}
+
+static int pdas_factor(int N, const double *A, const double *B, const double *Q, const double *S, const double *R,
+                       const double *QN, double rho, const int *act, double *sig, double *P, double *Lst,
+                       double *Huxst, double *K) {
+    for (int j = 0; j < N * NZ + NX; ++j) sig[j] = act[j] ? rho : 0.0;
+    return factor_core(N, A, B, Q, S, R, QN, sig, P, Lst, Huxst, K);
+}
+
+/* Preparation: W = the rows with a positive multiplier in lam, and the factors for it (opt as for
+ * mpc_pdas).  Returns the size of W (0: nothing factorized), or −2 if not positive definite. */
+int mpc_pdas_prepare(int N, const double *A, const double *B, const double *Q, const double *S, const double *R,
+                     const double *QN, const double *lbw, const double *ubw, const double *lam, const double *opt,
+                     double *P, double *Lst, double *Huxst, double *K, double *work, int *iwork) {
+    const int nw = N * NZ + NX;
+    double *sig = work, *mu = work + 4 * nw;
+    const int n = pdas_init(nw, lbw, ubw, lam, NULL, iwork, mu);
+    if (n == 0) return 0;
+    return pdas_factor(N, A, B, Q, S, R, QN, opt[2], iwork, sig, P, Lst, Huxst, K) ? -2 : n;
+}
+
+int mpc_pdas(int N, const double *A, const double *B, const double *c, const double *Q, const double *S,
+             const double *R, const double *QN, const double *q, const double *r, const double *qN,
+             const double *x0, const double *lbw, const double *ubw, const double *opt, double *w, double *lam,
+             double *P, double *Lst, double *Huxst, double *K, double *work, int *iwork, double *stats) {
+    const int nw = N * NZ + NX;
+    const double tol = opt[0], rho = opt[2];
+    const int max_fact = (int)opt[1], max_solves = (int)opt[3];
+    int factored = opt[4] != 0.0;
+    double *sig = work, *G = sig + nw, *rd = G + nw, *gh = rd + nw, *mu = gh + nw;
+    double *e = mu + nw, *pi = e + (N + 1) * NX, *kk = pi + N * NX;
+    int *act = iwork; /* per entry of w: 0 free, +1 lower bound held, -1 upper bound held */
+    int code = 1, nfact = 0, nsolve = 0;
+    double res_st = 0, res_eq = 0, res_in = 0, res_cp = 0;
+
+    if (!factored) pdas_init(nw, lbw, ubw, lam, w, act, mu);
+    for (;;) {
+        if (!factored) {
+            if (nfact >= max_fact) break;
+            if (pdas_factor(N, A, B, Q, S, R, QN, rho, act, sig, P, Lst, Huxst, K)) { code = 2; break; }
+            ++nfact;
+        }
+        factored = 0;
+        double viol = 0.0, cp = 0.0;
+        for (int sol = 0; sol < max_solves; ++sol) {
+            /* the LQ problem in z itself: the cost's linear terms plus the held rows' −σλ − ρ b */
+            for (int i = 0; i < N; ++i) {
+                memcpy(gh + i * NZ, q + i * NX, NX * sizeof(double));
+                memcpy(gh + i * NZ + NX, r + i * NU, NU * sizeof(double));
+            }
+            memcpy(gh + N * NZ, qN, NX * sizeof(double));
+            for (int j = NX; j < nw; ++j)
+                if (act[j]) gh[j] += -act[j] * mu[j] - rho * (act[j] > 0 ? lbw[j] : ubw[j]);
+            lq_solve(N, A, B, c, P, Lst, Huxst, K, gh, NZ, gh + NX, NZ, gh + N * NZ, x0, kk, w);
+            ++nsolve;
+            viol = 0.0, cp = 0.0;
+            for (int j = NX; j < nw; ++j)
+                if (act[j]) {
+                    const double d = w[j] - (act[j] > 0 ? lbw[j] : ubw[j]);
+                    mu[j] -= act[j] * rho * d;
+                    viol = fmax(viol, fabs(d));
+                    cp = fmax(cp, fabs(mu[j] * d));
+                }
+            if (!isfinite(viol) || !isfinite(cp)) break;
+            if (viol <= tol && cp <= tol) break;
+        }
+        if (!(isfinite(viol) && isfinite(cp))) { code = 3; break; }
+        /* the active-set update: violated free rows in, negative held multipliers out */
+        int changed = 0;
+        for (int j = NX; j < nw; ++j) {
+            if (act[j]) {
+                if (mu[j] < -tol) { act[j] = 0; mu[j] = 0.0; changed = 1; }
+            } else if (w[j] < lbw[j] - tol) { act[j] = 1; changed = 1; }
+            else if (w[j] > ubw[j] + tol) { act[j] = -1; changed = 1; }
+        }
+        if (changed) continue;
+        if (viol > tol || cp > tol) break; /* the solves ran out on a fixed set: leave it to the interior point */
+        /* solved: the residuals in the interior point's terms (slacks = the rows' values) */
+        cost_gradient(N, Q, S, R, QN, q, r, qN, w, G);
+        memcpy(rd, G, nw * sizeof(double));
+        res_in = 0.0, res_cp = 0.0;
+        for (int j = NX; j < nw; ++j) {
+            if (act[j]) {
+                rd[j] -= act[j] * mu[j];
+                const double d = fabs(w[j] - (act[j] > 0 ? lbw[j] : ubw[j]));
+                res_cp = fmax(res_cp, fabs(mu[j]) * d);
+            }
+            if (isfinite(lbw[j])) res_in = fmax(res_in, lbw[j] - w[j]);
+            if (isfinite(ubw[j])) res_in = fmax(res_in, w[j] - ubw[j]);
+        }
+        res_eq = dyn_residual(N, A, B, c, x0, w, e);
+        res_st = stat_residual(N, A, B, rd, pi);
+        code = (res_st <= tol && res_eq <= tol && res_in <= tol && res_cp <= tol) ? 0 : 1;
+        break;
+    }
+    if (code == 0) {
+        memset(lam, 0, 2 * nw * sizeof(double));
+        for (int j = NX; j < nw; ++j)
+            if (act[j]) lam[(act[j] > 0 ? 0 : nw) + j] = fmax(mu[j], 0.0);
+    }
+    stats[0] = nfact;
+    stats[1] = res_st;
+    stats[2] = res_eq;
+    stats[3] = res_in;
+    stats[4] = res_cp;
+    stats[5] = nsolve;
     return code;
 }
