@@ -157,17 +157,31 @@ def custom_run(tmp_path_factory) -> tuple[Path, Path]:
     return toml, out
 
 
-def _with_metadata(src: Path, dst: Path, **extra: str) -> Path:
-    """A copy of run directory ``src`` at ``dst`` whose log's metadata also holds ``extra``."""
+def _with_metadata(src: Path, dst: Path, drop: tuple[str, ...] = (), **extra: str) -> Path:
+    """A copy of run directory ``src`` at ``dst`` whose log's metadata also holds ``extra``, without ``drop``."""
     dst.mkdir(parents=True)
     shutil.copy(src / "summary.json", dst / "summary.json")
     log_path = src / "log.mcap"
-    meta = {**read_metadata(log_path), **extra}
+    meta = {k: v for k, v in {**read_metadata(log_path), **extra}.items() if k not in drop}
     with RunLogWriter(dst / "log.mcap", metadata=meta, validate=False) as w:
         for step in read_steps(log_path):
             w.write_step(step)
         w.write_summary(read_summary(log_path))
     return dst
+
+
+def test_a_run_records_its_scenario_file_and_the_report_finds_it(custom_run, tmp_path, monkeypatch, caplog):
+    """The in-process writer records the scenario's path (and rotor factor) in the log's metadata."""
+    toml, run_dir = custom_run
+    meta = read_metadata(run_dir / "log.mcap")
+    assert meta["scenario_path"] == str(toml) and meta["rotor_factor"] == "jm"
+    (tmp_path / "elsewhere").mkdir()
+    monkeypatch.chdir(tmp_path / "elsewhere")
+    with caplog.at_level(logging.WARNING, logger="minmpc.report"):
+        run = load_run(run_dir)
+    assert caplog.text == ""
+    assert run.scenario is not None and run.scenario.path == toml
+    assert len(_obstacle_artists(fig_trajectories([run]))[1]) == 5
 
 
 def _obstacle_artists(fig) -> tuple[list, list]:
@@ -194,7 +208,7 @@ def test_recorded_scenario_path_is_found_from_another_cwd(custom_run, tmp_path, 
 def test_scenario_file_beside_the_run_is_found_by_name(custom_run, tmp_path, monkeypatch):
     """Logs without a recorded path: the usual ``minmpc scenario run FILE --out DIR`` layout still works."""
     toml, run_dir = custom_run
-    d = _copy(run_dir, tmp_path / "runs" / "run")
+    d = _with_metadata(run_dir, tmp_path / "runs" / "run", drop=("scenario_path",))
     shutil.copy(toml, tmp_path / "runs" / "renamed-on-disk.toml")  # found by its name field, not the file name
     (tmp_path / "elsewhere").mkdir()
     monkeypatch.chdir(tmp_path / "elsewhere")
@@ -205,7 +219,7 @@ def test_scenario_file_beside_the_run_is_found_by_name(custom_run, tmp_path, mon
 
 def test_scenario_not_found_is_a_warning_and_shown_in_the_figure(custom_run, tmp_path, monkeypatch, caplog):
     _, run_dir = custom_run
-    d = _copy(run_dir, tmp_path / "run")  # neither a recorded path nor the file beside it
+    d = _with_metadata(run_dir, tmp_path / "run", drop=("scenario_path",))  # neither a recorded path nor the file beside it
     (tmp_path / "elsewhere").mkdir()
     monkeypatch.chdir(tmp_path / "elsewhere")
     with caplog.at_level(logging.WARNING, logger="minmpc.report"):
