@@ -150,6 +150,7 @@ from minmpc.proto.framepack import frame_encoder
 from minmpc.proto.frames import state_to_ned
 from minmpc.proto.link import MavlinkUdp
 from minmpc.proto.manual import InputStatus, decode_manual_control, decode_rc_override, neutral_sticks
+from minmpc.proto.wirecheck import fits
 from minmpc.service.params import ParamSetResult, ParamStatus, ParamTable
 from minmpc.service.signing import REASON_TEXT, LinkSigning
 
@@ -371,6 +372,7 @@ class GroundStationLink:
         self._received: collections.Counter = collections.Counter()
         self._sent: collections.Counter = collections.Counter()
         self._rejected: collections.Counter = collections.Counter()
+        self._handler_failed_types: set[str] = set()  # message types whose handler raised (logged once each)
         self._rejected_inputs = 0
         self._warned: dict[str, tuple[float, int]] = {}
         self._statustext_id = 0
@@ -528,7 +530,27 @@ class GroundStationLink:
             self._reject("unsigned", f"rejected {mtype} from {msg.get_srcSystem()}/{msg.get_srcComponent()}: "
                                      f"{REASON_TEXT['unsigned']}")
             return
-        handler(self, msg, events)
+        try:
+            handler(self, msg, events)
+        except Exception as exc:  # the barrier: no frame a peer can send may end the service
+            self._on_handler_error(msg, mtype, exc)
+
+    def _on_handler_error(self, msg, mtype: str, exc: Exception) -> None:
+        """A handler raised: counted (``rejected.handler_error``), logged with its traceback the first
+        time for each message type (then rate-limited), a command NACKed (MAV_RESULT_FAILED); the loop
+        flies on.  Range checks (:mod:`minmpc.proto.wirecheck`) should make this unreachable."""
+        first = mtype not in self._handler_failed_types
+        self._handler_failed_types.add(mtype)
+        if first:
+            log.error("%s handler raised on a frame from %d/%d; frame ignored, service continues",
+                      mtype, msg.get_srcSystem(), msg.get_srcComponent(), exc_info=exc)
+        self._reject("handler_error", f"{mtype} from {msg.get_srcSystem()}/{msg.get_srcComponent()} raised "
+                                      f"{type(exc).__name__}: {exc}; ignored")
+        if mtype in ("COMMAND_LONG", "COMMAND_INT"):
+            try:
+                self._ack(msg, msg.command, mavlink.MAV_RESULT_FAILED)
+            except Exception:  # the NACK itself cannot be sent: counted, nothing else to do
+                self._rejected["nack_failed"] += 1
 
     def _on_manual_control(self, msg, events: list[GcsEvent]) -> None:
         if not self._target_ok(msg, "target", None, exact=True):
@@ -602,14 +624,18 @@ class GroundStationLink:
             result = R.MAV_RESULT_ACCEPTED  # no flight modes: accepted so that MAVSDK's manual control starts
         elif cmd == R.MAV_CMD_SET_MESSAGE_INTERVAL:
             mid = self._msg_id(p[0])
-            ok = mid is not None and self.set_message_interval(mid, p[1])
+            # an interval GET_MESSAGE_INTERVAL could not report back (int32 µs) is refused here, not later
+            ok = (mid is not None and fits("MESSAGE_INTERVAL", "interval_us", p[1])
+                  and self.set_message_interval(mid, p[1]))
             result = R.MAV_RESULT_ACCEPTED if ok else R.MAV_RESULT_DENIED
         elif cmd == R.MAV_CMD_GET_MESSAGE_INTERVAL:
             mid = self._msg_id(p[0])
-            if mid is None:
+            us = self.message_interval_us(mid) if mid is not None else 0
+            # MESSAGE_INTERVAL carries a 16-bit id and int32 µs: an id of 2^16..2^24 has no answer
+            if mid is None or not fits("MESSAGE_INTERVAL", "message_id", mid) \
+                    or not fits("MESSAGE_INTERVAL", "interval_us", us):
                 result = R.MAV_RESULT_DENIED
             else:
-                us = self.message_interval_us(mid)
                 result = R.MAV_RESULT_ACCEPTED
                 after = lambda: self._send(self.link.mav.message_interval_encode(mid, us))  # noqa: E731
         else:

@@ -529,6 +529,48 @@ def test_set_message_interval(rig):
     assert rig.gcs.message_interval_us(mavlink.MAVLINK_MSG_ID_MINMPC_BLEND) == -1
 
 
+@pytest.mark.parametrize("param1", [65536.0, 1e6, 16777215.0])
+def test_get_message_interval_for_an_id_message_interval_cannot_carry_is_denied(rig, param1):
+    """MESSAGE_INTERVAL.message_id is uint16: a 24-bit id (valid for REQUEST_MESSAGE) has no answer.
+    Until the wire check it was ACCEPTED, then packing the reply raised struct.error and ended the service."""
+    rig.command(mavlink.MAV_CMD_GET_MESSAGE_INTERVAL, param1)
+    (ack,) = rig.drain()
+    assert ack.get_type() == "COMMAND_ACK" and ack.result == mavlink.MAV_RESULT_DENIED
+    assert rig.gcs.counters()["rejected"].get("handler_error", 0) == 0  # refused by the check, not the barrier
+    rig.command(mavlink.MAV_CMD_GET_MESSAGE_INTERVAL, float(mavlink.MAVLINK_MSG_ID_ATTITUDE))
+    assert _types(rig.take(2)) == ["COMMAND_ACK", "MESSAGE_INTERVAL"]  # the link still answers
+
+
+@pytest.mark.parametrize("interval_us", [2.2e9, 1e38, math.inf, -2.0])
+def test_set_message_interval_that_get_could_not_report_is_denied(rig, interval_us):
+    """MESSAGE_INTERVAL.interval_us is int32: SET(30, >= 2^31 µs) was accepted and a later GET overflowed."""
+    mid = float(mavlink.MAVLINK_MSG_ID_ATTITUDE)
+    rig.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mid, interval_us)
+    assert rig.take(1)[0].result == mavlink.MAV_RESULT_DENIED
+    rig.command(mavlink.MAV_CMD_GET_MESSAGE_INTERVAL, mid)
+    ack, mi = rig.take(2)
+    assert ack.result == mavlink.MAV_RESULT_ACCEPTED and mi.interval_us == 15000  # unchanged: the default
+
+
+def test_a_handler_that_raises_is_counted_nacked_and_the_link_flies_on(rig, monkeypatch, caplog):
+    """The barrier behind the range checks: whatever a handler raises, poll() returns, the command is
+    NACKed (FAILED), the error is counted and its traceback logged once per message type."""
+    def broken(self, mid, p2):
+        raise struct.error("'H' format requires 0 <= number <= 65535")
+
+    monkeypatch.setattr(GroundStationLink, "_request_message", broken)
+    with caplog.at_level(logging.WARNING, logger="minmpc.service.gcs"):
+        for _ in range(3):
+            assert rig.command(mavlink.MAV_CMD_REQUEST_MESSAGE, 0.0) == []
+            (ack,) = rig.take(1)
+            assert ack.get_type() == "COMMAND_ACK" and ack.result == mavlink.MAV_RESULT_FAILED
+    assert rig.gcs.counters()["rejected"]["handler_error"] == 3
+    tracebacks = [r for r in caplog.records if r.exc_info is not None]
+    assert len(tracebacks) == 1 and "COMMAND_LONG handler raised" in tracebacks[0].getMessage()
+    rig.command(mavlink.MAV_CMD_GET_MESSAGE_INTERVAL, float(mavlink.MAVLINK_MSG_ID_ATTITUDE))
+    assert _types(rig.take(2)) == ["COMMAND_ACK", "MESSAGE_INTERVAL"]
+
+
 def test_statustext_chunks(rig):
     rig.gcs.statustext(mavlink.MAV_SEVERITY_INFO, "short")
     (m,) = rig.take(1)
