@@ -76,6 +76,13 @@ def _is_real(x: object) -> bool:
     return isinstance(x, numbers.Real) and not isinstance(x, bool)
 
 
+LAMBDA_AT_EDGE_MAX = 0.5
+"""The most the PH index may leave the pilot at the tube's edge (d_max = r): there the automatic
+controller must weigh at least as much as the pilot, or the blending no longer protects the working
+condition.  Table II gives λ = 0.148 there; a legal-looking μ2 = 1e38 gave 1.0 (the assistance off,
+6.3 % of steps outside B), which :class:`BlenderSettings` now refuses."""
+
+
 @dataclass(frozen=True)
 class BlenderSettings:
     """Parameters of the PH blender (Table II defaults).
@@ -181,6 +188,20 @@ class BlenderSettings:
         # Normalize numpy integers so that equality/hash/repr stay plain Python.
         object.__setattr__(self, "virtual_horizon", int(self.virtual_horizon))
         object.__setattr__(self, "lambda_initial_hold_steps", int(self.lambda_initial_hold_steps))
+        edge = self.lambda_at_edge
+        if not edge <= LAMBDA_AT_EDGE_MAX:
+            raise ValueError(
+                f"BlenderSettings (radius_m, mu1, mu2, theta2, zeta, lambda_floor) give lambda = {edge:.3g} at "
+                f"the tube's edge (d_max = r), must be <= {LAMBDA_AT_EDGE_MAX:g}: there the automatic controller "
+                f"must weigh at least as much as the pilot (Table II: 0.148)")
+
+    @property
+    def lambda_at_edge(self) -> float:
+        """λ the blender (eqs 7-8 and the clamp) gives a prediction that reaches the tube's edge, d_max = r."""
+        r = self.radius_m
+        with np.errstate(over="ignore"):  # μ2 r ≫ r: e^a overflows to inf, d_sat to 0, λ to 1 (refused)
+            d_sat = float(richards_saturation(r, r, self.mu1, self.mu2, self.theta2, self.zeta))
+        return min(max(float(ph_index(d_sat, r)), self.lambda_floor), self.lambda_ceil)
 
     def validate_horizon(self, N: int) -> None:
         """Raise ValueError unless N_b <= N (the paper's requirement N_b ≤ N)."""

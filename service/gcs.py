@@ -710,7 +710,12 @@ class GroundStationLink:
             self.statustext(mavlink.MAV_SEVERITY_ERROR, f"PARAM_SET: unknown parameter {name}")
             return
         value = decode_param_value(msg.param_value, msg.param_type)
-        if value is None:
+        if self.params.spec(name).safety and self._armed and self.signing is None:
+            # ArduPilot and PX4 guard such parameters too: who flies unsigned may read them, not change
+            # the assistance under the pilot's hands; disarm first, or run the service with signing
+            res = ParamSetResult(ParamStatus.LOCKED, name, self.params.get(name),
+                                 f"{name} is a safety parameter: disarm, or sign the link, to change it in flight")
+        elif value is None:
             res = ParamSetResult(ParamStatus.OUT_OF_RANGE, name, self.params.get(name),
                                  f"{name}: param_type {msg.param_type} not supported (use REAL32 or INT32)")
         else:

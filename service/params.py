@@ -15,11 +15,13 @@ MI_NB             int       —        0 .. 50, ≤ N    N_b, virtual horizon of
                                                      stages 0..N_b (default 10)
 MI_R              real      m        (0, 2]          r, radius of the working-condition ball around the
                                                      reference (eqs 6-8) (default 0.175)
-MI_MU1            real      —        (0, 1)          μ1, upper asymptote of eq 7 as a fraction of r
+MI_MU1            real      —        [0.866, 1)      μ1, upper asymptote of eq 7 as a fraction of r; the
+                                                     least λ is √(1 − μ1²), ≤ 0.5 needs μ1 ≥ 0.866
                                                      (default 0.99)
-MI_MU2            real      —        (0, ∞)          μ2, lag-phase offset of eq 7 as a fraction of r
+MI_MU2            real      —        (0, 1)          μ2, lag-phase offset of eq 7 as a fraction of r:
+                                                     where the blender starts to act, inside the tube
                                                      (default 0.3)
-MI_THETA2         real      1/m      (0, ∞)          θ2, growth rate of eq 7 (default 55)
+MI_THETA2         real      1/m      (0, 1e4]        θ2, growth rate of eq 7 (default 55)
 MI_ZETA           real      —        (0, 1]          ζ, Richards shape parameter of eq 7 (default 1e-13)
 MI_LAMBDA0        real      —        (0, 1)          λ used before a previous solution exists
                                                      (default 0.5)
@@ -46,7 +48,15 @@ Validation (:meth:`ParamTable.set`):
   ``MI_NB`` must not exceed the controller horizon N (``horizon_steps``), and
   the blender parameters must form a valid
   :class:`~minmpc.service.blender.BlenderSettings` (e.g. MI_LAMBDA0 inside the
-  blender's λ clamp [1e-12, 1 − 1e-12]).
+  blender's λ clamp [1e-12, 1 − 1e-12]; λ at the tube's edge ≤ 0.5,
+  :data:`~minmpc.service.blender.LAMBDA_AT_EDGE_MAX`, so that the blending
+  still protects the tube: MI_R = 0.05 with θ2 = 55 gives 0.52 and is refused).
+
+Safety parameters (MI_R, MI_NB, MI_MU1, MI_MU2, MI_THETA2, MI_ZETA,
+MI_NO_BLEND, MI_NOBLEND_LAM: the tube, the blending and its switch-off) can be
+read by anyone, but while the vehicle is armed a ground-station link without
+signing may not change them (LOCKED, answered with the current value and a
+STATUSTEXT); disarm first, or run the service with ``--signing-key-file``.
 
 A rejected set leaves the table unchanged.  Setting a parameter to the value
 it already has is ACCEPTED but does not change :attr:`ParamTable.version`.
@@ -74,7 +84,10 @@ class ParamSpec:
 
     ``min``/``max`` are inclusive unless ``min_exclusive``/``max_exclusive``;
     ``math.inf`` means unbounded.  ``kind`` is ``"real"`` (float32 on the wire,
-    MAV_PARAM_TYPE_REAL32) or ``"int"`` (MAV_PARAM_TYPE_INT32).
+    MAV_PARAM_TYPE_REAL32) or ``"int"`` (MAV_PARAM_TYPE_INT32).  ``safety``: the
+    parameter shapes the assistance (tube, blending, its switch-off); while the
+    vehicle is armed only a signed ground-station link may change it
+    (:class:`minmpc.service.gcs.GroundStationLink`, ParamStatus.LOCKED).
     """
 
     name: str
@@ -86,6 +99,7 @@ class ParamSpec:
     doc: str
     min_exclusive: bool = False
     max_exclusive: bool = False
+    safety: bool = False
 
     def __post_init__(self) -> None:
         if not (isinstance(self.name, str) and 1 <= len(self.name) <= PARAM_NAME_MAX and self.name.isascii()
@@ -118,21 +132,31 @@ class ParamSpec:
 PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("MI_NB", 10, 0, 50, "int", "",
               "N_b, virtual horizon of the PH blender: eq 5 compares the predicted and reference "
-              "positions at stages 0..N_b. Must not exceed the controller horizon N."),
+              "positions at stages 0..N_b. Must not exceed the controller horizon N.", safety=True),
     ParamSpec("MI_R", 0.175, 0.0, 2.0, "real", "m",
-              "r, radius of the working-condition ball around the reference position (eqs 6-8).",
-              min_exclusive=True),
-    ParamSpec("MI_MU1", 0.99, 0.0, 1.0, "real", "",
-              "mu1, upper asymptote of the Richards saturation (eq 7) as a fraction of r.",
-              min_exclusive=True, max_exclusive=True),
-    ParamSpec("MI_MU2", 0.3, 0.0, math.inf, "real", "",
-              "mu2, lag-phase offset of the Richards saturation (eq 7) as a fraction of r.",
-              min_exclusive=True),
-    ParamSpec("MI_THETA2", 55.0, 0.0, math.inf, "real", "1/m",
-              "theta2, growth rate of the Richards saturation (eq 7).", min_exclusive=True),
+              "r, radius of the working-condition ball around the reference position (eqs 6-8). Safety "
+              "parameter: MI_R, MI_NB, MI_MU1, MI_MU2, MI_THETA2, MI_ZETA, MI_NO_BLEND and MI_NOBLEND_LAM "
+              "shape the assistance; while armed only a signed link may change them, and together the "
+              "blender's must leave lambda <= 0.5 at the tube's edge (else INCONSISTENT).",
+              min_exclusive=True, safety=True),
+    ParamSpec("MI_MU1", 0.99, 0.866, 1.0, "real", "",
+              "mu1, upper asymptote of the Richards saturation (eq 7) as a fraction of r. The smallest lambda "
+              "the blender can give is sqrt(1 - mu1^2): below 0.866 it could never hand the controller the "
+              "larger weight. Safety parameter (see MI_R).",
+              min_exclusive=False, max_exclusive=True, safety=True),
+    ParamSpec("MI_MU2", 0.3, 0.0, 1.0, "real", "",
+              "mu2, lag-phase offset of the Richards saturation (eq 7) as a fraction of r: where the blender "
+              "starts to act. It must lie inside the tube (< 1), or the blender never acts (MI_MU2 = 1e38 "
+              "gave lambda 0.9996 and 6.3 % of steps outside the tube). Safety parameter (see MI_R).",
+              min_exclusive=True, max_exclusive=True, safety=True),
+    ParamSpec("MI_THETA2", 55.0, 0.0, 1e4, "real", "1/m",
+              "theta2, growth rate of the Richards saturation (eq 7): how sharply the authority moves "
+              "around mu2 r. Too small and lambda never drops near the edge (the joint check, see MI_R). "
+              "Safety parameter (see MI_R).", min_exclusive=True, safety=True),
     ParamSpec("MI_ZETA", 1e-13, 0.0, 1.0, "real", "",
-              "zeta, shape parameter of the Richards saturation (eq 7): 1 logistic, -> 0 Gompertz.",
-              min_exclusive=True),
+              "zeta, shape parameter of the Richards saturation (eq 7): 1 logistic, -> 0 Gompertz. "
+              "Safety parameter (see MI_R).",
+              min_exclusive=True, safety=True),
     ParamSpec("MI_LAMBDA0", 0.5, 0.0, 1.0, "real", "",
               "PH index lambda used before any previous solution exists (first iterations).",
               min_exclusive=True, max_exclusive=True),
@@ -147,9 +171,9 @@ PARAMS: tuple[ParamSpec, ...] = (
               "Manual-input timeout: pilot input older than this is stale (PX4's parameter name)."),
     ParamSpec("MI_NO_BLEND", 0, 0, 1, "int", "",
               "1 disables blending: lambda is fixed at MI_NOBLEND_LAM (the pilot alone through the "
-              "controller); 0 blends with the PH index."),
+              "controller); 0 blends with the PH index.", safety=True),
     ParamSpec("MI_NOBLEND_LAM", 0.9999, 0.0, 1.0, "real", "",
-              "The fixed lambda used when MI_NO_BLEND = 1.", min_exclusive=True, max_exclusive=True),
+              "The fixed lambda used when MI_NO_BLEND = 1.", min_exclusive=True, max_exclusive=True, safety=True),
     ParamSpec("MI_DEADLINE_MS", 15.0, 0.0, 1000.0, "real", "ms",
               "RTI deadline: a step whose solver time exceeds it counts as an overrun.",
               min_exclusive=True),
@@ -161,6 +185,7 @@ class ParamStatus(enum.Enum):
     UNKNOWN = "unknown"
     OUT_OF_RANGE = "out_of_range"
     INCONSISTENT = "inconsistent"
+    LOCKED = "locked"  # a safety parameter, armed, unsigned link (the ground-station link decides this)
 
 
 @dataclass(frozen=True)

@@ -529,6 +529,29 @@ def test_set_message_interval(rig):
     assert rig.gcs.message_interval_us(mavlink.MAVLINK_MSG_ID_MINMPC_BLEND) == -1
 
 
+def test_safety_parameters_are_locked_in_flight_on_an_unsigned_link(rig):
+    """Armed, no signing: MI_R and MI_NO_BLEND (the tube, the assistance's switch) are answered with the
+    old value and a STATUSTEXT; a non-safety parameter still changes; disarmed, anyone may set them.
+    (Armed over a signed link they change: tests/test_signing.py::test_signed_peer_arms_sets_a_parameter_and_flies.)"""
+    rig.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
+    rig.drain()
+    one = _bytewise_float(1)
+    for name, value, ptype in ((b"MI_R", 0.3, mavlink.MAV_PARAM_TYPE_REAL32),
+                               (b"MI_NO_BLEND", one, mavlink.MAV_PARAM_TYPE_INT32)):
+        assert rig.exchange(lambda m: m.param_set_send(1, 1, name, value, ptype)) == []
+        pv, *st = rig.drain()  # the old value, then the reason in STATUSTEXT chunks of 50 characters
+        assert pv.get_type() == "PARAM_VALUE" and pv.param_id == name.decode()
+        assert {m.get_type() for m in st} == {"STATUSTEXT"} and "safety parameter" in "".join(m.text for m in st)
+    assert rig.params.get("MI_R") == 0.175 and rig.params.get("MI_NO_BLEND") == 0 and rig.params.version == 0
+    assert rig.gcs.counters()["rejected"]["param_locked"] == 2
+    assert rig.exchange(lambda m: m.param_set_send(1, 1, b"MI_MAX_TILT", 20.0, mavlink.MAV_PARAM_TYPE_REAL32)) \
+        == [ParamChangedEvent("MI_MAX_TILT", 20.0)]
+    rig.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0.0)
+    rig.drain()
+    assert rig.exchange(lambda m: m.param_set_send(1, 1, b"MI_R", 0.3, mavlink.MAV_PARAM_TYPE_REAL32)) \
+        == [ParamChangedEvent("MI_R", pytest.approx(0.3))]
+
+
 @pytest.mark.parametrize("param1", [65536.0, 1e6, 16777215.0])
 def test_get_message_interval_for_an_id_message_interval_cannot_carry_is_denied(rig, param1):
     """MESSAGE_INTERVAL.message_id is uint16: a 24-bit id (valid for REQUEST_MESSAGE) has no answer.

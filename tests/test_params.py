@@ -95,7 +95,11 @@ def test_accepted_change_bumps_version():
 @pytest.mark.parametrize("name, value, fragment", [
     ("MI_MU1", 1.5, "< 1"),
     ("MI_MU1", 1.0, "< 1"),
-    ("MI_MU1", 0.0, "> 0"),
+    ("MI_MU1", 0.0, ">= 0.866"),
+    ("MI_MU1", 0.8, ">= 0.866"),  # the least lambda sqrt(1 - mu1^2) would stay above 0.5
+    ("MI_MU2", 1e38, "< 1"),  # legal before: the blender never acted (lambda mean 0.9996)
+    ("MI_MU2", 1.0, "< 1"),
+    ("MI_THETA2", 2e4, "<= 10000"),
     ("MI_R", -1.0, "> 0"),
     ("MI_R", 2.5, "<= 2"),
     ("MI_NB", 60, "<= 50"),
@@ -133,6 +137,23 @@ def test_inconsistent_with_horizon_and_blender():
     # in (0, 1) but below the blender's lambda clamp
     r = t.set("MI_LAMBDA0", 1e-20)
     assert r.status is ParamStatus.INCONSISTENT and t.get("MI_LAMBDA0") == 0.5
+
+
+@pytest.mark.parametrize("name, value, edge, steeper", [
+    ("MI_R", 0.05, "0.518", True),       # a small tube with Table II's slow curve: lambda 0.52 at its edge
+    ("MI_THETA2", 1.0, "0.913", False),  # a curve too flat to drop near the edge
+    ("MI_MU2", 0.9, "0.737", True),      # the blender would start acting too late
+])
+def test_blending_that_no_longer_protects_the_tube_is_inconsistent(name, value, edge, steeper):
+    """Each value is in its own range, but together with the rest the PH index would leave the
+    pilot more than half the weight at the tube's edge (LAMBDA_AT_EDGE_MAX = 0.5; Table II: 0.149)."""
+    t = ParamTable()
+    r = t.set(name, value)
+    assert r.status is ParamStatus.INCONSISTENT, r
+    assert f"lambda = {edge} at the tube's edge" in r.message and "<= 0.5" in r.message
+    assert t.version == 0
+    if steeper:  # a steeper curve makes the same value meaningful again: θ2 = 400 1/m gives λ 0.14-0.15 there
+        assert t.set("MI_THETA2", 400.0).accepted and t.set(name, value).accepted
 
 
 def test_construction_overrides_and_consistency():
