@@ -64,6 +64,11 @@ class QpPath(enum.Enum):
     HPIPM = "hpipm"       # HPIPM through CasADi: the reference, or the fast path off, or a failed IPM
 
 
+ACTIVE_BOUND_TOL = 1e-6
+"""A solution entry this close to its bound (scaled units) counts as active in ``RtiResult.active_bounds``:
+above every solver's tolerance (the interior point's 1e-8, HPIPM's 1e-6 residuals), far below the bounds'
+O(1) ranges."""
+
 QP_SOLVERS = ("ipm", "hpipm")
 """``OcpSettings.qp_solver``: who solves the QPs with an active bound (the fast path hands them over)."""
 
@@ -174,6 +179,7 @@ class RtiResult:
     qp_path: QpPath = QpPath.HPIPM
     qp_s: float = 0.0  # of feedback_s: inside the QP solver calls (Riccati C code, and HPIPM if it ran)
     factor_s: float = 0.0  # of prep_s: the Riccati factorization done in the preparation phase
+    active_bounds: int = 0  # bounds the QP solution meets (within ACTIVE_BOUND_TOL, scaled); 0 on the fast path
 
     @property
     def total_s(self) -> float:
@@ -518,13 +524,22 @@ class RtiOcp:
             qp_iter += qp_iter_h  # (after a failed interior point: both counts)
             qp_s += time.perf_counter() - t_qp
         fb_s = time.perf_counter() - t0
+        n_active = 0
+        if path is not QpPath.RICCATI and status is SolveStatus.OK:
+            v = w_new[NX:]
+            n_active = int(np.count_nonzero((v - lbw[NX:] <= ACTIVE_BOUND_TOL) | (ubw[NX:] - v <= ACTIVE_BOUND_TOL)))
         if status is SolveStatus.OK and prep_s + fb_s > self.deadline_s:
             status = SolveStatus.OVERRUN
         if status is SolveStatus.OK or status is SolveStatus.OVERRUN:
             if lam_new is None:
                 self._lam[:] = 0.0
             else:
+                # the warm start keeps the multipliers of the bounds the solution meets: the interior
+                # point's inactive rows carry λ ~ μ/s > 0, which would read as active to the active-set method
                 self._lam[:] = lam_new
+                nw = self._nw
+                self._lam[:nw][w_new - lbw > ACTIVE_BOUND_TOL] = 0.0
+                self._lam[nw:][ubw - w_new > ACTIVE_BOUND_TOL] = 0.0
         if status is SolveStatus.OK:
             self._w = w_new
             self.counters.consecutive = 0
@@ -551,7 +566,7 @@ class RtiOcp:
         fb_s = time.perf_counter() - t0  # (the deadline above was judged at the QP's end)
         return RtiResult(tau_nm=tau, status=status, qp_iter=qp_iter, prep_s=prep_s, feedback_s=fb_s,
                          x_pred=x_pred, u_pred=u_pred, qp_status_code=code, qp_path=path, qp_s=qp_s,
-                         factor_s=factor_s)
+                         factor_s=factor_s, active_bounds=n_active)
 
     def _solve_ipm(self, q: np.ndarray, r: np.ndarray, qN: np.ndarray, x0: np.ndarray, lbw: np.ndarray,
                    ubw: np.ndarray, held: bool):

@@ -332,7 +332,7 @@ class RiccatiSolver:
         head = (self.N, self._ptr(self.A), self._ptr(self.B), self._ptr(self.c), *(self._ptr(a) for a in arrs),
                 self._ptr(self._ipm_opt))
         s = self._ipm_stats
-        n_as = 0
+        n_as, code = 0, -1
         if prepared and not self._held:
             raise RuntimeError("solve_bounded(prepared=True) without a prepared active set")
         if prepared or (w_free is not None and st.active_set_factorizations > 0):
@@ -351,6 +351,11 @@ class RiccatiSolver:
                                        float(s[4]), "active-set", n_as)
         self._ipm_opt[:] = (st.tol, st.max_iter, 1.0 if st.warm_dual else 0.0, st.mu0, st.s_floor)
         self.lam[:] = self._lam_warm
+        if code == 1:
+            # the active-set method ran out of factorizations: its last iterate (the solution for its last
+            # working set) is a closer primal start than the guess (bounds-stick-steps: 11 instead of 12
+            # iterations median)
+            w_io[:] = self._w_as
         code = self._lib.mpc_ipm(*head, self._ptr(w_io), self._ptr(self.lam), *self._p_ipm_fac)
         return BoundedQpResult(IpmStatus(code), n_as + int(s[0]), float(s[1]), float(s[2]), float(s[3]),
                                float(s[4]), "ipm", n_as)

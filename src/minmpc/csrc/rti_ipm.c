@@ -232,11 +232,8 @@ int mpc_ipm(int N, const double *A, const double *B, const double *c, const doub
             l[k] += alpha * dl[k];
         }
     }
-    /* rows with λ < s are inactive at the solution (their λ → 0 with μ): stored as 0, so that the
-     * active-set method's next warm start reads only the active set */
     memset(lam, 0, 2 * nw * sizeof(double));
-    for (int k = 0; k < m; ++k)
-        if (l[k] > s[k]) lam[(sg[k] > 0 ? 0 : nw) + idx[k]] = l[k];
+    for (int k = 0; k < m; ++k) lam[(sg[k] > 0 ? 0 : nw) + idx[k]] = l[k];
     stats[0] = it;
     stats[1] = res_st;
     stats[2] = res_eq;

@@ -1,0 +1,244 @@
+"""The bounded RTI QP's compiled solvers (csrc/rti_ipm.c: warm-started active set, interior point) against HPIPM.
+
+The QPs are recorded in the test from a closed loop on the shipped ``bounds-stick-steps``
+scenario (full-stick steps and reversals: the rotor-speed and torque bounds bind on about a
+quarter of the steps), flown with HPIPM as the bounded solver at a tight tolerance, so that
+each recorded QP comes with HPIPM's solution.
+
+Tolerances, and why:
+* HPIPM reference at ``qp_tol`` = 1e-7, mode ``speed`` (200 iterations allowed): the tightest
+  residual tolerance at which HPIPM converges on every recorded QP (at 1e-8 ``speed``, and
+  ``speed_abs`` below 1e-8, it stalls at the iteration limit); its solutions are then within
+  ~1.2e-7 of ours in the scaled variables (O(1)), so "within 1e-6" leaves a decade of margin.
+  (At ``speed_abs`` 1e-8 HPIPM stops up to 8e-5 from the optimum: our solutions have a lower
+  cost there and are feasible, which is how the reference was chosen.)
+* the compiled solvers' own tolerance: every KKT residual ≤ 1e-8 (scaled), re-checked here in
+  NumPy from the returned primal and multipliers with an independent implementation of the
+  same definitions; 1e-10 is added for the rounding of the re-computation (entries O(10³)).
+* same active set: a bound is active in a solution when the entry is within 1e-7 of it; an
+  entry active in one solution must be within 1e-6 of its bound in the other (both solvers'
+  errors are ≤ 1.2e-7, and the recorded QPs have inactive gaps down to ~1e-6, so a single
+  threshold would compare rounding).
+* closed loop, our solver vs HPIPM (default 1e-6) over the whole scenario: within 1e-4 m in
+  position and 1e-4 in λ, the issue's criterion for any QP shortcut (measured: 5e-9 m).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from minmpc.inproc import ClosedLoop, RunOptions
+from minmpc.model import QuadrotorModel, QuadrotorParams, StateIndex, hover_state
+from minmpc.ocp import OcpSettings, QpPath, SettingsLocked, SolveStatus
+from minmpc.riccati import IpmSettings, IpmStatus
+from minmpc.service.controller import MiSettings, MixedInitiativeController
+from minmpc.sim.scenario import builtin_scenario, load_scenario
+
+N, NX, NU = 50, 16, 4
+NZ = NX + NU
+TOL = 1e-8
+RECORD_STEPS = 500
+
+
+@pytest.fixture(scope="module")
+def recorded():
+    """(controller whose compiled solver is reused, list of QPs with HPIPM's solutions at 1e-7)."""
+    sc = load_scenario(builtin_scenario("bounds-stick-steps"))
+    ocp_settings = dataclasses.replace(OcpSettings(), deadline_s=math.inf, qp_solver="hpipm", qp_tol=1e-7,
+                                       qp_max_iter=200)
+    loop = ClosedLoop(sc, RunOptions(steps=RECORD_STEPS, deadline_s=math.inf, write_log=False,
+                                     stop_on_collision=False), mi_settings=MiSettings(ocp=ocp_settings))
+    ocp = loop.controller.ocp
+    qps = []
+    inner = ocp._solve_hpipm
+
+    def record(yref, yterm, W, WN, lbw, ubw):
+        out = inner(yref, yterm, W, WN, lbw, ubw)
+        W, WN = np.asarray(W, float), np.asarray(WN, float)
+        qps.append(dict(hess=ocp._cost_hessian(W, WN), grads=ocp._cost_gradients(yref, yterm, W, WN),
+                        lin=(ocp._fast.A.copy(), ocp._fast.B.copy(), ocp._fast.c.copy()),
+                        x0=lbw[ocp._ix[0]].copy(), lbw=lbw.copy(), ubw=ubw.copy(), guess=ocp._w.copy(),
+                        w_free=ocp._w_fast.copy(), status=out[0], w_ref=out[3].copy()))
+        return out
+
+    ocp._solve_hpipm = record
+    loop.run(None)
+    assert all(d["status"] is SolveStatus.OK for d in qps), "HPIPM did not converge at 1e-7 on a recorded QP"
+    solver = MixedInitiativeController(QuadrotorModel(), MiSettings(ocp=OcpSettings(deadline_s=math.inf))).build()
+    return solver, qps
+
+
+def _solve(solver, d, settings: IpmSettings, active_set_first: bool):
+    rs = solver.ocp._fast
+    rs.A[:], rs.B[:], rs.c[:] = d["lin"]
+    rs._linearized = True  # the recorded linearization stands in for linearize()
+    w = d["guess"].copy()
+    res = rs.solve_bounded(*d["hess"], *d["grads"], d["x0"], d["lbw"], d["ubw"], w, settings,
+                           w_free=d["w_free"] if active_set_first else None)
+    return res, w, rs.lam.copy()
+
+
+def _active(w, d, delta):
+    lo = w - d["lbw"] <= delta
+    hi = d["ubw"] - w <= delta
+    lo[:NX] = hi[:NX] = False  # x0 is fixed, not bounded
+    return lo, hi
+
+
+def _kkt_residuals(d, w, lam):
+    """Stationarity, equality, inequality (bound violation), complementarity: max norms, scaled (NumPy)."""
+    Q, S, R, QN = d["hess"]
+    q, r, qN = d["grads"]
+    A, B, c = d["lin"]
+    nw = N * NZ + NX
+    X = np.vstack([w[i * NZ:i * NZ + NX] for i in range(N + 1)])
+    U = np.vstack([w[i * NZ + NX:(i + 1) * NZ] for i in range(N)])
+    g = np.zeros(nw)  # the Lagrangian's gradient without the dynamics' term
+    for i in range(N):
+        g[i * NZ:i * NZ + NX] = Q @ X[i] + S @ U[i] + q[i]
+        g[i * NZ + NX:(i + 1) * NZ] = S.T @ X[i] + R @ U[i] + r[i]
+    g[N * NZ:] = QN @ X[N] + qN
+    g -= lam[:nw] - lam[nw:]
+    # co-states that make the x-rows exact (x0's row belongs to the fixed initial state)
+    pi = np.zeros((N, NX))
+    pi[N - 1] = g[N * NZ:]
+    for i in range(N - 1, 0, -1):
+        pi[i - 1] = g[i * NZ:i * NZ + NX] + A[i].T @ pi[i]
+    stat = max(float(np.max(np.abs(g[i * NZ + NX:(i + 1) * NZ] + B[i].T @ pi[i]))) for i in range(N))
+    eq = max(float(np.max(np.abs(A[i] @ X[i] + B[i] @ U[i] + c[i] - X[i + 1]))) for i in range(N))
+    eq = max(eq, float(np.max(np.abs(X[0] - d["x0"]))))
+    ineq = max(float(np.max(d["lbw"][NX:] - w[NX:])), float(np.max(w[NX:] - d["ubw"][NX:])), 0.0)
+    lo, hi = np.isfinite(d["lbw"]), np.isfinite(d["ubw"])
+    lo[:NX] = hi[:NX] = False
+    comp = max(float(np.max(lam[:nw][lo] * np.abs(w[lo] - d["lbw"][lo]))),
+               float(np.max(lam[nw:][hi] * np.abs(d["ubw"][hi] - w[hi]))))
+    assert not np.any(lam[:nw][~lo]) and not np.any(lam[nw:][~hi])  # no multiplier without a bound
+    dual = -min(float(lam.min()), 0.0)
+    return stat, eq, ineq, comp, dual
+
+
+@pytest.mark.parametrize("method", ["ipm", "active-set-first"])
+def test_bounded_qps_agree_with_hpipm(recorded, method):
+    solver, qps = recorded
+    assert len(qps) >= 50, f"only {len(qps)} bounded QPs in {RECORD_STEPS} steps"
+    settings = IpmSettings(active_set_factorizations=0) if method == "ipm" else IpmSettings()
+    worst_dw, worst_res, by_active_set = 0.0, 0.0, 0
+    for k, d in enumerate(qps):
+        res, w, lam = _solve(solver, d, settings, method != "ipm")
+        assert res.status is IpmStatus.SOLVED, (k, res)
+        by_active_set += res.method == "active-set"
+        worst_res = max(worst_res, res.stationarity, res.equality, res.inequality, res.complementarity)
+        worst_dw = max(worst_dw, float(np.max(np.abs(w - d["w_ref"]))))
+        for ours, ref in zip(_active(w, d, 1e-7), _active(d["w_ref"], d, 1e-6)):
+            assert not np.any(ours & ~ref), f"QP {k}: bound active in ours, inactive in HPIPM's"
+        for ref, ours in zip(_active(d["w_ref"], d, 1e-7), _active(w, d, 1e-6)):
+            assert not np.any(ref & ~ours), f"QP {k}: bound active in HPIPM's, inactive in ours"
+        assert any(a.any() for a in _active(w, d, 1e-7)), f"QP {k}: no bound active"
+    print(f"\n{method}: {len(qps)} QPs, max |w - w_hpipm| = {worst_dw:.2e}, max reported KKT residual "
+          f"{worst_res:.1e}, {by_active_set} solved by the active-set method")
+    assert worst_dw < 1e-6
+    assert worst_res <= TOL
+    if method != "ipm":
+        assert by_active_set >= len(qps) // 3  # cold here (no previous active set): in flight it takes ~80 %
+
+
+@pytest.mark.parametrize("method", ["ipm", "active-set-first"])
+def test_kkt_residuals_rechecked_independently(recorded, method):
+    solver, qps = recorded
+    settings = IpmSettings(active_set_factorizations=0) if method == "ipm" else IpmSettings()
+    worst = np.zeros(5)
+    for d in qps[::3]:
+        res, w, lam = _solve(solver, d, settings, method != "ipm")
+        assert res.status is IpmStatus.SOLVED
+        worst = np.maximum(worst, _kkt_residuals(d, w, lam))
+    print(f"\n{method}: stationarity {worst[0]:.1e}, equality {worst[1]:.1e}, inequality {worst[2]:.1e}, "
+          f"complementarity {worst[3]:.1e}, dual infeasibility {worst[4]:.1e}")
+    assert np.all(worst <= TOL + 1e-10)
+
+
+def test_prepared_active_set_gives_the_cold_solution(recorded):
+    """The preparation phase's factorization for the previous active set is only a warm start."""
+    solver, qps = recorded
+    rs = solver.ocp._fast
+    d = qps[len(qps) // 2]
+    _, w_cold, lam_cold = _solve(solver, d, IpmSettings(), True)
+    nw = N * NZ + NX
+    lam_cold[:nw][w_cold - d["lbw"] > 1e-6] = 0.0  # as RtiOcp keeps them for the warm start
+    lam_cold[nw:][d["ubw"] - w_cold > 1e-6] = 0.0
+    rs.A[:], rs.B[:], rs.c[:] = d["lin"]
+    assert rs.prepare_active_set(*d["hess"], d["lbw"], d["ubw"], lam_cold) > 0
+    w = d["guess"].copy()
+    res = rs.solve_bounded(*d["hess"], *d["grads"], d["x0"], d["lbw"], d["ubw"], w, IpmSettings(),
+                           lam_in=lam_cold, prepared=True)
+    assert res.status is IpmStatus.SOLVED and res.method == "active-set" and res.iterations == 0
+    assert float(np.max(np.abs(w - w_cold))) < 1e-9
+    with pytest.raises(RuntimeError, match="without a prepared active set"):
+        rs.solve_bounded(*d["hess"], *d["grads"], d["x0"], d["lbw"], d["ubw"], w, IpmSettings(), prepared=True)
+
+
+def _bounded_step(c: MixedInitiativeController):
+    """One RTI step with a ±1 mN·m torque box around hover: the box binds at once."""
+    P = QuadrotorParams()
+    xi = hover_state(P, pos_m=np.array([0.19, 0.01, 1.005]))
+    xi[StateIndex.VEL_BODY] = (0.02, 0.1, 0.01)
+    t = np.arange(N + 1) * 0.015
+    eta = np.stack([0.2 * np.cos(0.8 * t), 0.2 * np.sin(0.8 * t), 1.0 + 0.05 * t], axis=1)
+    nu = np.array([0.05, -0.04, *(P.omega_hover_khz * np.array([1.01, 0.99, 1.0, 1.0]))])
+    hover = np.full(NU, P.tau_hover_nm)
+    box = (np.tile(hover - 0.001, (N, 1)), np.tile(hover + 0.001, (N, 1)))
+    c.initialize(xi)
+    c.prepare()
+    return c.feedback(xi, 0.6, eta, nu, tau_box_nm=box)
+
+
+def test_a_failed_bounded_solve_goes_to_hpipm_and_is_counted():
+    ocp = OcpSettings(deadline_s=math.inf, ipm=IpmSettings(max_iter=1, active_set_factorizations=0))
+    c = MixedInitiativeController(QuadrotorModel(), MiSettings(ocp=ocp)).build()
+    r = _bounded_step(c)
+    assert r.status is SolveStatus.OK and r.qp_path is QpPath.HPIPM
+    assert c.ocp.counters.ipm_failures == 1 and c.ocp.counters.ipm_solves == 0
+    ok = MixedInitiativeController(QuadrotorModel(), MiSettings(ocp=OcpSettings(deadline_s=math.inf))).build()
+    r_ok = _bounded_step(ok)
+    assert r_ok.qp_path in (QpPath.ACTIVE_SET, QpPath.IPM) and r_ok.active_bounds > 0
+    assert ok.ocp.counters.ipm_failures == 0
+    np.testing.assert_allclose(r.tau_nm, r_ok.tau_nm, rtol=0, atol=1e-5 * QuadrotorParams().tau_max_nm)
+
+
+def test_settings_are_validated_and_locked():
+    with pytest.raises(ValueError, match="OcpSettings.qp_solver"):
+        OcpSettings(qp_solver="qpoases")
+    with pytest.raises(ValueError, match="OcpSettings.ipm"):
+        OcpSettings(ipm={"tol": 1e-8})
+    for field, bad in (("tol", 0.0), ("max_iter", 0), ("warm_dual", 1), ("mu0", -1.0), ("s_floor", math.nan),
+                       ("active_set_factorizations", -1), ("active_set_rho", 0.0), ("active_set_solves", 0)):
+        with pytest.raises(ValueError, match=f"IpmSettings.{field}"):
+            IpmSettings(**{field: bad})
+    c = MixedInitiativeController(QuadrotorModel(), MiSettings(ocp=OcpSettings(deadline_s=math.inf))).build()
+    with pytest.raises(SettingsLocked):
+        c.ocp.settings = OcpSettings(qp_solver="hpipm")
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        c.ocp.settings.ipm.tol = 1e-6  # type: ignore[misc]
+
+
+@pytest.mark.slow
+def test_closed_loop_with_the_compiled_solver_follows_hpipm():
+    """bounds-stick-steps, 1333 steps, with the compiled bounded solver and with HPIPM: the same flight."""
+    sc = load_scenario(builtin_scenario("bounds-stick-steps"))
+    runs = {}
+    for solver in ("ipm", "hpipm"):
+        mi = MiSettings(ocp=dataclasses.replace(OcpSettings(), deadline_s=math.inf, qp_solver=solver))
+        loop = ClosedLoop(sc, RunOptions(deadline_s=math.inf, write_log=False), mi_settings=mi)
+        runs[solver] = (loop.run(None), loop.controller.ocp.counters)
+    (a, ca), (b, cb) = runs["ipm"], runs["hpipm"]
+    dp = max(float(np.linalg.norm(ra.xi[0:3] - rb.xi[0:3])) for ra, rb in zip(a.records, b.records))
+    dlam = max(abs(ra.lam - rb.lam) for ra, rb in zip(a.records, b.records))
+    print(f"\nbounds-stick-steps: max |dp| = {dp:.2e} m, max |dlam| = {dlam:.2e}; {ca.active_set_solves} steps by "
+          f"the active-set method, {ca.ipm_solves} by the interior point, {cb.fast_path_fallbacks} by HPIPM")
+    assert len(a.records) == len(b.records) == 1333
+    assert dp < 1e-4 and dlam < 1e-4
+    assert ca.active_set_solves + ca.ipm_solves >= 250 and ca.ipm_failures == 0 and ca.solver_failures == 0
+    assert ca.active_set_solves > ca.ipm_solves
