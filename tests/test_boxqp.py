@@ -242,3 +242,21 @@ def test_closed_loop_with_the_compiled_solver_follows_hpipm():
     assert dp < 1e-4 and dlam < 1e-4
     assert ca.active_set_solves + ca.ipm_solves >= 250 and ca.ipm_failures == 0 and ca.solver_failures == 0
     assert ca.active_set_solves > ca.ipm_solves
+
+
+def test_bench_reports_bounded_and_unbounded_steps_apart():
+    """`minmpc bench --scenario bounds-stick-steps --json`'s figures (400 steps: the first manoeuvres)."""
+    from minmpc.bench import format_report, run_bench
+
+    r = run_bench(steps=400, scenario=builtin_scenario("bounds-stick-steps"))
+    b, u = r["bounded"], r["unbounded"]
+    assert b["steps"] + u["steps"] == r["steps"] == 400 and b["steps"] >= 20
+    assert b["with_active_bounds"] > b["steps"] / 2  # "bounds active on most bounded steps"
+    assert set(b["by_path"]) <= {"active-set", "ipm"} and u["by_path"] == {"riccati": u["steps"]}
+    assert 0 < b["rti_ms"]["median"] <= b["rti_ms"]["p99"] <= b["rti_ms"]["max"]
+    assert r["bounded_to_unbounded_median"] == pytest.approx(b["rti_ms"]["median"] / u["rti_ms"]["median"])
+    assert r["hpipm_bounded"]["by_path"] == {"hpipm": r["hpipm_bounded"]["steps"]}
+    assert r["hpipm_to_ours_bounded_median"] > 1 and set(r["targets"]) == {
+        "bounded_median_le_2x_unbounded", "bounded_p99_le_3ms", "no_bounded_step_over_dt"}
+    text = format_report(r)
+    assert "bounded / unbounded median" in text and "not this run" in text

@@ -72,7 +72,10 @@ def test_bench_reports_the_figures(tmp_path):
     # helix-novice never reaches a bound: every step is the Riccati fast path, none needs HPIPM
     assert r["fast_path_share"] == 1.0 and r["hpipm_steps"] == 0 and r["cpu"]
     # the second run (HPIPM every step) iterates; the ratio of the medians is reported
-    assert r["hpipm_every_step"]["qp_iter_mean"] >= 1 and r["speedup_vs_hpipm_median"] > 0
+    assert r["hpipm_only"]["qp_iter_mean"] >= 1 and r["speedup_vs_hpipm_median"] > 0
+    # bounded and unbounded steps apart; acados only as a labelled past measurement
+    assert r["unbounded"]["steps"] == 30 and r["bounded"]["steps"] == 0 and "targets" not in r
+    assert "not this run" in r["acados_past_measurement"]["note"] and "acados_ms" not in r
 
 
 def test_service_bench_probes_a_real_service(tmp_path):
