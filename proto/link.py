@@ -81,6 +81,36 @@ MAX_BATCH_BYTES = 1200
 for the day a link leaves loopback (a MAVLink 2 frame is at most 280 bytes)."""
 
 
+@dataclass(frozen=True)
+class ReceiveBudget:
+    """How much one receive call may read and parse: a flood waits in the kernel's socket buffer (and
+    what does not fit there is dropped by the kernel) instead of stalling the caller's loop.
+
+    * ``max_datagram_bytes``: a longer datagram is counted (``rejected.oversize``) and never parsed
+      (a MAVLink 2 frame is at most 280 bytes; our own batches stay below 1200);
+    * ``max_datagrams``, ``max_bytes``, ``max_frames``: per call, reading stops at the first reached.
+    The defaults are generous (a link to a process of our own); the service's ground-station link uses
+    :data:`GCS_RECEIVE_BUDGET`.
+    """
+
+    max_datagram_bytes: int = 65535
+    max_datagrams: int = 256
+    max_bytes: int = 1 << 24
+    max_frames: int = 1 << 16
+
+    def __post_init__(self) -> None:
+        for name in ("max_datagram_bytes", "max_datagrams", "max_bytes", "max_frames"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"ReceiveBudget.{name} must be an integer >= 1, got {v!r}")
+
+
+GCS_RECEIVE_BUDGET = ReceiveBudget(max_datagram_bytes=2048, max_datagrams=64, max_bytes=16384, max_frames=128)
+"""The ground-station port's budget per control step: 64 datagrams or 16 kB or 128 frames, none larger than
+2 kB — a joystick at 50 Hz sends one 30-byte frame a step, a ground station's burst of requests a few dozen;
+80 datagrams of 64 kB packed with valid frames had stalled the loop for 1.5 s (docs/reliability.md)."""
+
+
 class LinkError(ValueError):
     """A link URL or option is unusable."""
 
@@ -155,8 +185,10 @@ class MavlinkUdp:
     """A MAVLink 2 endpoint.  ``recv`` never blocks longer than its timeout."""
 
     def __init__(self, url: str, *, source_system: int = 1, source_component: int = 1,
-                 allow_remote: bool = False, peer_mode: str = "latest") -> None:
+                 allow_remote: bool = False, peer_mode: str = "latest",
+                 budget: ReceiveBudget = ReceiveBudget()) -> None:
         self.url = LinkUrl.parse(url, allow_remote)
+        self.budget = budget
         if peer_mode not in PEER_MODES:
             raise LinkError(f"peer_mode must be one of {', '.join(PEER_MODES)}, got {peer_mode!r}")
         self.peer_mode = peer_mode
@@ -242,7 +274,11 @@ class MavlinkUdp:
         # (a poll, timeout 0, skips select: the socket is non-blocking and recvfrom says "nothing" itself)
         if timeout_s > 0 and not select.select([self.sock], [], [], timeout_s)[0]:
             return
-        for _ in range(MAX_DATAGRAMS_PER_PUMP):
+        b = self.budget
+        n_bytes = 0
+        for _ in range(min(MAX_DATAGRAMS_PER_PUMP, b.max_datagrams)):
+            if n_bytes >= b.max_bytes or len(self._queue) >= b.max_frames:
+                break  # the rest waits in the socket buffer for the next call
             try:
                 data, addr = self.sock.recvfrom(MAX_DATAGRAM)
             except (BlockingIOError, InterruptedError):
@@ -250,6 +286,10 @@ class MavlinkUdp:
             except ConnectionRefusedError:
                 continue
             self.counters.datagrams += 1
+            if len(data) > b.max_datagram_bytes:
+                self.counters.reject("oversize")  # read to free the buffer, never parsed
+                continue
+            n_bytes += len(data)
             if self.peer is not None and addr != self.peer and self.url.mode == "udpout":
                 self.counters.reject("other_peer")  # not the address we talk to: never parsed
                 continue

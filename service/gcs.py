@@ -148,7 +148,7 @@ from minmpc.pilot import StickInput, StickMapping
 from minmpc.proto import mavlink_minmpc as mavlink
 from minmpc.proto.framepack import frame_encoder
 from minmpc.proto.frames import state_to_ned
-from minmpc.proto.link import MavlinkUdp
+from minmpc.proto.link import GCS_RECEIVE_BUDGET, MavlinkUdp
 from minmpc.proto.manual import InputStatus, decode_manual_control, decode_rc_override, neutral_sticks
 from minmpc.proto.wirecheck import fits
 from minmpc.service.params import ParamSetResult, ParamStatus, ParamTable
@@ -166,6 +166,13 @@ STATUSTEXT_LEN = 50
 INT32_BYTEWISE_LIMIT = 1 << 23
 WARN_INTERVAL_S = 1.0
 HEARTBEAT_INTERVAL_S = 1.0
+POLL_BUDGET_S = 0.002
+"""Wall time one :meth:`GroundStationLink.poll` may spend handling frames (2 ms of the 15 ms step): the
+rest stays queued for the next step.  With :data:`~minmpc.proto.link.GCS_RECEIVE_BUDGET` on what is read
+and parsed, the ground-station port's work per step is bounded in bytes, frames and time."""
+PARAM_LIST_INTERVAL_S = 1.0
+"""At most one full parameter list (13 PARAM_VALUE) per this long: further PARAM_REQUEST_LISTs are
+coalesced into one list sent when the interval has passed (a flood of them cost a list each)."""
 
 # Streams publish() can send, with their default interval: 0 = every call.
 STREAMED: dict[int, tuple[str, float]] = {
@@ -349,7 +356,7 @@ class GroundStationLink:
         # "recent": answer every ground station heard from within PEER_RECENT_S, so that a stray
         # sender of one valid frame cannot take the telemetry away from the real one
         self.link = MavlinkUdp(url, source_system=sysid, source_component=compid, allow_remote=allow_remote,
-                               peer_mode="recent")
+                               peer_mode="recent", budget=GCS_RECEIVE_BUDGET)
         if self.signing is not None:
             self.signing.install(self.link)
         self.params = params
@@ -374,6 +381,8 @@ class GroundStationLink:
         self._rejected: collections.Counter = collections.Counter()
         self._handler_failed_types: set[str] = set()  # message types whose handler raised (logged once each)
         self._rejected_inputs = 0
+        self._param_list_next = -math.inf  # clock time from which the next full list may go out
+        self._param_list_pending = False  # a list was asked for before that: sent by tick() then
         self._warned: dict[str, tuple[float, int]] = {}
         self._statustext_id = 0
         self._param_version = params.version
@@ -494,14 +503,19 @@ class GroundStationLink:
 
     def poll(self, timeout_s: float = 0.0) -> list[GcsEvent]:
         """Handle what has arrived: wait up to ``timeout_s`` for the first message, then take
-        whatever else is pending, at most ``max_messages_per_poll`` messages in all."""
+        whatever else is pending, at most ``max_messages_per_poll`` messages and
+        :data:`POLL_BUDGET_S` of handling in all (what is left waits for the next poll)."""
         events: list[GcsEvent] = []
         msg = self.link.recv(timeout_s)
         n = 0
+        t_end = time.perf_counter() + POLL_BUDGET_S
         while msg is not None:
             self._handle(msg, events)
             n += 1
             if n >= self.max_messages_per_poll:
+                break
+            if time.perf_counter() >= t_end:
+                self._rejected["poll_budget_exhausted"] += 1  # not a rejection: input waits a step
                 break
             msg = self.link.recv(0.0)
         return events
@@ -682,6 +696,16 @@ class GroundStationLink:
     def _on_param_request_list(self, msg, events: list[GcsEvent]) -> None:
         if not self._target_ok(msg):
             return
+        if self.clock() < self._param_list_next:
+            if self._param_list_pending:
+                self._rejected["param_list_coalesced"] += 1  # already owed: this one adds nothing
+            self._param_list_pending = True
+            return
+        self._send_param_list()
+
+    def _send_param_list(self) -> None:
+        self._param_list_pending = False
+        self._param_list_next = self.clock() + PARAM_LIST_INTERVAL_S
         for name in self.params:
             self._send_param(name)
 
@@ -762,6 +786,8 @@ class GroundStationLink:
         PARAM_VALUE for parameters changed outside the link."""
         self._sync_params()
         now = self.clock()
+        if self._param_list_pending and now >= self._param_list_next:
+            self._send_param_list()
         if self._next_heartbeat is not None and now < self._next_heartbeat:
             return False
         self.send_heartbeat()

@@ -552,6 +552,50 @@ def test_safety_parameters_are_locked_in_flight_on_an_unsigned_link(rig):
         == [ParamChangedEvent("MI_R", pytest.approx(0.3))]
 
 
+def test_param_request_list_flood_costs_one_list_per_interval(rig):
+    """20 PARAM_REQUEST_LISTs in one burst: one list now, the rest coalesced into one list sent by tick()
+    once PARAM_LIST_INTERVAL_S has passed on the link's clock; never a list per request."""
+    from minmpc.service.gcs import PARAM_LIST_INTERVAL_S
+
+    for _ in range(20):
+        rig.peer.mav.param_request_list_send(1, 1)
+    time.sleep(0.05)
+    while rig.gcs.poll(0.2):
+        pass
+    first = [m for m in rig.drain() if m.get_type() == "PARAM_VALUE"]
+    assert len(first) == rig.params.count == 13
+    assert rig.gcs.counters()["rejected"]["param_list_coalesced"] == 18  # the 2nd is owed, 3rd-20th add nothing
+    rig.gcs.tick()
+    assert [m for m in rig.drain() if m.get_type() == "PARAM_VALUE"] == []  # not yet
+    rig.clock.t += PARAM_LIST_INTERVAL_S
+    rig.gcs.tick()
+    assert len([m for m in rig.drain() if m.get_type() == "PARAM_VALUE"]) == 13
+    rig.clock.t += PARAM_LIST_INTERVAL_S
+    rig.gcs.tick()
+    assert [m for m in rig.drain() if m.get_type() == "PARAM_VALUE"] == []  # owed once, sent once
+
+
+def test_oversize_datagrams_of_valid_requests_are_dropped_unparsed(rig):
+    """The issue's trigger: 64 kB datagrams packed with valid PARAM_REQUEST_LIST frames (3000 each).
+    Each is read, counted oversize and never parsed: no PARAM_VALUE, no handler work."""
+    frame = rig.peer.mav.param_request_list_encode(1, 1).pack(rig.peer.mav)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        for _ in range(8):
+            sock.sendto(frame * (65000 // len(frame)), ("127.0.0.1", rig.gcs.port))
+        time.sleep(0.05)
+        for _ in range(3):
+            rig.gcs.poll(0.05)
+    finally:
+        sock.close()
+    c = rig.gcs.counters()
+    # the kernel's buffer holds only a few 64 kB datagrams (it drops the rest); each one read was refused
+    n = c["link"]["rejected"]["oversize"]
+    assert n >= 1 and n == c["link"]["datagrams"] - 1  # all but the rig's opening HEARTBEAT
+    assert c["received"].get("PARAM_REQUEST_LIST", 0) == 0
+    assert [m for m in rig.drain() if m.get_type() == "PARAM_VALUE"] == []
+
+
 @pytest.mark.parametrize("param1", [65536.0, 1e6, 16777215.0])
 def test_get_message_interval_for_an_id_message_interval_cannot_carry_is_denied(rig, param1):
     """MESSAGE_INTERVAL.message_id is uint16: a 24-bit id (valid for REQUEST_MESSAGE) has no answer.

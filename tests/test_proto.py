@@ -26,7 +26,8 @@ import pytest
 
 from minmpc.proto import mavlink_minmpc as mavlink
 from minmpc.proto import regen
-from minmpc.proto.link import MAX_BATCH_BYTES, LinkCounters, LinkError, LinkTimeout, LinkUrl, MavlinkUdp
+from minmpc.proto.link import (MAX_BATCH_BYTES, LinkCounters, LinkError, LinkTimeout, LinkUrl, MavlinkUdp,
+                               ReceiveBudget)
 
 XML_DIR = regen.XML.parent
 
@@ -409,6 +410,59 @@ def test_two_frames_in_one_datagram(pair, raw):
     assert srv.recv(WAIT_S).get_type() == "HEARTBEAT"
     assert srv.recv(WAIT_S).get_type() == "TIMESYNC"
     assert srv.counters.datagrams == 1 and srv.counters.frames_ok == 2
+
+
+def _wait_readable(link: MavlinkUdp) -> None:
+    import select
+
+    assert select.select([link.sock], [], [], WAIT_S)[0], "nothing arrived"
+
+
+def test_oversize_datagram_is_counted_and_never_parsed(raw):
+    """A 64 kB datagram packed with valid frames (3000 HEARTBEATs) costs one recvfrom, not 3000 parses."""
+    srv = MavlinkUdp("udpin:127.0.0.1:0", budget=ReceiveBudget(max_datagram_bytes=2048))
+    try:
+        hb = _heartbeat(srv).pack(srv.mav)
+        raw.sendto(hb * (65000 // len(hb)), ("127.0.0.1", srv.local_port))
+        raw.sendto(hb * (2048 // len(hb)), ("127.0.0.1", srv.local_port))  # at the limit: parsed
+        _wait_readable(srv)
+        time.sleep(0.05)  # both datagrams in the socket buffer (loopback delivers in microseconds)
+        n = 0
+        while srv.recv(0.0) is not None:
+            n += 1
+        assert n == 2048 // len(hb) and srv.counters.rejected["oversize"] == 1
+        assert srv.counters.datagrams == 2 and srv.counters.frames_ok == n
+    finally:
+        srv.close()
+
+
+@pytest.mark.parametrize("budget, per_call", [
+    (ReceiveBudget(max_datagrams=8), 8),
+    (ReceiveBudget(max_frames=5), 5),  # checked before each datagram: one frame each here
+    (ReceiveBudget(max_bytes=3 * 21), 3),  # a HEARTBEAT frame is 21 bytes
+])
+def test_receive_budget_bounds_one_call_and_the_rest_waits(raw, budget, per_call):
+    srv = MavlinkUdp("udpin:127.0.0.1:0", budget=budget)
+    try:
+        hb = _heartbeat(srv).pack(srv.mav)
+        assert len(hb) == 21
+        for _ in range(20):
+            raw.sendto(hb, ("127.0.0.1", srv.local_port))
+        _wait_readable(srv)
+        time.sleep(0.05)
+        assert srv.recv(0.0) is not None
+        assert srv.counters.datagrams == per_call  # one call read only its budget
+        got = 1
+        while srv.recv(0.0) is not None:
+            got += 1
+        assert got == 20  # nothing lost: the rest was read by the following calls
+    finally:
+        srv.close()
+
+
+def test_receive_budget_validates_its_fields():
+    with pytest.raises(ValueError, match="ReceiveBudget.max_frames must be an integer >= 1, got 0"):
+        ReceiveBudget(max_frames=0)
 
 
 def test_recv_timeout_returns_none_within_bound(pair):
