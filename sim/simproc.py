@@ -34,7 +34,8 @@ Received:
   is still used); ``time_usec`` = sim time (µs) of the state the command was
   computed from.  **Disarmed** (bit 128 clear): the controls are ignored and
   zero torque is applied, so the rotors spin down (``Ω̇ = -k(C_D Ω² + d Ω)``)
-  and the vehicle falls.  **Armed** with any of ``controls[0..3]`` non-finite
+  and the vehicle falls (in real time only once the clock runs: before the
+  first armed command the vehicle rests, see "Clock modes").  **Armed** with any of ``controls[0..3]`` non-finite
   or ``|c| > 1``: the command is rejected (counted by reason in
   :class:`SimCounters`) and the previously applied torque is kept.
 * anything else (HEARTBEAT, ...) only serves to learn the peer.
@@ -81,13 +82,25 @@ Clock modes
   and publishes state k+1.  Without a matching command for ``resend_s``
   (0.25 s) it re-publishes state k (UDP loss; counted in ``resends``); after
   ``lockstep_timeout_s`` (30 s) without a matching command it exits with code 4.
-* **real time** (``--realtime``): sim time follows the wall clock from the
-  moment the peer is known; every period the last valid command is held
-  (zero-order hold) and the state is published (``time_usec`` of commands is
-  not checked).  Before the first command the torque is τ_hov (state
-  WAITING).  If no valid command arrived for ``command_timeout_s`` (0.5 s;
-  PX4's COM_RC_LOSS_T is of this order; counted from the clock start if no
-  command ever came) the simulator enters **FAILSAFE**: it applies the hover
+* **real time** (``--realtime``): **at rest until armed.**  Once the peer is
+  known the simulator publishes state 0 (the start state: hovering at
+  ``start_pos_m``, zero velocity, rotors at hover speed, τ_hov reported,
+  state WAITING) every period, with ``time_usec`` = 0, and integrates
+  nothing: its clock is held, like PX4's SITL vehicle resting on the ground
+  until it is armed.  Disarmed commands meanwhile are counted
+  (``commands_disarmed``) and change nothing; a rejected armed one neither.
+  The first valid **armed** command starts the clock: that instant is
+  t = 0, the command (computed from state 0) is applied over the first
+  period, and from then on sim time follows the wall clock; every period the
+  last valid command is held (zero-order hold) and the state is published
+  (``time_usec`` of commands is not checked).  Why held and not a running
+  clock with the vehicle frozen: the scenario's reference and duration are
+  in sim time from t = 0, so a flight armed a minute after the simulator
+  started still begins where the reference begins (no leap to a reference
+  far ahead of the resting vehicle, no run that ends before arming), as
+  in lockstep.  If no valid command arrived for ``command_timeout_s`` (0.5 s;
+  PX4's COM_RC_LOSS_T is of this order; counted from the clock start, so
+  never while at rest) the simulator enters **FAILSAFE**: it applies the hover
   torque τ_hov to every rotor, so each rotor speed converges to Ω_hov (time
   constant 1 / (k (2 C_D Ω_hov + d)) ≈ 0.57 s for the default parameters) and
   the total thrust to m·g along the *body* z axis.  Nothing stabilizes the
@@ -96,7 +109,8 @@ Clock modes
   and a tilted vehicle accelerates sideways and loses height because only
   ``m g cos φ cos θ`` of the thrust is vertical.  In short: rotor speeds held
   at hover, the vehicle coasts and falls if tilted; it is not a landing.  The
-  next valid command ends FAILSAFE (state RUNNING).
+  next valid command ends FAILSAFE (state RUNNING).  A disarmed command
+  after the clock started is zero torque as in lockstep: the vehicle falls.
   A process that falls behind the wall clock catches up by integrating the
   missed periods back to back (counted in ``late_ticks``).
 
@@ -198,7 +212,8 @@ class SimSettings:
     * ``steps``: number of periods, overrides ``duration_s`` (None: round(duration / period));
     * ``resend_s``: lockstep: re-publish the state after this long without its command;
     * ``lockstep_timeout_s``: lockstep: give up (exit 4) after this long without its command;
-    * ``command_timeout_s``: real time: FAILSAFE after this long without a valid command;
+    * ``command_timeout_s``: real time: FAILSAFE after this long without a valid command, counted from
+      the first armed command (until then the clock is held and the vehicle rests at its start);
     * ``start_timeout_s``: both modes: give up (exit 4) if no peer frame arrives in this time;
     * ``heartbeat_period_s``: HEARTBEAT (+ SIM_STATUS) period once a peer is known.
     """
@@ -260,7 +275,9 @@ class SimCounters:
 
     ``rejected`` counts by reason: ``stale`` (lockstep: time_usec is not the
     current sim time; ignored), ``non_finite`` and ``out_of_range`` (armed
-    controls[0..3] NaN/inf or |c| > 1; previous torque kept).
+    controls[0..3] NaN/inf or |c| > 1; previous torque kept).  ``rest_states``: real time, state 0
+    re-published while at rest (clock held until the first armed command); ``commands_disarmed``
+    includes the disarmed commands ignored at rest.
     """
 
     steps: int = 0
@@ -274,6 +291,7 @@ class SimCounters:
     heartbeats_sent: int = 0
     failsafe_entries: int = 0
     late_ticks: int = 0
+    rest_states: int = 0
 
     def as_dict(self) -> dict[str, object]:
         d = dataclasses.asdict(self)
@@ -620,13 +638,20 @@ class Simulator:
         done = self._finish_if_done()
         if done is not None:
             return done
+        # The clock is held (the vehicle rests at its start, state 0 re-published every period) until
+        # the first armed command: a service that is not yet armed, or not yet started, must find the
+        # vehicle where the scenario starts it, at t = 0 with the reference, not falling in FAILSAFE.
+        resting = True
+        rest_since = t0
+        next_rest_pub = t0 + s.period_s
         held = self.tau_hover_nm.copy()  # the last valid command (ZOH)
         last_cmd = t0
         failsafe = False
         pending = [first] if first is not None else []
         while True:
-            tick = t0 + (self.step + 1) * s.period_s
             while True:
+                # (recomputed each pass: the first armed command starts the clock inside this loop)
+                tick = next_rest_pub if resting else t0 + (self.step + 1) * s.period_s
                 if self._stop.is_set():
                     return SimOutcome.INTERRUPTED
                 now = time.monotonic()
@@ -642,11 +667,30 @@ class Simulator:
                 if msg.get_type() != "HIL_ACTUATOR_CONTROLS":
                     self._handle_other(msg)
                     continue
+                if resting and not int(msg.mode) & ARMED:
+                    # disarmed on the ground: the rotors stay off and the vehicle rests (not applied)
+                    self.counters.commands_disarmed += 1
+                    continue
                 decision = self.accept_command(msg, None)
-                if decision.tau_nm is not None:
-                    held = decision.tau_nm
-                    last_cmd = time.monotonic()
-                    self._had_command = True
+                if decision.tau_nm is None:
+                    continue  # rejected (counted): the previous torque, or the rest, is kept
+                if resting:
+                    resting = False
+                    t0 = time.monotonic()  # sim time 0 is now: this command was computed from state 0
+                    log.info("real time: first armed command after %.3f s at rest (%d disarmed commands "
+                             "ignored meanwhile): the clock starts, t = 0 is now", t0 - rest_since,
+                             self.counters.commands_disarmed)
+                held = decision.tau_nm
+                last_cmd = time.monotonic()
+                self._had_command = True
+            if resting:
+                # Nothing is integrated: the state stays the start state, its time stays 0.
+                next_rest_pub += s.period_s
+                if next_rest_pub <= now:  # fell behind: no burst of identical states
+                    next_rest_pub = now + s.period_s
+                self.counters.rest_states += 1
+                self._publish()
+                continue
             if now - tick > s.period_s:
                 self.counters.late_ticks += 1
             if now - last_cmd > s.command_timeout_s:
@@ -662,12 +706,8 @@ class Simulator:
                 if failsafe:
                     failsafe = False
                     log.info("real time: commands resumed at t=%.3f s, leaving FAILSAFE", self.time_usec * 1e-6)
-                if self._had_command:
-                    self.sim_state = mavlink.MINMPC_SIM_STATE_RUNNING
-                    tau = held
-                else:
-                    self.sim_state = mavlink.MINMPC_SIM_STATE_WAITING
-                    tau = self.tau_hover_nm
+                self.sim_state = mavlink.MINMPC_SIM_STATE_RUNNING
+                tau = held
             self.step_once(tau)
             done = self._finish_if_done()
             if done is not None:
@@ -691,7 +731,8 @@ def build_parser(prog: str = "minmpc sim") -> argparse.ArgumentParser:
                     "MINMPC_SIM_STATUS after every step, MINMPC_COLLISION on a collision, HEARTBEAT at 1 Hz.",
         epilog=f"Exit codes: {EXIT_OK} finished or stopped by SIGINT/SIGTERM, {EXIT_BAD_INPUT} bad input "
                f"(scenario, option, link), {EXIT_COLLIDED} collision, {EXIT_TIMEOUT} timeout (no peer, or no "
-               "lockstep command).  Real-time FAILSAFE holds hover torque on every rotor: rotor speeds converge "
+               "lockstep command).  Real time: at rest (clock held at t = 0) until the first armed "
+               "command; FAILSAFE (no valid command for --command-timeout-s after that) holds hover torque on every rotor: rotor speeds converge "
                "to hover, the attitude is not stabilized, the vehicle coasts and falls if tilted.")
     parser.add_argument("scenario", help="scenario TOML file or built-in name (see `minmpc scenario list`)")
     parser.add_argument("--link", required=True, metavar="udpin:127.0.0.1:PORT",
@@ -700,7 +741,10 @@ def build_parser(prog: str = "minmpc sim") -> argparse.ArgumentParser:
     mode.add_argument("--lockstep", dest="lockstep", action="store_true", default=True,
                       help="the simulator owns sim time: one step per matching command (default)")
     mode.add_argument("--realtime", dest="lockstep", action="store_false",
-                      help="integrate at wall-clock rate with a zero-order hold of the last command")
+                      help="integrate at wall-clock rate with a zero-order hold of the last command; until "
+                           "the first armed command the clock is held at t = 0 and the vehicle rests at its "
+                           "start (state 0, zero velocity, re-published every period; disarmed commands "
+                           "ignored), like PX4's SITL vehicle on the ground until armed")
     parser.add_argument("--period-s", type=float, default=d.period_s,
                         help=f"controller period Δt, s; a whole number of µs (default {d.period_s:g})")
     parser.add_argument("--plant-dt-s", type=float, default=d.plant_dt_s,
@@ -716,8 +760,8 @@ def build_parser(prog: str = "minmpc sim") -> argparse.ArgumentParser:
                         help=f"lockstep: exit {EXIT_TIMEOUT} after this long without the awaited command, s "
                              f"(default {d.lockstep_timeout_s:g})")
     parser.add_argument("--command-timeout-s", type=float, default=d.command_timeout_s,
-                        help=f"real time: FAILSAFE after this long without a valid command, s "
-                             f"(default {d.command_timeout_s:g})")
+                        help=f"real time: FAILSAFE after this long without a valid command, s, counted from "
+                             f"the first armed command (default {d.command_timeout_s:g})")
     parser.add_argument("--start-timeout-s", type=float, default=d.start_timeout_s,
                         help=f"exit {EXIT_TIMEOUT} if no frame from a peer arrives within this time, s "
                              f"(default {d.start_timeout_s:g})")

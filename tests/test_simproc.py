@@ -371,10 +371,13 @@ def test_realtime_failsafe_and_recovery(run_sim):
     def follow(until_s: float, send: bool) -> None:
         while time.monotonic() - wall0 < until_s:
             o, _, s = peer.recv_state()
+            if o.time_usec == 0:
+                continue  # state 0 re-published at rest before our first command arrived
             log.append((time.monotonic() - wall0, o.time_usec, s.state))
             if send:
                 peer.command(o.time_usec, [c] * 4, lockstep=False)
 
+    peer.command(0, [c] * 4, lockstep=False)  # the first armed command starts the clock
     follow(0.35, send=True)
     last_cmd_t = log[-1][1]
     follow(0.75, send=False)
@@ -401,6 +404,48 @@ def test_realtime_failsafe_and_recovery(run_sim):
     assert fin.step == 100 and st.join() is SimOutcome.FINISHED
     print(f"\nreal time: failsafe reported {1e3 * delay_s:.0f} ms after the last command "
           f"(timeout 200 ms), sim/wall rate {rate:.3f}, late ticks {st.sim.counters.late_ticks}")
+
+
+def test_realtime_rests_until_the_first_armed_command(run_sim, scenario):
+    """Real time, no service for 3x the failsafe timeout: the clock is held at t = 0 and the vehicle rests
+    at its start (no FAILSAFE, no fall), disarmed commands change nothing; the first armed command starts
+    the clock from exactly that state."""
+    st, peer = run_sim(lockstep=False, command_timeout_s=0.2, steps=200)
+    peer.heartbeat()
+    start = hover_state(QuadrotorModel().params, np.asarray(scenario.start_pos_m, float))
+    want = ned_values(state_to_ned(start))
+    wall0 = time.monotonic()
+    rest = []
+    while time.monotonic() - wall0 < 0.6:  # 3 x --command-timeout-s without a command
+        odo, rot, status = peer.recv_state()
+        rest.append((odo, rot, status))
+        if len(rest) % 5 == 0:
+            peer.command(odo.time_usec, [0.3] * 4, armed=False, lockstep=False)  # disarmed: ignored at rest
+    assert len(rest) > 0.6 / 0.015 * 0.5, len(rest)  # re-published about every period
+    for odo, rot, status in rest:
+        assert odo.time_usec == 0 and status.step == 0 and status.state == S.MINMPC_SIM_STATE_WAITING
+        np.testing.assert_allclose(wire_values(odo), want, rtol=STATE_TOL, atol=STATE_TOL)
+        np.testing.assert_allclose(rot.omega_khz, start[StateIndex.OMEGA], rtol=STATE_TOL)
+    assert st.sim.counters.failsafe_entries == 0 and st.sim.counters.steps == 0
+    assert st.sim.counters.commands_disarmed >= 1 and st.sim.counters.commands_applied == 0
+    np.testing.assert_array_equal(st.sim.state, start)  # nothing integrated: exactly the start state
+    # the first armed command (computed from state 0) starts the clock: state 1 is one period later
+    c = hover_c()
+    peer.command(0, [c] * 4, lockstep=False)
+    t_cmd = time.monotonic()
+    odo, _, status = peer.recv_state()
+    while odo.time_usec == 0:  # (rest states already on their way)
+        odo, _, status = peer.recv_state()
+    assert odo.time_usec == PERIOD_US and status.state == S.MINMPC_SIM_STATE_RUNNING
+    assert time.monotonic() - t_cmd < 0.2
+    times = [odo.time_usec]
+    for _ in range(10):
+        peer.command(times[-1], [c] * 4, lockstep=False)
+        times.append(peer.recv_state()[0].time_usec)
+    assert np.all(np.diff(times) == PERIOD_US)
+    print(f"\nat rest {len(rest)} states in 0.6 s, all t = 0 and the start state; clock started by the first "
+          f"armed command ({st.sim.counters.rest_states} rest states, {st.sim.counters.commands_disarmed} "
+          f"disarmed commands ignored)")
 
 
 # ----------------------------------------------------------------------------- 3./4. the real process
