@@ -21,3 +21,13 @@ def _jit_cache(tmp_path_factory):
         os.environ.pop("MINMPC_CACHE_DIR", None)
     else:
         os.environ["MINMPC_CACHE_DIR"] = old
+
+
+@pytest.fixture(params=["idle", "one-core-hog"])
+def machine(request):
+    """The machine a real-time test runs on (tests/helpers/load.py): as it is, or every process of the
+    test pinned to one core beside a CPU hog that this fixture starts and always stops."""
+    from helpers.load import IDLE, on_machine, pinned_machine
+
+    with on_machine(IDLE if request.param == "idle" else pinned_machine()) as m:
+        yield m

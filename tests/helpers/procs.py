@@ -9,14 +9,16 @@ import sys
 import threading
 import time
 
+from helpers.load import IDLE, Machine
 from minmpc.proto import mavlink_minmpc as mav
 from minmpc.proto.link import MavlinkUdp
 
 
-def start_minmpc(args: list[str], log_path):
+def start_minmpc(args: list[str], log_path, machine: Machine = IDLE):
+    """``python -m minmpc ARGS`` with stdout + stderr to ``log_path``, on ``machine`` (tests/helpers/load.py)."""
     f = log_path.open("w")
-    return subprocess.Popen([sys.executable, "-m", "minmpc", *args], stdout=f, stderr=subprocess.STDOUT,
-                            stdin=subprocess.DEVNULL)
+    return machine.popen([sys.executable, "-m", "minmpc", *args], stdout=f, stderr=subprocess.STDOUT,
+                         stdin=subprocess.DEVNULL)
 
 
 class GroundStation(threading.Thread):
