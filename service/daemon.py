@@ -30,6 +30,13 @@ Links lost and recovered (:mod:`minmpc.service.linkloss`, docs/sitl.md "Link los
   input lost, automatic control`` once.  When input returns (STATUSTEXT INFO)
   the sticks are used at once and λ comes back through a first-order filter
   (τ = 2 s, at most +0.0075 per step) up to the blender's λ;
+* **arming with live sticks** (a ground station's arm command while its joystick
+  streams) and any controller start mid-flight (a restarted service, the
+  simulator link back) hand λ to the pilot through the same filter, from the
+  blender's λ_initial (0.5) once its initial hold is over; only the scenario's
+  own start (``--arm``, first state at t = 0) keeps the paper's protocol
+  (λ_initial held, then the PH index), so that lockstep runs stay equal to
+  in-process ones;
 * **simulator link** (real time only): a state arriving more than
   ``--sim-stale-s`` (0.1 s) later than the simulator's clock says is stale and
   dropped — nothing is computed or sent from it; no fresh state for that long
@@ -236,6 +243,7 @@ class ControlService:
         self._deferred: tuple | None = None  # the last step for the recorder, handed over at the next state
         self._warned_disarmed = False
         self.authority = PilotAuthority()
+        self._ramp_at_start = False  # the next controller start hands λ to the pilot through the filter
         self.takeover = TorqueTakeover(self.mi_settings.ocp.horizon_steps, self.model.params.tau_max_nm,
                                        settings.takeover or TakeoverSettings())
         self.sim_watch = SimLinkWatch(settings.sim_stale_s)
@@ -312,6 +320,7 @@ class ControlService:
             if isinstance(ev, ArmEvent):
                 if ev.armed and not self.armed:
                     self._last_state_t = None  # restart the controller from the next state
+                    self._ramp_at_start = True  # a ground station arms: its sticks may already be live
                 self.armed = ev.armed
                 log.info("%s by ground station", "armed" if ev.armed else "disarmed")
             elif isinstance(ev, ManualInputEvent):
@@ -374,6 +383,9 @@ class ControlService:
             log.info("first pilot input at t=%.3f s: lambda rises to the blender's over tau = %g s", t_s,
                      self.authority.recovery_tau_s)
             self.gcs.statustext(mav.MAV_SEVERITY_INFO, "minmpc: pilot input received, authority returning")
+        elif transition == "ramp":
+            log.info("controller started at t=%.3f s with pilot input live: lambda rises from %g to the "
+                     "blender's over tau = %g s", t_s, self.authority.lam, self.authority.recovery_tau_s)
         elif transition == "handover":
             log.info("pilot authority back at t=%.3f s: lambda = %.6f from the blender again", t_s,
                      self.authority.lam)
@@ -430,6 +442,14 @@ class ControlService:
             k0 = int(round(t_s / dt))
             applied = self._assembler.applied_tau_nm
             self.stepper.reset(xi, k0=k0, tau_nm=applied if k0 > 0 else None)
+            if k0 > 0 or self._ramp_at_start:
+                # Not the scenario's own start (--arm at t = 0, the paper's protocol: λ_initial held, then
+                # the PH index): a ground station arming with its sticks live, or a start mid-flight.  The
+                # pilot gets λ through the recovery filter from the hold's value, as after an input loss,
+                # not the PH index at once (a jump 0.5 -> 1 in one step).
+                b = self.stepper.blender.settings
+                self.authority.ramp_from(b.lambda_initial, b.lambda_initial_hold_steps)
+            self._ramp_at_start = False
             if k0 > 0 and self.settings.takeover is not None:  # a flight in progress: from the torque applied now
                 held = applied if applied is not None else self._last_tau()
                 self.takeover.start(held)

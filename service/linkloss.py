@@ -61,7 +61,11 @@ control resumes from a state that is current again.  If states arrive late
 for longer than ``rebase_s`` (:data:`SIM_CLOCK_REBASE_S`, 1 s) without a fresh
 one — a simulator whose clock was re-based — the offset is re-estimated from
 the newest state (``rebases``); sim time going backwards (a new simulator
-run) resets the offset.
+run) resets the offset.  A state of the same sim time as the previous one
+comes from a simulator whose clock is held — a real-time simulator at rest
+until its first armed command re-publishes state 0 every period — and is
+fresh: it re-bases the offset to its own arrival (``held_states``), so
+neither the rest nor the clock starting after it looks like lateness.
 
 In lockstep the simulator waits for each command, so a state cannot be stale;
 the watch is not used there (the simulator's own resend after 0.25 s and its
@@ -128,6 +132,27 @@ class PilotAuthority:
         self.had_input = False
         self.losses = 0
         self.lam: float | None = None  # the λ of the latest step
+        self.ramps = 0  # controller starts handed to the pilot through the filter (:meth:`ramp_from`)
+        self._ramp: tuple[float, int] | None = None  # (λ to start from, steps of the hold) for the next update
+        self._hold_left = 0  # steps of the blender's initial hold still to come in this recovery
+
+    def ramp_from(self, lam_start: float, hold_steps: int = 0) -> None:
+        """The controller (re)starts with the pilot's sticks live: hand λ to the pilot through the filter.
+
+        Called when the controller starts other than at the scenario's own start — armed by a
+        ground station (a joystick already streaming), or mid-flight (a restarted service, the
+        simulator link back).  If the input is fresh at the next :meth:`update`, recovery starts
+        there from ``lam_start`` (the blender's λ_initial, 0.5, which it holds for the first
+        ``hold_steps`` steps after the start; no hand-over before those are over) instead of
+        giving the pilot the PH index at once; λ then rises by at most Δt/τ_r per step, as for
+        returning input.  Without fresh input it changes nothing (automatic control until input
+        arrives, then the filter from the loss value).
+        """
+        if not (0.0 < lam_start < 1.0):
+            raise ValueError(f"lam_start must lie strictly inside (0, 1), got {lam_start!r}")
+        if isinstance(hold_steps, bool) or not isinstance(hold_steps, int) or hold_steps < 0:
+            raise ValueError(f"hold_steps must be an int >= 0, got {hold_steps!r}")
+        self._ramp = (float(lam_start), hold_steps)
 
     @property
     def input_lost(self) -> bool:
@@ -141,7 +166,8 @@ class PilotAuthority:
     def update(self, fresh: bool, lam_mode: float, dt_s: float) -> tuple[float | None, str | None]:
         """One step: ``(lam_cap, transition)``.
 
-        ``transition``: ``"lost"`` when input that had been fresh goes stale (counted in
+        ``transition``: ``"ramp"`` when a start asked for by :meth:`ramp_from` begins recovery
+        from the start value, ``"lost"`` when input that had been fresh goes stale (counted in
         :attr:`losses`; the initial "no input yet" state is not a loss), ``"restored"``
         when it is fresh again, ``"first_input"`` when the first input arrives after
         steps without any, ``"handover"`` when recovery ends (λ = λ_mode from this
@@ -150,7 +176,15 @@ class PilotAuthority:
         transition = None
         if self.state is None:  # first step: fresh input gives the pilot authority at once, as without a loss
             self.state = self.PILOT if fresh else self.AUTOMATIC
+        ramp, self._ramp = self._ramp, None
+        if ramp is not None and fresh and self.state != self.AUTOMATIC:
+            # a start with live sticks: the pilot gets λ back through the filter from the start value
+            self.state = self.RECOVERING
+            self.lam, self._hold_left = ramp
+            self.ramps += 1
+            transition = "ramp"
         if not fresh:
+            self._hold_left = 0  # (a recovery after this loss starts from the loss value, no hold)
             if self.state != self.AUTOMATIC:
                 self.state = self.AUTOMATIC
                 self.losses += 1
@@ -165,6 +199,11 @@ class PilotAuthority:
         self.had_input = True
         if self.state == self.RECOVERING:
             prev = self.lam if self.lam is not None else self.lambda_loss
+            if self._hold_left > 0:
+                # the blender holds λ_initial: λ_mode is not the PH index yet, so no hand-over to it
+                self._hold_left -= 1
+                self.lam = min(prev, lam_mode)
+                return self.lam, transition
             cand = prev + self.max_rise_per_step(dt_s) * (lam_mode - prev)
             if lam_mode <= cand or lam_mode - cand <= self.handover_eps:
                 self.state = self.PILOT
@@ -195,6 +234,7 @@ class SimLinkWatch:
         self.events = 0
         self.stale_states = 0
         self.rebases = 0
+        self.held_states = 0
         self._offset: float | None = None
         self._last_t: float | None = None
         self._last_fresh: float | None = None
@@ -219,8 +259,14 @@ class SimLinkWatch:
         if self._last_t is not None and t_sim_s < self._last_t:
             log.info("simulator time went back (%.3f -> %.3f s): sim clock offset reset", self._last_t, t_sim_s)
             self.reset_clock()
+        held = self._last_t is not None and t_sim_s == self._last_t
         self._last_t = t_sim_s
         x = now - t_sim_s
+        if held:
+            # A simulator at rest re-publishes its start state with its clock held (sim/simproc.py): that
+            # instant is current whenever it arrives, and the clock it will start is based on now.
+            self.held_states += 1
+            self._offset = x
         if self._offset is None or x < self._offset:
             self._offset = x
         late = x - self._offset

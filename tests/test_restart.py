@@ -33,30 +33,30 @@ SLEW = TakeoverSettings().slew_nm_per_step
 LOG_TOL_NM = 1e-6
 
 
-def _service(tag: str, gcs_port: int, sim_port: int, tmp_path, extra: list[str]):
+def _service(tag: str, gcs_port: int, sim_port: int, tmp_path, extra: list[str], machine):
     return start_minmpc(["service", "--scenario", "helix-novice", "--gcs", f"udpin:127.0.0.1:{gcs_port}",
                          "--sim", f"udpout:127.0.0.1:{sim_port}", "--out", str(tmp_path / tag), "--no-zenoh",
-                         "-v", *extra], tmp_path / f"{tag}.log")
+                         "-v", *extra], tmp_path / f"{tag}.log", machine)
 
 
-def test_killed_service_restarted_mid_flight_takes_over_smoothly(tmp_path):
+def test_killed_service_restarted_mid_flight_takes_over_smoothly(tmp_path, machine):
     sim_port, gcs_port = free_port(), free_port()
     procs = []
     gcs = GroundStation(gcs_port, 0.05, 530)  # a gentle stick: the outage must not tilt the vehicle into a pillar
     try:
-        first = _service("first", gcs_port, sim_port, tmp_path, ["--arm"])
+        first = _service("first", gcs_port, sim_port, tmp_path, ["--arm"], machine)
         procs.append(first)
         gcs.start()
         gcs.sending.set()
         assert gcs.wait_for(lambda: gcs.heartbeats, 40), (tmp_path / "first.log").read_text()[-2000:]
         sim = start_minmpc(["sim", "helix-novice", "--link", f"udpin:127.0.0.1:{sim_port}", "--realtime",
-                            "--steps", "3000"], tmp_path / "sim.log")
+                            "--steps", "3000"], tmp_path / "sim.log", machine)
         procs.insert(0, sim)
         assert gcs.wait_for(lambda: gcs.attitudes > 5, 40), (tmp_path / "sim.log").read_text()[-2000:]
         time.sleep(FLY_S)
         first.kill()
         first.wait(10)
-        second = _service("second", gcs_port, sim_port, tmp_path, ["--arm"])
+        second = _service("second", gcs_port, sim_port, tmp_path, ["--arm"], machine)
         procs.append(second)
         time.sleep(AFTER_S)
         assert sim.poll() is None and second.poll() is None, (tmp_path / "second.log").read_text()[-3000:]
