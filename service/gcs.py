@@ -734,7 +734,14 @@ class GroundStationLink:
             self.statustext(mavlink.MAV_SEVERITY_ERROR, f"PARAM_SET: unknown parameter {name}")
             return
         value = decode_param_value(msg.param_value, msg.param_type)
-        if self.params.spec(name).safety and self._armed and self.signing is None:
+        spec = self.params.spec(name)
+        if value is not None and (msg.param_type == mavlink.MAV_PARAM_TYPE_REAL32) != (spec.kind == "real"):
+            # the answer's type must tell the truth: a REAL32 set of an INT32 parameter is refused, so a
+            # client that reports WRONG_TYPE (MAVSDK) is right that nothing changed
+            want = "REAL32" if spec.kind == "real" else "INT32"
+            res = ParamSetResult(ParamStatus.WRONG_TYPE, name, self.params.get(name),
+                                 f"{name} is {want}: set it with param_type {want}")
+        elif spec.safety and self._armed and self.signing is None:
             # ArduPilot and PX4 guard such parameters too: who flies unsigned may read them, not change
             # the assistance under the pilot's hands; disarm first, or run the service with signing
             res = ParamSetResult(ParamStatus.LOCKED, name, self.params.get(name),

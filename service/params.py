@@ -186,6 +186,7 @@ class ParamStatus(enum.Enum):
     OUT_OF_RANGE = "out_of_range"
     INCONSISTENT = "inconsistent"
     LOCKED = "locked"  # a safety parameter, armed, unsigned link (the ground-station link decides this)
+    WRONG_TYPE = "wrong_type"  # PARAM_SET's param_type is not the parameter's (REAL32 vs an integer type)
 
 
 @dataclass(frozen=True)

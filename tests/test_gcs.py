@@ -552,6 +552,20 @@ def test_safety_parameters_are_locked_in_flight_on_an_unsigned_link(rig):
         == [ParamChangedEvent("MI_R", pytest.approx(0.3))]
 
 
+def test_param_set_of_the_wrong_type_is_refused_with_the_parameter_type(rig):
+    """REAL32 for an INT32 parameter (MAVSDK's set_param_float) and INT32 for a REAL32 one: refused, the old
+    value echoed with the parameter's own type, so the client's WRONG_TYPE tells the truth."""
+    assert rig.exchange(lambda m: m.param_set_send(1, 1, b"MI_NB", 3.0, mavlink.MAV_PARAM_TYPE_REAL32)) == []
+    pv, *st = rig.drain()
+    assert pv.param_type == mavlink.MAV_PARAM_TYPE_INT32 and _bytewise_int(pv.param_value) == 10
+    assert "MI_NB is INT32" in "".join(m.text for m in st)
+    assert rig.exchange(lambda m: m.param_set_send(1, 1, b"MI_R", _bytewise_float(1),
+                                                   mavlink.MAV_PARAM_TYPE_INT32)) == []
+    pv, *_ = rig.drain()
+    assert pv.param_type == mavlink.MAV_PARAM_TYPE_REAL32 and pv.param_value == pytest.approx(0.175)
+    assert rig.params.version == 0 and rig.gcs.counters()["rejected"]["param_wrong_type"] == 2
+
+
 def test_param_request_list_flood_costs_one_list_per_interval(rig):
     """20 PARAM_REQUEST_LISTs in one burst: one list now, the rest coalesced into one list sent by tick()
     once PARAM_LIST_INTERVAL_S has passed on the link's clock; never a list per request."""

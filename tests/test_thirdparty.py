@@ -214,6 +214,9 @@ def check_session(s: dict) -> None:
     assert r["COM_RC_LOSS_T"] == pytest.approx(0.5)
     assert r["MI_R_after_set"] == pytest.approx(0.2, abs=1e-7)
     assert r["MI_NB_after_set"] == 12
+    # set_param_float on an INT32 parameter: MAVSDK reports the failure and nothing changed (until the
+    # type check it reported WRONG_TYPE while the service had applied the value)
+    assert r["set_int_as_float"] != "SUCCESS" and r["MI_NB_after_float_set"] == 12
     # MI_R is in (0, 2]: the service answers with the old value (and a STATUSTEXT), which
     # MAVSDK does not take as an acknowledgement -- it retries, then gives up; nothing changed.
     assert r["set_out_of_range"] != "SUCCESS"

@@ -122,6 +122,13 @@ async def session(args) -> dict:
         out["MI_R_after_set"] = await bounded(param.get_param_float("MI_R"), "get MI_R")
         _, out["set_int_s"] = await timed(param.set_param_int("MI_NB", 12), "set MI_NB")
         out["MI_NB_after_set"] = await bounded(param.get_param_int("MI_NB"), "get MI_NB")
+        # a float set of an INT32 parameter: refused, and MAVSDK's answer must say so
+        try:
+            await bounded(param.set_param_float("MI_NB", 3.0), "set MI_NB as a float")
+            out["set_int_as_float"] = "SUCCESS"
+        except mavsdk.MavsdkError as exc:
+            out["set_int_as_float"] = getattr(getattr(exc, "result", None), "name", str(exc))
+        out["MI_NB_after_float_set"] = await bounded(param.get_param_int("MI_NB"), "get MI_NB")
         # Out of range (MI_R in (0, 2]): the service answers with the old value and a STATUSTEXT.
         try:
             await bounded(param.set_param_float("MI_R", 5.0), "set MI_R out of range")
