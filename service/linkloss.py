@@ -58,9 +58,13 @@ link is **lost** when no fresh state arrived for ``stale_s`` of wall time
 arming).  A simulator that was stopped (SIGSTOP) and catches up by
 integrating the missed periods back to back thus has its backlog dropped, and
 control resumes from a state that is current again.  If states arrive late
-for longer than ``rebase_s`` (:data:`SIM_CLOCK_REBASE_S`, 1 s) without a fresh
-one — a simulator whose clock was re-based — the offset is re-estimated from
-the newest state (``rebases``); sim time going backwards (a new simulator
+by the same amount (within ``restore_s``) over ``rebase_s``
+(:data:`SIM_CLOCK_REBASE_S`, 1 s) of *sim* time without a fresh one — a
+simulator whose clock was re-based — the offset is re-estimated from the
+newest state (``rebases``).  A backlog of the service's own (its loop stalled
+and the socket filled) never qualifies: it is read faster than real time and
+ever less late, and a stall between two reads makes the lateness jump, so its
+states are dropped, never re-based onto; sim time going backwards (a new simulator
 run) resets the offset.  A state of the same sim time as the previous one
 comes from a simulator whose clock is held — a real-time simulator at rest
 until its first armed command re-publishes state 0 every period — and is
@@ -238,13 +242,15 @@ class SimLinkWatch:
         self._offset: float | None = None
         self._last_t: float | None = None
         self._last_fresh: float | None = None
-        self._late_since: float | None = None
+        self._late_since: float | None = None  # sim time of the first state of the current late run
+        self._late_ref: float | None = None  # that state's lateness: a re-based clock keeps it constant
 
     def reset_clock(self) -> None:
         """Forget the sim-clock offset (a new simulator run)."""
         self._offset = None
         self._last_t = None
         self._late_since = None
+        self._late_ref = None
 
     def lateness_s(self, t_sim_s: float, now: float) -> float:
         """How much later than the earliest-seen offset a state of time ``t_sim_s`` arrives at ``now``."""
@@ -271,16 +277,20 @@ class SimLinkWatch:
             self._offset = x
         late = x - self._offset
         if late > (self.restore_s if self.lost else self.stale_s):
-            if self._late_since is None:
-                self._late_since = now
-            if now - self._late_since <= self.rebase_s:
+            # A simulator whose clock was re-based sends states at its rate, all late by the same amount;
+            # a backlog of our own (the loop stalled, the socket filled) arrives faster than real time
+            # and ever less late, and a stall between two reads makes the lateness jump.  Only a lateness
+            # constant (within restore_s) over rebase_s of *sim* time re-bases; never a backlog's state.
+            if self._late_since is None or abs(late - self._late_ref) > self.restore_s:
+                self._late_since, self._late_ref = t_sim_s, late
+            if t_sim_s - self._late_since < self.rebase_s:
                 self.stale_states += 1
                 return False
             self.rebases += 1
             log.warning("simulator states late by %.3f s for over %.1f s: sim clock offset re-based", late,
                         self.rebase_s)
             self._offset = x
-        self._late_since = None
+        self._late_since = self._late_ref = None
         self._last_fresh = now
         self.lost = False
         return True

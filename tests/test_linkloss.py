@@ -138,6 +138,42 @@ def test_sim_link_watch_rebases_a_clock_that_stays_late():
     assert 0.9 < first_ok * 0.015 < 1.2 and all(results[first_ok:]) and w.rebases == 1
 
 
+def test_sim_link_watch_never_rebases_onto_its_own_backlog():
+    """The issue's chain: the service's loop reads one simulator message per iteration and stalls 1.5 s in
+    the ground-station poll (a flood) on several iterations in a row, while the simulator keeps sending
+    every 15 ms; then the loop drains the backlog faster than real time.  The old rule (late for 1 s of
+    wall time) re-based onto a state 1.1 s old and restarted the controller from it; now no backlog state
+    is re-based onto, every one later than stale_s is dropped, and control resumes from current states."""
+    w = SimLinkWatch()
+    t0 = 50.0
+    k = 0
+    for _ in range(20):  # 0.3 s of normal flight
+        assert w.on_state(k * DT, t0 + k * DT + 0.001)
+        k += 1
+    now = t0 + k * DT
+    used = []
+
+    def read_one() -> None:
+        nonlocal k
+        if w.on_state(k * DT, now):
+            used.append(now - (t0 + k * DT))
+        k += 1
+
+    for _stall in range(4):  # one state read, then 1.5 s stuck, four times
+        read_one()
+        now += 1.5
+    while k * DT + t0 < now:  # the backlog, 20 µs a state, until the states are current
+        read_one()
+        now += 20e-6
+    assert w.rebases == 0
+    assert used and max(used) <= SIM_STALE_S  # only states no later than stale_s were used
+    assert w.stale_states >= 390  # 6 s of backlog (400 states) dropped but the last current ones
+    for _ in range(10):  # and the link flies on at 15 ms
+        now += DT
+        read_one()
+    assert len(used) >= 10 and max(used[-10:]) < 0.01
+
+
 def test_lockstep_pilot_loss_is_timed_in_sim_time_and_health_validates():
     """The service's loop in process (sockets unused): lockstep input for steps 0..39 only, back at 100."""
     from minmpc.model import hover_state
