@@ -37,6 +37,7 @@ class InputStatus(enum.Enum):
     ACCEPTED = "accepted"
     OUT_OF_RANGE = "out_of_range"
     NO_AXES = "no_axes"
+    RELEASED = "released"  # RC_CHANNELS_OVERRIDE with channels set to 0: the ground station lets go
 
 
 @dataclass(frozen=True)
@@ -95,7 +96,11 @@ def decode_rc_override(ch1: int, ch2: int, ch3: int, ch4: int, previous: StickIn
                                 f"RC_CHANNELS_OVERRIDE.{name}={v} outside {PWM_MIN}..{PWM_MAX}")
     keep = (0, UINT16_MAX)
     if ch1 in keep and ch2 in keep and ch3 in keep:
-        return ManualDecode(InputStatus.NO_AXES, previous, "RC_CHANNELS_OVERRIDE releases roll, pitch and throttle")
+        # MAVLink: 0 releases a channel back to the RC radio, UINT16_MAX ignores the field.  Releasing the
+        # attitude and thrust channels (MAVProxy's `rc all 0`) is the ground station letting go, not bad input.
+        if 0 in (ch1, ch2, ch3):
+            return ManualDecode(InputStatus.RELEASED, previous, "RC_CHANNELS_OVERRIDE releases the override")
+        return ManualDecode(InputStatus.NO_AXES, previous, "RC_CHANNELS_OVERRIDE ignores roll, pitch and throttle")
     mid = (PWM_MIN + PWM_MAX) / 2.0
     half = (PWM_MAX - PWM_MIN) / 2.0
     return ManualDecode(InputStatus.ACCEPTED, StickInput(

@@ -579,6 +579,14 @@ class GroundStationLink:
         self._on_input(dec, "rc_override", events)
 
     def _on_input(self, dec, source: str, events: list[GcsEvent]) -> None:
+        if dec.status is InputStatus.RELEASED:
+            # the override is released: from now on there is no pilot input (the input-loss authority takes
+            # over at once, as when a joystick is unplugged), counted, not a rejection
+            self._rejected["input_released"] += 1
+            if self._input_t is not None:
+                log.info("%s: the ground station released the override; no pilot input now", source)
+            self._input_t = None
+            return
         if dec.status is not InputStatus.ACCEPTED:
             self._rejected_inputs += 1
             self._reject(dec.status.value, f"rejected {source}: {dec.reason}")

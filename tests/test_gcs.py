@@ -413,6 +413,13 @@ def test_rc_override(rig):
     assert rc(1500, 1500, 1500, target=9) == []
     c = rig.gcs.counters()["rejected"]
     assert c["out_of_range"] == 1 and c["other_target"] == 1
+    # MAVProxy's `rc all 0`: the override released -- no pilot input from now on, and not a rejected input
+    assert rig.gcs.input_age_s() < math.inf
+    before = rig.gcs.counters()["rejected_inputs"]
+    assert rc(0, 0, 0, 0) == []
+    assert rig.gcs.input_age_s() == math.inf and not rig.gcs.input_fresh()
+    c = rig.gcs.counters()
+    assert c["rejected"]["input_released"] == 1 and c["rejected_inputs"] == before
 
 
 def test_input_freshness(rig):

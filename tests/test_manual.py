@@ -202,9 +202,15 @@ def test_rc_override_released_channel_keeps_previous(channel, keep):
     assert _sticks(d) == pytest.approx(expected, abs=EXACT)
 
 
-@pytest.mark.parametrize("chans", [(0, 0, 0, 0), (UINT16_MAX,) * 4, (0, UINT16_MAX, 0, 1500)])
-def test_rc_override_all_released_is_no_axes(chans):
+@pytest.mark.parametrize("chans", [(0, 0, 0, 0), (0, UINT16_MAX, 0, 1500), (UINT16_MAX, UINT16_MAX, 0, 0)])
+def test_rc_override_with_channels_released_is_a_release(chans):
+    """MAVLink: 0 releases a channel back to the RC radio (MAVProxy's `rc all 0`): a release, not bad input."""
     d = decode_rc_override(*chans, PREV)
+    assert d.status is InputStatus.RELEASED and d.sticks == PREV
+
+
+def test_rc_override_ignoring_every_axis_is_no_axes():
+    d = decode_rc_override(UINT16_MAX, UINT16_MAX, UINT16_MAX, UINT16_MAX, PREV)
     assert d.status is InputStatus.NO_AXES and d.sticks == PREV
 
 
