@@ -252,6 +252,7 @@ class ControlService:
         self._t_last_s = 0.0
         self._warned_no_input = False
         self._stale_warned_at = -math.inf
+        self._sim_finished = False  # the simulator's latest MINMPC_SIM_STATUS said FINISHED
         self.recorder: Recorder | RecorderProcess | None = None
         if settings.recorder_in_process:
             self.recorder = open_recorder(self._recorder_settings(), scenario, config_provider=self.params.as_dict)
@@ -604,6 +605,12 @@ class ControlService:
             self._split_s["zenoh"] += time.perf_counter() - t0
 
     def _on_sim_link_lost(self) -> None:
+        if self._sim_finished:
+            # the simulator said it finished its scenario: its silence is the end of a run, not a failure
+            log.info("simulator finished; no more states (t=%.3f s)", self._t_last_s)
+            self.gcs.set_sim_link_ok(False)
+            self._publish_health()
+            return
         log.warning("simulator link lost: no current state for %.0f ms (--sim-stale-s %g) after t=%.3f s; "
                     "nothing is computed or sent until states are current again",
                     1e3 * self.sim_watch.since_fresh_s(), self.settings.sim_stale_s, self._t_last_s)
@@ -698,6 +705,10 @@ class ControlService:
                                 m.obstacle_index)
                     self.gcs.statustext(mav.MAV_SEVERITY_CRITICAL, "minmpc: collision")
                 elif mt == "MINMPC_SIM_STATUS":
+                    finished = m.state == mav.MINMPC_SIM_STATE_FINISHED
+                    if finished and not self._sim_finished:
+                        self.gcs.statustext(mav.MAV_SEVERITY_INFO, "minmpc: simulator finished its scenario")
+                    self._sim_finished = finished
                     if m.state == mav.MINMPC_SIM_STATE_FINISHED and s.exit_with_sim:
                         self.outcome = "completed"
                         break
