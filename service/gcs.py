@@ -827,9 +827,15 @@ class GroundStationLink:
 
     def set_message_interval(self, message_id: int, interval_us: float) -> bool:
         """SET_MESSAGE_INTERVAL semantics: -1 disables, 0 restores the default, > 0 µs.
-        False if ``message_id`` is not streamed by :meth:`publish` or the interval is invalid."""
+        False if ``message_id`` is not streamed by :meth:`publish`, the interval is invalid, or it would
+        slow or disable one of :data:`PILOT_STATE_STREAMS` (the pilot bridge's state: every step)."""
         s = self._streams.get(message_id)
         if s is None or not math.isfinite(interval_us) or interval_us < -1:
+            return False
+        if message_id in PILOT_STATE_STREAMS and (interval_us == -1 or interval_us * 1e-6 > max(s.default_s, self.dt_s)):
+            # streams are shared by every ground station: one sender must not starve the pilot bridge's
+            # state (it needs every step), so these can be restored but neither slowed nor disabled
+            self._rejected["pilot_stream_floor"] += 1
             return False
         if interval_us == -1:
             s.interval_s = None

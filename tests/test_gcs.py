@@ -19,6 +19,7 @@ from minmpc.proto.frames import state_to_ned
 from minmpc.proto.link import MavlinkUdp
 from minmpc.service.gcs import (
     ArmEvent,
+    PILOT_STATE_STREAMS,
     GroundStationLink,
     ManualInputEvent,
     ParamChangedEvent,
@@ -514,7 +515,8 @@ def test_force_all(rig):
 
 
 def test_set_message_interval(rig):
-    rig.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, float(mavlink.MAVLINK_MSG_ID_ATTITUDE), 150000.0)
+    sol = float(mavlink.MAVLINK_MSG_ID_MINMPC_SOLVER)
+    rig.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, sol, 150000.0)
     assert rig.take(1)[0].result == mavlink.MAV_RESULT_ACCEPTED
     rig.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, float(mavlink.MAVLINK_MSG_ID_MINMPC_BLEND), -1.0)
     assert rig.take(1)[0].result == mavlink.MAV_RESULT_ACCEPTED
@@ -522,18 +524,30 @@ def test_set_message_interval(rig):
     assert rig.take(1)[0].result == mavlink.MAV_RESULT_DENIED
     rig.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0.0, 100000.0)  # HEARTBEAT stays 1 Hz
     assert rig.take(1)[0].result == mavlink.MAV_RESULT_DENIED
-    rig.command(mavlink.MAV_CMD_GET_MESSAGE_INTERVAL, float(mavlink.MAVLINK_MSG_ID_ATTITUDE))
+    rig.command(mavlink.MAV_CMD_GET_MESSAGE_INTERVAL, sol)
     ack, mi = rig.take(2)
     assert ack.result == mavlink.MAV_RESULT_ACCEPTED and mi.get_type() == "MESSAGE_INTERVAL"
-    assert mi.message_id == mavlink.MAVLINK_MSG_ID_ATTITUDE and mi.interval_us == 150000
+    assert mi.message_id == mavlink.MAVLINK_MSG_ID_MINMPC_SOLVER and mi.interval_us == 150000
     counts = _run(rig, 100)  # 1.5 s
-    assert counts["ATTITUDE"] == 10 and counts["LOCAL_POSITION_NED"] == 100
+    assert counts["MINMPC_SOLVER"] == 10 and counts["ATTITUDE"] == 100 and counts["LOCAL_POSITION_NED"] == 100
     assert "MINMPC_BLEND" not in counts
     # 0 restores the default (every step)
-    rig.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, float(mavlink.MAVLINK_MSG_ID_ATTITUDE), 0.0, as_int=True)
+    rig.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, sol, 0.0, as_int=True)
     assert rig.take(1)[0].result == mavlink.MAV_RESULT_ACCEPTED
-    assert rig.gcs.message_interval_us(mavlink.MAVLINK_MSG_ID_ATTITUDE) == 15000
+    assert rig.gcs.message_interval_us(mavlink.MAVLINK_MSG_ID_MINMPC_SOLVER) == 15000
     assert rig.gcs.message_interval_us(mavlink.MAVLINK_MSG_ID_MINMPC_BLEND) == -1
+
+
+@pytest.mark.parametrize("mid", sorted(PILOT_STATE_STREAMS))
+@pytest.mark.parametrize("interval_us", [150000.0, -1.0, 2e9])
+def test_the_pilot_bridge_state_streams_cannot_be_slowed_or_disabled(rig, mid, interval_us):
+    """Streams are shared by every ground station: one unsigned SET_MESSAGE_INTERVAL(ATTITUDE, huge) had
+    starved the pilot's state for all of them.  Those streams can be restored (0) but not slowed."""
+    rig.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, float(mid), interval_us)
+    assert rig.take(1)[0].result == mavlink.MAV_RESULT_DENIED
+    assert rig.gcs.message_interval_us(mid) == 15000
+    rig.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, float(mid), 0.0)
+    assert rig.take(1)[0].result == mavlink.MAV_RESULT_ACCEPTED
 
 
 def test_safety_parameters_are_locked_in_flight_on_an_unsigned_link(rig):
