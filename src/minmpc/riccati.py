@@ -161,17 +161,18 @@ class RiccatiSolver:
         # PyDLL keeps the GIL during the calls (0.05-0.3 ms): with CDLL a telemetry thread took the GIL
         # meanwhile and each call waited for it back (measured in the service: linearization 0.06 -> 0.22 ms)
         self._lib = ctypes.PyDLL(str(path))
-        dp = ctypes.POINTER(ctypes.c_double)
         lp = ctypes.POINTER(ctypes.c_longlong)
         self._lib.mpc_lin_work.argtypes = [lp, lp]
-        self._lib.mpc_lin.argtypes = [ctypes.c_int, dp, dp, dp, dp, lp, dp]
-        self._lib.mpc_factor.argtypes = [ctypes.c_int] + [dp] * 10
-        self._lib.mpc_solve.argtypes = [ctypes.c_int] + [dp] * 15
-        ip = ctypes.POINTER(ctypes.c_int)
+        # Buffers go in as plain addresses (c_void_p from ndarray.ctypes.data): ctypes converts an int in
+        # ~0.1 us where a POINTER(c_double) from data_as costs ~1.5 us, and a call takes up to 24 of them.
+        vp = ctypes.c_void_p
+        self._lib.mpc_lin.argtypes = [ctypes.c_int] + [vp] * 6
+        self._lib.mpc_factor.argtypes = [ctypes.c_int] + [vp] * 10
+        self._lib.mpc_solve.argtypes = [ctypes.c_int] + [vp] * 15
         self._lib.mpc_ipm_work.argtypes = [ctypes.c_int, lp, lp]
-        self._lib.mpc_ipm.argtypes = [ctypes.c_int] + [dp] * 21 + [ip, dp]
-        self._lib.mpc_pdas.argtypes = [ctypes.c_int] + [dp] * 21 + [ip, dp]
-        self._lib.mpc_pdas_prepare.argtypes = [ctypes.c_int] + [dp] * 15 + [ip]
+        self._lib.mpc_ipm.argtypes = [ctypes.c_int] + [vp] * 23
+        self._lib.mpc_pdas.argtypes = [ctypes.c_int] + [vp] * 23
+        self._lib.mpc_pdas_prepare.argtypes = [ctypes.c_int] + [vp] * 16
         for f in (self._lib.mpc_lin_work, self._lib.mpc_lin, self._lib.mpc_factor, self._lib.mpc_solve,
                   self._lib.mpc_ipm_work, self._lib.mpc_ipm, self._lib.mpc_pdas,
                   self._lib.mpc_pdas_prepare):
@@ -209,17 +210,17 @@ class RiccatiSolver:
         self.lam = np.zeros(2 * (N * (nx + nu) + nx))
         """The last :meth:`solve_bounded`'s multipliers: lower bounds of w at [0, nw), upper at [nw, 2 nw)."""
 
-        def ptr(a: np.ndarray):
-            return a.ctypes.data_as(dp)
+        def ptr(a: np.ndarray) -> int:
+            return a.ctypes.data
 
         self._ptr = ptr
-        self._p_lin = (ptr(self.A), ptr(self.B), ptr(self.c), self._iw.ctypes.data_as(lp), ptr(self._work))
+        self._p_lin = (ptr(self.A), ptr(self.B), ptr(self.c), ptr(self._iw), ptr(self._work))
         self._p_fac_lin = (ptr(self.A), ptr(self.B))
         self._p_fac_out = (ptr(self.P), ptr(self.L), ptr(self.Hux), ptr(self.K))
         self._p_sol = (ptr(self.A), ptr(self.B), ptr(self.c), ptr(self.P), ptr(self.L), ptr(self.Hux),
                        ptr(self.K))
         self._p_ipm_fac = (ptr(self._ipm_P), ptr(self._ipm_L), ptr(self._ipm_Hux), ptr(self._ipm_K),
-                           ptr(self._ipm_work), self._ipm_iwork.ctypes.data_as(ip), ptr(self._ipm_stats))
+                           ptr(self._ipm_work), ptr(self._ipm_iwork), ptr(self._ipm_stats))
 
     def linearize(self, w: np.ndarray) -> None:
         """Preparation: A_i, B_i, c_i at the iterate ``w`` (N (nx+nu) + nx,) scaled; fills :attr:`A`, :attr:`B`, :attr:`c`."""

@@ -52,31 +52,38 @@ int mpc_ipm_work(int N, long long *nd, long long *ni) {
     return 0;
 }
 
+/* y[a] += Σ_m M[a ld + m] x[m] for a < rows, m < cols, summed over m in the outer loop so that the rows
+ * accumulate independently (a row's dot product alone is bound by the FMA latency). */
+static inline void mv_acc(const double *M, int rows, int cols, int ld, const double *x, double *y) {
+    for (int m = 0; m < cols; ++m) {
+        const double xm = x[m];
+        for (int a = 0; a < rows; ++a) y[a] += M[a * ld + m] * xm;
+    }
+}
+
+/* y[a] += Σ_m M[m ld + a] x[m]: the transposed product, contiguous in a. */
+static inline void mtv_acc(const double *M, int rows, int cols, int ld, const double *x, double *y) {
+    for (int m = 0; m < rows; ++m) {
+        const double xm = x[m], *Mm = M + m * ld;
+        for (int a = 0; a < cols; ++a) y[a] += Mm[a] * xm;
+    }
+}
+
 /* Cost gradient H z + g in the layout of w. */
 static void cost_gradient(int N, const double *Q, const double *S, const double *R, const double *QN,
                           const double *q, const double *r, const double *qN, const double *z, double *G) {
     for (int i = 0; i < N; ++i) {
         const double *x = z + i * NZ, *u = x + NX;
         double *gx = G + i * NZ, *gu = gx + NX;
-        for (int a = 0; a < NX; ++a) {
-            double s = q[i * NX + a];
-            for (int b = 0; b < NX; ++b) s += Q[a * NX + b] * x[b];
-            for (int b = 0; b < NU; ++b) s += S[a * NU + b] * u[b];
-            gx[a] = s;
-        }
-        for (int a = 0; a < NU; ++a) {
-            double s = r[i * NU + a];
-            for (int b = 0; b < NX; ++b) s += S[b * NU + a] * x[b];
-            for (int b = 0; b < NU; ++b) s += R[a * NU + b] * u[b];
-            gu[a] = s;
-        }
+        memcpy(gx, q + i * NX, NX * sizeof(double));
+        memcpy(gu, r + i * NU, NU * sizeof(double));
+        mv_acc(Q, NX, NX, NX, x, gx);
+        mv_acc(S, NX, NU, NU, u, gx);
+        mtv_acc(S, NX, NU, NU, x, gu);
+        mv_acc(R, NU, NU, NU, u, gu);
     }
-    const double *x = z + N * NZ;
-    for (int a = 0; a < NX; ++a) {
-        double s = qN[a];
-        for (int b = 0; b < NX; ++b) s += QN[a * NX + b] * x[b];
-        G[N * NZ + a] = s;
-    }
+    memcpy(G + N * NZ, qN, NX * sizeof(double));
+    mv_acc(QN, NX, NX, NX, z + N * NZ, G + N * NZ);
 }
 
 /* Dynamics residuals e_0 = x0 − z_x0, e_{i+1} = A_i x_i + B_i u_i + c_i − x_{i+1}; returns max |e|. */
@@ -88,39 +95,29 @@ static double dyn_residual(int N, const double *A, const double *B, const double
         mx = fmax(mx, fabs(e[a]));
     }
     for (int i = 0; i < N; ++i) {
-        const double *Ai = A + i * NX * NX, *Bi = B + i * NX * NU, *x = z + i * NZ, *u = x + NX;
-        const double *xn = z + (i + 1) * NZ;
+        const double *x = z + i * NZ, *u = x + NX, *xn = z + (i + 1) * NZ;
         double *ei = e + (i + 1) * NX;
-        for (int a = 0; a < NX; ++a) {
-            double s = c[i * NX + a] - xn[a];
-            for (int b = 0; b < NX; ++b) s += Ai[a * NX + b] * x[b];
-            for (int b = 0; b < NU; ++b) s += Bi[a * NU + b] * u[b];
-            ei[a] = s;
-            mx = fmax(mx, fabs(s));
-        }
+        for (int a = 0; a < NX; ++a) ei[a] = c[i * NX + a] - xn[a];
+        mv_acc(A + i * NX * NX, NX, NX, NX, x, ei);
+        mv_acc(B + i * NX * NU, NX, NU, NU, u, ei);
+        for (int a = 0; a < NX; ++a) mx = fmax(mx, fabs(ei[a]));
     }
     return mx;
 }
 
 /* The stationarity residual (header): co-states by the backward sweep over the x-rows of rd. */
 static double stat_residual(int N, const double *A, const double *B, const double *rd, double *pi) {
-    double mx = 0.0, pn[NX];
-    memcpy(pi + (N - 1) * NX, rd + N * NZ, sizeof pn);
+    double mx = 0.0, hu[NU];
+    memcpy(pi + (N - 1) * NX, rd + N * NZ, NX * sizeof(double));
     for (int i = N - 1; i >= 0; --i) {
-        const double *Bi = B + i * NX * NU, *pii = pi + i * NX;
-        for (int a = 0; a < NU; ++a) {
-            double s = rd[i * NZ + NX + a];
-            for (int m = 0; m < NX; ++m) s += Bi[m * NU + a] * pii[m];
-            mx = fmax(mx, fabs(s));
-        }
+        const double *pii = pi + i * NX;
+        memcpy(hu, rd + i * NZ + NX, sizeof hu);
+        mtv_acc(B + i * NX * NU, NX, NU, NU, pii, hu);
+        for (int a = 0; a < NU; ++a) mx = fmax(mx, fabs(hu[a]));
         if (i > 0) {
-            const double *Ai = A + i * NX * NX;
-            for (int a = 0; a < NX; ++a) {
-                double s = rd[i * NZ + a];
-                for (int m = 0; m < NX; ++m) s += Ai[m * NX + a] * pii[m];
-                pn[a] = s;
-            }
-            memcpy(pi + (i - 1) * NX, pn, sizeof pn);
+            double *pn = pi + (i - 1) * NX;
+            memcpy(pn, rd + i * NZ, NX * sizeof(double));
+            mtv_acc(A + i * NX * NX, NX, NX, NX, pii, pn);
         }
     }
     return mx;
@@ -198,7 +195,7 @@ int mpc_ipm(int N, const double *A, const double *B, const double *c, const doub
         /* the Newton system's Hessian: one factorization for both solves */
         memset(sig, 0, nw * sizeof(double));
         for (int k = 0; k < m; ++k) sig[idx[k]] += l[k] / s[k];
-        if (factor_core(N, A, B, Q, S, R, QN, sig, P, Lst, Huxst, K)) { code = 2; break; }
+        if (factor_core(N, N, A, B, Q, S, R, QN, sig, P, Lst, Huxst, K)) { code = 2; break; }
 
         /* predictor (affine scaling): target s λ = 0 */
         for (int pass = 0; pass < 2; ++pass) {
@@ -301,11 +298,12 @@ static int pdas_init(int nw, const double *lbw, const double *ubw, const double 
     return n;
 }
 
-static int pdas_factor(int N, const double *A, const double *B, const double *Q, const double *S, const double *R,
-                       const double *QN, double rho, const int *act, double *sig, double *P, double *Lst,
-                       double *Huxst, double *K) {
+/* Factors for W = act, stages top..0 (top = N: all). */
+static int pdas_factor(int N, int top, const double *A, const double *B, const double *Q, const double *S,
+                       const double *R, const double *QN, double rho, const int *act, double *sig, double *P,
+                       double *Lst, double *Huxst, double *K) {
     for (int j = 0; j < N * NZ + NX; ++j) sig[j] = act[j] ? rho : 0.0;
-    return factor_core(N, A, B, Q, S, R, QN, sig, P, Lst, Huxst, K);
+    return factor_core(N, top, A, B, Q, S, R, QN, sig, P, Lst, Huxst, K);
 }
 
 /* Preparation: W = the rows with a positive multiplier in lam, and the factors for it (opt as for
@@ -317,7 +315,7 @@ int mpc_pdas_prepare(int N, const double *A, const double *B, const double *Q, c
     double *sig = work, *mu = work + 4 * nw;
     const int n = pdas_init(nw, lbw, ubw, lam, NULL, iwork, mu);
     if (n == 0) return 0;
-    return pdas_factor(N, A, B, Q, S, R, QN, opt[2], iwork, sig, P, Lst, Huxst, K) ? -2 : n;
+    return pdas_factor(N, N, A, B, Q, S, R, QN, opt[2], iwork, sig, P, Lst, Huxst, K) ? -2 : n;
 }
 
 int mpc_pdas(int N, const double *A, const double *B, const double *c, const double *Q, const double *S,
@@ -335,10 +333,11 @@ int mpc_pdas(int N, const double *A, const double *B, const double *c, const dou
     double res_st = 0, res_eq = 0, res_in = 0, res_cp = 0;
 
     if (!factored) pdas_init(nw, lbw, ubw, lam, w, act, mu);
+    int top = N; /* the highest stage whose rows changed since the factors were computed */
     for (;;) {
         if (!factored) {
             if (nfact >= max_fact) break;
-            if (pdas_factor(N, A, B, Q, S, R, QN, rho, act, sig, P, Lst, Huxst, K)) { code = 2; break; }
+            if (pdas_factor(N, top, A, B, Q, S, R, QN, rho, act, sig, P, Lst, Huxst, K)) { code = 2; break; }
             ++nfact;
         }
         factored = 0;
@@ -368,11 +367,14 @@ int mpc_pdas(int N, const double *A, const double *B, const double *c, const dou
         if (!(isfinite(viol) && isfinite(cp))) { code = 3; break; }
         /* the active-set update: violated free rows in, negative held multipliers out */
         int changed = 0;
+        top = -1;
         for (int j = NX; j < nw; ++j) {
+            const int was = act[j];
             if (act[j]) {
                 if (mu[j] < -tol) { act[j] = 0; mu[j] = 0.0; changed = 1; }
             } else if (w[j] < lbw[j] - tol) { act[j] = 1; changed = 1; }
             else if (w[j] > ubw[j] + tol) { act[j] = -1; changed = 1; }
+            if ((act[j] != 0) != (was != 0)) top = j / NZ; /* (j increases: the last change is the highest) */
         }
         if (changed) continue;
         if (viol > tol || cp > tol) break; /* the solves ran out on a fixed set: leave it to the interior point */

@@ -121,17 +121,25 @@ static void chol_solve(const double *L, double *Bm, int m) {
 }
 
 /* The matrix part of the recursion for the Hessian blocks plus an optional diagonal: sig (N+1) x NZ
- * in the layout of w (stage N: its first NX entries), or NULL.  The interior point of rti_ipm.c
- * adds its barrier terms there; with NULL the arithmetic is exactly mpc_factor's. */
-static int factor_core(int N, const double *A, const double *B, const double *Q, const double *S,
+ * in the layout of w (stage N: its first NX entries), or NULL.  The interior point and the
+ * active-set method of rti_ipm.c add their barrier / penalty terms there.
+ * Stages top..0 are computed (top = N: all of them); below N the recursion starts from the stored
+ * P_{top+1}, valid when nothing of stages > top changed since it was computed — the active-set
+ * method's changes are mostly in the first stages, where the new input acts. */
+static int factor_core(int N, int top, const double *A, const double *B, const double *Q, const double *S,
                        const double *R, const double *QN, const double *sig, double *P, double *Lst,
                        double *Huxst, double *K) {
     double PA[NX * NX], PB[NX * NU], Pn[NX * NX], Pt[NX * NX], L[NU * NU], Hux[NU * NX], Kt[NU * NX];
-    memcpy(Pn, QN, sizeof Pn);
-    if (sig)
-        for (int a = 0; a < NX; ++a) Pn[a * NX + a] += sig[N * NZ + a];
-    memcpy(P + N * NX * NX, Pn, sizeof Pn);
-    for (int i = N - 1; i >= 0; --i) {
+    if (top >= N) {
+        top = N - 1;
+        memcpy(Pn, QN, sizeof Pn);
+        if (sig)
+            for (int a = 0; a < NX; ++a) Pn[a * NX + a] += sig[N * NZ + a];
+        memcpy(P + N * NX * NX, Pn, sizeof Pn);
+    } else {
+        memcpy(Pn, P + (top + 1) * NX * NX, sizeof Pn);
+    }
+    for (int i = top; i >= 0; --i) {
         const double *Ai = A + i * NX * NX, *Bi = B + i * NX * NU;
         /* PA = Pn A, PB = Pn B: RB rows at a time, accumulators in registers */
         for (int a = 0; a < NX; a += RB) {
@@ -214,7 +222,7 @@ static int factor_core(int N, const double *A, const double *B, const double *Q,
 /* The matrix part of the recursion.  Returns 0, or 2 if some Huu_i is not positive definite. */
 int mpc_factor(int N, const double *A, const double *B, const double *Q, const double *S, const double *R,
                const double *QN, double *P, double *Lst, double *Huxst, double *K) {
-    return factor_core(N, A, B, Q, S, R, QN, NULL, P, Lst, Huxst, K);
+    return factor_core(N, N, A, B, Q, S, R, QN, NULL, P, Lst, Huxst, K);
 }
 
 /*
