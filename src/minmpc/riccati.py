@@ -74,7 +74,7 @@ class IpmStatus(enum.Enum):
 
 @dataclass(frozen=True)
 class IpmSettings:
-    """The bounded QP's interior point (csrc/rti_ipm.c).
+    """The bounded QP's compiled solvers (csrc/rti_ipm.c): the interior point and the active-set method before it.
 
     ``tol`` bounds every KKT residual at the solution, in the scaled units of w: stationarity
     (the Lagrangian's gradient), the dynamics, the bounds' slack equations and the
@@ -83,12 +83,16 @@ class IpmSettings:
     solution's (shifted) instead of ``mu0 / s``; ``mu0`` the barrier parameter the
     multipliers start from; ``s_floor`` the smallest starting slack (a guess on or beyond a
     bound starts that far inside it).
-    
+
     Before the interior point, a warm-started primal-dual active-set method (csrc/rti_ipm.c)
     is given ``active_set_factorizations`` factorizations (0: never tried): it starts from the
     previous solution's active set, holds its rows by an augmented Lagrangian with penalty
     ``active_set_rho`` (scaled units) and at most ``active_set_solves`` vector solves per
     factorization, and hands the QP to the interior point if it has not met ``tol`` by then.
+    Measured on bounds-stick-steps: ρ = 1e6 leaves 57 of 352 bounded steps to the interior
+    point, 1e7 74 (its rounding, ρ·1e-16 relative, puts a floor near 1e-8 under the
+    stationarity residual), 1e8 most of them; more factorizations than 4 settle few more QPs
+    (the rest cycle between a torque bound τ_i and the rotor-speed bound Ω_{i+1} it drives).
     """
 
     tol: float = 1e-8
@@ -97,8 +101,8 @@ class IpmSettings:
     mu0: float = 1e-2
     s_floor: float = 1e-2
     active_set_factorizations: int = 4
-    active_set_rho: float = 1e7
-    active_set_solves: int = 8
+    active_set_rho: float = 1e6
+    active_set_solves: int = 12
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.tol) and self.tol > 0):
