@@ -253,6 +253,7 @@ class ControlService:
         self._warned_no_input = False
         self._stale_warned_at = -math.inf
         self._sim_finished = False  # the simulator's latest MINMPC_SIM_STATUS said FINISHED
+        self._gcs_poll_max_s = 0.0  # longest ground-station poll of the loop (health gcs_poll_max_ms)
         self.recorder: Recorder | RecorderProcess | None = None
         if settings.recorder_in_process:
             self.recorder = open_recorder(self._recorder_settings(), scenario, config_provider=self.params.as_dict)
@@ -596,7 +597,8 @@ class ControlService:
                 "pilot_timeouts": int(self.pilot_timeouts),
                 "pilot_resends": int(self.pilot_resends),
                 "takeovers": int(self.takeover.takeovers),
-                "solver_failures": int(c.solver_failures), "overruns": int(c.overruns)}
+                "solver_failures": int(c.solver_failures), "overruns": int(c.overruns),
+                "gcs_poll_max_ms": 1e3 * self._gcs_poll_max_s}
 
     def _publish_health(self) -> None:
         if self.recorder is not None:
@@ -666,7 +668,9 @@ class ControlService:
             while not self._stop:
                 now = time.monotonic()
                 self.gcs.tick()
-                self._handle_gcs_events(self.gcs.poll(0.0))
+                events = self.gcs.poll(0.0)
+                self._gcs_poll_max_s = max(self._gcs_poll_max_s, time.monotonic() - now)
+                self._handle_gcs_events(events)
                 if now - last_sim_hb >= 1.0:
                     self.sim.send(self.sim.mav.heartbeat_encode(mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_GENERIC,
                                                                 0, 0, mav.MAV_STATE_ACTIVE))

@@ -53,8 +53,10 @@ Validation (:meth:`ParamTable.set`):
   still protects the tube: MI_R = 0.05 with θ2 = 55 gives 0.52 and is refused).
 
 Safety parameters (MI_R, MI_NB, MI_MU1, MI_MU2, MI_THETA2, MI_ZETA,
-MI_NO_BLEND, MI_NOBLEND_LAM: the tube, the blending and its switch-off) can be
-read by anyone, but while the vehicle is armed a ground-station link without
+MI_NO_BLEND, MI_NOBLEND_LAM: the tube, the blending and its switch-off;
+MI_MAX_TILT: what a full stick means; COM_RC_LOSS_T and MI_DEADLINE_MS: when
+input is lost or a step is late — a 1 µs deadline would make every step an
+overrun) can be read by anyone, but while the vehicle is armed a ground-station link without
 signing may not change them (LOCKED, answered with the current value and a
 STATUSTEXT); disarm first, or run the service with ``--signing-key-file``.
 
@@ -135,8 +137,9 @@ PARAMS: tuple[ParamSpec, ...] = (
               "positions at stages 0..N_b. Must not exceed the controller horizon N.", safety=True),
     ParamSpec("MI_R", 0.175, 0.0, 2.0, "real", "m",
               "r, radius of the working-condition ball around the reference position (eqs 6-8). Safety "
-              "parameter: MI_R, MI_NB, MI_MU1, MI_MU2, MI_THETA2, MI_ZETA, MI_NO_BLEND and MI_NOBLEND_LAM "
-              "shape the assistance; while armed only a signed link may change them, and together the "
+              "parameter: MI_R, MI_NB, MI_MU1, MI_MU2, MI_THETA2, MI_ZETA, MI_NO_BLEND, MI_NOBLEND_LAM, "
+              "MI_MAX_TILT, COM_RC_LOSS_T and MI_DEADLINE_MS shape the assistance, what the sticks mean and "
+              "how faults are handled; while armed only a signed link may change them, and together the "
               "blender's must leave lambda <= 0.5 at the tube's edge (else INCONSISTENT).",
               min_exclusive=True, safety=True),
     ParamSpec("MI_MU1", 0.99, 0.866, 1.0, "real", "",
@@ -166,9 +169,9 @@ PARAMS: tuple[ParamSpec, ...] = (
               "next restart or while the hold lasts."),
     ParamSpec("MI_MAX_TILT", 25.0, 0.0, 60.0, "real", "deg",
               "Roll/pitch attitude commanded by a full stick deflection.",
-              min_exclusive=True, max_exclusive=True),
+              min_exclusive=True, max_exclusive=True, safety=True),
     ParamSpec("COM_RC_LOSS_T", 0.5, 0.05, 10.0, "real", "s",
-              "Manual-input timeout: pilot input older than this is stale (PX4's parameter name)."),
+              "Manual-input timeout: pilot input older than this is stale (PX4's parameter name).", safety=True),
     ParamSpec("MI_NO_BLEND", 0, 0, 1, "int", "",
               "1 disables blending: lambda is fixed at MI_NOBLEND_LAM (the pilot alone through the "
               "controller); 0 blends with the PH index.", safety=True),
@@ -176,7 +179,7 @@ PARAMS: tuple[ParamSpec, ...] = (
               "The fixed lambda used when MI_NO_BLEND = 1.", min_exclusive=True, max_exclusive=True, safety=True),
     ParamSpec("MI_DEADLINE_MS", 15.0, 0.0, 1000.0, "real", "ms",
               "RTI deadline: a step whose solver time exceeds it counts as an overrun.",
-              min_exclusive=True),
+              min_exclusive=True, safety=True),
 )
 
 

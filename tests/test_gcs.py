@@ -551,8 +551,9 @@ def test_the_pilot_bridge_state_streams_cannot_be_slowed_or_disabled(rig, mid, i
 
 
 def test_safety_parameters_are_locked_in_flight_on_an_unsigned_link(rig):
-    """Armed, no signing: MI_R and MI_NO_BLEND (the tube, the assistance's switch) are answered with the
-    old value and a STATUSTEXT; a non-safety parameter still changes; disarmed, anyone may set them.
+    """Armed, no signing: MI_R, MI_NO_BLEND and MI_MAX_TILT (the tube, the assistance's switch, what a full
+    stick means) are answered with the old value and a STATUSTEXT; a non-safety parameter (MI_LAMBDA0)
+    still changes; disarmed, anyone may set them.
     (Armed over a signed link they change: tests/test_signing.py::test_signed_peer_arms_sets_a_parameter_and_flies.)"""
     rig.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
     rig.drain()
@@ -565,8 +566,11 @@ def test_safety_parameters_are_locked_in_flight_on_an_unsigned_link(rig):
         assert {m.get_type() for m in st} == {"STATUSTEXT"} and "safety parameter" in "".join(m.text for m in st)
     assert rig.params.get("MI_R") == 0.175 and rig.params.get("MI_NO_BLEND") == 0 and rig.params.version == 0
     assert rig.gcs.counters()["rejected"]["param_locked"] == 2
-    assert rig.exchange(lambda m: m.param_set_send(1, 1, b"MI_MAX_TILT", 20.0, mavlink.MAV_PARAM_TYPE_REAL32)) \
-        == [ParamChangedEvent("MI_MAX_TILT", 20.0)]
+    rig.drain()
+    assert rig.exchange(lambda m: m.param_set_send(1, 1, b"MI_MAX_TILT", 20.0, mavlink.MAV_PARAM_TYPE_REAL32)) == []
+    assert rig.params.get("MI_MAX_TILT") == 25.0  # what a full stick means: locked too
+    assert rig.exchange(lambda m: m.param_set_send(1, 1, b"MI_LAMBDA0", 0.4, mavlink.MAV_PARAM_TYPE_REAL32)) \
+        == [ParamChangedEvent("MI_LAMBDA0", pytest.approx(0.4))]
     rig.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0.0)
     rig.drain()
     assert rig.exchange(lambda m: m.param_set_send(1, 1, b"MI_R", 0.3, mavlink.MAV_PARAM_TYPE_REAL32)) \
