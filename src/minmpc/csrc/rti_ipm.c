@@ -3,7 +3,10 @@
  * whose Newton systems are solved by the Riccati recursion (HPIPM's method,
  * Frison & Diehl 2020; Mehrotra's predictor-corrector, Rao, Wright & Rawlings
  * 1998 for the Riccati form).  Appended to rti_riccati.c by minmpc.riccati:
- * it uses factor_core, lq_solve, NX, NU and NZ from there.
+ * it uses factor_core, lq_solve, NX, NU and NZ from there.  In the RTI a
+ * warm-started active-set method (mpc_pdas, at the end of this file) goes
+ * first and hands over to this interior point only the QPs it does not settle
+ * in a few factorizations; both report the same KKT residuals.
  *
  * The QP (scaled variables, w = [x0, u0, x1, u1, ..., xN] as in rti_riccati.c):
  *   minimize   Σ_i ½ z_i'H z_i + g_i'z_i + ½ x_N'QN x_N + qN'x_N,   z_i = [x_i; u_i], H = [Q S; S' R]
