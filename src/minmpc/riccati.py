@@ -1,4 +1,4 @@
-"""The RTI fast path: linearization and a Riccati solve in compiled C, HPIPM only when a bound is active.
+"""The RTI QP in compiled C: linearization, the Riccati fast path, and the bounded QP's solvers.
 
 The RTI QP (:mod:`minmpc.ocp`) is a linear-quadratic OCP with box bounds on
 the inputs (ũ ∈ [−1, 1]) and on the rotor speeds of stages 1..N.  In flight
@@ -7,13 +7,22 @@ those bounds are almost never active (the helix scenarios: Ω ≤ 0.067 kHz of
 minimizer (equalities only) satisfies every bound has that minimizer as its
 solution, with zero bound multipliers — so the fast path solves the
 equality-constrained problem exactly by the Riccati recursion, checks every
-bound, and hands the step to HPIPM only when one is violated.  No tolerance
+bound, and hands the step over only when one is violated.  No tolerance
 is traded: the Riccati solution is the QP's exact solution (to rounding),
-where HPIPM's interior point stops at its 1e-6 tolerance.
+where an interior point stops at its tolerance.
+
+A step with a bound active goes to :meth:`RiccatiSolver.solve_bounded`
+(``csrc/rti_ipm.c``, on the same recursion with the bounds' terms on the
+stage Hessians' diagonal): a warm-started primal-dual active-set method,
+whose first factorization — for the previous solution's active set — can be
+done in the preparation phase (:meth:`RiccatiSolver.prepare_active_set`),
+then if it does not settle a Mehrotra interior point; both to KKT residuals
+≤ :attr:`IpmSettings.tol` (1e-8, scaled).  HPIPM through CasADi stays in
+:mod:`minmpc.ocp` as the reference and the last resort.
 
 :class:`RiccatiSolver` owns one compiled library per dynamics (the CasADi C
-code of the one-stage linearization and ``csrc/rti_riccati.c``, built with
-``-O3 -march=native`` and cached by :mod:`minmpc.jitcache`) and
+code of the one-stage linearization, ``csrc/rti_riccati.c`` and
+``csrc/rti_ipm.c``, built with :data:`FLAGS` and cached by :mod:`minmpc.jitcache`) and
 preallocated buffers, so a step creates no Python objects beyond a few NumPy
 views:
 
@@ -26,7 +35,9 @@ views:
 * :meth:`solve_factored` (feedback phase) — the vector part for the cost's
   gradients (they carry the pilot's νʳ) and the measured x̃_0, the forward
   pass and the bound check, O(N nx²); returns a :class:`RiccatiStatus`;
-* :meth:`solve` — both, for a cost known only in the feedback phase.
+* :meth:`solve` — both, for a cost known only in the feedback phase;
+* :meth:`prepare_active_set` / :meth:`solve_bounded` — the QP with its bounds
+  (above), the multipliers left in :attr:`RiccatiSolver.lam`.
 
 The calls keep the GIL (``ctypes.PyDLL``): they are shorter than a thread
 switch would cost.  Each instance's buffers are its own, so two controllers
