@@ -91,7 +91,8 @@ from minmpc.proto.link import MavlinkUdp
 from minmpc.proto.manual import neutral_sticks
 from minmpc.service.blender import PhBlender
 from minmpc.service.controller import MiSettings, MixedInitiativeController
-from minmpc.service.gcs import PILOT_STATE_STREAMS, ArmEvent, GroundStationLink, ManualInputEvent, ParamChangedEvent
+from minmpc.service.gcs import (POLL_BUDGET_S, PILOT_STATE_STREAMS, ArmEvent, GroundStationLink, ManualInputEvent,
+                                ParamChangedEvent)
 from minmpc.service.linkloss import SIM_STALE_S, PilotAuthority, SimLinkWatch
 from minmpc.service.mistep import BlendMode, MiStep
 from minmpc.service.params import ParamTable
@@ -254,6 +255,9 @@ class ControlService:
         self._stale_warned_at = -math.inf
         self._sim_finished = False  # the simulator's latest MINMPC_SIM_STATUS said FINISHED
         self._gcs_poll_max_s = 0.0  # longest ground-station poll of the loop (health gcs_poll_max_ms)
+        self._gcs_poll_cpu_max_s = 0.0  # the same in this thread's CPU time (the work, not the waits for a core)
+        self._gcs_window_end = -math.inf  # end of the current control period's ground-station budget
+        self._gcs_spent_s = 0.0  # ground-station time spent in it
         self.recorder: Recorder | RecorderProcess | None = None
         if settings.recorder_in_process:
             self.recorder = open_recorder(self._recorder_settings(), scenario, config_provider=self.params.as_dict)
@@ -323,8 +327,9 @@ class ControlService:
                 if ev.armed and not self.armed:
                     self._last_state_t = None  # restart the controller from the next state
                     self._ramp_at_start = True  # a ground station arms: its sticks may already be live
+                if ev.armed != self.armed:  # (arming an armed vehicle changes nothing: not logged either)
+                    log.info("%s by ground station", "armed" if ev.armed else "disarmed")
                 self.armed = ev.armed
-                log.info("%s by ground station", "armed" if ev.armed else "disarmed")
             elif isinstance(ev, ManualInputEvent):
                 got_input = True
             elif isinstance(ev, ParamChangedEvent):
@@ -598,7 +603,8 @@ class ControlService:
                 "pilot_resends": int(self.pilot_resends),
                 "takeovers": int(self.takeover.takeovers),
                 "solver_failures": int(c.solver_failures), "overruns": int(c.overruns),
-                "gcs_poll_max_ms": 1e3 * self._gcs_poll_max_s}
+                "gcs_poll_max_ms": 1e3 * self._gcs_poll_max_s,
+                "gcs_poll_cpu_max_ms": 1e3 * self._gcs_poll_cpu_max_s}
 
     def _publish_health(self) -> None:
         if self.recorder is not None:
@@ -668,9 +674,17 @@ class ControlService:
             while not self._stop:
                 now = time.monotonic()
                 self.gcs.tick()
-                events = self.gcs.poll(0.0)
-                self._gcs_poll_max_s = max(self._gcs_poll_max_s, time.monotonic() - now)
-                self._handle_gcs_events(events)
+                if now >= self._gcs_window_end:  # the ground-station budget is per control period
+                    self._gcs_window_end, self._gcs_spent_s = now + self.stepper.dt_s, 0.0
+                budget = POLL_BUDGET_S - self._gcs_spent_s
+                if budget > 0:  # spent: input waits for the next period, the simulator link comes first
+                    cpu0 = time.thread_time()
+                    events = self.gcs.poll(0.0, budget_s=budget)
+                    spent = time.monotonic() - now
+                    self._gcs_spent_s += spent
+                    self._gcs_poll_max_s = max(self._gcs_poll_max_s, spent)
+                    self._gcs_poll_cpu_max_s = max(self._gcs_poll_cpu_max_s, time.thread_time() - cpu0)
+                    self._handle_gcs_events(events)
                 if now - last_sim_hb >= 1.0:
                     self.sim.send(self.sim.mav.heartbeat_encode(mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_GENERIC,
                                                                 0, 0, mav.MAV_STATE_ACTIVE))

@@ -167,8 +167,9 @@ INT32_BYTEWISE_LIMIT = 1 << 23
 WARN_INTERVAL_S = 1.0
 HEARTBEAT_INTERVAL_S = 1.0
 POLL_BUDGET_S = 0.002
-"""Wall time one :meth:`GroundStationLink.poll` may spend handling frames (2 ms of the 15 ms step): the
-rest stays queued for the next step.  With :data:`~minmpc.proto.link.GCS_RECEIVE_BUDGET` on what is read
+"""Wall time the ground-station port may take per control step (2 ms of the 15 ms step; the control loop
+shares it among its polls of one step, :meth:`GroundStationLink.poll` ``budget_s``): the rest stays
+queued for the next step.  With :data:`~minmpc.proto.link.GCS_RECEIVE_BUDGET` on what is read
 and parsed, the ground-station port's work per step is bounded in bytes, frames and time."""
 PARAM_LIST_INTERVAL_S = 1.0
 """At most one full parameter list (13 PARAM_VALUE) per this long: further PARAM_REQUEST_LISTs are
@@ -501,14 +502,15 @@ class GroundStationLink:
 
     # ------------------------------------------------------------------ receive
 
-    def poll(self, timeout_s: float = 0.0) -> list[GcsEvent]:
+    def poll(self, timeout_s: float = 0.0, budget_s: float = POLL_BUDGET_S) -> list[GcsEvent]:
         """Handle what has arrived: wait up to ``timeout_s`` for the first message, then take
-        whatever else is pending, at most ``max_messages_per_poll`` messages and
-        :data:`POLL_BUDGET_S` of handling in all (what is left waits for the next poll)."""
+        whatever else is pending, at most ``max_messages_per_poll`` messages and ``budget_s`` of
+        handling in all (what is left waits for the next poll; the control loop passes what is
+        left of its per-step budget, :data:`POLL_BUDGET_S`)."""
         events: list[GcsEvent] = []
+        t_end = time.perf_counter() + budget_s
         msg = self.link.recv(timeout_s)
         n = 0
-        t_end = time.perf_counter() + POLL_BUDGET_S
         while msg is not None:
             self._handle(msg, events)
             n += 1
