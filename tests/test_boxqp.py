@@ -260,3 +260,20 @@ def test_bench_reports_bounded_and_unbounded_steps_apart():
         "bounded_median_le_2x_unbounded", "bounded_p99_le_3ms", "no_bounded_step_over_dt"}
     text = format_report(r)
     assert "bounded / unbounded median" in text and "not this run" in text
+
+
+def test_an_undone_step_restores_the_multipliers_too():
+    """iterate()/restore_iterate() (the pilot emulator's speculative solve) leave the warm start as it was."""
+    c = MixedInitiativeController(QuadrotorModel(), MiSettings(ocp=OcpSettings(deadline_s=math.inf))).build()
+    _bounded_step(c)
+    c.shift()
+    lam0 = c.ocp._lam.copy()
+    assert lam0.any()  # the bounded step left its active set for the warm start
+    w0 = c.ocp.iterate()
+    c.prepare()
+    c.feedback(c.ocp.predicted_states()[0], 0.9, np.zeros((N + 1, 3)) + [0.0, 0.0, 1.0], np.zeros(6))
+    assert not np.array_equal(c.ocp._lam, lam0)
+    c.ocp.restore_iterate(w0)
+    np.testing.assert_array_equal(c.ocp._lam, lam0)
+    c.ocp.restore_iterate(w0.copy())  # not the latest iterate() copy: no multipliers known
+    assert not c.ocp._lam.any()

@@ -19,11 +19,12 @@ Transcription (paper IV.A.5 and IV.B.1)
   phase** fixes ``x̃0`` to the measured state (initial-value embedding), writes
   the references and weights into the QP gradient/Hessian and solves the QP;
 * the QP is solved first without its bounds by a compiled Riccati recursion
-  (exact; kept when it satisfies every bound), otherwise by a compiled
-  Riccati-based interior point (``OcpSettings.qp_solver = "ipm"``,
-  :mod:`minmpc.riccati`, csrc/rti_ipm.c) or by HPIPM through CasADi's ``conic``
-  plugin with the OCP structure (``"hpipm"``, the reference); the QP is posed
-  in absolute variables, so its primal solution is the next iterate.
+  (exact; kept when it satisfies every bound), otherwise in compiled C on the
+  same recursion by a warm-started active-set method and, if it does not
+  settle, an interior point (``OcpSettings.qp_solver = "ipm"``,
+  :mod:`minmpc.riccati`, csrc/rti_ipm.c), or by HPIPM through CasADi's
+  ``conic`` plugin with the OCP structure (``"hpipm"``, the reference); the QP
+  is posed in absolute variables, so its primal solution is the next iterate.
 """
 
 from __future__ import annotations
@@ -89,9 +90,10 @@ class OcpSettings:
     a compiled Riccati recursion and keeps that exact solution when it
     satisfies every bound (:mod:`minmpc.riccati`); ``qp_solver`` solves the
     steps where it does not (a bound active): ``"ipm"`` the compiled
-    Riccati-based interior point with ``ipm``'s settings (its KKT residuals
-    below ``ipm.tol``, warm-started from the shifted previous solution and
-    multipliers; a step it fails goes to HPIPM, counted), ``"hpipm"`` HPIPM
+    active-set method and interior point with ``ipm``'s settings
+    (:class:`minmpc.riccati.IpmSettings`: KKT residuals below ``ipm.tol``,
+    warm-started from the shifted previous solution, active set and
+    multipliers; a step they fail goes to HPIPM, counted), ``"hpipm"`` HPIPM
     through CasADi (the reference);
     ``deadline_s`` an RTI step slower than this counts as an overrun and its
     result is replaced by the previous solution's stage-1 input (paper IV.D;
@@ -387,15 +389,29 @@ class RtiOcp:
         return self._prepared
 
     def iterate(self) -> np.ndarray:
-        """A copy of the current iterate w (scaled), for :meth:`restore_iterate`."""
-        return self._w.copy()
+        """A copy of the current iterate w (scaled), for :meth:`restore_iterate`.
+
+        The bounds' multipliers (the bounded solvers' warm start) are kept beside the latest copy, so
+        that restoring it restores them too and an undone step leaves no trace."""
+        w = self._w.copy()
+        self._snapshot = (w, self._lam.copy())
+        return w
 
     def restore_iterate(self, w: np.ndarray) -> None:
-        """Go back to an iterate from :meth:`iterate` (the next step prepares again)."""
+        """Go back to an iterate from :meth:`iterate` (the next step prepares again).
+
+        The latest :meth:`iterate` copy brings its multipliers back; any other iterate starts the
+        bounded solvers without a previous active set (multipliers zero)."""
+        snap = getattr(self, "_snapshot", None)
+        same = snap is not None and w is snap[0]
         w = np.asarray(w, float)
         if w.shape != self._w.shape:
             raise ValueError(f"restore_iterate: expected shape {self._w.shape}, got {w.shape}")
         self._w[:] = w
+        if same:
+            self._lam[:] = snap[1]
+        else:
+            self._lam[:] = 0.0
         self._prepared = False
 
     def predicted_states(self) -> np.ndarray:
@@ -503,8 +519,8 @@ class RtiOcp:
                         path = QpPath.IPM
                         self.counters.ipm_solves += 1
                 else:
-                    log.warning("interior point %s after %d iterations (residuals %.1e %.1e %.1e %.1e): HPIPM "
-                                "takes the step", ipm.status.name, ipm.iterations, ipm.stationarity, ipm.equality,
+                    log.warning("bounded QP solvers: %s after %d factorizations (residuals %.1e %.1e %.1e %.1e): "
+                                "HPIPM takes the step", ipm.status.name, ipm.iterations, ipm.stationarity, ipm.equality,
                                 ipm.inequality, ipm.complementarity)
                     self.counters.ipm_failures += 1
             if fast is not RiccatiStatus.SOLVED and path is QpPath.HPIPM and self._A is None:
@@ -574,9 +590,9 @@ class RtiOcp:
         (a :class:`minmpc.riccati.BoundedQpResult`).
 
         Warm start: the active set from the shifted previous multipliers, factorized in the
-        preparation (``held``), else with the fast path's violations; for the interior point, the primal from the shifted previous solution (the
-        guess, which is also the linearization point) and the shifted multipliers
-        (``settings.ipm.warm_dual``).
+        preparation (``held``), else with the fast path's violations; for the interior point,
+        the active-set method's last iterate (or the shifted previous solution, the guess) and
+        the shifted multipliers (``settings.ipm.warm_dual``).
         """
         self._w_ipm[:] = self._w
         return self._fast.solve_bounded(*self._hess, q, r, qN, x0, lbw, ubw, self._w_ipm,
