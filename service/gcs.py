@@ -208,6 +208,14 @@ _CONTROL_SENSORS = (mavlink.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
                     | mavlink.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL)
 _MOTORS = mavlink.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
 _RC = mavlink.MAV_SYS_STATUS_SENSOR_RC_RECEIVER
+# The state estimate is the simulator's (ground truth): the inertial sensors it stands for are present,
+# enabled and healthy while the simulator link is, and so are the pre-arm checks (the service arms whenever
+# it has a current state).  MAVSDK's health() reads these bits; without them it reported every field false.
+_SENSORS = (mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+            | mavlink.MAV_SYS_STATUS_SENSOR_3D_MAG | mavlink.MAV_SYS_STATUS_PREARM_CHECK)
+CUSTOM_MODE_MANUAL = 1 << 16
+"""HEARTBEAT.custom_mode: PX4's layout (main mode in bits 16-23), main mode 1 = MANUAL, so that MAVSDK and
+QGroundControl name the one mode there is — the pilot flies, through the mixed-initiative assistance."""
 
 # Integer MAV_PARAM_TYPEs accepted in PARAM_SET (bytewise: the value's low bytes, little endian).
 _INT_PARAM_FORMATS = {
@@ -792,7 +800,8 @@ class GroundStationLink:
         status = R.MAV_STATE_ACTIVE if self._armed else R.MAV_STATE_STANDBY
         if self._armed and not self._sim_ok:
             status = R.MAV_STATE_CRITICAL
-        self._send(self.link.mav.heartbeat_encode(R.MAV_TYPE_QUADROTOR, R.MAV_AUTOPILOT_GENERIC, base, 0, status))
+        self._send(self.link.mav.heartbeat_encode(R.MAV_TYPE_QUADROTOR, R.MAV_AUTOPILOT_GENERIC, base,
+                                                  CUSTOM_MODE_MANUAL, status))
 
     def send_autopilot_version(self) -> None:
         self._send(self.link.mav.autopilot_version_encode(
@@ -981,10 +990,10 @@ class GroundStationLink:
         return sent
 
     def _sys_status(self, total_us: float):
-        present = _CONTROL_SENSORS | _MOTORS | _RC
-        enabled = _RC | ((_CONTROL_SENSORS | _MOTORS) if self._armed else 0)
+        present = _CONTROL_SENSORS | _MOTORS | _RC | _SENSORS
+        enabled = _RC | _SENSORS | ((_CONTROL_SENSORS | _MOTORS) if self._armed else 0)
         self._last_total_us = total_us
-        control = (_MOTORS | (_CONTROL_SENSORS if self._last_qp_ok else 0)) if self._sim_ok else 0
+        control = (_MOTORS | _SENSORS | (_CONTROL_SENSORS if self._last_qp_ok else 0)) if self._sim_ok else 0
         health = control | (_RC if self.input_fresh() else 0)
         load = _uint(min(total_us / (self.dt_s * 1e6) * 1000.0, 1000.0), 16)
         lc = self.link.counters

@@ -217,6 +217,10 @@ def check_session(s: dict) -> None:
     # set_param_float on an INT32 parameter: MAVSDK reports the failure and nothing changed (until the
     # type check it reported WRONG_TYPE while the service had applied the value)
     assert r["set_int_as_float"] != "SUCCESS" and r["MI_NB_after_float_set"] == 12
+    # a mode and health MAVSDK understands (it reported UNKNOWN and every health field false)
+    assert r["flight_mode"] == "MANUAL"
+    assert r["health"] == {"is_gyrometer_calibration_ok": True, "is_accelerometer_calibration_ok": True,
+                           "is_magnetometer_calibration_ok": True, "is_armable": True}
     # MI_R is in (0, 2]: the service answers with the old value (and a STATUSTEXT), which
     # MAVSDK does not take as an acknowledgement -- it retries, then gives up; nothing changed.
     assert r["set_out_of_range"] != "SUCCESS"

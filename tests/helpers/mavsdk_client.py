@@ -149,6 +149,7 @@ async def session(args) -> dict:
 
         telemetry = TelemetryAsync(system)
         action = ActionAsync(system)
+        out["flight_mode"] = (await bounded(telemetry.flight_mode(), "flight_mode")).name
         out["armed_before"] = await telemetry.armed()
         _, out["arm_s"] = await timed(action.arm(), "arm")
         t0 = time.monotonic()
@@ -163,6 +164,16 @@ async def session(args) -> dict:
         await gen.aclose()
         out["telemetry_after_go_s"] = time.monotonic() - t0
         out["first_position_ned"] = [first.position.north_m, first.position.east_m, first.position.down_m]
+        # health from SYS_STATUS (1 Hz while the service flies): the inertial "sensors" are the simulator's
+        health_keys = ("is_gyrometer_calibration_ok", "is_accelerometer_calibration_ok",
+                       "is_magnetometer_calibration_ok", "is_armable")
+        t_end = time.monotonic() + 5.0
+        while True:
+            h = await bounded(telemetry.health(), "health")
+            out["health"] = {k: bool(getattr(h, k)) for k in health_keys}
+            if all(out["health"].values()) or time.monotonic() > t_end:
+                break
+            await asyncio.sleep(0.2)
 
         manual = ManualControlAsync(system)
         sent = 0
