@@ -14,7 +14,7 @@ answers whoever talks to it — QGroundControl, MAVProxy
 
 Identity.  HEARTBEAT type MAV_TYPE_QUADROTOR, autopilot
 MAV_AUTOPILOT_GENERIC, base_mode CUSTOM_MODE_ENABLED | MANUAL_INPUT_ENABLED
-(| SAFETY_ARMED when armed), custom_mode 0, system_status MAV_STATE_STANDBY
+(| SAFETY_ARMED when armed), custom_mode 65536 (PX4 layout, main mode MANUAL: MAVSDK and QGroundControl name it), system_status MAV_STATE_STANDBY
 (disarmed) / MAV_STATE_ACTIVE (armed) / MAV_STATE_CRITICAL (armed while the
 loop reports the simulator link lost, :meth:`GroundStationLink.set_sim_link_ok`).
 HEARTBEAT's rate is fixed at 1 Hz; a change of the simulator-link health also
@@ -56,7 +56,7 @@ MAV_CMD_REQUEST_MESSAGE                   param1 = message id → ACCEPTED, then
                                           any other id → DENIED
 MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES    ACCEPTED + AUTOPILOT_VERSION
 MAV_CMD_DO_SET_MODE                       ACCEPTED, no effect: there are no flight modes (MAVSDK's
-                                          manual-control start sends it); custom_mode stays 0
+                                          manual-control start sends it); custom_mode stays MANUAL
 MAV_CMD_SET_MESSAGE_INTERVAL              streamed message → ACCEPTED (param2 µs; -1 off, 0 default);
                                           anything else (HEARTBEAT included) → DENIED
 MAV_CMD_GET_MESSAGE_INTERVAL              ACCEPTED + MESSAGE_INTERVAL (every-step streams report the
