@@ -6,17 +6,28 @@ config's listen endpoint), subscribes to ``minmpc/<vehicle>/telemetry/**``
 and writes one line per sample: ``{"key": ..., "payload": {...}}``.  With
 ``--config`` it also prints the service's live parameters (queryable
 ``minmpc/<vehicle>/config``) and exits.
+
+Freshness: samples go from Zenoh's receive thread into a bounded queue of the
+newest :data:`QUEUE_SAMPLES` and are printed from there, so a slow reader of
+the output (a terminal, a pipe) makes this subscriber drop its oldest samples
+instead of falling ever further behind (a blocked callback had left it 15 s
+late after a minute); the drops are counted and said on stderr at exit.
 """
 
 from __future__ import annotations
 
 import argparse
+import collections
 import json
 import signal
 import sys
 import threading
 
 from minmpc.proto.telemetry import DEFAULT_ENDPOINT, config_key, telemetry_wildcard, validate_vehicle
+
+
+QUEUE_SAMPLES = 16
+"""Samples kept between Zenoh's receive thread and the output: the newest; older ones are dropped (counted)."""
 
 
 def _session_config(connect: list[str], allow_remote: bool):
@@ -67,24 +78,42 @@ def main(argv: list[str] | None = None) -> int:
                     return 0
             print(f"minmpc watch: no reply from {config_key(vehicle)}", file=sys.stderr)
             return 1
-        n = 0
+        n = dropped = 0
         lock = threading.Lock()
+        ready = threading.Event()
+        queue: collections.deque = collections.deque(maxlen=QUEUE_SAMPLES)
         key = telemetry_wildcard(vehicle) if args.topic is None else f"minmpc/{vehicle}/telemetry/{args.topic}"
 
         def on_sample(sample) -> None:
-            nonlocal n
+            # Zenoh's receive thread: never blocks on our output, so the link never backs up
+            nonlocal dropped
             with lock:
-                if done.is_set():
-                    return
-                line = {"key": str(sample.key_expr), "payload": json.loads(sample.payload.to_bytes())}
-                print(json.dumps(line), flush=True)
-                n += 1
-                if args.count and n >= args.count:
-                    done.set()
+                if len(queue) == queue.maxlen:
+                    dropped += 1  # the oldest goes: the reader is slower than the telemetry
+                queue.append((str(sample.key_expr), sample.payload.to_bytes()))
+            ready.set()
 
         sub = session.declare_subscriber(key, on_sample)
-        done.wait()
-        sub.undeclare()
+        try:
+            while not done.is_set():
+                ready.wait(0.1)
+                with lock:
+                    batch = list(queue)
+                    queue.clear()
+                    ready.clear()
+                for k, data in batch:
+                    print(json.dumps({"key": k, "payload": json.loads(data)}), flush=True)
+                    n += 1
+                    if args.count and n >= args.count:
+                        done.set()
+                        break
+        except BrokenPipeError:  # the reader went away: nothing left to say
+            pass
+        finally:
+            sub.undeclare()
+        if dropped:
+            print(f"minmpc watch: {dropped} samples dropped (the output was read slower than the telemetry "
+                  f"came; the newest {QUEUE_SAMPLES} were kept)", file=sys.stderr)
     return 0
 
 
