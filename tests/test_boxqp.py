@@ -89,8 +89,9 @@ def _active(w, d, delta):
     return lo, hi
 
 
-def _kkt_residuals(d, w, lam):
-    """Stationarity, equality, inequality (bound violation), complementarity: max norms, scaled (NumPy)."""
+def _kkt_residuals(d, w, lam, extra=None):
+    """Stationarity, equality, inequality (bound violation), complementarity, dual infeasibility: max norms,
+    scaled (NumPy).  ``extra`` = (Cg (N+1, 1, nx), λ (N+1,)) adds one upper-sided pure-state row per stage."""
     Q, S, R, QN = d["hess"]
     q, r, qN = d["grads"]
     A, B, c = d["lin"]
@@ -103,6 +104,10 @@ def _kkt_residuals(d, w, lam):
         g[i * NZ + NX:(i + 1) * NZ] = S.T @ X[i] + R @ U[i] + r[i]
     g[N * NZ:] = QN @ X[N] + qN
     g -= lam[:nw] - lam[nw:]
+    if extra is not None:  # an upper row σ = −1: + λ c on the x-part of its stage
+        Cg, lam_r = extra
+        for i in range(N + 1):
+            g[i * NZ:i * NZ + NX] += lam_r[i] * Cg[i, 0]
     # co-states that make the x-rows exact (x0's row belongs to the fixed initial state)
     pi = np.zeros((N, NX))
     pi[N - 1] = g[N * NZ:]
@@ -277,3 +282,82 @@ def test_an_undone_step_restores_the_multipliers_too():
     np.testing.assert_array_equal(c.ocp._lam, lam0)
     c.ocp.restore_iterate(w0.copy())  # not the latest iterate() copy: no multipliers known
     assert not c.ocp._lam.any()
+
+
+# ---------------------------------------------------------------- general per-stage rows (the tube to come)
+
+def _general_solver(solver, ng):
+    from minmpc.riccati import RiccatiSolver
+
+    return RiccatiSolver(solver.ocp._lin_sx, N, NX, NU, general_rows=ng)
+
+
+def _boxes_as_rows(d):
+    """The QP's box bounds (Ω at stages 1..N, u at 0..N-1) as 8 general rows per stage, the boxes removed."""
+    om = np.arange(StateIndex.OMEGA.start, StateIndex.OMEGA.stop)
+    ng = len(om) + NU
+    Cg, Dg = np.zeros((N + 1, ng, NX)), np.zeros((N + 1, ng, NU))
+    lg, ug = np.full((N + 1, ng), -np.inf), np.full((N + 1, ng), np.inf)
+    for i in range(N + 1):
+        for g, j in enumerate(om):
+            Cg[i, g, j] = 1.0
+            if i >= 1:
+                lg[i, g], ug[i, g] = d["lbw"][i * NZ + j], d["ubw"][i * NZ + j]
+        for a in range(NU):
+            Dg[i, len(om) + a, a] = 1.0
+            if i < N:
+                lg[i, len(om) + a], ug[i, len(om) + a] = d["lbw"][i * NZ + NX + a], d["ubw"][i * NZ + NX + a]
+    free = np.full_like(d["lbw"], -np.inf), np.full_like(d["ubw"], np.inf)
+    return (Cg, Dg, lg, ug), free
+
+
+def test_general_rows_reproduce_the_boxes(recorded):
+    """The interior point with the bounds given as general rows C x + D u ∈ [lg, ug] finds the box solution."""
+    solver, qps = recorded
+    gs = _general_solver(solver, 8)
+    worst = 0.0
+    for d in qps[::6]:
+        _, w_box, _ = _solve(solver, d, IpmSettings(active_set_factorizations=0), False)
+        rows, (lb, ub) = _boxes_as_rows(d)
+        gs.A[:], gs.B[:], gs.c[:] = d["lin"]
+        gs._linearized = True
+        w = d["guess"].copy()
+        res = gs.solve_bounded(*d["hess"], *d["grads"], d["x0"], lb, ub, w, IpmSettings(), rows=rows)
+        assert res.status is IpmStatus.SOLVED and res.method == "ipm", res
+        worst = max(worst, float(np.max(np.abs(w - w_box))))
+    print(f"\ngeneral rows vs boxes: max |dw| = {worst:.1e}")
+    assert worst < 1e-6  # two runs of an interior point to 1e-8 residuals on the same QP
+
+
+def test_a_state_row_like_the_tube_is_met_with_kkt_residuals_below_tolerance(recorded):
+    """One pure-state row per stage (a half-space on the position, the linearized tube's form) that binds."""
+    solver, qps = recorded
+    gs = _general_solver(solver, 1)
+    d = qps[len(qps) // 2]
+    _, w_box, _ = _solve(solver, d, IpmSettings(active_set_factorizations=0), False)
+    n = np.array([0.6, 0.8, 0.0])  # the row n'p ≤ b, b below the box solution's largest n'p: it binds
+    proj = np.array([n @ w_box[i * NZ:i * NZ + 3] for i in range(N + 1)])
+    b = proj[1:].max() - 0.01
+    Cg, Dg = np.zeros((N + 1, 1, NX)), np.zeros((N + 1, 1, NU))
+    Cg[:, 0, :3] = n
+    lg, ug = np.full((N + 1, 1), -np.inf), np.full((N + 1, 1), b)
+    ug[0, 0] = np.inf  # x0 is given
+    gs.A[:], gs.B[:], gs.c[:] = d["lin"]
+    gs._linearized = True
+    w = d["guess"].copy()
+    res = gs.solve_bounded(*d["hess"], *d["grads"], d["x0"], d["lbw"], d["ubw"], w, IpmSettings(),
+                           rows=(Cg, Dg, lg, ug))
+    assert res.status is IpmStatus.SOLVED, res
+    nw = N * NZ + NX
+    lam = gs.lam
+    lam_rows_up = lam[2 * nw + (N + 1):].reshape(N + 1)
+    row_vals = np.array([n @ w[i * NZ:i * NZ + 3] for i in range(N + 1)])
+    assert np.all(row_vals[1:] <= b + TOL) and np.any(b - row_vals[1:] <= 1e-7)  # met, and active somewhere
+    assert lam_rows_up.max() > 1e-3
+    # the KKT conditions re-checked in NumPy with the row's multipliers in the gradient
+    dd = dict(d)
+    stat, eq, ineq, comp, dual = _kkt_residuals(dd, w, lam[:2 * nw], extra=(Cg, lam_rows_up))
+    comp_rows = float(np.max(lam_rows_up[1:] * np.abs(b - row_vals[1:])))
+    print(f"\nstate row: stationarity {stat:.1e}, equality {eq:.1e}, bounds {ineq:.1e}, complementarity "
+          f"{max(comp, comp_rows):.1e}; the row moves the solution by {np.max(np.abs(w - w_box)):.2f}")
+    assert max(stat, eq, ineq, comp, comp_rows, dual) <= TOL + 1e-10

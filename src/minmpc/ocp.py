@@ -264,6 +264,7 @@ class RtiOcp:
         # from the on-disk cache when this exact code was compiled before
         lin = compiled(lin_sx) if s.jit else lin_sx
         self._F_lin = lin
+        self._lin_sx = lin_sx  # (a RiccatiSolver with general rows is built from it: tests/test_boxqp.py)
         self._fast = RiccatiSolver(lin_sx, N, nx, nu) if s.qp_fast_path else None
         lin_map = lin.map(N, "serial")
 

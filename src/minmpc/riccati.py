@@ -168,10 +168,13 @@ class RiccatiSolver:
     linearization; it must be named ``rti_lin`` (the C code calls it by that name).
     """
 
-    def __init__(self, lin: ca.Function, horizon_steps: int, nx: int, nu: int) -> None:
+    def __init__(self, lin: ca.Function, horizon_steps: int, nx: int, nu: int, general_rows: int = 0) -> None:
         if lin.name() != "rti_lin":
             raise ValueError(f"the linearization must be named 'rti_lin', got {lin.name()!r}")
+        if isinstance(general_rows, bool) or not (isinstance(general_rows, int) and general_rows >= 0):
+            raise ValueError(f"general_rows must be an integer >= 0, got {general_rows!r}")
         self.N, self.nx, self.nu = int(horizon_steps), int(nx), int(nu)
+        self.ng = general_rows
         path = compiled_library("rti_riccati", _source(lin, nx, nu), FLAGS)
         # PyDLL keeps the GIL during the calls (0.05-0.3 ms): with CDLL a telemetry thread took the GIL
         # meanwhile and each call waited for it back (measured in the service: linearization 0.06 -> 0.22 ms)
@@ -184,8 +187,8 @@ class RiccatiSolver:
         self._lib.mpc_lin.argtypes = [ctypes.c_int] + [vp] * 6
         self._lib.mpc_factor.argtypes = [ctypes.c_int] + [vp] * 10
         self._lib.mpc_solve.argtypes = [ctypes.c_int] + [vp] * 15
-        self._lib.mpc_ipm_work.argtypes = [ctypes.c_int, lp, lp]
-        self._lib.mpc_ipm.argtypes = [ctypes.c_int] + [vp] * 23
+        self._lib.mpc_ipm_work.argtypes = [ctypes.c_int, ctypes.c_int, lp, lp]
+        self._lib.mpc_ipm.argtypes = [ctypes.c_int] + [vp] * 13 + [ctypes.c_int] + [vp] * 14
         self._lib.mpc_pdas.argtypes = [ctypes.c_int] + [vp] * 23
         self._lib.mpc_pdas_prepare.argtypes = [ctypes.c_int] + [vp] * 16
         for f in (self._lib.mpc_lin_work, self._lib.mpc_lin, self._lib.mpc_factor, self._lib.mpc_solve,
@@ -210,7 +213,7 @@ class RiccatiSolver:
         self._factorized = False
         # the interior point's own factors and workspace: the fast path's factors stay valid beside it
         nd, ni = ctypes.c_longlong(), ctypes.c_longlong()
-        self._lib.mpc_ipm_work(N, ctypes.byref(nd), ctypes.byref(ni))
+        self._lib.mpc_ipm_work(N, self.ng, ctypes.byref(nd), ctypes.byref(ni))
         self._ipm_P = np.zeros((N + 1, nx, nx))
         self._ipm_L = np.zeros((N, nu, nu))
         self._ipm_Hux = np.zeros((N, nu, nx))
@@ -221,9 +224,12 @@ class RiccatiSolver:
         self._ipm_opt = np.zeros(5)
         self._w_as = np.zeros(N * (nx + nu) + nx)
         self._held = 0  # rows of the active set factorized by prepare_active_set for this linearization
-        self._lam_warm = np.zeros(2 * (N * (nx + nu) + nx))
-        self.lam = np.zeros(2 * (N * (nx + nu) + nx))
-        """The last :meth:`solve_bounded`'s multipliers: lower bounds of w at [0, nw), upper at [nw, 2 nw)."""
+        n_lam = 2 * (N * (nx + nu) + nx) + 2 * (N + 1) * self.ng
+        self._lam_warm = np.zeros(n_lam)
+        self.lam = np.zeros(n_lam)
+        """The last :meth:`solve_bounded`'s multipliers: lower bounds of w at [0, nw), upper at [nw, 2 nw),
+        then the general rows' lower sides (N+1, ng) and upper sides (N+1, ng), flattened."""
+        self._no_rows = np.zeros(1)  # stands in for the general rows' arrays when there are none
 
         def ptr(a: np.ndarray) -> int:
             return a.ctypes.data
@@ -321,7 +327,7 @@ class RiccatiSolver:
                       r: np.ndarray, qN: np.ndarray, x0: np.ndarray, lbw: np.ndarray, ubw: np.ndarray,
                       w_io: np.ndarray, settings: IpmSettings = IpmSettings(),
                       lam_in: np.ndarray | None = None, w_free: np.ndarray | None = None,
-                      prepared: bool = False) -> BoundedQpResult:
+                      prepared: bool = False, rows: tuple[np.ndarray, ...] | None = None) -> BoundedQpResult:
         """The QP with its bounds: the active-set method, then if needed the interior point (csrc/rti_ipm.c).
 
         Cost and dynamics as for :meth:`solve`; ``lbw``/``ubw`` (nw,) the bounds of every entry of w
@@ -334,12 +340,33 @@ class RiccatiSolver:
         ``prepared`` starts instead from :meth:`prepare_active_set`'s set and factors (its
         ``lam_in`` must be the one given there); with neither the active-set method is not
         tried.  The solution's multipliers are left in :attr:`lam`.
+
+        ``rows`` = (Cg (N+1, ng, nx), Dg (N+1, ng, nu), lg (N+1, ng), ug (N+1, ng)): the general
+        per-stage rows lg ≤ Cg_i x_i + Dg_i u_i ≤ ug (±inf: that side absent; stage N's Dg is
+        ignored), required when the solver was built with ``general_rows`` > 0.  The interior
+        point takes them; the active-set method does not yet, so with general rows it is not
+        tried.
         """
         if not self._linearized:
             raise RuntimeError("RiccatiSolver.solve_bounded() before linearize()")
         if w_io.dtype != np.float64 or not w_io.flags.c_contiguous:
             raise ValueError("solve_bounded: w_io must be a contiguous float64 array")
         st = settings
+        ng = self.ng
+        if ng:
+            if rows is None or len(rows) != 4:
+                raise ValueError(f"solve_bounded: this solver has {ng} general rows per stage; pass rows=(Cg, Dg, lg, ug)")
+            shapes = ((self.N + 1, ng, self.nx), (self.N + 1, ng, self.nu), (self.N + 1, ng), (self.N + 1, ng))
+            rows = tuple(np.ascontiguousarray(a, dtype=float) for a in rows)
+            for name, a, shp in zip(("Cg", "Dg", "lg", "ug"), rows, shapes):
+                if a.shape != shp:
+                    raise ValueError(f"solve_bounded: {name} must have shape {shp}, got {a.shape}")
+            p_rows = tuple(self._ptr(a) for a in rows)
+            prepared, w_free = False, None  # (the active-set method takes boxes only, for now)
+        else:
+            if rows is not None:
+                raise ValueError("solve_bounded: rows given to a solver built without general rows")
+            p_rows = (self._ptr(self._no_rows),) * 4
         if lam_in is None:
             self._lam_warm[:] = 0.0
         else:
@@ -372,6 +399,7 @@ class RiccatiSolver:
             # working set) is a closer primal start than the guess (bounds-stick-steps: 11 instead of 12
             # iterations median)
             w_io[:] = self._w_as
-        code = self._lib.mpc_ipm(*head, self._ptr(w_io), self._ptr(self.lam), *self._p_ipm_fac)
+        code = self._lib.mpc_ipm(*head[:14], ng, *p_rows, head[14], self._ptr(w_io), self._ptr(self.lam),
+                                 *self._p_ipm_fac)
         return BoundedQpResult(IpmStatus(code), n_as + int(s[0]), float(s[1]), float(s[2]), float(s[3]),
                                float(s[4]), "ipm", n_as)

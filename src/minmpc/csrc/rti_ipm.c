@@ -16,12 +16,13 @@
  * Inequality rows.  Each finite bound is one row  s = σ (d'z − b) ≥ 0  with
  * sign σ = +1 (lower bound b = lbw_j) or −1 (upper bound b = ubw_j), slack s
  * and multiplier λ ≥ 0; for a box row d is the unit vector e_j, stored as the
- * index j.  The three places a row enters — its value, its Σ = λ/s in the
- * Hessian (d Σ d'), its term in the gradient (d ·) — are each one loop over
- * the rows below; a general per-stage row C x_i + D u_i ∈ [lg, ug] (the tube
- * constraint to come) is the same row with a dense d over z_i, whose d Σ d'
- * is a rank-one update of stage i's Hessian instead of a diagonal entry.
- * Nothing else in the method changes.
+ * index j.  The three places a row enters — its value d'z (row_dot), its
+ * Σ = λ/s in the Hessian d Σ d' (row_hess), its term in the gradient d ·
+ * (row_axpy) — are each one loop over the rows; a general per-stage row
+ * lg ≤ C x_i + D u_i ≤ ug (the tube constraint to come) is the same row with
+ * a dense d over z_i, whose d Σ d' is a rank-one addition to stage i's
+ * Hessian (factor_core's Hd) instead of a diagonal entry.  Nothing else in
+ * the method changes.  (The active-set method below takes boxes only.)
  *
  * Iteration (all residuals in the scaled units of w):
  *   r_d   = H z + g − Σ σ λ d          (the gradient of the Lagrangian without the dynamics' term)
@@ -47,12 +48,60 @@
 
 #define IPM_TAU 0.995 /* fraction to the boundary */
 
-/* Doubles and ints of work for mpc_ipm with N stages. */
-int mpc_ipm_work(int N, long long *nd, long long *ni) {
-    const long long nw = (long long)N * NZ + NX, m = 2 * nw;
-    *nd = 5 * nw + (long long)(N + 1) * NX + (long long)N * NU + 8 * m;
+/* Doubles and ints of work for mpc_ipm with N stages and ng general rows per stage. */
+int mpc_ipm_work(int N, int ng, long long *nd, long long *ni) {
+    const long long nw = (long long)N * NZ + NX, m = 2 * nw + 2 * (long long)(N + 1) * ng;
+    /* sig G rd gh dz (nw each), e ((N+1) NX), pi (N NX), k (N NU), 8 arrays of m rows, Hd */
+    *nd = 5 * nw + (long long)(N + 1) * NX + (long long)N * NX + (long long)N * NU + 8 * m
+          + (ng ? (long long)(N + 1) * NZ * NZ : 0);
     *ni = m;
     return 0;
+}
+
+/*
+ * Rows.  Row k is a box row when idx[k] = j >= 0 (d = e_j) and a general row when idx[k] = −1 − r,
+ * r = i ng + g the g-th row of stage i: d = [Cg_r, Dg_r] over z_i = [x_i; u_i] (stage N: Cg_r over
+ * x_N).  Cg is (N+1) x ng x NX, Dg (N+1) x ng x NU (stage N's ignored).  The three ways a row enters:
+ */
+static inline double row_dot(const int *idx, int k, int N, int ng, const double *Cg, const double *Dg,
+                             const double *v) { /* d'v */
+    if (idx[k] >= 0) return v[idx[k]];
+    const int r = -idx[k] - 1, i = r / ng;
+    const double *x = v + i * NZ, *c = Cg + r * NX;
+    double t = 0.0;
+    for (int a = 0; a < NX; ++a) t += c[a] * x[a];
+    if (i < N)
+        for (int a = 0; a < NU; ++a) t += Dg[r * NU + a] * x[NX + a];
+    return t;
+}
+
+static inline void row_axpy(const int *idx, int k, int N, int ng, const double *Cg, const double *Dg,
+                            double coef, double *v) { /* v += coef d */
+    if (idx[k] >= 0) { v[idx[k]] += coef; return; }
+    const int r = -idx[k] - 1, i = r / ng;
+    double *x = v + i * NZ;
+    for (int a = 0; a < NX; ++a) x[a] += coef * Cg[r * NX + a];
+    if (i < N)
+        for (int a = 0; a < NU; ++a) x[NX + a] += coef * Dg[r * NU + a];
+}
+
+static inline void row_hess(const int *idx, int k, int N, int ng, const double *Cg, const double *Dg,
+                            double coef, double *sig, double *Hd) { /* the Hessian += coef d d' */
+    if (idx[k] >= 0) { sig[idx[k]] += coef; return; }
+    const int r = -idx[k] - 1, i = r / ng, n = i < N ? NZ : NX;
+    double d[NZ];
+    memcpy(d, Cg + r * NX, NX * sizeof(double));
+    if (i < N) memcpy(d + NX, Dg + r * NU, NU * sizeof(double));
+    double *H = Hd + i * NZ * NZ;
+    for (int a = 0; a < n; ++a)
+        for (int b = 0; b < n; ++b) H[a * NZ + b] += coef * d[a] * d[b];
+}
+
+/* Where row k's multiplier is kept in lam: boxes at [0, nw) lower, [nw, 2 nw) upper; general rows at
+ * 2 nw + [0, (N+1) ng) lower, 2 nw + (N+1) ng + [...) upper. */
+static inline int row_lam(const int *idx, int k, double sg, int nw, int ngt) {
+    if (idx[k] >= 0) return (sg > 0 ? 0 : nw) + idx[k];
+    return 2 * nw + (sg > 0 ? 0 : ngt) + (-idx[k] - 1);
 }
 
 /* y[a] += Σ_m M[a ld + m] x[m] for a < rows, m < cols, summed over m in the outer loop so that the rows
@@ -147,29 +196,34 @@ static double max_step(int m, const double *v, const double *dv, double alpha) {
  */
 int mpc_ipm(int N, const double *A, const double *B, const double *c, const double *Q, const double *S,
             const double *R, const double *QN, const double *q, const double *r, const double *qN,
-            const double *x0, const double *lbw, const double *ubw, const double *opt, double *w, double *lam,
+            const double *x0, const double *lbw, const double *ubw, int ng, const double *Cg, const double *Dg,
+            const double *lg, const double *ug, const double *opt, double *w, double *lam,
             double *P, double *Lst, double *Huxst, double *K, double *work, int *iwork, double *stats) {
-    const int nw = N * NZ + NX;
+    const int nw = N * NZ + NX, ngt = (N + 1) * ng;
     const double tol = opt[0], mu0 = opt[3], s_floor = opt[4];
     const int max_iter = (int)opt[1], warm_dual = opt[2] != 0.0;
     double *sig = work, *G = sig + nw, *rd = G + nw, *gh = rd + nw, *dz = gh + nw;
     double *e = dz + nw, *pi = e + (N + 1) * NX, *kk = pi + N * NX;
-    const int mmax = 2 * nw;
+    const int mmax = 2 * nw + 2 * ngt;
     double *sg = kk + N * NU, *bb = sg + mmax, *s = bb + mmax, *l = s + mmax, *ds = l + mmax;
-    double *dl = ds + mmax, *rs = dl + mmax, *rc = rs + mmax;
+    double *dl = ds + mmax, *rs = dl + mmax, *rc = rs + mmax, *Hd = rc + mmax;
     int *idx = iwork;
 
-    /* the rows: every finite bound past x0 (lower rows first at each index, then upper) */
+    /* the rows: every finite bound past x0 (lower rows first at each index, then upper), then every
+     * finite side of the general rows */
     int m = 0;
     for (int j = NX; j < nw; ++j) {
         if (isfinite(lbw[j])) { idx[m] = j; sg[m] = 1.0; bb[m] = lbw[j]; ++m; }
         if (isfinite(ubw[j])) { idx[m] = j; sg[m] = -1.0; bb[m] = ubw[j]; ++m; }
     }
+    for (int r = 0; r < ngt; ++r) {
+        if (isfinite(lg[r])) { idx[m] = -1 - r; sg[m] = 1.0; bb[m] = lg[r]; ++m; }
+        if (isfinite(ug[r])) { idx[m] = -1 - r; sg[m] = -1.0; bb[m] = ug[r]; ++m; }
+    }
     memcpy(w, x0, NX * sizeof(double));
     for (int k = 0; k < m; ++k) {
-        const int j = idx[k];
-        s[k] = fmax(sg[k] * (w[j] - bb[k]), s_floor);
-        const double lw = warm_dual ? lam[(sg[k] > 0 ? 0 : nw) + j] : 0.0;
+        s[k] = fmax(sg[k] * (row_dot(idx, k, N, ng, Cg, Dg, w) - bb[k]), s_floor);
+        const double lw = warm_dual ? lam[row_lam(idx, k, sg[k], nw, ngt)] : 0.0;
         l[k] = fmax(lw, mu0 / s[k]);
     }
 
@@ -181,9 +235,8 @@ int mpc_ipm(int N, const double *A, const double *B, const double *c, const doub
         memcpy(rd, G, nw * sizeof(double));
         res_in = 0.0, res_cp = 0.0, mu = 0.0;
         for (int k = 0; k < m; ++k) {
-            const int j = idx[k];
-            rd[j] -= sg[k] * l[k];
-            rs[k] = sg[k] * (w[j] - bb[k]) - s[k];
+            row_axpy(idx, k, N, ng, Cg, Dg, -sg[k] * l[k], rd);
+            rs[k] = sg[k] * (row_dot(idx, k, N, ng, Cg, Dg, w) - bb[k]) - s[k];
             res_in = fmax(res_in, fabs(rs[k]));
             res_cp = fmax(res_cp, s[k] * l[k]);
             mu += s[k] * l[k];
@@ -197,8 +250,9 @@ int mpc_ipm(int N, const double *A, const double *B, const double *c, const doub
 
         /* the Newton system's Hessian: one factorization for both solves */
         memset(sig, 0, nw * sizeof(double));
-        for (int k = 0; k < m; ++k) sig[idx[k]] += l[k] / s[k];
-        if (factor_core(N, N, A, B, Q, S, R, QN, sig, P, Lst, Huxst, K)) { code = 2; break; }
+        if (ng) memset(Hd, 0, (size_t)(N + 1) * NZ * NZ * sizeof(double));
+        for (int k = 0; k < m; ++k) row_hess(idx, k, N, ng, Cg, Dg, l[k] / s[k], sig, Hd);
+        if (factor_core(N, N, A, B, Q, S, R, QN, sig, ng ? Hd : NULL, P, Lst, Huxst, K)) { code = 2; break; }
 
         /* predictor (affine scaling): target s λ = 0 */
         for (int pass = 0; pass < 2; ++pass) {
@@ -215,11 +269,11 @@ int mpc_ipm(int N, const double *A, const double *B, const double *c, const doub
                 for (int k = 0; k < m; ++k) rc[k] = sigma * mu - s[k] * l[k] - ds[k] * dl[k];
             }
             memcpy(gh, rd, nw * sizeof(double));
-            for (int k = 0; k < m; ++k) gh[idx[k]] -= sg[k] * (rc[k] - l[k] * rs[k]) / s[k];
+            for (int k = 0; k < m; ++k) row_axpy(idx, k, N, ng, Cg, Dg, -sg[k] * (rc[k] - l[k] * rs[k]) / s[k], gh);
             /* LQ in Δz: affine terms e_{i+1} and Δx_0 = e_0 */
             lq_solve(N, A, B, e + NX, P, Lst, Huxst, K, gh, NZ, gh + NX, NZ, gh + N * NZ, e, kk, dz);
             for (int k = 0; k < m; ++k) {
-                const double dd = sg[k] * dz[idx[k]];
+                const double dd = sg[k] * row_dot(idx, k, N, ng, Cg, Dg, dz);
                 ds[k] = dd + rs[k];
                 dl[k] = (rc[k] - l[k] * rs[k]) / s[k] - l[k] / s[k] * dd;
             }
@@ -232,8 +286,8 @@ int mpc_ipm(int N, const double *A, const double *B, const double *c, const doub
             l[k] += alpha * dl[k];
         }
     }
-    memset(lam, 0, 2 * nw * sizeof(double));
-    for (int k = 0; k < m; ++k) lam[(sg[k] > 0 ? 0 : nw) + idx[k]] = l[k];
+    memset(lam, 0, (2 * nw + 2 * ngt) * sizeof(double));
+    for (int k = 0; k < m; ++k) lam[row_lam(idx, k, sg[k], nw, ngt)] = l[k];
     stats[0] = it;
     stats[1] = res_st;
     stats[2] = res_eq;
@@ -306,7 +360,7 @@ static int pdas_factor(int N, int top, const double *A, const double *B, const d
                        const double *R, const double *QN, double rho, const int *act, double *sig, double *P,
                        double *Lst, double *Huxst, double *K) {
     for (int j = 0; j < N * NZ + NX; ++j) sig[j] = act[j] ? rho : 0.0;
-    return factor_core(N, top, A, B, Q, S, R, QN, sig, P, Lst, Huxst, K);
+    return factor_core(N, top, A, B, Q, S, R, QN, sig, NULL, P, Lst, Huxst, K);
 }
 
 /* Preparation: W = the rows with a positive multiplier in lam, and the factors for it (opt as for

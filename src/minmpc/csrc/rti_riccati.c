@@ -121,20 +121,25 @@ static void chol_solve(const double *L, double *Bm, int m) {
 }
 
 /* The matrix part of the recursion for the Hessian blocks plus an optional diagonal: sig (N+1) x NZ
- * in the layout of w (stage N: its first NX entries), or NULL.  The interior point and the
- * active-set method of rti_ipm.c add their barrier / penalty terms there.
+ * in the layout of w (stage N: its first NX entries), or NULL, and optional dense stage additions
+ * Hd (N+1) x NZ x NZ ([x; u] of each stage, stage N: its NX x NX corner), or NULL.  The interior
+ * point and the active-set method of rti_ipm.c add their barrier / penalty terms there: boxes on
+ * the diagonal, general rows d as λ/s d d'.
  * Stages top..0 are computed (top = N: all of them); below N the recursion starts from the stored
  * P_{top+1}, valid when nothing of stages > top changed since it was computed — the active-set
  * method's changes are mostly in the first stages, where the new input acts. */
 static int factor_core(int N, int top, const double *A, const double *B, const double *Q, const double *S,
-                       const double *R, const double *QN, const double *sig, double *P, double *Lst,
-                       double *Huxst, double *K) {
+                       const double *R, const double *QN, const double *sig, const double *Hd, double *P,
+                       double *Lst, double *Huxst, double *K) {
     double PA[NX * NX], PB[NX * NU], Pn[NX * NX], Pt[NX * NX], L[NU * NU], Hux[NU * NX], Kt[NU * NX];
     if (top >= N) {
         top = N - 1;
         memcpy(Pn, QN, sizeof Pn);
         if (sig)
             for (int a = 0; a < NX; ++a) Pn[a * NX + a] += sig[N * NZ + a];
+        if (Hd)
+            for (int a = 0; a < NX; ++a)
+                for (int b = 0; b < NX; ++b) Pn[a * NX + b] += Hd[N * NZ * NZ + a * NZ + b];
         memcpy(P + N * NX * NX, Pn, sizeof Pn);
     } else {
         memcpy(Pn, P + (top + 1) * NX * NX, sizeof Pn);
@@ -168,6 +173,9 @@ static int factor_core(int N, int top, const double *A, const double *B, const d
                 for (int b = 0; b < NX; ++b) acc[r][b] = Q[(a + r) * NX + b];
             if (sig)
                 for (int r = 0; r < RB; ++r) acc[r][a + r] += sig[i * NZ + a + r];
+            if (Hd)
+                for (int r = 0; r < RB; ++r)
+                    for (int b = 0; b < NX; ++b) acc[r][b] += Hd[i * NZ * NZ + (a + r) * NZ + b];
             for (int m = 0; m < NX; ++m) {
                 const double *PAm = PA + m * NX;
                 for (int r = 0; r < RB; ++r) {
@@ -184,6 +192,11 @@ static int factor_core(int N, int top, const double *A, const double *B, const d
                 for (int b = 0; b < NX; ++b) acc[a][b] = S[b * NU + a];
                 for (int b = 0; b < NU; ++b) accb[a][b] = R[a * NU + b];
                 if (sig) accb[a][a] += sig[i * NZ + NX + a];
+                if (Hd) {
+                    const double *Hu = Hd + i * NZ * NZ + (NX + a) * NZ; /* row NX + a: [u_a x-part, u-part] */
+                    for (int b = 0; b < NX; ++b) acc[a][b] += Hu[b];
+                    for (int b = 0; b < NU; ++b) accb[a][b] += Hu[NX + b];
+                }
             }
             for (int m = 0; m < NX; ++m) {
                 const double *PAm = PA + m * NX, *PBm = PB + m * NU;
@@ -222,7 +235,7 @@ static int factor_core(int N, int top, const double *A, const double *B, const d
 /* The matrix part of the recursion.  Returns 0, or 2 if some Huu_i is not positive definite. */
 int mpc_factor(int N, const double *A, const double *B, const double *Q, const double *S, const double *R,
                const double *QN, double *P, double *Lst, double *Huxst, double *K) {
-    return factor_core(N, N, A, B, Q, S, R, QN, NULL, P, Lst, Huxst, K);
+    return factor_core(N, N, A, B, Q, S, R, QN, NULL, NULL, P, Lst, Huxst, K);
 }
 
 /*
