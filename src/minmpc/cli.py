@@ -116,26 +116,9 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
     result = run_bench(steps=args.steps, scenario=_resolve_scenario(args.scenario), compare=not args.no_compare,
                        rotor_factor=args.rotor_factor)
-    if args.json:
-        print(json.dumps(result, indent=2))
-        return EXIT_OK
-    r = result
+    from minmpc.bench import format_report as format_bench
 
-    def row(name: str, v: dict) -> None:
-        print(f"  {name:22s} median {v['median']:.3f}  p90 {v['p90']:.3f}  p99 {v['p99']:.3f}  max {v['max']:.3f}")
-
-    print(f"CPU: {r['cpu']}  (N={r['N']}, nx={r['nx']}, nu={r['nu']}, {r['steps']} RTI steps, ms)")
-    for key in ("rti_ms", "prep_ms", "feedback_ms"):
-        row(key, r[key])
-    for key, v in r["split_ms"].items():
-        row(f"  {key}", v)
-    print(f"  fast path (Riccati) on {100 * r['fast_path_share']:.1f} % of steps; {r['hpipm_steps']} by HPIPM "
-          f"(mean {r['qp_iter']['mean_hpipm_steps']:.2f} iterations)")
-    if "hpipm_every_step" in r:
-        row("HPIPM every step: rti", r["hpipm_every_step"]["rti_ms"])
-        print(f"  speed-up of the median: {r['speedup_vs_hpipm_median']:.2f}x; acados on this machine "
-              f"{r['acados_ms']['c'][0]}-{r['acados_ms']['c'][1]} ms in C, "
-              f"{r['acados_ms']['python_user'][0]}-{r['acados_ms']['python_user'][1]} ms from Python")
+    print(json.dumps(result, indent=2) if args.json else format_bench(result))
     return EXIT_OK
 
 
