@@ -28,8 +28,9 @@ from typing import Callable, Iterator
 
 CORE = 0
 """The core the pinned tests share with the hog (core 0 exists on every machine)."""
-HOG_CODE = "while True:\n    pass\n"
-"""The hog: a Python busy loop (never sleeps, no I/O; SIGINT ends it with KeyboardInterrupt)."""
+HOG_CODE = "import signal\nsignal.signal(signal.SIGINT, signal.default_int_handler)\nwhile True:\n    pass\n"
+"""The hog: a Python busy loop (never sleeps, no I/O).  SIGINT ends it with KeyboardInterrupt, also when
+pytest was started where SIGINT is ignored (a background job of a script), which children inherit."""
 HOG_STOP_S = 5.0
 """How long the hog may take to exit after SIGINT before it is killed, s."""
 
