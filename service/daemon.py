@@ -135,6 +135,7 @@ class ServiceSettings:
     takeover: TakeoverSettings | None = TakeoverSettings()  # slew limit taking over a flight in progress; None: off
     signing_key_file: Path | None = None  # MAVLink 2 signing on the GCS link (service/signing.py); the path only
     recorder_in_process: bool = False  # the recorder's work in the loop's own process (tests stepping the loop)
+    inject_solver_delay_s: float = 0.0  # fault injection: every RTI feedback this much slower (OcpSettings)
 
     def __post_init__(self) -> None:
         if not (1 <= self.sysid <= 255):
@@ -211,7 +212,8 @@ class ControlService:
         if settings.lockstep_pilot:
             deadline = math.inf  # simulated time waits for us: a slow step is not late
         mi = MiSettings()
-        self.mi_settings = dataclasses.replace(mi, ocp=dataclasses.replace(mi.ocp, deadline_s=deadline))
+        self.mi_settings = dataclasses.replace(mi, ocp=dataclasses.replace(
+            mi.ocp, deadline_s=deadline, inject_delay_s=settings.inject_solver_delay_s))
         self.controller = MixedInitiativeController(self.model, self.mi_settings).build()
         self.blender = PhBlender(self.params.blender_settings())
         self.stepper = MiStep(self.controller, self.blender, scenario.reference, scenario.world, self._blend_mode())
@@ -603,6 +605,7 @@ class ControlService:
                 "pilot_resends": int(self.pilot_resends),
                 "takeovers": int(self.takeover.takeovers),
                 "solver_failures": int(c.solver_failures), "overruns": int(c.overruns),
+                "late_stage_max": int(c.late_stage_max),
                 "gcs_poll_max_ms": 1e3 * self._gcs_poll_max_s,
                 "gcs_poll_cpu_max_ms": 1e3 * self._gcs_poll_cpu_max_s}
 
@@ -804,6 +807,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="MAVLink 2 signing on the ground-station link: PATH holds the 32-byte key as 64 hex "
                         "characters; everything sent is signed, unsigned input (except HEARTBEAT, RADIO_STATUS) "
                         "is rejected (docs/sitl.md, Message signing)")
+    p.add_argument("--inject-solver-delay-ms", type=float, default=0.0, metavar="MS",
+                   help="fault injection for tests and demonstrations: make every RTI feedback phase this much "
+                        "slower, ms (default 0). Steps then overrun the deadline (MI_DEADLINE_MS) and the "
+                        "overrun rule flies the late plans (docs/controller.md)")
     add_rotor_factor_option(p)
     from minmpc.service.telemetry import add_zenoh_arguments
 
@@ -829,7 +836,8 @@ def main(argv: list[str] | None = None) -> int:
                                    zenoh_connect=None if args.zenoh_connect is None else tuple(args.zenoh_connect),
                                    zenoh_allow_remote=args.zenoh_allow_remote,
                                    zenoh_allow_multicast=args.zenoh_allow_multicast,
-                                   signing_key_file=Path(args.signing_key_file) if args.signing_key_file else None)
+                                   signing_key_file=Path(args.signing_key_file) if args.signing_key_file else None,
+                                   inject_solver_delay_s=args.inject_solver_delay_ms / 1000.0)
         service = ControlService(scenario, settings)
         if args.no_blend:
             service.params.set("MI_NO_BLEND", 1)

@@ -200,3 +200,25 @@ def test_run_options_are_validated():
         RunOptions(no_blend_lambda=1.0)
     with pytest.raises(ValueError, match="RunOptions.steps"):
         RunOptions(steps=0)
+
+
+@pytest.mark.slow
+def test_a_solver_slower_than_dt_flies_its_late_plans_and_stays_inside_the_tube(caplog):
+    """Fault injection: every RTI feedback 20 ms slower (1.4 Δt), the default 15 ms deadline, so every
+    step overruns.  The overrun rule flies each late plan from the stage its step ends in (stage 1) and
+    keeps it as the next guess: the experienced pilot's flight stays inside B (measured 0.120 m, λ mean
+    0.62), where the old rule applied the previous plan's stage 1 again and again and re-initialized
+    the guess every third step.  With 40 ms (stage 2) it degrades, and says so."""
+    import logging
+
+    sc = load_scenario(builtin_scenario("helix-experienced"))
+    with caplog.at_level(logging.WARNING, logger="minmpc.ocp"):
+        loop = ClosedLoop(sc, RunOptions(steps=300, write_log=False, inject_solver_delay_s=0.020))
+        run = loop.run(None)
+    s = run.summary
+    c = loop.controller.ocp.counters
+    print(f"20 ms slower solver: {s['overruns']} overruns of {s['steps']}, max deviation "
+          f"{s['max_deviation_m']:.3f} m, lambda mean {s['lambda_mean']:.3f}, late stage max {c.late_stage_max}")
+    assert s["overruns"] == s["steps"] == 300 and c.reinitializations == 0 and c.late_stage_max >= 1
+    assert not s["collided"] and s["max_deviation_m"] <= sc.tube_radius_m and s["fraction_outside_tube"] == 0.0
+    assert any("its plan flies from stage" in r.getMessage() for r in caplog.records)  # it says so

@@ -460,32 +460,34 @@ def ctrl_overrun() -> MixedInitiativeController:
     return make_controller(deadline_s=1e-9)  # no RTI step fits in 1 ns
 
 
-def test_overrun_applies_fallback_and_keeps_the_late_solution(ctrl_overrun):
+def test_overrun_applies_the_late_plan_at_the_stage_it_ends_in_and_never_reinitializes(ctrl_overrun):
+    """A late step is still solved from the newest state: its plan, at the stage the step actually ends in
+    (⌈(prep + feedback)/Δt⌉ − 1, at least 1), is applied and kept as the next guess; overruns are no
+    solver failures and never re-initialize the guess.  (The old rule applied the previous plan's stage 1
+    step after step and threw the late plan away every third step: the vehicle fell.)"""
     c = ctrl_overrun
     ocp = c.ocp
     xi = displaced_state()
     lam, eta, nu = 0.5, helix_arc(), pilot_nu()
     c.initialize(xi)
-    for k in range(1, 3):
-        expected = ocp.predicted_inputs()[0].copy()
+    stale = ocp.predicted_inputs()[0].copy()
+    applied = []
+    for k in range(1, 8):
         prep = c.prepare()
         r = c.feedback(xi, lam, eta, nu, prep_s=prep)
         assert r.status is SolveStatus.OVERRUN
-        assert r.total_s > 1e-9
-        np.testing.assert_array_equal(r.tau_nm, expected)
-        assert ocp.counters.overruns == k and ocp.counters.consecutive == k
-        assert ocp.counters.solver_failures == 0  # an overrun is not a solver failure
-        # the late solution is kept as the next guess: x̃0 is the measured state
-        # (1e-12 as in the embedding test) and it differs from the old guess
-        np.testing.assert_allclose(r.x_pred[0], xi, rtol=0, atol=1e-12)
-        assert np.max(np.abs(r.u_pred[0] - expected)) > 1e-4
+        j = max(math.ceil(r.total_s / DT) - 1, 1)
+        assert j == 1  # a step of ~1 ms against the 1 ns test deadline ends inside the first period
+        # the late plan's stage-j input, scaled back to N·m (the iterate holds ũ = τ / τ̄)
+        np.testing.assert_allclose(r.tau_nm, r.u_pred[j], rtol=0, atol=1e-15)
+        np.testing.assert_allclose(r.x_pred[0], xi, rtol=0, atol=1e-12)  # the late plan is the iterate
+        assert ocp.counters.overruns == k and ocp.counters.consecutive == 0
+        assert ocp.counters.solver_failures == 0 and ocp.counters.reinitializations == 0
+        assert ocp.counters.late_stage_max == 1
+        applied.append(r.tau_nm.copy())
         c.shift()
-    expected = ocp.predicted_inputs()[0].copy()
-    r = c.feedback(xi, lam, eta, nu)
-    assert r.status is SolveStatus.OVERRUN
-    np.testing.assert_array_equal(r.tau_nm, expected)
-    assert ocp.counters.overruns == 3 and ocp.counters.reinitializations == 1 and ocp.counters.consecutive == 0
-    np.testing.assert_allclose(r.x_pred, np.tile(xi, (N + 1, 1)), rtol=0, atol=1e-15)
+    # not the same stale input again and again: every step applied its own late plan
+    assert all(np.max(np.abs(a - stale)) > 1e-4 for a in applied)
 
 
 # ----------------------------------------------------------------------------- settings and inputs
@@ -499,6 +501,7 @@ def test_overrun_applies_fallback_and_keeps_the_late_solution(ctrl_overrun):
     ("qp_mode", "fast"),
     ("deadline_s", 0.0), ("deadline_s", -1.0), ("deadline_s", math.nan),
     ("max_consecutive_failures", 0), ("max_consecutive_failures", 1.5),
+    ("inject_delay_s", -0.001), ("inject_delay_s", math.inf), ("inject_delay_s", 2.0),
 ])
 def test_ocp_settings_validation(field, value):
     with pytest.raises(ValueError, match=f"OcpSettings.{field}"):

@@ -64,7 +64,8 @@ def _cmd_scenario_run(args: argparse.Namespace) -> int:
         return EXIT_OK if summary["outcome"] == "completed" else EXIT_RUN_FAILED
     deadline = math.inf if args.no_deadline else None
     opts = RunOptions(blend=not args.no_blend, steps=args.steps, deadline_s=deadline,
-                      stop_on_collision=not args.continue_after_collision)
+                      stop_on_collision=not args.continue_after_collision,
+                      inject_solver_delay_s=args.inject_solver_delay_ms / 1000.0)
     out = Path(args.out)
     result = run_scenario_inproc(sc, out, opts)
     if args.json:
@@ -217,6 +218,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--no-report", action="store_true",
                      help="do not draw the figures and report at the end (default: as 'minmpc report DIR')")
     add_rotor_factor_option(run)
+    run.add_argument("--inject-solver-delay-ms", type=float, default=0.0, metavar="MS",
+                     help="fault injection (in process): make every RTI feedback phase this much slower, ms "
+                          "(default 0); steps over the deadline then fly their late plans (docs/controller.md)")
     run.set_defaults(func=_cmd_scenario_run)
     lst = scs.add_parser("list", help="list the built-in scenarios")
     lst.set_defaults(func=_cmd_scenario_list)

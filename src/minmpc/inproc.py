@@ -63,7 +63,9 @@ class RunOptions:
     ``write_log``: the MCAP step log (off for benchmarks that only need times);
     ``wire_sticks``: pass the pilot's sticks through MANUAL_CONTROL's integer
     encoding (1/1000 of full stick), as a SITL run does, so the two can be
-    compared to the precision of the rest of the wire (float32).
+    compared to the precision of the rest of the wire (float32);
+    ``inject_solver_delay_s``: fault injection, every RTI feedback phase this
+    much slower (:class:`minmpc.ocp.OcpSettings` ``inject_delay_s``; default 0).
     """
 
     blend: bool = True
@@ -75,6 +77,7 @@ class RunOptions:
     write_log: bool = True
     validate_log: bool = False
     wire_sticks: bool = False
+    inject_solver_delay_s: float = 0.0
 
     def __post_init__(self) -> None:
         if not (0.0 < self.no_blend_lambda < 1.0):
@@ -115,7 +118,8 @@ class ClosedLoop:
         self.model = scenario.model(model)
         base = mi_settings or MiSettings()
         deadline = options.deadline_s or scenario.controller_deadline_s or base.ocp.dt_s
-        self.mi_settings = dataclasses.replace(base, ocp=dataclasses.replace(base.ocp, deadline_s=deadline))
+        self.mi_settings = dataclasses.replace(base, ocp=dataclasses.replace(
+            base.ocp, deadline_s=deadline, inject_delay_s=options.inject_solver_delay_s))
         self.blender_settings = BlenderSettings(**scenario.blender_overrides())
         self.blender_settings.validate_horizon(self.mi_settings.ocp.horizon_steps)
         self.controller = MixedInitiativeController(self.model, self.mi_settings).build()

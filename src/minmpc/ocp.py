@@ -95,10 +95,16 @@ class OcpSettings:
     warm-started from the shifted previous solution, active set and
     multipliers; a step they fail goes to HPIPM, counted), ``"hpipm"`` HPIPM
     through CasADi (the reference);
-    ``deadline_s`` an RTI step slower than this counts as an overrun and its
-    result is replaced by the previous solution's stage-1 input (paper IV.D;
-    ``math.inf`` disables the check for reproducible offline runs);
-    ``max_consecutive_failures`` failures in a row re-initialize the guess.
+    ``deadline_s`` an RTI step slower than this counts as an overrun
+    (``math.inf`` disables the check for reproducible offline runs): its late
+    solution is still computed from the newest state, so the input applied is
+    the one that solution plans for the moment the step actually ends, its
+    stage j = ⌈(prep + feedback) / Δt⌉ − 1 ≥ 1 (:meth:`RtiOcp.feedback`);
+    never the same stale stage-1 input again and again;
+    ``max_consecutive_failures`` solver failures (QP failed, NaN; an overrun is
+    no failure of the solution) in a row re-initialize the guess;
+    ``inject_delay_s`` (fault injection, tests and demonstrations only; default
+    0) makes every feedback phase this much slower, as a slow machine would.
     """
 
     horizon_steps: int = 50
@@ -112,6 +118,7 @@ class OcpSettings:
     ipm: IpmSettings = IpmSettings()
     deadline_s: float = 0.015
     max_consecutive_failures: int = 3
+    inject_delay_s: float = 0.0
 
     def __post_init__(self) -> None:
         if isinstance(self.horizon_steps, bool) or not (isinstance(self.horizon_steps, int) and self.horizon_steps >= 1):
@@ -134,6 +141,9 @@ class OcpSettings:
             raise ValueError(f"OcpSettings.deadline_s must be positive (math.inf disables), got {self.deadline_s!r}")
         if not (isinstance(self.max_consecutive_failures, int) and self.max_consecutive_failures >= 1):
             raise ValueError("OcpSettings.max_consecutive_failures must be an integer >= 1")
+        if not (isinstance(self.inject_delay_s, (int, float)) and math.isfinite(self.inject_delay_s)
+                and 0.0 <= self.inject_delay_s <= 1.0):
+            raise ValueError(f"OcpSettings.inject_delay_s must be in [0, 1] s, got {self.inject_delay_s!r}")
 
 
 @dataclass(frozen=True)
@@ -199,6 +209,7 @@ class FailureCounters:
     active_set_solves: int = 0  # steps with a bound active solved by the compiled active-set method (ACTIVE_SET)
     ipm_solves: int = 0  # ... by the compiled interior point (QpPath.IPM)
     ipm_failures: int = 0  # interior-point solves that did not converge: HPIPM took the step
+    late_stage_max: int = 0  # the latest stage of a late solution applied on an overrun (1 = one period late)
 
     @property
     def solver_failures(self) -> int:
@@ -348,6 +359,7 @@ class RtiOcp:
         self._hess: tuple[np.ndarray, ...] | None = None  # Q, S, R, QN of the current factorization
         self._fact_w: tuple[np.ndarray, np.ndarray] | None = None  # weights of the current factorization
         self.late_factorizations = 0  # feedback phases that had to factorize (weights unknown at preparation)
+        self._overrun_warned_at = -math.inf  # overruns are logged once a second
         self._factor_s = 0.0  # the last prepare_weights' time
         self._C = np.hstack([self._cx, self._cu])
         self._A: ca.DM | None = None
@@ -540,6 +552,8 @@ class RtiOcp:
                                                                lbw, ubw)
             qp_iter += qp_iter_h  # (after a failed interior point: both counts)
             qp_s += time.perf_counter() - t_qp
+        if self.settings.inject_delay_s > 0:
+            time.sleep(self.settings.inject_delay_s)  # fault injection: a slower solver (OcpSettings docstring)
         fb_s = time.perf_counter() - t0
         n_active = 0
         if path is not QpPath.RICCATI and status is SolveStatus.OK:
@@ -561,12 +575,25 @@ class RtiOcp:
             self._w = w_new
             self.counters.consecutive = 0
             u_apply = self._w[self._iu[0]]
+        elif status is SolveStatus.OVERRUN:
+            # Late, but computed from the newest state: a better plan than the previous one, whose stage 1
+            # the old rule applied step after step (and re-initialized the guess every third step).  Apply
+            # what it plans for the instant this step actually ends, and keep it as the next guess.
+            self._record_failure(status)
+            self.counters.consecutive = 0  # an overrun is no failure of the solution
+            self._w = w_new
+            j = min(max(math.ceil((prep_s + fb_s) / self.settings.dt_s) - 1, 1), self.horizon_steps - 1)
+            self.counters.late_stage_max = max(self.counters.late_stage_max, j)
+            u_apply = self._w[self._iu[j]]
+            now = time.monotonic()
+            if now - self._overrun_warned_at >= 1.0:  # degrading, and saying so (once a second)
+                self._overrun_warned_at = now
+                log.warning("RTI step took %.1f ms against the %.1f ms deadline: its plan flies from stage %d "
+                            "(%d overruns so far)", 1e3 * (prep_s + fb_s), 1e3 * self.deadline_s, j,
+                            self.counters.overruns)
         else:
             self._record_failure(status)
             u_apply = fallback_u
-            if status is SolveStatus.OVERRUN:
-                # the late solution is still the best guess we have for the next sample
-                self._w = w_new
             if self.counters.consecutive >= self.settings.max_consecutive_failures:
                 log.warning("%d consecutive RTI failures: re-initializing from the current state",
                             self.counters.consecutive)
