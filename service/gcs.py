@@ -390,6 +390,7 @@ class GroundStationLink:
         self._rejected: collections.Counter = collections.Counter()
         self._handler_failed_types: set[str] = set()  # message types whose handler raised (logged once each)
         self._rejected_inputs = 0
+        self._budget_exhausted = 0  # polls that stopped at their time budget with input still queued
         self._param_list_next = -math.inf  # clock time from which the next full list may go out
         self._param_list_pending = False  # a list was asked for before that: sent by tick() then
         self._warned: dict[str, tuple[float, int]] = {}
@@ -445,7 +446,8 @@ class GroundStationLink:
 
     def counters(self) -> dict:
         """``received`` by message type, ``sent`` by type, ``rejected`` by reason,
-        ``rejected_inputs`` (pilot input only), the link's own ``link`` counters and
+        ``rejected_inputs`` (pilot input only), ``poll_budget_exhausted`` (polls that left input
+        queued for the next one at their time budget), the link's own ``link`` counters and
         ``signing`` (None without a key; else :meth:`LinkSigning.counters`)."""
         lc = self.link.counters
         return {
@@ -453,6 +455,7 @@ class GroundStationLink:
             "sent": dict(self._sent),
             "rejected": dict(self._rejected),
             "rejected_inputs": self._rejected_inputs,
+            "poll_budget_exhausted": self._budget_exhausted,
             "link": {"frames_ok": lc.frames_ok, "bad_frames": lc.bad_frames, "datagrams": lc.datagrams,
                      "rejected": dict(lc.rejected)},
             "signing": None if self.signing is None else self.signing.counters(),
@@ -516,8 +519,8 @@ class GroundStationLink:
         handling in all (what is left waits for the next poll; the control loop passes what is
         left of its per-step budget, :data:`POLL_BUDGET_S`)."""
         events: list[GcsEvent] = []
-        t_end = time.perf_counter() + budget_s
         msg = self.link.recv(timeout_s)
+        t_end = time.perf_counter() + budget_s  # from the first message on: waiting for it is no work
         n = 0
         while msg is not None:
             self._handle(msg, events)
@@ -525,7 +528,7 @@ class GroundStationLink:
             if n >= self.max_messages_per_poll:
                 break
             if time.perf_counter() >= t_end:
-                self._rejected["poll_budget_exhausted"] += 1  # not a rejection: input waits a step
+                self._budget_exhausted += 1  # not a rejection: the rest waits for the next poll
                 break
             msg = self.link.recv(0.0)
         return events
@@ -701,14 +704,15 @@ class GroundStationLink:
 
     # ------------------------------------------------------------------ parameters
 
-    def _param_value_msg(self, name: str):
+    def _param_value_msg(self, name: str, kind: str | None = None):
+        """PARAM_VALUE of ``name`` encoded as ``kind`` ("real" | "int"; default the parameter's own)."""
         spec = self.params.spec(name)
-        value, ptype = encode_param_value(self.params.get(name), spec.kind)
+        value, ptype = encode_param_value(self.params.get(name), kind or spec.kind)
         return self.link.mav.param_value_encode(name.encode("ascii"), value, ptype, self.params.count,
                                                 self.params.index(name))
 
-    def _send_param(self, name: str) -> None:
-        self._send(self._param_value_msg(name))
+    def _send_param(self, name: str, kind: str | None = None) -> None:
+        self._send(self._param_value_msg(name, kind))
         self._param_snapshot[name] = self.params.get(name)
 
     def _on_param_request_list(self, msg, events: list[GcsEvent]) -> None:
@@ -753,12 +757,15 @@ class GroundStationLink:
             return
         value = decode_param_value(msg.param_value, msg.param_type)
         spec = self.params.spec(name)
-        if value is not None and (msg.param_type == mavlink.MAV_PARAM_TYPE_REAL32) != (spec.kind == "real"):
-            # the answer's type must tell the truth: a REAL32 set of an INT32 parameter is refused, so a
-            # client that reports WRONG_TYPE (MAVSDK) is right that nothing changed
-            want = "REAL32" if spec.kind == "real" else "INT32"
+        # The answer tells the truth in the setter's own terms: an integer parameter set with REAL32 (the
+        # C-cast convention of MAVProxy and ArduPilot-style senders, MAVSDK's set_param_float) is set when
+        # the value is an integer and echoed as REAL32, the type the setter asked in, so that MAVSDK no
+        # longer reports WRONG_TYPE for a value the service applied; an integer type for a REAL32
+        # parameter has no such reading and is refused.
+        echo = "real" if msg.param_type == mavlink.MAV_PARAM_TYPE_REAL32 else None
+        if value is not None and spec.kind == "real" and msg.param_type != mavlink.MAV_PARAM_TYPE_REAL32:
             res = ParamSetResult(ParamStatus.WRONG_TYPE, name, self.params.get(name),
-                                 f"{name} is {want}: set it with param_type {want}")
+                                 f"{name} is REAL32: set it with param_type REAL32")
         elif spec.safety and self._armed and self.signing is None:
             # ArduPilot and PX4 guard such parameters too: who flies unsigned may read them, not change
             # the assistance under the pilot's hands; disarm first, or run the service with signing
@@ -769,7 +776,7 @@ class GroundStationLink:
                                  f"{name}: param_type {msg.param_type} not supported (use REAL32 or INT32)")
         else:
             res = self.params.set(name, value)
-        self._send_param(name)  # the new value, or the old one when rejected
+        self._send_param(name, echo)  # the new value, or the old one when rejected
         if res.accepted:
             if res.changed:
                 events.append(ParamChangedEvent(name, res.value))

@@ -120,7 +120,7 @@ def test_heartbeat_fields_and_rate(rig):
     assert hb.get_srcSystem() == 1 and hb.get_srcComponent() == 1
     assert hb.type == mavlink.MAV_TYPE_QUADROTOR and hb.autopilot == mavlink.MAV_AUTOPILOT_GENERIC
     assert hb.base_mode == mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED
-    assert hb.system_status == mavlink.MAV_STATE_STANDBY and hb.custom_mode == 0
+    assert hb.system_status == mavlink.MAV_STATE_STANDBY and hb.custom_mode == 65536
     assert hb.mavlink_version == 3
     sent = []
     for _ in range(400):  # 4 s of a 10 ms loop
@@ -577,18 +577,28 @@ def test_safety_parameters_are_locked_in_flight_on_an_unsigned_link(rig):
         == [ParamChangedEvent("MI_R", pytest.approx(0.3))]
 
 
-def test_param_set_of_the_wrong_type_is_refused_with_the_parameter_type(rig):
-    """REAL32 for an INT32 parameter (MAVSDK's set_param_float) and INT32 for a REAL32 one: refused, the old
-    value echoed with the parameter's own type, so the client's WRONG_TYPE tells the truth."""
-    assert rig.exchange(lambda m: m.param_set_send(1, 1, b"MI_NB", 3.0, mavlink.MAV_PARAM_TYPE_REAL32)) == []
+def test_param_set_answers_in_the_type_it_was_asked_in(rig):
+    """REAL32 for an INT32 parameter (MAVProxy's `param set MI_NB 12`, MAVSDK's set_param_float): an integer
+    value is applied and echoed as REAL32, the setter's type, so MAVSDK's answer matches what happened (it
+    reported WRONG_TYPE for a value the service had applied); a fraction is out of range; an integer type
+    for a REAL32 parameter has no reading and is refused with the parameter's own type."""
+    assert rig.exchange(lambda m: m.param_set_send(1, 1, b"MI_NB", 3.0, mavlink.MAV_PARAM_TYPE_REAL32)) \
+        == [ParamChangedEvent("MI_NB", 3)]
+    (pv,) = rig.drain()
+    assert pv.param_type == mavlink.MAV_PARAM_TYPE_REAL32 and pv.param_value == 3.0 and rig.params.get("MI_NB") == 3
+    assert rig.exchange(lambda m: m.param_set_send(1, 1, b"MI_NB", 3.5, mavlink.MAV_PARAM_TYPE_REAL32)) == []
     pv, *st = rig.drain()
-    assert pv.param_type == mavlink.MAV_PARAM_TYPE_INT32 and _bytewise_int(pv.param_value) == 10
-    assert "MI_NB is INT32" in "".join(m.text for m in st)
+    assert pv.param_type == mavlink.MAV_PARAM_TYPE_REAL32 and pv.param_value == 3.0  # unchanged
+    assert "integer" in "".join(m.text for m in st)
+    rig.exchange(lambda m: m.param_request_read_send(1, 1, b"MI_NB", -1))
+    (pv,) = rig.drain()
+    assert pv.param_type == mavlink.MAV_PARAM_TYPE_INT32 and _bytewise_int(pv.param_value) == 3  # its own type
     assert rig.exchange(lambda m: m.param_set_send(1, 1, b"MI_R", _bytewise_float(1),
                                                    mavlink.MAV_PARAM_TYPE_INT32)) == []
-    pv, *_ = rig.drain()
+    pv, *st = rig.drain()
     assert pv.param_type == mavlink.MAV_PARAM_TYPE_REAL32 and pv.param_value == pytest.approx(0.175)
-    assert rig.params.version == 0 and rig.gcs.counters()["rejected"]["param_wrong_type"] == 2
+    assert "MI_R is REAL32" in "".join(m.text for m in st)
+    assert rig.params.get("MI_R") == 0.175 and rig.gcs.counters()["rejected"]["param_wrong_type"] == 1
 
 
 def test_param_request_list_flood_costs_one_list_per_interval(rig):

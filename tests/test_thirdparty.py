@@ -214,9 +214,9 @@ def check_session(s: dict) -> None:
     assert r["COM_RC_LOSS_T"] == pytest.approx(0.5)
     assert r["MI_R_after_set"] == pytest.approx(0.2, abs=1e-7)
     assert r["MI_NB_after_set"] == 12
-    # set_param_float on an INT32 parameter: MAVSDK reports the failure and nothing changed (until the
-    # type check it reported WRONG_TYPE while the service had applied the value)
-    assert r["set_int_as_float"] != "SUCCESS" and r["MI_NB_after_float_set"] == 12
+    # set_param_float on an INT32 parameter: applied (an integer value, the C-cast convention) and echoed in
+    # the type MAVSDK asked in, so MAVSDK reports SUCCESS (it had reported WRONG_TYPE for an applied value)
+    assert r["set_int_as_float"] == "SUCCESS" and r["MI_NB_after_float_set"] == 3
     # a mode and health MAVSDK understands (it reported UNKNOWN and every health field false)
     assert r["flight_mode"] == "MANUAL"
     assert r["health"] == {"is_gyrometer_calibration_ok": True, "is_accelerometer_calibration_ok": True,
@@ -230,7 +230,7 @@ def check_session(s: dict) -> None:
     assert set(r["all_params"]) == {"MI_NB", "MI_R", "MI_MU1", "MI_MU2", "MI_THETA2", "MI_ZETA", "MI_LAMBDA0",
                                     "MI_LAMBDA0_STEPS", "MI_MAX_TILT", "COM_RC_LOSS_T", "MI_NO_BLEND", "MI_NOBLEND_LAM",
                                     "MI_DEADLINE_MS"}
-    assert r["all_params"]["MI_NB"] == 12 and r["all_params"]["MI_MAX_TILT"] == MAX_TILT_DEG
+    assert r["all_params"]["MI_NB"] == 3 and r["all_params"]["MI_MAX_TILT"] == MAX_TILT_DEG
     assert "parameter MI_R set to 0.2 by" in service_log and "parameter MI_NB set to 12 by" in service_log
     assert "MI_R set to 5" not in service_log
 

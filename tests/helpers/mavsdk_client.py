@@ -122,7 +122,7 @@ async def session(args) -> dict:
         out["MI_R_after_set"] = await bounded(param.get_param_float("MI_R"), "get MI_R")
         _, out["set_int_s"] = await timed(param.set_param_int("MI_NB", 12), "set MI_NB")
         out["MI_NB_after_set"] = await bounded(param.get_param_int("MI_NB"), "get MI_NB")
-        # a float set of an INT32 parameter: refused, and MAVSDK's answer must say so
+        # a float set of an INT32 parameter (C-cast): applied, and MAVSDK's answer must say so
         try:
             await bounded(param.set_param_float("MI_NB", 3.0), "set MI_NB as a float")
             out["set_int_as_float"] = "SUCCESS"
