@@ -96,8 +96,11 @@ class MiStep:
         self.blender.settings = settings
 
     def prepare(self, t_s: float) -> None:
-        """Preparation phase for the sample at ``t_s``."""
+        """Preparation phase for the sample at ``t_s``.  Its time (``RtiResult.prep_s``) is all of it: the
+        linearization, the reference horizon, the blender and the factorization (the reference and the
+        blender, ~0.3-0.8 ms, had run between two timed calls and were reported as nobody's time)."""
         self._prep_s = self.controller.prepare()
+        t_rest = time.perf_counter()
         self._ref_h = self.reference.horizon(t_s, self.horizon_steps + 1, self.dt_s)
         # the first steps after a reset: λ = λ_initial (Table II text), no residual read from the warm start
         self._hold = self._since_reset < self.blender.settings.lambda_initial_hold_steps
@@ -107,7 +110,8 @@ class MiStep:
             self._blend = self.blender.step(self.controller.predicted_positions(), self._ref_h)
         # λ is known now, so the weights are: the QP's matrix work is done before the state arrives
         lam, oml = self._mode_weights()
-        self._prep_s += self.controller.prepare_weights(lam, oml)
+        self.controller.prepare_weights(lam, oml)
+        self._prep_s += time.perf_counter() - t_rest
 
     def _mode_weights(self) -> tuple[float, float]:
         """(λ, 1 − λ) of the prepared step by the blend mode (PH index, or the fixed no-blend λ)."""

@@ -67,7 +67,7 @@ def test_bench_reports_the_figures(tmp_path):
     for key in ("rti_ms", "prep_ms", "feedback_ms"):
         assert set(r[key]) == {"median", "p90", "p99", "max"}
         assert 0 < r[key]["median"] <= r[key]["p90"] <= r[key]["p99"] <= r[key]["max"]
-    for key in ("linearization", "factorization", "qp", "python_in_feedback"):
+    for key in ("linearization_reference_blender", "factorization", "qp", "python_in_feedback"):
         assert 0 < r["split_ms"][key]["median"] <= r["split_ms"][key]["max"]
     # helix-novice never reaches a bound: every step is the Riccati fast path, none needs HPIPM
     assert r["fast_path_share"] == 1.0 and r["hpipm_steps"] == 0 and r["cpu"]

@@ -100,8 +100,9 @@ def run_bench(steps: int = 1333, scenario: Path | None = None, compare: bool = T
               rotor_factor: str | None = None) -> dict:
     """Fly ``steps`` RTI steps (>= 1) and return the figures ``minmpc bench --json`` prints.
 
-    The MI controller's steps are timed as Python sees them (``prep`` = linearization and the Riccati
-    factorization for the blender's λ, ``feedback`` = newest state in -> command out) and split into
+    The MI controller's steps are timed as Python sees them (``prep`` = all of the preparation: the
+    linearization, the reference horizon, the blender and the Riccati factorization for its λ;
+    ``feedback`` = newest state in -> command out) and split into
     those, the QP solver calls and the Python around them; then apart for the ``unbounded`` and
     ``bounded`` steps (module docstring), with ``bounded_to_unbounded_median``.  With ``compare``
     the same loop flies again with HPIPM on the bounded steps (``hpipm_bounded``,
@@ -129,7 +130,7 @@ def run_bench(steps: int = 1333, scenario: Path | None = None, compare: bool = T
         "prep_ms": percentile_stats(prep),
         "feedback_ms": percentile_stats(fb),
         "split_ms": {
-            "linearization": percentile_stats(prep - fac),
+            "linearization_reference_blender": percentile_stats(prep - fac),
             "factorization": percentile_stats(fac),
             "qp": percentile_stats(qp),
             "python_in_feedback": percentile_stats(fb - qp),
