@@ -146,11 +146,15 @@ def test_readme_recipe_rests_until_armed_and_arming_with_live_sticks_ramps_lambd
     for m in rest:
         assert m.time_boot_ms == 0 and (m.vx, m.vy, m.vz) == (0.0, 0.0, 0.0)
         assert (m.x, m.y, m.z) == pytest.approx(start_ned, abs=1e-6)
-    sim_log = (tmp / "sim.log").read_text()
-    assert "FAILSAFE" not in sim_log and "first armed command after" in sim_log, sim_log[-2000:]
     # the first step flown: t = 0, the start state (float32 on the wire)
     steps = list(read_steps(out / "log.mcap"))
     assert len(steps) > 100
+    sim_log = (tmp / "sim.log").read_text()
+    assert "first armed command after" in sim_log, sim_log[-2000:]
+    # no FAILSAFE before arming or while flown; the one 0.5 s after the service's Ctrl-C is the simulator's
+    # (nothing commands the vehicle then, and it may coast into a pillar before the fixture stops it)
+    failsafe_t = [float(x) for x in re.findall(r"at t=([0-9.]+) s: FAILSAFE", sim_log)]
+    assert all(t > steps[-1]["t_s"] for t in failsafe_t), (failsafe_t, steps[-1]["t_s"])
     s0 = steps[0]
     assert s0["t_s"] == 0.0 and s0["pos_m"] == pytest.approx(list(sc.start_pos_m), abs=1e-6)
     assert s0["vel_body_mps"] == pytest.approx([0, 0, 0], abs=1e-6)
