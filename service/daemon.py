@@ -71,6 +71,7 @@ import dataclasses
 import json
 import logging
 import math
+import select
 import signal
 import sys
 import time
@@ -96,8 +97,8 @@ from minmpc.service.gcs import (POLL_BUDGET_S, PILOT_STATE_STREAMS, ArmEvent, Gr
 from minmpc.service.linkloss import SIM_STALE_S, PilotAuthority, SimLinkWatch
 from minmpc.service.mistep import BlendMode, MiStep
 from minmpc.service.params import ParamTable
-from minmpc.service.recorder import (OVERHEAD_PARTS, Recorder, RecorderError, RecorderProcess, RecorderSettings,
-                                     StepExtras, open_recorder, solver_payload)
+from minmpc.service.recorder import (OVERHEAD_PARTS, READY_TIMEOUT_S, Recorder, RecorderError, RecorderProcess,
+                                     RecorderSettings, StepExtras, open_recorder, solver_payload)
 from minmpc.service.signing import load_signing_key
 from minmpc.service.takeover import TakeoverSettings, TorqueTakeover
 from minmpc.sim.scenario import Scenario, ScenarioError, add_rotor_factor_option, open_scenario
@@ -261,6 +262,7 @@ class ControlService:
         self._gcs_window_end = -math.inf  # end of the current control period's ground-station budget
         self._gcs_spent_s = 0.0  # ground-station time spent in it
         self.recorder: Recorder | RecorderProcess | None = None
+        self._recorder_since: float | None = None  # real time: when run() started, until the recorder is ready
         if settings.recorder_in_process:
             self.recorder = open_recorder(self._recorder_settings(), scenario, config_provider=self.params.as_dict)
         elif settings.zenoh or settings.out_dir is not None:
@@ -655,10 +657,30 @@ class ControlService:
             self._on_sim_link_restored(t_us)
         return True
 
+    def _poll_recorder(self, now: float) -> None:
+        """Real time, until the recorder process says it is recording: take its answer if it has come
+        (without waiting for it); RecorderError if it failed, or said nothing for READY_TIMEOUT_S."""
+        waited = now - self._recorder_since
+        readable, _, _ = select.select([self.recorder.proc.stdout], [], [], 0.0)
+        if readable or waited >= READY_TIMEOUT_S:
+            self.recorder.wait_ready(max(READY_TIMEOUT_S - waited, 1.0))  # the line is there: returns at once
+            self._recorder_since = None
+            log.info("recorder ready %.2f s after the loop started (%d steps flown meanwhile)", waited, self.steps)
+
     def run(self) -> int:
         s = self.settings
         if isinstance(self.recorder, RecorderProcess):
-            self.recorder.wait_ready()  # (RecorderError: main reports it)
+            if s.lockstep_pilot:
+                self.recorder.wait_ready()  # (RecorderError: main reports it)
+            else:
+                # Real time: the recorder's start-up (a process of its own, at nice +10, the last to get a
+                # busy CPU) must not keep commands from a vehicle that is already flying: a service restarted
+                # mid-flight takes over at once and its steps wait in the pipe.  A flight from rest (t = 0)
+                # still waits for the recorder, and one that cannot start still ends the service (exit 1).
+                # Measured on one core beside a CPU hog: the recorder ready 1.45 s after the service's own
+                # start-up, while the vehicle, coasting in the simulator's FAILSAFE, hit a pillar 2.0 s after
+                # the last command of the service that had been killed.
+                self._recorder_since = time.monotonic()
         self._send_config()
         if s.out_dir is not None:
             s.out_dir.mkdir(parents=True, exist_ok=True)
@@ -676,6 +698,8 @@ class ControlService:
         try:
             while not self._stop:
                 now = time.monotonic()
+                if self._recorder_since is not None:
+                    self._poll_recorder(now)
                 self.gcs.tick()
                 if now >= self._gcs_window_end:  # the ground-station budget is per control period
                     self._gcs_window_end, self._gcs_spent_s = now + self.stepper.dt_s, 0.0
@@ -719,8 +743,9 @@ class ControlService:
                             _COMMAND.send(self.sim.mav, *self._last_cmd[1])  # the simulator re-sent: ours was lost
                         continue
                     got = self._assembler.add(m)
-                    if got is not None and self._fresh_sim_state(got[0]):
-                        self._on_state(*got)
+                    if got is not None and self._fresh_sim_state(got[0]) and (self._recorder_since is None
+                                                                               or got[0] > 0):
+                        self._on_state(*got)  # (t > 0: the simulator's clock runs, a flight is in progress)
                 elif mt == "MINMPC_COLLISION":
                     log.warning("simulator reports a collision at t=%.3f s (obstacle %d)", m.time_usec * 1e-6,
                                 m.obstacle_index)
