@@ -72,11 +72,29 @@ def test_daemon_flies_in_real_time_with_a_ground_station(realtime_system):
         if m is not None:
             att.append(m)
     assert len(att) > 20  # streamed every step while a ground station is connected
-    # the telemetry over Zenoh, from another process
-    w = machine.run([sys.executable, "-m", "minmpc", "watch", "--vehicle", "rt1", "--connect",
-                        f"tcp/127.0.0.1:{z_port}", "--topic", "pilot", "--count", "5"],
-                       capture_output=True, text=True, timeout=60)
-    lines = [json.loads(x) for x in w.stdout.splitlines()]
+    # the telemetry over Zenoh, from another process.  The sticks go on while it starts, as a ground
+    # station's joystick does: had they stopped first, the watch would have had to start and receive within
+    # COM_RC_LOSS_T (0.5 s) to see them rather than the input-loss neutral sticks, a race with the
+    # machine's process start-up (lost once on a shared 2-core machine), not a property of the service.
+    w = machine.popen([sys.executable, "-m", "minmpc", "watch", "--vehicle", "rt1", "--connect",
+                       f"tcp/127.0.0.1:{z_port}", "--topic", "pilot", "--count", "5"],
+                      stdout=subprocess.PIPE, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL, text=True)
+    try:
+        t_end = time.monotonic() + 60
+        while w.poll() is None and time.monotonic() < t_end:
+            _heartbeat(gcs)
+            gcs.send(gcs.mav.manual_control_encode(1, 100, 200, 530, 0, 0))
+            gcs.recv(0.04, ("ATTITUDE",))
+        w_out, w_err = w.communicate(timeout=10)
+    finally:
+        if w.poll() is None:
+            w.send_signal(signal.SIGINT)
+            try:
+                w.wait(10)
+            except subprocess.TimeoutExpired:
+                w.kill()
+                w.wait(5)
+    lines = [json.loads(x) for x in w_out.splitlines()]
     assert len(lines) == 5 and all(x["key"] == "minmpc/rt1/telemetry/pilot" for x in lines)
     p = lines[-1]["payload"]
     assert p["sticks"] == {"roll": 0.2, "pitch": 0.1, "thrust": 0.53}
