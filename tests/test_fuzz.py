@@ -366,8 +366,11 @@ def test_fuzzed_frames_were_counted_as_rejected(runs):
     print("service sim link:", sim_local)
     print("simulator link:", sim)
     # ground-station port: parse-level rejections, and content rejections by reason
-    # every endpoint read (and rejected) at least 10,000 of the fuzzer's datagrams while the run went on
-    assert gl["datagrams"] - base_c["gcs"]["link"]["datagrams"] >= 10_000
+    # the ground-station port read (and rejected) most of the fuzzer's 10,500 datagrams while the run went
+    # on: ~10,500 on an idle machine; it reads at most 64 a call (proto/link.py GCS_RECEIVE_BUDGET) and 2 ms
+    # of handling a period, so on a loaded one the kernel drops what no longer fits its buffer, as designed
+    # for a flood; 6,000 still proves the port was under the fuzz for the whole of it
+    assert gl["datagrams"] - base_c["gcs"]["link"]["datagrams"] >= 6_000
     for reason in ("bad_data", "unknown_msgid"):
         assert gl["rejected"].get(reason, 0) > 100, (reason, gl)
     assert gl["bad_frames"] > 3000
