@@ -146,14 +146,12 @@ class BlenderSettings:
             value = getattr(self, name)
             return _is_real(value) and math.isfinite(value)
 
+        def integer(name: str, least: int) -> bool:
+            value = getattr(self, name)
+            return isinstance(value, (int, np.integer)) and not isinstance(value, bool) and value >= least
+
         check("radius_m", finite("radius_m") and self.radius_m > 0, "be a finite number > 0")
-        check(
-            "virtual_horizon",
-            isinstance(self.virtual_horizon, (int, np.integer))
-            and not isinstance(self.virtual_horizon, bool)
-            and self.virtual_horizon >= 0,
-            "be an integer >= 0",
-        )
+        check("virtual_horizon", integer("virtual_horizon", 0), "be an integer >= 0")
         check("mu1", finite("mu1") and 0.0 < self.mu1 < 1.0, "lie strictly inside (0, 1)")
         check("mu2", finite("mu2") and self.mu2 > 0, "be a finite number > 0")
         check("theta2", finite("theta2") and self.theta2 > 0, "be a finite number > 0")
@@ -178,13 +176,7 @@ class BlenderSettings:
             self.lambda_floor <= self.lambda_initial <= self.lambda_ceil,
             "lie in [lambda_floor, lambda_ceil]",
         )
-        check(
-            "lambda_initial_hold_steps",
-            isinstance(self.lambda_initial_hold_steps, (int, np.integer))
-            and not isinstance(self.lambda_initial_hold_steps, bool)
-            and self.lambda_initial_hold_steps >= 1,
-            "be an integer >= 1",
-        )
+        check("lambda_initial_hold_steps", integer("lambda_initial_hold_steps", 1), "be an integer >= 1")
         # Normalize numpy integers so that equality/hash/repr stay plain Python.
         object.__setattr__(self, "virtual_horizon", int(self.virtual_horizon))
         object.__setattr__(self, "lambda_initial_hold_steps", int(self.lambda_initial_hold_steps))

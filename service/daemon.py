@@ -755,7 +755,7 @@ class ControlService:
                     if finished and not self._sim_finished:
                         self.gcs.statustext(mav.MAV_SEVERITY_INFO, "minmpc: simulator finished its scenario")
                     self._sim_finished = finished
-                    if m.state == mav.MINMPC_SIM_STATE_FINISHED and s.exit_with_sim:
+                    if finished and s.exit_with_sim:
                         self.outcome = "completed"
                         break
                     if m.state == mav.MINMPC_SIM_STATE_COLLIDED and s.exit_with_sim:

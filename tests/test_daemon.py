@@ -14,7 +14,7 @@ import time
 import numpy as np
 import pytest
 
-from helpers.procs import start_minmpc
+from helpers.procs import start_minmpc, stop_all
 from minmpc.proto import mavlink_minmpc as mav
 from minmpc.proto.link import MavlinkUdp
 from minmpc.service.runlog import read_steps, read_summary
@@ -36,28 +36,27 @@ def realtime_system(tmp_path, machine):
         yield gcs, z_port, out, svc, sim, tmp_path, machine
     finally:
         gcs.close()
-        for p in (svc, sim):
-            if p.poll() is None:
-                p.send_signal(signal.SIGINT)
-        for p in (svc, sim):
-            try:
-                p.wait(15)
-            except subprocess.TimeoutExpired:
-                p.kill()
+        stop_all([svc, sim])
 
 
 def _heartbeat(gcs):
     gcs.send(gcs.mav.heartbeat_encode(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, mav.MAV_STATE_ACTIVE))
 
 
-def test_daemon_flies_in_real_time_with_a_ground_station(realtime_system):
-    gcs, z_port, out, svc, sim, tmp, machine = realtime_system
+def _first_heartbeat(gcs, tmp):
+    """Announce ourselves until the service's HEARTBEAT comes back (the service starts within 40 s)."""
     deadline = time.monotonic() + 40
     hb = None
     while hb is None and time.monotonic() < deadline:
         _heartbeat(gcs)
         hb = gcs.recv(0.5, ("HEARTBEAT",))
     assert hb is not None, (tmp / "svc.log").read_text()[-2000:]
+    return hb
+
+
+def test_daemon_flies_in_real_time_with_a_ground_station(realtime_system):
+    gcs, z_port, out, svc, sim, tmp, machine = realtime_system
+    hb = _first_heartbeat(gcs, tmp)
     assert hb.type == mav.MAV_TYPE_QUADROTOR and hb.autopilot == mav.MAV_AUTOPILOT_GENERIC
     # arm, then fly sticks at 25 Hz (QGroundControl's rate) for ~3 s: right stick, a little forward
     gcs.send(gcs.mav.command_long_encode(1, 1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0))
@@ -87,13 +86,7 @@ def test_daemon_flies_in_real_time_with_a_ground_station(realtime_system):
             gcs.recv(0.04, ("ATTITUDE",))
         w_out, w_err = w.communicate(timeout=10)
     finally:
-        if w.poll() is None:
-            w.send_signal(signal.SIGINT)
-            try:
-                w.wait(10)
-            except subprocess.TimeoutExpired:
-                w.kill()
-                w.wait(5)
+        stop_all([w])
     lines = [json.loads(x) for x in w_out.splitlines()]
     assert len(lines) == 5 and all(x["key"] == "minmpc/rt1/telemetry/pilot" for x in lines)
     p = lines[-1]["payload"]
@@ -131,12 +124,7 @@ def test_readme_recipe_rests_until_armed_and_arming_with_live_sticks_ramps_lambd
     gcs, z_port, out, svc, sim, tmp, machine = realtime_system
     sc = load_scenario(resolve_scenario("helix-novice"))
     start = hover_state(QuadrotorParams(), np.asarray(sc.start_pos_m, float))
-    deadline = time.monotonic() + 40
-    hb = None
-    while hb is None and time.monotonic() < deadline:
-        _heartbeat(gcs)
-        hb = gcs.recv(0.5, ("HEARTBEAT",))
-    assert hb is not None, (tmp / "svc.log").read_text()[-2000:]
+    _first_heartbeat(gcs, tmp)
 
     def sticks_for(duration_s: float, arm: bool = False) -> list:
         got, t_end, next_hb = [], time.monotonic() + duration_s, 0.0

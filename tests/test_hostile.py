@@ -23,13 +23,12 @@ import json
 import math
 import signal
 import socket
-import subprocess
 import threading
 import time
 
 
 from helpers.load import IDLE
-from helpers.procs import start_minmpc
+from helpers.procs import start_minmpc, stop_all
 from minmpc.proto import mavlink_minmpc as mav
 from minmpc.proto.link import MavlinkUdp
 from minmpc.proto.wirecheck import FLT_MAX, INT_RANGES
@@ -161,14 +160,7 @@ def test_the_service_flies_through_hostile_ground_station_traffic(tmp_path):
         svc.send_signal(signal.SIGINT)
         assert svc.wait(20) == 0
     finally:
-        for p in (pilot, svc, sim):
-            if p.poll() is None:
-                p.send_signal(signal.SIGINT)
-        for p in (pilot, svc, sim):
-            try:
-                p.wait(15)
-            except subprocess.TimeoutExpired:
-                p.kill()
+        stop_all([pilot, svc, sim])
     counters = json.loads((out / "service-counters.json").read_text())
     summary = json.loads((out / "summary.json").read_text())
     gc, health = counters["gcs"], counters["health"]

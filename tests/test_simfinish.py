@@ -2,11 +2,9 @@
 
 from __future__ import annotations
 
-import signal
-import subprocess
 import time
 
-from helpers.procs import start_minmpc
+from helpers.procs import start_minmpc, stop_all
 from minmpc.proto import mavlink_minmpc as mav
 from minmpc.proto.link import MavlinkUdp
 from minmpc.sitl import free_port
@@ -40,12 +38,5 @@ def test_a_finished_simulator_is_reported_as_finished_not_as_a_lost_link(tmp_pat
         assert svc.poll() is None  # the daemon flies on, waiting for a new simulator
     finally:
         gcs.close()
-        for p in (svc, sim):
-            if p.poll() is None:
-                p.send_signal(signal.SIGINT)
-        for p in (svc, sim):
-            try:
-                p.wait(15)
-            except subprocess.TimeoutExpired:
-                p.kill()
+        stop_all([svc, sim])
     assert "simulator finished; no more states" in (tmp_path / "svc.log").read_text()

@@ -20,12 +20,10 @@ READ_S = 6.0
 def _publisher(port: int, stop: threading.Event, step: list[int]) -> None:
     import zenoh
 
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"peer"')
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("scouting/gossip/enabled", "false")
-    conf.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
-    conf.insert_json5("connect/endpoints", "[]")
+    from minmpc.service.telemetry import load_zenoh_config
+
+    # the service's own config (loopback, no scouting, its send buffer), on this test's port
+    conf = load_zenoh_config(None, listen=f"tcp/127.0.0.1:{port}", connect=[])
     with zenoh.open(conf) as session:
         pub = session.declare_publisher("minmpc/wq1/telemetry/state",
                                         congestion_control=zenoh.CongestionControl.DROP)

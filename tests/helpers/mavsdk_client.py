@@ -67,6 +67,15 @@ async def bounded(coro, what: str, timeout_s: float = STEP_TIMEOUT_S):
         raise RuntimeError(f"{what}: no answer within {timeout_s} s") from None
 
 
+async def outcome(coro, what: str, timeout_s: float = STEP_TIMEOUT_S) -> str:
+    """"SUCCESS", or the name of the result MAVSDK raised (a request the service refuses)."""
+    try:
+        await bounded(coro, what, timeout_s)
+    except mavsdk.MavsdkError as exc:
+        return getattr(getattr(exc, "result", None), "name", str(exc))
+    return "SUCCESS"
+
+
 async def timed(coro, what: str):
     t0 = time.perf_counter()
     value = await bounded(coro, what)
@@ -123,24 +132,12 @@ async def session(args) -> dict:
         _, out["set_int_s"] = await timed(param.set_param_int("MI_NB", 12), "set MI_NB")
         out["MI_NB_after_set"] = await bounded(param.get_param_int("MI_NB"), "get MI_NB")
         # a float set of an INT32 parameter (C-cast): applied, and MAVSDK's answer must say so
-        try:
-            await bounded(param.set_param_float("MI_NB", 3.0), "set MI_NB as a float")
-            out["set_int_as_float"] = "SUCCESS"
-        except mavsdk.MavsdkError as exc:
-            out["set_int_as_float"] = getattr(getattr(exc, "result", None), "name", str(exc))
+        out["set_int_as_float"] = await outcome(param.set_param_float("MI_NB", 3.0), "set MI_NB as a float")
         out["MI_NB_after_float_set"] = await bounded(param.get_param_int("MI_NB"), "get MI_NB")
         # Out of range (MI_R in (0, 2]): the service answers with the old value and a STATUSTEXT.
-        try:
-            await bounded(param.set_param_float("MI_R", 5.0), "set MI_R out of range")
-            out["set_out_of_range"] = "SUCCESS"
-        except mavsdk.MavsdkError as exc:
-            out["set_out_of_range"] = getattr(getattr(exc, "result", None), "name", str(exc))
+        out["set_out_of_range"] = await outcome(param.set_param_float("MI_R", 5.0), "set MI_R out of range")
         out["MI_R_after_rejected_set"] = await bounded(param.get_param_float("MI_R"), "get MI_R")
-        try:
-            await bounded(param.get_param_float("NO_SUCH_PARAM"), "get NO_SUCH_PARAM", 15.0)
-            out["get_unknown"] = "SUCCESS"
-        except mavsdk.MavsdkError as exc:
-            out["get_unknown"] = getattr(getattr(exc, "result", None), "name", str(exc))
+        out["get_unknown"] = await outcome(param.get_param_float("NO_SUCH_PARAM"), "get NO_SUCH_PARAM", 15.0)
         t0 = time.perf_counter()
         allp = await bounded(param.get_all_params(), "get_all_params", 15.0)
         out["all_params_s"] = time.perf_counter() - t0
