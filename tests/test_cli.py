@@ -54,6 +54,15 @@ def test_bad_scenario_file_names_the_field(tmp_path):
     assert not (tmp_path / "o" / "summary.json").exists()
 
 
+def test_bad_fault_injection_is_one_line_and_exit_2(tmp_path):
+    p = _minmpc("scenario", "run", "helix-novice", "--steps", "2", "--no-report", "--inject-solver-delay-ms", "-5",
+                "--out", str(tmp_path / "o"), cwd=tmp_path)
+    assert p.returncode == 2
+    assert p.stderr.strip().splitlines()[-1] == ("minmpc: RunOptions.inject_solver_delay_s: OcpSettings.inject_delay_s "
+                                                 "must be in [0, 1] s, got -0.005")
+    assert "Traceback" not in p.stderr and not (tmp_path / "o" / "summary.json").exists()
+
+
 def test_missing_scenario_is_reported(tmp_path):
     p = _minmpc("scenario", "run", str(tmp_path / "nope.toml"), "--out", str(tmp_path / "o"), cwd=tmp_path)
     assert p.returncode == 2 and "not found" in p.stderr

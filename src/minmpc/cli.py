@@ -63,9 +63,13 @@ def _cmd_scenario_run(args: argparse.Namespace) -> int:
         _report(args)
         return EXIT_OK if summary["outcome"] == "completed" else EXIT_RUN_FAILED
     deadline = math.inf if args.no_deadline else None
-    opts = RunOptions(blend=not args.no_blend, steps=args.steps, deadline_s=deadline,
-                      stop_on_collision=not args.continue_after_collision,
-                      inject_solver_delay_s=args.inject_solver_delay_ms / 1000.0)
+    try:
+        opts = RunOptions(blend=not args.no_blend, steps=args.steps, deadline_s=deadline,
+                          stop_on_collision=not args.continue_after_collision,
+                          inject_solver_delay_s=args.inject_solver_delay_ms / 1000.0)
+    except ValueError as exc:
+        print(f"minmpc: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
     out = Path(args.out)
     result = run_scenario_inproc(sc, out, opts)
     if args.json:

@@ -86,6 +86,10 @@ class RunOptions:
             raise ValueError("RunOptions.steps must be an integer >= 1")
         if self.deadline_s is not None and not (self.deadline_s > 0):
             raise ValueError("RunOptions.deadline_s must be positive")
+        try:  # the range is OcpSettings' (one definition): checked here, before anything is built
+            OcpSettings(inject_delay_s=self.inject_solver_delay_s)
+        except ValueError as exc:
+            raise ValueError(f"RunOptions.inject_solver_delay_s: {exc}") from None
 
 
 @dataclass
