@@ -659,9 +659,7 @@ class GroundStationLink:
             result = R.MAV_RESULT_ACCEPTED  # no flight modes: accepted so that MAVSDK's manual control starts
         elif cmd == R.MAV_CMD_SET_MESSAGE_INTERVAL:
             mid = self._msg_id(p[0])
-            # an interval GET_MESSAGE_INTERVAL could not report back (int32 µs) is refused here, not later
-            ok = (mid is not None and fits("MESSAGE_INTERVAL", "interval_us", p[1])
-                  and self.set_message_interval(mid, p[1]))
+            ok = mid is not None and self.set_message_interval(mid, p[1])
             result = R.MAV_RESULT_ACCEPTED if ok else R.MAV_RESULT_DENIED
         elif cmd == R.MAV_CMD_GET_MESSAGE_INTERVAL:
             mid = self._msg_id(p[0])
@@ -845,10 +843,12 @@ class GroundStationLink:
 
     def set_message_interval(self, message_id: int, interval_us: float) -> bool:
         """SET_MESSAGE_INTERVAL semantics: -1 disables, 0 restores the default, > 0 µs.
-        False if ``message_id`` is not streamed by :meth:`publish`, the interval is invalid, or it would
+        False if ``message_id`` is not streamed by :meth:`publish`, the interval is invalid (not an integer
+        that MESSAGE_INTERVAL's int32 ``interval_us`` can carry, or below -1), or it would
         slow or disable one of :data:`PILOT_STATE_STREAMS` (the pilot bridge's state: every step)."""
         s = self._streams.get(message_id)
-        if s is None or not math.isfinite(interval_us) or interval_us < -1:
+        # an interval GET_MESSAGE_INTERVAL could not report back (int32 µs) is refused here, not later
+        if s is None or not fits("MESSAGE_INTERVAL", "interval_us", interval_us) or interval_us < -1:
             return False
         if message_id in PILOT_STATE_STREAMS and (interval_us == -1 or interval_us * 1e-6 > max(s.default_s, self.dt_s)):
             # streams are shared by every ground station: one sender must not starve the pilot bridge's
