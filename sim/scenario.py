@@ -13,7 +13,9 @@ Schema (``#`` marks optional keys; everything else is required)::
     seed = 0                         # optional int >= 0, default 0
 
     [reference]
-    type = "helix"                   # optional, the only type
+    type = "helix"                   # optional: "helix" (default) | "figure8" (sim.reference.FigureEightReference:
+                                     # center_m, half_length_m, half_width_m, climb_rate_mps,
+                                     # angular_rate_radps, optional heading_rad, ramp_s)
     center_m = [0.0, 0.0, 1.0]       # axis through (x, y); z = start height
     radius_m = 1.0                   # > 0
     climb_rate_mps = 0.05            # finite
@@ -22,8 +24,10 @@ Schema (``#`` marks optional keys; everything else is required)::
     ramp_s = 2.0                     # optional, >= 0, default 0
 
     [pilot]
-    profile = "novice"               # "novice" | "experienced" | "replay"
+    profile = "novice"               # "novice" | "experienced" | "replay" | "adversary"
     replay_file = "run.csv"          # required iff profile = "replay"; relative to this file's folder
+    kind = "bang-bang"               # required iff profile = "adversary" (minmpc.adversary.AdversaryKind),
+                                     # with its optional AdversarySpec fields (seed, start_s, dwell_s, ...)
     max_tilt_deg = 25.0              # optional, in (0, 60), default 25
 
     [blender]                        # optional section, every key optional; the values are only
@@ -79,9 +83,10 @@ from typing import Any, Callable
 
 import numpy as np
 
+from minmpc.adversary import AdversarySpec
 from minmpc.model import QuadrotorModel, QuadrotorParams, RotorFactor, ROTOR_FACTORS
 
-from .reference import HelixReference
+from .reference import FigureEightReference, HelixReference, Reference
 from .world import Arena, Box, Cylinder, Obstacle, World
 
 __all__ = [
@@ -100,7 +105,8 @@ DEFAULT_MAX_TILT_DEG = 25.0
 SAFETY_CHECK_DT_S = 0.01
 """Sampling step of the reference safety check in :func:`load_scenario`, s."""
 
-PILOT_PROFILES = ("novice", "experienced", "replay")
+REFERENCE_TYPES = ("helix", "figure8")
+PILOT_PROFILES = ("novice", "experienced", "replay", "adversary")
 BLENDER_KEYS = ("radius_m", "virtual_horizon", "mu1", "mu2", "theta2", "zeta", "lambda_initial",
                 "lambda_initial_hold_steps")
 
@@ -121,12 +127,14 @@ class PilotSpec:
 
     * ``profile``: one of :data:`PILOT_PROFILES`;
     * ``replay_file``: absolute path of the recorded inputs, set iff ``profile == "replay"``;
-    * ``max_tilt_deg``: limit on the commanded roll/pitch, deg, in (0, 60).
+    * ``max_tilt_deg``: limit on the commanded roll/pitch, deg, in (0, 60);
+    * ``adversary``: the :class:`minmpc.adversary.AdversarySpec`, set iff ``profile == "adversary"``.
     """
 
     profile: str
     replay_file: Path | None = None
     max_tilt_deg: float = DEFAULT_MAX_TILT_DEG
+    adversary: AdversarySpec | None = None
 
     def __post_init__(self) -> None:
         if self.profile not in PILOT_PROFILES:
@@ -137,6 +145,8 @@ class PilotSpec:
             raise ValueError(f"PilotSpec.replay_file must be a pathlib.Path, got {type(self.replay_file).__name__}")
         if not (_is_number(self.max_tilt_deg) and 0 < self.max_tilt_deg < 60):
             raise ValueError(f"PilotSpec.max_tilt_deg must be in (0, 60), got {self.max_tilt_deg!r}")
+        if (self.profile == "adversary") != isinstance(self.adversary, AdversarySpec):
+            raise ValueError("PilotSpec.adversary must be an AdversarySpec iff profile == 'adversary'")
 
 
 @dataclass(frozen=True)
@@ -162,7 +172,7 @@ class Scenario:
     path: Path
     duration_s: float
     seed: int
-    reference: HelixReference
+    reference: Reference
     pilot: PilotSpec
     blender: tuple[tuple[str, float], ...]
     world: World
@@ -353,8 +363,20 @@ class _Table:
             raise ScenarioError(f"{self.file}: {self.where or '(top level)'}: {exc}") from exc
 
 
-def _parse_reference(t: _Table) -> HelixReference:
-    t.string("type", "helix", choices=("helix",))
+def _parse_reference(t: _Table) -> Reference:
+    kind = t.string("type", "helix", choices=REFERENCE_TYPES)
+    if kind == "figure8":
+        ref8 = t.build(lambda: FigureEightReference(
+            center_m=t.vector("center_m", 3),
+            half_length_m=t.number("half_length_m", gt=0),
+            half_width_m=t.number("half_width_m", gt=0),
+            climb_rate_mps=t.number("climb_rate_mps"),
+            angular_rate_radps=t.number("angular_rate_radps", nonzero=True),
+            heading_rad=t.number("heading_rad", 0.0),
+            ramp_s=t.number("ramp_s", 0.0, ge=0),
+        ))
+        t.finish()
+        return ref8
     ref = t.build(lambda: HelixReference(
         center_m=t.vector("center_m", 3),
         radius_m=t.number("radius_m", gt=0),
@@ -371,6 +393,10 @@ def _parse_pilot(t: _Table, folder: Path) -> PilotSpec:
     profile = t.string("profile", choices=PILOT_PROFILES)
     replay_raw = t.string("replay_file", None)
     max_tilt = t.number("max_tilt_deg", DEFAULT_MAX_TILT_DEG, gt=0, lt=60)
+    adversary = None
+    if profile == "adversary":  # the remaining keys are the spec's; it names a bad or unknown one
+        rest = {k: t.raw(k) for k in list(t.data) if k not in t.used}
+        adversary = t.build(lambda: AdversarySpec.from_mapping(rest))
     t.finish()
     replay: Path | None = None
     if profile == "replay":
@@ -381,7 +407,8 @@ def _parse_pilot(t: _Table, folder: Path) -> PilotSpec:
             raise t.error("replay_file", f"not found: {replay}")
     elif replay_raw is not None:
         raise t.error("replay_file", f'is only allowed with profile = "replay" (profile is {profile!r})')
-    return t.build(lambda: PilotSpec(profile=profile, replay_file=replay, max_tilt_deg=max_tilt))
+    return t.build(lambda: PilotSpec(profile=profile, replay_file=replay, max_tilt_deg=max_tilt,
+                                     adversary=adversary))
 
 
 def _parse_blender(t: _Table | None) -> tuple[tuple[str, float], ...]:

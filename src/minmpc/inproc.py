@@ -107,6 +107,9 @@ def make_pilot(scenario: Scenario, model: QuadrotorModel, ocp: OcpSettings) -> P
         if scenario.pilot.replay_file is None:
             raise ValueError(f"{scenario.path.name}: replay pilot without replay_file")
         return ReplayPilot.from_file(scenario.pilot.replay_file, sticks)
+    if scenario.pilot.adversary is not None:
+        from minmpc.adversary import AdversaryPilot
+        return AdversaryPilot(scenario.pilot.adversary, scenario.world, sticks)
     profile = PILOT_PROFILES[scenario.pilot.profile]
     pilot_ocp = dataclasses.replace(ocp, deadline_s=math.inf)
     return EmulatedPilot(model, profile, scenario.reference.position_m, sticks, pilot_ocp).build()

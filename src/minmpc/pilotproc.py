@@ -36,6 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
+from minmpc.adversary import AdversaryPilot
 from minmpc.gcsclient import arm_vehicle, send_gcs_heartbeat
 from minmpc.heap import settle_heap
 from minmpc.logsetup import configure
@@ -79,8 +80,13 @@ def make_pilot(profile: str, replay: Path | None, sc: Scenario, mapping: StickMa
         if replay is None:
             raise PilotError("--profile replay needs --replay FILE")
         return ReplayPilot.from_file(replay, mapping)
+    if profile == "adversary":
+        if sc.pilot.adversary is None:
+            raise PilotError("--profile adversary needs a scenario whose [pilot] is an adversary")
+        return AdversaryPilot(sc.pilot.adversary, sc.world, mapping)
     if profile not in PILOT_PROFILES:
-        raise PilotError(f"unknown pilot profile {profile!r} (known: {', '.join(PILOT_PROFILES)}, replay)")
+        raise PilotError(f"unknown pilot profile {profile!r} (known: {', '.join(PILOT_PROFILES)}, replay, "
+                         f"adversary)")
     return EmulatedPilot(sc.model(), PILOT_PROFILES[profile], sc.reference.position_m,
                          mapping, OcpSettings(deadline_s=math.inf)).build()
 
@@ -97,6 +103,8 @@ class PilotBridge:
         self.step_s = step_s  # lockstep: simulated time between two states (the controller period)
         self.sent = 0
         self.states = 0
+        self.withheld = 0  # real time: MANUAL_CONTROL not sent while the pilot's input is lost
+        self._loss_logged = False
         self.repeats = 0  # lockstep: repeated states answered with the stored MANUAL_CONTROL
         self._answer: tuple[float, object] | None = None  # lockstep: (t_s, MANUAL_CONTROL) of the last state
         self._stop = False
@@ -114,6 +122,16 @@ class PilotBridge:
         arm_vehicle(self.link, self.target, timeout_s, stopped=lambda: self._stop)
 
     def _send_sticks(self, t_s: float, xi: np.ndarray) -> None:
+        lost = getattr(self.pilot, "input_lost", None)  # an adversary that loses its input (minmpc.adversary)
+        if lost is not None and lost(t_s):
+            if not self.lockstep:  # real time: nothing is sent, the service's link-loss rule acts
+                if self.withheld == 0:
+                    log.warning("pilot input lost at t=%.3f s (the scenario's adversary): no MANUAL_CONTROL", t_s)
+                self.withheld += 1
+                return
+            if not self._loss_logged:  # lockstep: the service waits for every answer; the pilot's own rule flies
+                log.warning("input loss at t=%.3f s not emulated in lockstep: the held/neutral sticks are sent", t_s)
+                self._loss_logged = True
         cmd = self.pilot.command(t_s, xi)
         sticks = self.mapping.to_sticks(cmd.roll_rad, cmd.pitch_rad, cmd.thrust_n_for(self.mapping.params))
         x, y, z, r = encode_manual_control(sticks)
@@ -169,8 +187,8 @@ class PilotBridge:
             if not self.lockstep and latest is not None and now - last_send >= self.period_s:
                 self._send_sticks(*latest)
                 last_send = now
-        log.info("pilot bridge stopped: %d states seen, %d MANUAL_CONTROL sent (%d repeated)", self.states, self.sent,
-                 self.repeats)
+        log.info("pilot bridge stopped: %d states seen, %d MANUAL_CONTROL sent (%d repeated, %d withheld)",
+                 self.states, self.sent, self.repeats, self.withheld)
         return 0
 
 
@@ -184,7 +202,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the service's ground-station link (default udpout:127.0.0.1:14550)")
     p.add_argument("--scenario", default="helix-novice", help="scenario (reference for the emulator, default helix-novice)")
     p.add_argument("--profile", default=None,
-                   help="novice | experienced | replay (default: the scenario's [pilot].profile)")
+                   help="novice | experienced | replay | adversary (default: the scenario's [pilot].profile; "
+                        "adversary takes the scenario's [pilot] spec)")
     p.add_argument("--replay", default=None, help="stick CSV for --profile replay (default: the scenario's)")
     p.add_argument("--lockstep", action="store_true",
                    help="one MANUAL_CONTROL per telemetry state (with 'minmpc service --lockstep-pilot')")
