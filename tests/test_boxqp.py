@@ -246,7 +246,9 @@ def test_closed_loop_with_the_compiled_solver_follows_hpipm():
     assert len(a.records) == len(b.records) == 1333
     assert dp < 1e-4 and dlam < 1e-4
     assert ca.active_set_solves + ca.ipm_solves >= 250 and ca.ipm_failures == 0 and ca.solver_failures == 0
-    assert ca.active_set_solves > ca.ipm_solves
+    # the active-set method's chain rule and input-first update (csrc/rti_ipm.c) settle 330 of the 352
+    # bounded QPs of this flight (94 %); without them it cycled on 57 (84 % settled)
+    assert ca.active_set_solves >= 0.9 * (ca.active_set_solves + ca.ipm_solves)
 
 
 def test_bench_reports_bounded_and_unbounded_steps_apart():

@@ -100,10 +100,13 @@ class IpmSettings:
     previous solution's active set, holds its rows by an augmented Lagrangian with penalty
     ``active_set_rho`` (scaled units) and at most ``active_set_solves`` vector solves per
     factorization, and hands the QP to the interior point if it has not met ``tol`` by then.
-    Measured on bounds-stick-steps: ρ = 1e6 leaves 57 of 352 bounded steps to the interior
-    point, 1e7 74 (its rounding, ρ·1e-16 relative, puts a floor near 1e-8 under the
-    stationarity residual), 1e8 most of them; more factorizations than 4 settle few more QPs
-    (the rest cycle between a torque bound τ_i and the rotor-speed bound Ω_{i+1} it drives).
+    Measured on bounds-stick-steps (before the chain rule and the input-first update of
+    csrc/rti_ipm.c): ρ = 1e6 left 57 of 352 bounded steps to the interior point, 1e7 74 (its
+    rounding, ρ·1e-16 relative, puts a floor near 1e-8 under the stationarity residual), 1e8
+    most of them; they cycled between a torque bound τ_i and the rotor-speed bound Ω_{i+1} it
+    drives.  With the two rules, 22 at 4 factorizations, 16 at 6, 12 at 8: 4 stays the
+    default, since a QP the method has not settled by then costs the interior point's
+    iterations on top.
     """
 
     tol: float = 1e-8
@@ -393,12 +396,13 @@ class RiccatiSolver:
                 return BoundedQpResult(IpmStatus.SOLVED, n_as, float(s[1]), float(s[2]), float(s[3]),
                                        float(s[4]), "active-set", n_as)
         self._ipm_opt[:] = (st.tol, st.max_iter, 1.0 if st.warm_dual else 0.0, st.mu0, st.s_floor)
-        self.lam[:] = self._lam_warm
         if code == 1:
             # the active-set method ran out of factorizations: its last iterate (the solution for its last
-            # working set) is a closer primal start than the guess (bounds-stick-steps: 11 instead of 12
-            # iterations median)
+            # working set) and that set's multipliers (left in self.lam) are a closer start than the guess
+            # and the shifted multipliers (bounds-stick-steps: 6.6 instead of 9.3 iterations on average)
             w_io[:] = self._w_as
+        else:
+            self.lam[:] = self._lam_warm
         code = self._lib.mpc_ipm(*head[:14], ng, *p_rows, head[14], self._ptr(w_io), self._ptr(self.lam),
                                  *self._p_ipm_fac)
         return BoundedQpResult(IpmStatus(code), n_as + int(s[0]), float(s[1]), float(s[2]), float(s[3]),

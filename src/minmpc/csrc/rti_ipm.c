@@ -319,7 +319,24 @@ int mpc_ipm(int N, const double *A, const double *B, const double *c, const doub
  * violated rows and loses the negative multipliers, all at once (that
  * simultaneous update is what makes it Newton's method), and factorizes
  * again.  It may cycle on a degenerate QP, so it is given few
- * factorizations, and the interior point takes the QP if they run out.
+ * factorizations, and the interior point takes the QP if they run out,
+ * warm-started from the last working set's multipliers.
+ *
+ * Two rules keep W consistent with the dynamics, where a rotor's torque
+ * τ_i drives its speed Ω_{i+1} (each input m has the bounded state it
+ * drives most, pair[m], found from B).  Without them the method cycled on
+ * most of the QPs it left to the interior point (bounds-stick-steps: 57 of
+ * 352 bounded steps; with them 12–21).
+ *   - The chain rule (chain_rule): τ_i and Ω_{i+1} are never held together
+ *     while Ω_i is fixed (held, or x0), for the dynamics would then fix
+ *     Ω_{i+1} twice: the held rows are dependent, or contradict each other,
+ *     and the multipliers split between them at random.  Which one binds is
+ *     decided by the iterate: τ_i moved to its bound moves Ω_{i+1} by
+ *     B_i[n,m] times as much; if Ω_{i+1} still lies beyond its bound, the
+ *     state row binds, else the input row does.
+ *   - Input first: a violated Ω_{i+1} does not join W in the update in which
+ *     its τ_i joins, for its violation is mostly τ_i's doing; if it is still
+ *     violated with τ_i held, it joins at the next update.
  *
  * W starts as the rows with a positive shifted multiplier (the previous
  * solution's active set) and the rows the unconstrained solution violates.
@@ -331,7 +348,8 @@ int mpc_ipm(int N, const double *A, const double *B, const double *c, const doub
  * opt:   [tol, max_factorizations, rho, max_solves_per_factorization, prefactored]
  *        prefactored = 1: W, its multipliers and the factors are mpc_pdas_prepare's (w in is unused)
  * w:     in, the unconstrained (fast-path) solution; out, the solution when 0 is returned.
- * lam:   in, the shifted multipliers (layout of mpc_ipm); out, the solution's when 0 is returned.
+ * lam:   in, the shifted multipliers (layout of mpc_ipm); out, the solution's when 0 is returned, the last
+ *        working set's (clipped at 0) when 1 is (the interior point's warm start).
  * stats: [factorizations, stationarity, equality, inequality, complementarity, vector solves].
  * Returns 0 solved, 1 the factorizations ran out, 2 not positive definite, 3 non-finite.
  */
@@ -353,6 +371,45 @@ static int pdas_init(int nw, const double *lbw, const double *ubw, const double 
         n += act[j] != 0;
     }
     return n;
+}
+
+/* pair[m]: the bounded state that input m drives most (|B_0[n,m]| in scaled units, among the states with a
+ * finite bound), −1 if none; state_in[n] the inverse (−1: no input drives state n most). */
+static void input_pairs(const double *B, const double *lbw, const double *ubw, int *pair, int *state_in) {
+    for (int n = 0; n < NX; ++n) state_in[n] = -1;
+    for (int m = 0; m < NU; ++m) {
+        pair[m] = -1;
+        double best = 0.0;
+        for (int n = 0; n < NX; ++n) {
+            const int j = NZ + n; /* x_1's entries: the same bounds at every stage */
+            if (!(isfinite(lbw[j]) || isfinite(ubw[j]))) continue;
+            const double b = fabs(B[n * NU + m]);
+            if (b > best) { best = b; pair[m] = n; }
+        }
+        if (pair[m] >= 0) state_in[pair[m]] = m;
+    }
+}
+
+/* The chain rule (see above) on W = act with multipliers mu at the iterate w.  Returns the highest stage
+ * whose rows changed, −1 if none did. */
+static int chain_rule(int N, const int *pair, const double *B, const double *lbw, const double *ubw,
+                      const double *w, int *act, double *mu) {
+    int top = -1;
+    for (int i = 0; i < N; ++i)
+        for (int m = 0; m < NU; ++m) {
+            const int n = pair[m];
+            if (n < 0) continue;
+            const int ju = i * NZ + NX + m, jn1 = (i + 1) * NZ + n, jn0 = i * NZ + n;
+            if (!(act[ju] && act[jn1] && (i == 0 || act[jn0]))) continue;
+            const double ub = act[ju] > 0 ? lbw[ju] : ubw[ju], xb = act[jn1] > 0 ? lbw[jn1] : ubw[jn1];
+            const double xt = w[jn1] + B[(i * NX + n) * NU + m] * (ub - w[ju]);
+            const int state_binds = act[jn1] * (xt - xb) < 0.0; /* (held lower: still below it; upper: above) */
+            const int j = state_binds ? ju : jn1;
+            act[j] = 0;
+            mu[j] = 0.0;
+            if (top < i + (j == jn1)) top = i + (j == jn1);
+        }
+    return top;
 }
 
 /* Factors for W = act, stages top..0 (top = N: all). */
@@ -389,7 +446,12 @@ int mpc_pdas(int N, const double *A, const double *B, const double *c, const dou
     int code = 1, nfact = 0, nsolve = 0;
     double res_st = 0, res_eq = 0, res_in = 0, res_cp = 0;
 
-    if (!factored) pdas_init(nw, lbw, ubw, lam, w, act, mu);
+    int pair[NU], state_in[NX];
+    input_pairs(B, lbw, ubw, pair, state_in);
+    if (!factored) {
+        pdas_init(nw, lbw, ubw, lam, w, act, mu);
+        chain_rule(N, pair, B, lbw, ubw, w, act, mu);
+    }
     int top = N; /* the highest stage whose rows changed since the factors were computed */
     for (;;) {
         if (!factored) {
@@ -422,17 +484,24 @@ int mpc_pdas(int N, const double *A, const double *B, const double *c, const dou
             if (viol <= tol && cp <= tol) break;
         }
         if (!(isfinite(viol) && isfinite(cp))) { code = 3; break; }
-        /* the active-set update: violated free rows in, negative held multipliers out */
+        /* the active-set update: violated free rows in (inputs first), negative held multipliers out */
         int changed = 0;
         top = -1;
+        int joined[NU] = {0}; /* which inputs of the stage before joined W in this update */
         for (int j = NX; j < nw; ++j) {
-            const int was = act[j];
+            const int was = act[j], comp = j % NZ;
+            const int after_input = comp < NX && state_in[comp] >= 0 && joined[state_in[comp]];
             if (act[j]) {
                 if (mu[j] < -tol) { act[j] = 0; mu[j] = 0.0; changed = 1; }
+            } else if (after_input) {
+                /* input first: the row may join at the next update */
             } else if (w[j] < lbw[j] - tol) { act[j] = 1; changed = 1; }
             else if (w[j] > ubw[j] + tol) { act[j] = -1; changed = 1; }
+            if (comp >= NX) joined[comp - NX] = !was && act[j];
             if ((act[j] != 0) != (was != 0)) top = j / NZ; /* (j increases: the last change is the highest) */
         }
+        const int top_chain = chain_rule(N, pair, B, lbw, ubw, w, act, mu);
+        if (top_chain >= 0) { changed = 1; if (top < top_chain) top = top_chain; }
         if (changed) continue;
         if (viol > tol || cp > tol) break; /* the solves ran out on a fixed set: leave it to the interior point */
         /* solved: the residuals in the interior point's terms (slacks = the rows' values) */
@@ -453,7 +522,7 @@ int mpc_pdas(int N, const double *A, const double *B, const double *c, const dou
         code = (res_st <= tol && res_eq <= tol && res_in <= tol && res_cp <= tol) ? 0 : 1;
         break;
     }
-    if (code == 0) {
+    if (code == 0 || code == 1) {
         memset(lam, 0, 2 * nw * sizeof(double));
         for (int j = NX; j < nw; ++j)
             if (act[j]) lam[(act[j] > 0 ? 0 : nw) + j] = fmax(mu[j], 0.0);
