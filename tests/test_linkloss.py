@@ -27,7 +27,7 @@ import pytest
 from minmpc.model import QuadrotorParams
 from minmpc.proto import mavlink_minmpc as mav
 from minmpc.proto import telemetry as T
-from helpers.procs import GroundStation, start_minmpc, stop_all
+from helpers.procs import GroundStation, start_minmpc, stop_all, wait_sim_time
 from minmpc.service.linkloss import (
     LAMBDA_LOSS,
     LAMBDA_RECOVERY_TAU_S,
@@ -44,8 +44,15 @@ from minmpc.sitl import free_port
 DT = 0.015
 ROLL_STICK = 0.3  # distinctive: MANUAL_CONTROL y = 300
 THRUST_Z = 530
-FLY_S, GAP_S, RECOVER_S = 4.0, 1.5, 4.0
-SIM_STOP_S, AFTER_S = 0.5, 2.5
+FLY_S, GAP_S, RECOVER_S = 4.0, 1.5, 4.0  # sim time flown, wall time without input (the fault), sim time after
+SIM_STOP_S, AFTER_S = 0.5, 2.5  # wall time the simulator is stopped (the fault), sim time flown after
+INPUT_TIMEOUT_S = 0.5  # COM_RC_LOSS_T's default: real time, the service's wall clock
+MANUAL_PERIOD_S = 0.04  # the ground station's MANUAL_CONTROL period (helpers/procs.py)
+WAIT_S = 120.0  # wall-clock bound on any one wait: generous, a loaded machine runs behind real time
+LOST_TEXT = "minmpc: pilot input lost, automatic control"
+BACK_TEXT = "minmpc: pilot input back, authority returning"
+SIM_LOST_TEXT = "minmpc: simulator link lost"
+SIM_BACK_TEXT = "minmpc: simulator link back, controller restarted"
 
 
 # ----------------------------------------------------------------- state machines
@@ -243,9 +250,10 @@ def test_links_lost_and_recovered_in_real_time(tmp_path, machine):
                                   f"tcp/127.0.0.1:{z_port}", "--topic", "health"], stdout=watch_out,
                                  stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
         procs.append(watch)
-        # sticks first, then arm, then the simulator: the flight starts at t = 0 with fresh input
+        # sticks first, then arm, then the simulator: the flight starts at t = 0 with fresh input (the arm
+        # command leaves the same socket after these MANUAL_CONTROL, so the service has them first)
         gcs.sending.set()
-        time.sleep(0.3)
+        assert gcs.wait_for(lambda: gcs.manual_sent >= 3, 10)
         gcs.outbox.put(gcs.link.mav.command_long_encode(1, 1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0))
         ack = gcs.wait_for(lambda: [a for a in gcs.acks if a.command == mav.MAV_CMD_COMPONENT_ARM_DISARM], 10)
         assert ack and ack[0].result == mav.MAV_RESULT_ACCEPTED
@@ -253,25 +261,42 @@ def test_links_lost_and_recovered_in_real_time(tmp_path, machine):
                       "--steps", "4000"], tmp_path / "sim.log", machine)
         procs.insert(0, sim)
         assert gcs.wait_for(lambda: gcs.attitudes > 5, 40), (tmp_path / "sim.log").read_text()[-2000:]
-        # --- pilot input: fly, stop sending for GAP_S, resume
-        time.sleep(FLY_S)
+
+        def texts(text: str) -> list:
+            return [x for x in gcs.statustext if x[2] == text]
+
+        # --- pilot input: fly FLY_S of sim time, stop sending for GAP_S of wall time (at least until the
+        # service said so), resume
+        assert wait_sim_time(gcs, FLY_S, [sim, svc], WAIT_S), (tmp_path / "svc.log").read_text()[-2000:]
         gcs.sending.clear()
         t["cut"] = time.monotonic()
-        time.sleep(GAP_S)
-        gcs.sending.set()
-        t["resume"] = time.monotonic()
-        time.sleep(RECOVER_S)
-        # --- simulator link: SIGSTOP for SIM_STOP_S
+        assert gcs.wait_for(lambda: texts(LOST_TEXT), WAIT_S), (tmp_path / "svc.log").read_text()[-2000:]
+        time.sleep(max(t["cut"] + GAP_S - time.monotonic(), 0.0))
+        with gcs.lock:
+            t["last_input"] = gcs.last_manual_sent  # the newest MANUAL_CONTROL before the gap
+            gcs.sending.set()
+            t["resume"] = time.monotonic()
+        assert gcs.wait_for(lambda: texts(BACK_TEXT), WAIT_S), (tmp_path / "svc.log").read_text()[-2000:]
+        assert wait_sim_time(gcs, gcs.attitude_t_ms * 1e-3 + RECOVER_S, [sim, svc], WAIT_S)
+        # --- simulator link: SIGSTOP for SIM_STOP_S of wall time
         t["stop"] = time.monotonic()
         sim.send_signal(signal.SIGSTOP)
         time.sleep(SIM_STOP_S)
         sim.send_signal(signal.SIGCONT)
         t["cont"] = time.monotonic()
-        time.sleep(AFTER_S)
+        assert gcs.wait_for(lambda: texts(SIM_BACK_TEXT), WAIT_S), (tmp_path / "svc.log").read_text()[-2000:]
+        assert wait_sim_time(gcs, gcs.attitude_t_ms * 1e-3 + AFTER_S, [sim, svc], WAIT_S)
         assert sim.poll() is None and svc.poll() is None
         svc.send_signal(signal.SIGINT)
         assert svc.wait(20) == 0
-        time.sleep(0.3)
+
+        def final_health() -> bool:  # the service's last health sample, as minmpc watch printed it
+            for line in (tmp_path / "health.jsonl").read_text().splitlines()[::-1]:
+                if line.startswith("{"):
+                    return json.loads(line)["payload"]["controller_restarts"] >= 1
+            return False
+
+        assert gcs.wait_for(final_health, 30), (tmp_path / "health.jsonl").read_text()[-2000:]
     finally:
         gcs.close()
         stop_all(procs)
@@ -286,9 +311,11 @@ def test_links_lost_and_recovered_in_real_time(tmp_path, machine):
     lam = np.array([m["blend"]["lambda"] for m in steps])
     tau = np.array([m["tau_nm"] for m in steps])
     dev = np.array([m["deviation_m"] for m in steps])
-    gaps = np.flatnonzero(np.diff(ts) > 3 * DT + 1e-9)
-    assert len(gaps) == 1, ts[np.r_[gaps, gaps + 1]]  # only the simulator's stop
-    i_gap = int(gaps[0])  # last step before the stop
+    periods = np.round(np.diff(ts) / DT).astype(int)
+    assert np.allclose(np.diff(ts), periods * DT, atol=1e-6) and periods.min() >= 1  # whole steps, in order
+    i_gap = int(np.argmax(periods))  # last step before the simulator's stop: the longest gap
+    assert periods[i_gap] * DT >= SIM_STOP_S - SIM_RESTORE_S - 2 * DT, periods[i_gap]
+    missing = int(np.sum(periods - 1))  # states not flown: each must be one the service dropped as stale
 
     p = QuadrotorParams()
     sc = load_scenario(resolve_scenario("helix-novice"))
@@ -308,8 +335,23 @@ def test_links_lost_and_recovered_in_real_time(tmp_path, machine):
     assert [x[0] for x in runs] == ["stick", "neutral", "stick"], runs
     _, i_loss, i_back = runs[1]  # the neutral run: input lost
     n_loss = i_back - i_loss
-    # the loss starts COM_RC_LOSS_T = 0.5 s after the last input and ends when input is back: ~1.0 s
-    assert 0.7 <= n_loss * DT <= 1.3, n_loss * DT
+    # the loss is where the service said it was, in its own (sim) clock
+    lost_at = [float(x) for x in re.findall(r"pilot input lost at t=([0-9.]+) s", svc_log)]
+    back_at = [float(x) for x in re.findall(r"pilot input back at t=([0-9.]+) s", svc_log)]
+    assert lost_at == [pytest.approx(ts[i_loss], abs=5e-4)] and back_at == [pytest.approx(ts[i_back], abs=5e-4)]
+    # and it lasted as long as the promise says, from the events the ground station saw (one monotonic
+    # clock for every process of this machine): it starts COM_RC_LOSS_T after the service received the
+    # last input, so no earlier than last sent + 0.5 s and no later than the warning's arrival; it ends
+    # with the first input received after the resume, so no earlier than the resume and no later than the
+    # notice's arrival.  The step log counts it in sim time, where a step is up to SIM_STALE_S (the
+    # staleness rule) plus one period late against the wall clock at either end.
+    lost_rx = [x[0] for x in gcs.statustext if x[2] == LOST_TEXT]
+    back_rx = [x[0] for x in gcs.statustext if x[2] == BACK_TEXT]
+    assert len(lost_rx) == 1 and len(back_rx) == 1
+    shortest = t["resume"] - lost_rx[0]
+    longest = back_rx[0] - (t["last_input"] + INPUT_TIMEOUT_S)
+    slack = SIM_STALE_S + DT
+    assert shortest - slack <= n_loss * DT <= longest + slack, (shortest, n_loss * DT, longest)
     # --- during the loss: λ at the loss value, νʳ hover-neutral (checked by the label)
     assert np.all(lam[i_loss:i_back] <= LAMBDA_LOSS), lam[i_loss:i_back].max()
     assert np.count_nonzero(lam[i_loss:i_back] == LAMBDA_LOSS) >= n_loss - 2
@@ -367,28 +409,38 @@ def test_links_lost_and_recovered_in_real_time(tmp_path, machine):
     restarts = re.findall(r"controller restarted from the state at t=([0-9.]+) s", svc_log)
     assert restarts == [f"{ts[i_gap + 1]:.3f}"], (restarts, ts[i_gap + 1])
     after = ts[i_gap + 1:]
-    assert len(after) > (AFTER_S - 0.5) / DT and np.allclose(np.diff(after), DT)  # control resumed
+    # control resumed: AFTER_S of sim time (the test waited for it); a state that came later than stale_s
+    # (the restart's first solve on a loaded core) is dropped, and counted: see the health topic below
+    assert after[-1] - after[0] >= AFTER_S - DT - 1e-9
+    sim_lost_log = re.findall(r"simulator link lost: no current state for [0-9]+ ms .* after t=([0-9.]+) s", svc_log)
+    assert sim_lost_log == [f"{ts[i_gap]:.3f}"], (sim_lost_log, ts[i_gap])  # the last step before the stop
     print(f"simulator stopped {stop_s:.3f} s: steps jump {jump:.3f} s of sim time, "
-          f"{len(after)} steps after; max deviation after {dev[i_gap + 1:].max():.3f} m")
+          f"{len(after)} steps after, {missing} states not flown in all; max deviation after {dev[i_gap + 1:].max():.3f} m")
 
     # ------------------------------------------------------------ what the ground station saw
+    # Each notice comes from the service, so it arrives after the event that caused it (the ground station
+    # and the service share the machine's monotonic clock) and, on one socket, in the order it was sent.
     texts = gcs.statustext
-    lost = [x for x in texts if x[2] == "minmpc: pilot input lost, automatic control"]
+    lost = [x for x in texts if x[2] == LOST_TEXT]
     assert len(lost) == 1 and lost[0][1] == mav.MAV_SEVERITY_WARNING
-    assert t["cut"] + 0.4 < lost[0][0] < t["resume"] + 0.1
-    back = [x for x in texts if x[2] == "minmpc: pilot input back, authority returning"]
+    assert t["last_input"] + INPUT_TIMEOUT_S < lost[0][0] < t["resume"], (t, lost)  # declared during the gap
+    back = [x for x in texts if x[2] == BACK_TEXT]
     assert len(back) == 1 and back[0][1] == mav.MAV_SEVERITY_INFO and back[0][0] > t["resume"]
-    sim_lost = [x for x in texts if x[2] == "minmpc: simulator link lost"]
+    sim_lost = [x for x in texts if x[2] == SIM_LOST_TEXT]
     assert len(sim_lost) == 1 and sim_lost[0][1] == mav.MAV_SEVERITY_CRITICAL
-    assert t["stop"] < sim_lost[0][0] < t["cont"] + 0.05
-    assert [x[1] for x in texts if x[2] == "minmpc: simulator link back, controller restarted"] == \
-        [mav.MAV_SEVERITY_INFO]
+    sim_back = [x for x in texts if x[2] == SIM_BACK_TEXT]
+    assert [x[1] for x in sim_back] == [mav.MAV_SEVERITY_INFO]
+    # declared no earlier than the stop and before the link was back
+    assert t["stop"] < sim_lost[0][0] < sim_back[0][0] and sim_back[0][0] > t["cont"], (t, sim_lost, sim_back)
+    assert texts.index(sim_lost[0]) < texts.index(sim_back[0])
     assert not [x for x in texts if "no pilot input" in x[2]]
+    # CRITICAL heartbeats and unhealthy motor outputs only while the link was lost: after the stop, and
+    # sent before the link-back notice (heartbeats come on the same socket, so they arrive before it)
     critical = [x for x in gcs.heartbeats if x[1] == mav.MAV_STATE_CRITICAL]
-    assert critical and all(t["stop"] < x[0] < t["cont"] + 0.1 for x in critical), critical
+    assert critical and all(t["stop"] < x[0] < sim_back[0][0] for x in critical), critical
     assert all(x[2] & mav.MAV_MODE_FLAG_SAFETY_ARMED for x in critical)
     unhealthy = [x for x in gcs.sys_status if not x[1] & mav.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS]
-    assert unhealthy and all(t["stop"] < x[0] < t["cont"] + 0.1 for x in unhealthy)
+    assert unhealthy and all(t["stop"] < x[0] < sim_back[0][0] for x in unhealthy)
 
     # ------------------------------------------------------------ the health topic
     lines = [json.loads(x) for x in (tmp_path / "health.jsonl").read_text().splitlines() if x.startswith("{")]
@@ -399,6 +451,10 @@ def test_links_lost_and_recovered_in_real_time(tmp_path, machine):
     last = health[-1]
     assert last["sim_link_loss_events"] == 1 and last["pilot_loss_events"] == 1, last
     assert last["controller_restarts"] == 1 and last["stale_states"] >= 1 and not last["sim_link_lost"]
+    # every state missing from the step log is one the service counted: dropped as stale, or passed over
+    # for a newer one already waiting (``skipped_states``, where the service reports it); none unaccounted
+    counted = last["stale_states"] + last.get("skipped_states", 0)
+    assert counted == missing and last["rejected_states"] == 0, (last, missing)
     assert last["rejected_inputs"] == 0 and last["bad_frames"] == {"gcs": 0, "sim": 0}
     shown = {k: v for k, v in last.items() if k not in ("schema", "version")}
     print(f"health: {len(health)} samples; last {json.dumps(shown)}")

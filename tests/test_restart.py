@@ -14,18 +14,18 @@ from __future__ import annotations
 
 import re
 import signal
-import time
 
 import numpy as np
 
-from helpers.procs import GroundStation, start_minmpc, stop_all
+from helpers.procs import GroundStation, start_minmpc, stop_all, wait_log_line, wait_sim_time
 from minmpc.proto import mavlink_minmpc as mav
 from minmpc.service.runlog import read_steps
 from minmpc.service.takeover import TakeoverSettings
 from minmpc.sitl import free_port
 
 DT = 0.015
-FLY_S, AFTER_S = 4.0, 6.0
+FLY_S, AFTER_S = 4.0, 3.5  # s of sim time: flown before the kill, and by the second service after its takeover
+WAIT_S = 120.0  # wall-clock bound on any one wait: generous, a loaded machine runs the sim slower than real time
 SLEW = TakeoverSettings().slew_nm_per_step
 # The held torque is read from the service's log line, printed to 1e-6 N·m; the commands themselves are
 # held to the limit exactly (clipped), so 1e-6 is the whole tolerance.  Step k may move s_k (the limit
@@ -53,13 +53,17 @@ def test_killed_service_restarted_mid_flight_takes_over_smoothly(tmp_path, machi
                             "--steps", "3000"], tmp_path / "sim.log", machine)
         procs.insert(0, sim)
         assert gcs.wait_for(lambda: gcs.attitudes > 5, 40), (tmp_path / "sim.log").read_text()[-2000:]
-        time.sleep(FLY_S)
+        assert wait_sim_time(gcs, FLY_S, procs, WAIT_S), (tmp_path / "first.log").read_text()[-2000:]
         first.kill()
         first.wait(10)
         second = _service("second", gcs_port, sim_port, tmp_path, ["--arm"], machine)
         procs.append(second)
-        time.sleep(AFTER_S)
+        take = wait_log_line(tmp_path / "second.log", r"taking over the flight at t=([0-9.]+) s", WAIT_S, second)
+        assert take, (tmp_path / "second.log").read_text()[-3000:]
+        # AFTER_S of the simulator's time flown by the second service, however long it took to start
+        flown = wait_sim_time(gcs, float(take.group(1)) + AFTER_S, [sim, second], WAIT_S)
         assert sim.poll() is None and second.poll() is None, (tmp_path / "second.log").read_text()[-3000:]
+        assert flown, (tmp_path / "second.log").read_text()[-3000:]
         second.send_signal(signal.SIGINT)
         assert second.wait(20) == 0
     finally:
@@ -80,7 +84,10 @@ def test_killed_service_restarted_mid_flight_takes_over_smoothly(tmp_path, machi
     ts = np.array([s["t_s"] for s in steps])
     tau = np.array([s["tau_nm"] for s in steps])
     dev = np.array([s["deviation_m"] for s in steps])
-    assert abs(ts[0] - t_take) < 1e-9 and len(steps) > (AFTER_S - 2.5) / DT
+    # the log holds the takeover and every step after it up to the SIGINT: AFTER_S of sim time at least, in
+    # 15 ms steps (a step whose state came late is dropped as stale, never logged twice or out of order)
+    assert abs(ts[0] - t_take) < 1e-9 and ts[-1] - ts[0] >= AFTER_S - DT - 1e-9, (ts[0], ts[-1])
+    assert np.all(np.diff(ts) > 0) and np.allclose(np.diff(ts) / DT, np.round(np.diff(ts) / DT), atol=1e-6)
     d_tau = np.abs(np.diff(np.vstack([held, tau]), axis=0)).max(axis=1)  # d_tau[0]: held -> first command
     first_steps = list(read_steps(tmp_path / "first" / "log.mcap"))  # cut by SIGKILL: up to its last chunk
     normal = np.abs(np.diff(np.array([s["tau_nm"] for s in first_steps[67:]]), axis=0)).max()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import queue
+import re
 import signal
 import subprocess
 import sys
@@ -41,7 +42,9 @@ class GroundStation(threading.Thread):
         self.sys_status: list[tuple[float, int]] = []
         self.acks: list = []
         self.attitudes = 0
+        self.attitude_t_ms = -1  # time_boot_ms of the newest ATTITUDE: the simulator's clock, ms
         self.manual_sent = 0
+        self.last_manual_sent = float("nan")  # time.monotonic() of the newest MANUAL_CONTROL sent
         self.error: BaseException | None = None
 
     def run(self) -> None:
@@ -56,6 +59,7 @@ class GroundStation(threading.Thread):
                 if self.sending.is_set() and now >= next_mc:
                     self.link.send(self.link.mav.manual_control_encode(1, 0, int(self.roll_stick * 1000), self.thrust_z, 0, 0))
                     self.manual_sent += 1
+                    self.last_manual_sent = now
                     next_mc = now + 0.04
                 while not self.outbox.empty():
                     self.link.send(self.outbox.get_nowait())
@@ -79,6 +83,7 @@ class GroundStation(threading.Thread):
                 self.acks.append(m)
             elif mt == "ATTITUDE":
                 self.attitudes += 1
+                self.attitude_t_ms = max(self.attitude_t_ms, int(m.time_boot_ms))
 
     def close(self) -> None:
         """Stop the thread (bounded) and close its link."""
@@ -88,6 +93,7 @@ class GroundStation(threading.Thread):
         self.link.close()
 
     def wait_for(self, what, timeout_s: float):
+        """``what()`` (called under the lock) once it is truthy, or None after ``timeout_s`` of wall time."""
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             with self.lock:
@@ -96,6 +102,27 @@ class GroundStation(threading.Thread):
                 return v
             time.sleep(0.02)
         return None
+
+
+def wait_sim_time(gcs: GroundStation, t_s: float, procs: list[subprocess.Popen], timeout_s: float) -> bool:
+    """Wait until the ground station has seen an ATTITUDE of sim time ``t_s`` or later (the product's own
+    clock, whatever the wall clock did); False after ``timeout_s`` of wall time or as soon as one of
+    ``procs`` has exited."""
+    return bool(gcs.wait_for(lambda: gcs.attitude_t_ms >= round(1e3 * t_s) or any(p.poll() is not None for p in procs),
+                             timeout_s)) and gcs.attitude_t_ms >= round(1e3 * t_s)
+
+
+def wait_log_line(path, pattern: str, timeout_s: float, proc: subprocess.Popen | None = None):
+    """The first :func:`re.search` match of ``pattern`` in the text file ``path`` once it is there; None after
+    ``timeout_s`` of wall time or once ``proc`` has exited without writing it."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        text = path.read_text(errors="replace") if path.exists() else ""
+        m = re.search(pattern, text)
+        if m or (proc is not None and proc.poll() is not None):
+            return m
+        time.sleep(0.02)
+    return None
 
 
 def stop_all(procs: list[subprocess.Popen]) -> None:
