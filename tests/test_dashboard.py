@@ -61,6 +61,10 @@ def fields(topic: str) -> dict:
     raise AssertionError(topic)
 
 
+FENCE_STEP = 10_000
+"""The step of the samples that close a warm-up (no published step is this large)."""
+
+
 def payload(topic: str, step: int) -> dict:
     return T.message(topic, round(step * 0.015, 6), step, **fields(topic))
 
@@ -261,8 +265,16 @@ def test_feed_over_loopback_shows_the_latest_published_values():
                     time.sleep(0.05)
                     feed.drain(warm)
                 assert warm.complete(), f"warm-up: nothing on {warm.missing()}"
-                time.sleep(0.2)
-                feed.drain(warm)
+                # a fence: Zenoh delivers one publisher's samples of a key in order, so once the fence is
+                # the latest of every topic no warm-up sample is still on its way to the next model
+                deadline = time.monotonic() + 10.0
+                for t in T.TOPICS:
+                    assert pub.publish(t, payload(t, FENCE_STEP))
+                while time.monotonic() < deadline and not all(
+                        warm.latest.get(t, {}).get("step") == FENCE_STEP for t in T.TOPICS):
+                    time.sleep(0.02)
+                    feed.drain(warm)
+                assert {t: warm.latest[t]["step"] for t in T.TOPICS} == dict.fromkeys(T.TOPICS, FENCE_STEP)
                 n = 30
                 for k in range(1, n + 1):
                     for t in T.TOPICS:

@@ -418,7 +418,21 @@ def _publisher() -> tuple[TelemetryPublisher, str]:
     return pub, f"tcp/127.0.0.1:{port}"
 
 
-def _warm_up(pub: TelemetryPublisher, rec: R.LiveRecorder) -> dict[str, int]:
+class _StepCountingRecorder(R.LiveRecorder):
+    """A LiveRecorder that also counts, per topic, the samples it logged with a step >= 1: what the test
+    published after its warm-up (step 0), however late a warm-up sample arrives."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.logged_after_warm_up = dict.fromkeys(R.LIVE_TOPICS, 0)
+
+    def _log(self, topic: str, msg) -> None:
+        super()._log(topic, msg)
+        if int(msg["step"]) >= 1:
+            self.logged_after_warm_up[topic] += 1
+
+
+def _warm_up(pub: TelemetryPublisher, rec: R.LiveRecorder) -> None:
     """Publish step 0 until every topic got through (matching can precede the route's last hop)."""
     assert wait_for_subscribers(pub, R.LIVE_TOPICS, timeout_s=10.0), "the recorder's subscribers never matched"
     deadline = time.monotonic() + 10.0
@@ -428,9 +442,6 @@ def _warm_up(pub: TelemetryPublisher, rec: R.LiveRecorder) -> dict[str, int]:
         time.sleep(0.05)
         rec.drain()
     assert min(rec.recorded.values()) > 0, f"warm-up: nothing on some topic: {rec.recorded}"
-    time.sleep(0.2)
-    rec.drain()
-    return dict(rec.recorded)
 
 
 def test_live_recording_holds_the_published_samples(tmp_path):
@@ -438,16 +449,18 @@ def test_live_recording_holds_the_published_samples(tmp_path):
     n = 6
     pub, endpoint = _publisher()
     try:
-        with R.LiveRecorder(out, [endpoint], VEHICLE) as rec:
-            warm = _warm_up(pub, rec)
+        with _StepCountingRecorder(out, [endpoint], VEHICLE) as rec:
+            _warm_up(pub, rec)
             for k in range(1, n + 1):
                 for t in R.LIVE_TOPICS:
                     assert pub.publish(t, payload(t, k))
                 time.sleep(0.01)
-            t0 = time.monotonic()
-            rec.run(duration_s=10.0, until=lambda: all(rec.recorded[t] >= warm[t] + n for t in R.LIVE_TOPICS))
-            assert time.monotonic() - t0 < 10.5
-            assert rec.recorded == {t: warm[t] + n for t in R.LIVE_TOPICS}
+            after = rec.logged_after_warm_up
+            rec.run(duration_s=30.0, until=lambda: all(after[t] >= n for t in R.LIVE_TOPICS))
+            assert after == dict.fromkeys(R.LIVE_TOPICS, n)  # every published sample, once
+            # and everything else it recorded was warm-up: step-0 samples, however many arrived late
+            assert all(rec.recorded[t] - n >= 1 for t in R.LIVE_TOPICS), rec.recorded
+            assert rec.received == rec.recorded
             assert rec.errors == dict.fromkeys(R.LIVE_TOPICS, 0) and rec.overflows == 0
         assert rec.closed
     finally:
