@@ -386,5 +386,11 @@ def test_at_and_next_to_gimbal_lock_the_rotation_is_kept(sign, offset):
 
 
 def test_module_exports():
-    for name in frames.__all__:
-        assert hasattr(frames, name), name
+    """``from proto.frames import *`` gives exactly the public names, and each is what the module defines."""
+    ns: dict = {}
+    exec("from minmpc.proto.frames import *", ns)
+    assert sorted(k for k in ns if k != "__builtins__") == sorted(frames.__all__)
+    assert all(ns[name] is getattr(frames, name) for name in frames.__all__)
+    public = {k for k, v in vars(frames).items() if not k.startswith("_") and getattr(v, "__module__", None)
+              == frames.__name__}
+    assert public <= set(frames.__all__), public - set(frames.__all__)  # nothing defined here left out

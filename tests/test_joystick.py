@@ -12,6 +12,7 @@ from __future__ import annotations
 import logging
 import math
 import os
+import re
 import socket
 import subprocess
 import sys
@@ -19,6 +20,7 @@ import textwrap
 import threading
 import time
 
+import numpy as np
 import pytest
 
 from helpers.procs import stop_all
@@ -170,15 +172,29 @@ def link(receiver):
 
 def test_bridge_sends_manual_control_at_the_rate_with_heartbeats(receiver, link):
     src = FakeAxes([0.0, 0.0, 0.5, -1.0])  # default mapping: roll axis 2, pitch axis 3, thrust axis 1
-    bridge = J.JoystickBridge(link, src, J.JoystickMapping(rate_hz=50.0))
+    rate_hz, duration_s = 50.0, 1.0
+    bridge = J.JoystickBridge(link, src, J.JoystickMapping(rate_hz=rate_hz))
     bridge.check_axes()
-    t0 = time.monotonic()
-    assert bridge.run(duration_s=1.0) == 0
-    elapsed = time.monotonic() - t0
-    msgs = receiver.collect(lambda ms: sum(m.get_type() == "MANUAL_CONTROL" for _, m in ms) >= bridge.sent)
+    ticks: list[float] = []  # the bridge's own clock at each sample
+    tick = bridge.tick
+    bridge.tick = lambda now: (ticks.append(now), tick(now))[1]
+    assert bridge.run(duration_s=duration_s) == 0
+    msgs = receiver.collect(lambda ms: sum(m.get_type() == "MANUAL_CONTROL" for _, m in ms) >= bridge.sent,
+                            timeout_s=30.0)
     mc = receiver.of("MANUAL_CONTROL")
-    assert len(mc) == bridge.sent == src.polls
-    assert 30 <= len(mc) <= 55, f"{len(mc)} MANUAL_CONTROL in {elapsed:.2f} s at 50 Hz"
+    assert len(mc) == bridge.sent == src.polls == len(ticks) >= 1  # every sample sent, every one delivered
+    # the rate in the bridge's clock: sample k never before start + k/rate (a late one resets the schedule,
+    # never a burst to catch up), so at most duration·rate + 1 of them; fewer on a machine that fell behind
+    period = 1.0 / rate_hz
+    assert len(ticks) <= duration_s * rate_hz + 1 and ticks[-1] - ticks[0] < duration_s
+    assert np.all(np.diff(ticks) > 0)
+    # (the schedule starts at run()'s own first clock reading, a heartbeat's send before ticks[0]: half a
+    # period of tolerance covers that offset and still tells a schedule from a burst)
+    sched = ticks[0]
+    for t_prev, t in zip(ticks, ticks[1:]):
+        sched = sched + period if sched + period >= t_prev - period else t_prev  # run()'s schedule
+        assert t >= sched - period / 2, (t, sched)
+    print(f"\n{len(mc)} MANUAL_CONTROL in {duration_s:g} s of the bridge's clock at {rate_hz:g} Hz")
     x, y, z, r = encode_manual_control(StickInput(0.45 / 0.95, 1.0, 0.5))
     assert (x, y, z, r) == (1000, 474, 500, 0)
     for m in mc:
@@ -383,9 +399,14 @@ def test_end_to_end_with_an_sdl_virtual_joystick(tmp_path, receiver):
     assert set(values) == {first, second}, values[:5]
     k = values.index(second)
     assert all(v == first for v in values[:k]) and all(v == second for v in values[k:])
-    assert 20 <= k <= 60 and 20 <= len(values) - k <= 60  # ~1 s at 50 Hz on each side of the gap
+    # every MANUAL_CONTROL the bridge says it sent arrived (loopback, a 1 MB receive buffer)
+    sent = re.search(r"joystick bridge stopped: (\d+) MANUAL_CONTROL, (\d+) HEARTBEAT sent, (\d+) input losses", err)
+    assert sent and int(sent.group(1)) == len(values) and int(sent.group(3)) == 1, err[-2000:]
+    assert k >= 1 and len(values) - k >= 1  # ~50 a second on either side of the gap (fewer if the machine lags)
+    # nothing was sent while unplugged: the gap spans the script's 1 s without a device, less at most the
+    # receiver's lag on the last sample before it (which the first after it cannot make shorter)
     gap = mc[k][0] - mc[k - 1][0]
-    assert 0.6 < gap < 2.0, f"MANUAL_CONTROL gap {gap:.2f} s while unplugged"
+    assert gap > 0.5, f"MANUAL_CONTROL gap {gap:.2f} s while unplugged"
     assert len([m for _, m in receiver.msgs if m.get_type() == "HEARTBEAT"]) >= 3  # 1 Hz, also while unplugged
     assert "disconnected" in err and "MANUAL_CONTROL stopped" in err and "joystick input back" in err
 

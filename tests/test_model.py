@@ -351,10 +351,6 @@ def _ad_jacobian(fun: ca.Function) -> ca.Function:
     return ca.Function("jac_f", [xi, u], [ca.jacobian(out, ca.vertcat(xi, u))])
 
 
-JAC_ERRORS: dict[str, float] = {}
-RK4_RESULTS: dict[str, list[float]] = {}
-
-
 @pytest.mark.parametrize("which", ["rhs", "discrete_15ms"])
 def test_casadi_jacobian_matches_central_differences(model: QuadrotorModel, which: str) -> None:
     fun = model.rhs() if which == "rhs" else model.discrete(0.015, 1)
@@ -367,7 +363,7 @@ def test_casadi_jacobian_matches_central_differences(model: QuadrotorModel, whic
         assert J_ad.shape == (NX, NX + NU)
         J_fd = _fd_jacobian(fun, xi, tau)
         worst = max(worst, float(np.max(np.abs(J_ad - J_fd))))
-    JAC_ERRORS[which] = worst
+    print(f"\n[model] {which}: max |J_casadi - J_fd| = {worst:.3e}")  # the figure, with pytest -s
     # Central differences with h = 1e-6*max(1,|z|): truncation h^2/6 |f'''| is ~0 for the
     # quadratic rotor terms and ~1e-12*|f| for the trig terms; roundoff eps*|f|/h with |f| up to
     # ~1e2 (rate derivatives C_T l Omega^2 / J) gives ~2e-8.  So the FD reference is good to
@@ -396,7 +392,7 @@ def test_rk4_is_fourth_order(model: QuadrotorModel, params: QuadrotorParams) -> 
         x_ref = ev(ref_step, x_ref, tau)
     errs = [float(np.max(np.abs(ev(model.discrete(T, n), xi0, tau) - x_ref))) for n in (32, 64, 128)]
     ratios = [errs[0] / errs[1], errs[1] / errs[2]]
-    RK4_RESULTS.update(errors=errs, ratios=ratios)
+    print(f"\n[model] RK4 errors {errs} ratios {ratios}")  # the figures, with pytest -s
     # Smallest error is ~2e-9, far above roundoff (~1e-14), so the ratios are clean: 2^4 = 16 for a
     # 4th-order method, up to higher-order terms (measured ~17.1 and ~16.6).  [12, 20] rejects
     # orders 3 (8) and 5 (32).
@@ -616,12 +612,3 @@ def test_casadi_rhs_matches_independent_numpy_eq9(f: ca.Function) -> None:
         # operation order (and a 3x3 inverse for E), i.e. a few ulp of 1e2 ~ 1e-14 -> 1e-12.
         np.testing.assert_allclose(a, b, rtol=0, atol=1e-12)
     assert worst < 1e-12
-
-
-def test_report_measurements(capsys) -> None:
-    """Not a check: print the measured numbers (visible with pytest -s)."""
-    with capsys.disabled():
-        if JAC_ERRORS:
-            print(f"\n[model] max |J_casadi - J_fd|: {JAC_ERRORS}")
-        if RK4_RESULTS:
-            print(f"[model] RK4 errors {RK4_RESULTS['errors']} ratios {RK4_RESULTS['ratios']}")

@@ -465,15 +465,29 @@ def test_receive_budget_validates_its_fields():
         ReceiveBudget(max_frames=0)
 
 
-def test_recv_timeout_returns_none_within_bound(pair):
+def test_recv_timeout_returns_none_within_bound(pair, monkeypatch):
+    """recv(0.0) polls without waiting at all; recv(T) waits in select for at most what is left of T, and
+    returns None no earlier than T (what it waits is checked, not how long the machine took)."""
+    import minmpc.proto.link as link_mod
+
     srv, _ = pair
-    t0 = time.monotonic()
+    waits: list[float] = []
+    real_select = link_mod.select.select
+
+    def select(r, w, x, timeout):
+        waits.append(timeout)
+        return real_select(r, w, x, timeout)
+
+    monkeypatch.setattr(link_mod.select, "select", select)
     assert srv.recv(0.0) is None
-    assert time.monotonic() - t0 < 0.05  # a zero timeout polls (select with 0 s) and returns
+    assert waits == []  # a zero timeout never enters select: the socket is non-blocking
     t0 = time.monotonic()
     assert srv.recv(0.2) is None
     dt = time.monotonic() - t0
-    assert 0.19 <= dt < 0.2 + 0.3  # at least the timeout; 0.3 s slack for a loaded machine
+    assert dt >= 0.2 - 1e-3 and waits and all(0 < w <= 0.2 for w in waits), (dt, waits)
+    # each wait is what was left of the deadline when it began (a select sleeps at least its timeout), so
+    # together they never exceed the timeout: recv never waits past its deadline
+    assert sum(waits) <= 0.2 + 1e-6, waits
 
 
 def test_a_batch_leaves_as_one_datagram_and_parses_frame_by_frame(pair):

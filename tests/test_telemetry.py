@@ -463,9 +463,7 @@ def test_end_to_end_with_subscriber_in_another_process(tmp_path):
         recs = sub.wait(lambda r: _events(r, "alive_get"), what="the liveliness query")
         assert _events(recs, "alive_get")[-1]["keys"] == [f"minmpc/{VEHICLE}/alive"]
 
-        t0 = time.perf_counter()
         pub.close()
-        assert time.perf_counter() - t0 < 3.0
         pub.close()  # idempotent
         assert not pub.publish("state", sample_payload("state", 99))  # after close: dropped, counted
         assert pub.stats()["dropped"]["state"] == 1
@@ -531,12 +529,17 @@ def test_publish_cost_without_subscriber():
             times.append(time.perf_counter_ns() - t0)
         med_us = statistics.median(times) / 1e3
         p99_us = sorted(times)[989] / 1e3
+        # the cost is a figure to read (speed is measured by benchmarks, not asserted in a unit test); that
+        # publish() never waits for the network is test_full_queue_drops_oldest_and_counts
         print(f"\npublish() without subscriber: median {med_us:.1f} us, p99 {p99_us:.1f} us, "
               f"max {max(times) / 1e3:.1f} us over 1000 calls")
-        assert med_us < 2000.0
     st = pub.stats()
     assert st["published"]["state"] + st["dropped"]["state"] == 1000
     assert st["errors"]["state"] == 0 and st["queued"] == 0
+
+
+STUCK_PUT_S = 60.0
+"""How long a stuck put waits for its release at most, s (the tests release it themselves)."""
 
 
 def _stuck_publisher(monkeypatch, queue_size: int = 8):
@@ -549,7 +552,7 @@ def _stuck_publisher(monkeypatch, queue_size: int = 8):
     def slow_put(topic, data):
         put_steps.append((topic, json.loads(data)["step"]))
         entered.set()
-        release.wait(10.0)
+        release.wait(STUCK_PUT_S)
 
     monkeypatch.setattr(pub, "_put", slow_put)
     return pub, put_steps, entered, release
@@ -560,14 +563,20 @@ def test_full_queue_drops_oldest_and_counts(monkeypatch):
     try:
         assert pub.publish("blend", sample_payload("blend", 0))
         assert entered.wait(5.0)  # the drain thread is now stuck in put with message 0
-        results, times = [], []
-        for k in range(1, 21):
-            topic = "solver" if k <= 4 else "blend"
-            t0 = time.perf_counter()
-            results.append(pub.publish(topic, sample_payload(topic, k)))
-            times.append(time.perf_counter() - t0)
+        results = []
+
+        def publish_all() -> None:
+            for k in range(1, 21):
+                topic = "solver" if k <= 4 else "blend"
+                results.append(pub.publish(topic, sample_payload(topic, k)))
+
+        # publish() never waits for the network: all 20 return while the put is still stuck (a publish that
+        # waited for it would still be waiting when the join gives up, long before the put is released)
+        publisher = threading.Thread(target=publish_all, daemon=True)
+        publisher.start()
+        publisher.join(STUCK_PUT_S / 2)
+        assert not publisher.is_alive() and not release.is_set() and put_steps == [("blend", 0)]
         assert results == [True] * 8 + [False] * 12
-        assert statistics.median(times) < 2e-3
         st = pub.stats()
         assert st["queued"] == 8
         assert st["dropped"] == {**dict.fromkeys(T.TOPICS, 0), "solver": 4, "blend": 8}
@@ -604,14 +613,19 @@ def test_publish_many_queues_in_order_drops_the_oldest_and_refuses_unknown_topic
 def test_close_is_bounded_when_put_hangs(monkeypatch):
     port = free_port()
     pub = TelemetryPublisher(local_config(port), VEHICLE, close_timeout_s=0.3)
-    release = threading.Event()
-    monkeypatch.setattr(pub, "_put", lambda topic, data: release.wait(10.0))
+    release, entered = threading.Event(), threading.Event()
+    monkeypatch.setattr(pub, "_put", lambda topic, data: (entered.set(), release.wait(STUCK_PUT_S)))
     try:
         for k in range(5):
             pub.publish("state", sample_payload("state", k))
+        assert entered.wait(10.0)
+        # close() gives up on the hanging put after close_timeout_s: it returns while the put still hangs
         t0 = time.perf_counter()
-        pub.close()
-        assert time.perf_counter() - t0 < 1.5
+        closer = threading.Thread(target=pub.close, daemon=True)
+        closer.start()
+        closer.join(STUCK_PUT_S / 2)
+        assert not closer.is_alive() and not release.is_set()
+        assert time.perf_counter() - t0 >= 0.3  # and not before its timeout
         assert pub.stats()["dropped"]["state"] == 4  # one in flight, four abandoned
     finally:
         release.set()
@@ -649,13 +663,18 @@ def test_slow_subscriber_does_not_slow_publish(tmp_path):
             times.append(time.perf_counter_ns() - t0)
             if k % 10 == 0:
                 time.sleep(0.001)
+        read_meanwhile = len(_events(sub.records(), "sample"))
         med_us = statistics.median(times) / 1e3
-        print(f"\npublish() with a slow subscriber: median {med_us:.1f} us, max {max(times) / 1e3:.1f} us")
-        assert med_us < 2000.0
+        print(f"\npublish() with a slow subscriber: median {med_us:.1f} us, max {max(times) / 1e3:.1f} us; "
+              f"the subscriber had read {read_meanwhile} of the 500 meanwhile")
+        # publish() did not wait for the subscriber: it reads one sample per 50 ms (25 s for all 500), and
+        # the 500 calls were over before it had read them all
+        assert read_meanwhile < 500
         sub.wait(lambda r: _events(r, "sample"), what="a first sample")
-        t0 = time.perf_counter()
-        pub.close(timeout_s=1.0)
-        assert time.perf_counter() - t0 < 3.0
+        closer = threading.Thread(target=pub.close, kwargs={"timeout_s": 1.0}, daemon=True)
+        closer.start()
+        closer.join(30.0)
+        assert not closer.is_alive()  # bounded by its timeout, not by the subscriber's backlog
         st = pub.stats()
         assert st["published"]["prediction"] + st["dropped"]["prediction"] + st["errors"]["prediction"] == 500
     finally:

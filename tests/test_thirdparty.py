@@ -58,6 +58,7 @@ import pytest
 
 import mavsdk  # a test dependency (the "test" extra): when missing the module fails, it is not skipped
 
+from helpers.procs import GroundStation, wait_log_line, wait_sim_time
 from minmpc.model import QuadrotorParams
 from minmpc.service.runlog import read_steps
 from minmpc.sitl import free_port
@@ -69,6 +70,9 @@ MAX_TILT_DEG = 25.0  # helix-novice [pilot] max_tilt_deg -> MI_MAX_TILT
 # wire (float32 arithmetic, truncated); these three give exactly 100, -200 and 530.
 X_PITCH, Y_ROLL, Z_THRUST = 0.1, -0.2, 0.53
 STOP_TIMEOUT_S = 10.0
+DT = 0.015  # the control period, s
+OVERRIDE_S = 2.0  # sim time flown on MAVProxy's RC override, s
+WAIT_S = 120.0  # wall-clock bound on a wait for the flight's progress: generous, a loaded machine lags
 
 
 def _wait_for_text(path: Path, text: str, timeout_s: float, procs: dict[str, subprocess.Popen]) -> None:
@@ -418,9 +422,20 @@ def test_mavproxy_fetches_and_sets_params_arms_and_overrides_rc(tmp_path):
             [py, "-m", "minmpc", "sim", SCENARIO, "--link", f"udpin:127.0.0.1:{simp}", "--realtime", "--steps",
              "4000"], stdout=files["sim"], stderr=subprocess.STDOUT, cwd=tmp_path)
         _wait_for_text(logs["sim"], "peer 127.0.0.1:", 15, procs)
-        time.sleep(0.3)
-        mp.send(f"rc 1 {RC_ROLL};rc 2 {RC_PITCH};rc 3 {RC_THROTTLE}")
-        time.sleep(2.0)  # the rc module repeats the override at 10 Hz
+        # a second ground station that only listens: the flight's sim time from the service's ATTITUDE
+        watcher = GroundStation(gcs, 0.0, 0)
+        watcher.start()
+        try:
+            # a few steps without input first (the first step flown is without any), then the override
+            assert wait_sim_time(watcher, 0.3, list(procs.values()), WAIT_S), logs["service"].read_text()[-2000:]
+            mp.send(f"rc 1 {RC_ROLL};rc 2 {RC_PITCH};rc 3 {RC_THROTTLE}")
+            first = wait_log_line(logs["service"], r"first pilot input at t=([0-9.]+) s", WAIT_S, procs["service"])
+            assert first, logs["service"].read_text()[-2000:]
+            # OVERRIDE_S of sim time on the override (the rc module repeats it at 10 Hz)
+            assert wait_sim_time(watcher, float(first.group(1)) + OVERRIDE_S, list(procs.values()), WAIT_S)
+        finally:
+            watcher.close()
+        assert watcher.error is None, watcher.error
         rc["sim"] = _stop(procs.pop("sim"), "simulator")
         k = mp.mark()
         mp.send("disarm")
@@ -463,7 +478,9 @@ def test_mavproxy_fetches_and_sets_params_arms_and_overrides_rc(tmp_path):
     for v in seen:
         assert any(v == pytest.approx(a, rel=1e-12, abs=1e-15) for a in allowed), v
     on_final = sum(v == pytest.approx(allowed[-1], rel=1e-12) for v in seen)
-    assert on_final > 100 and seen[-1] == pytest.approx(allowed[-1], rel=1e-12)
+    # OVERRIDE_S of sim time from the first (partial) override is OVERRIDE_S / Δt = 133 steps; the partial
+    # ones last until MAVProxy's third `rc` arrives, a few steps: 33 steps (0.5 s) are left for them
+    assert on_final > OVERRIDE_S / DT - 33 and seen[-1] == pytest.approx(allowed[-1], rel=1e-12)
     print(f"\nMAVProxy {mavproxy_version} on udpout:127.0.0.1:{gcs}: vehicle detected in {t_connect:.2f} s, "
           f"13 parameters listed after {t_list:.2f} s, param set applied within {1e3 * t_set:.0f} ms; "
           f"{on_final} of {len(seen)} steps on the RC override")

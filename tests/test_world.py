@@ -177,8 +177,20 @@ HELIX = HelixReference(center_m=(0.5, -0.5, 1.0), radius_m=1.2, climb_rate_mps=0
                        angular_rate_radps=-0.35, phase0_rad=0.3, ramp_s=2.0)
 
 
-def test_helix_is_a_reference():
-    assert isinstance(HELIX, Reference)
+def test_helix_keeps_the_reference_contract():
+    """What the controller relies on of a :class:`Reference`: position_m keeps the shape of its times
+    (S -> S + (3,)), and horizon(t0, n, dt) is position_m at t0 + i·dt, i = 0..n-1, as an (n, 3) array."""
+    assert isinstance(HELIX, Reference)  # (the structural check; the behaviour follows)
+    t = np.array([[0.0, 0.5, 1.0], [2.0, 7.5, 11.0]])
+    p = HELIX.position_m(t)
+    assert p.shape == (2, 3, 3)
+    for idx in np.ndindex(t.shape):
+        np.testing.assert_array_equal(p[idx], HELIX.position_m(float(t[idx])))
+    assert HELIX.position_m(3.0).shape == (3,)
+    h = HELIX.horizon(1.25, 50, 0.015)
+    assert h.shape == (50, 3)
+    # the same times computed the way horizon states them; 1e-15 m: one rounding of t0 + i·dt apart
+    np.testing.assert_allclose(h, HELIX.position_m(1.25 + 0.015 * np.arange(50)), rtol=0, atol=1e-14)
 
 
 def test_helix_positions():
