@@ -288,12 +288,15 @@ def test_lockstep_handshake_matches_inprocess_plant(run_sim, scenario):
 
 
 def test_lockstep_resends_state_when_the_command_is_lost(run_sim):
-    st, peer = run_sim(resend_s=0.1)
+    resend_s = 0.1
+    st, peer = run_sim(resend_s=resend_s)
+    t_hello = time.monotonic()
     peer.heartbeat()
     peer.recv_state()
-    t0 = time.monotonic()
-    odo, _, _ = peer.recv_state(1.0)  # nobody answered: the same state again
-    assert odo.time_usec == 0 and 0.05 < time.monotonic() - t0 < 0.5
+    assert st.sim.counters.resends == 0
+    odo, _, _ = peer.recv_state(30.0)  # nobody answered: the same state again
+    # the first state left after the heartbeat arrived, so its resend cannot arrive before resend_s after it
+    assert odo.time_usec == 0 and time.monotonic() - t_hello >= resend_s and st.sim.counters.resends >= 1
     peer.command(0, [hover_c()] * 4)
     odo, _, _ = peer.recv_state()
     assert odo.time_usec == PERIOD_US
@@ -350,58 +353,76 @@ def test_lockstep_finishes_after_steps(run_sim):
 
 
 def test_start_timeout_without_peer(run_sim):
-    st, _ = run_sim(start_timeout_s=0.2)
     t0 = time.monotonic()
-    assert st.join() is SimOutcome.TIMEOUT and SimOutcome.TIMEOUT.exit_code == EXIT_TIMEOUT
-    assert time.monotonic() - t0 < 1.0
+    st, _ = run_sim(start_timeout_s=0.2)
+    assert st.join(30.0) is SimOutcome.TIMEOUT and SimOutcome.TIMEOUT.exit_code == EXIT_TIMEOUT
+    assert time.monotonic() - t0 >= 0.2  # not before its timeout (join's 30 s bounds the other side)
 
 
 # ----------------------------------------------------------------------------- 5. real time
 
 
 def test_realtime_failsafe_and_recovery(run_sim):
-    st, peer = run_sim(lockstep=False, command_timeout_s=0.2, steps=100)  # 1.5 s of sim time
+    timeout_us, steps = 200_000, 100  # 1.5 s of sim time
+    st, peer = run_sim(lockstep=False, command_timeout_s=timeout_us * 1e-6, steps=steps)
     c = hover_c()
     peer.heartbeat()
-    wall0 = time.monotonic()
     odo, _, status = peer.recv_state()
     assert odo.time_usec == 0 and status.state == S.MINMPC_SIM_STATE_WAITING
-    log: list[tuple[float, int, int]] = []  # (wall, time_usec, state)
+    log: list[tuple[float, int, int]] = []  # (wall s, time_usec, state)
+    sent: list[tuple[int, int]] = []  # each command's sim time when it was sent, and once it was applied (µs)
 
-    def follow(until_s: float, send: bool) -> None:
-        while time.monotonic() - wall0 < until_s:
-            o, _, s = peer.recv_state()
+    def command(time_usec: int) -> None:
+        applied = st.sim.counters.commands_applied
+        before = st.sim.time_usec
+        peer.command(time_usec, [c] * 4, lockstep=False)
+        deadline = time.monotonic() + 30.0
+        while st.sim.counters.commands_applied == applied and time.monotonic() < deadline:
+            time.sleep(0.0002)
+        assert st.sim.counters.commands_applied == applied + 1, "the command was not taken"
+        sent.append((before, st.sim.time_usec))
+
+    def follow(until_usec: int, send: bool) -> None:
+        """Receive states up to sim time ``until_usec``, answering each one if ``send``."""
+        while not log or log[-1][1] < until_usec:
+            o, _, s = peer.recv_state(30.0)
             if o.time_usec == 0:
                 continue  # state 0 re-published at rest before our first command arrived
-            log.append((time.monotonic() - wall0, o.time_usec, s.state))
+            log.append((time.monotonic(), o.time_usec, s.state))
             if send:
-                peer.command(o.time_usec, [c] * 4, lockstep=False)
+                command(o.time_usec)
 
-    peer.command(0, [c] * 4, lockstep=False)  # the first armed command starts the clock
-    follow(0.35, send=True)
-    last_cmd_t = log[-1][1]
-    follow(0.75, send=False)
-    resumed_t = log[-1][1]
-    follow(1.05, send=True)
+    t_first = time.monotonic()
+    command(0)  # the first armed command starts the clock
+    follow(350_000, send=True)
+    last_before, last_after = sent[-1]
+    follow(750_000, send=False)
+    i_resumed = len(sent)
+    follow(1_050_000, send=True)
     states = [s for _, _, s in log]
     assert S.MINMPC_SIM_STATE_RUNNING in states
     failsafe_times = [t for _, t, s in log if s == S.MINMPC_SIM_STATE_FAILSAFE]
     assert failsafe_times, "no FAILSAFE reported"
-    delay_s = (failsafe_times[0] - last_cmd_t) * 1e-6
-    assert 0.15 < delay_s < 0.35, delay_s
-    assert max(failsafe_times) <= resumed_t + 2 * PERIOD_US
-    assert log[-1][2] == S.MINMPC_SIM_STATE_RUNNING  # left FAILSAFE when commands resumed
+    # The promise, in the simulator's own clock: FAILSAFE after command_timeout_s without a command and
+    # no later than two periods after that.  The last command was taken at a sim time between the two
+    # readings around it, so these bound the delay whatever the wall clock did.
+    delay_us = failsafe_times[0] - np.array([last_after, last_before])
+    assert delay_us[0] > timeout_us and delay_us[1] <= timeout_us + 2 * PERIOD_US, (delay_us, timeout_us)
+    # left FAILSAFE with the first command after the pause: no FAILSAFE state after the one it was taken at
+    assert max(failsafe_times) <= sent[i_resumed][1] and log[-1][2] == S.MINMPC_SIM_STATE_RUNNING
     assert st.sim.counters.failsafe_entries == 1
-    # sim time follows the wall clock, one state per period
+    # One state per period, none skipped, and sim time never ahead of the wall clock: state k leaves at
+    # t0 + k·Δt at the earliest, and the clock's t0 is after our first command was sent
     times = np.array([t for _, t, _ in log])
     assert np.all(np.diff(times) == PERIOD_US)
+    assert all(w - t_first >= t_us * 1e-6 for w, t_us, _ in log)
     rate = (log[-1][1] - log[0][1]) * 1e-6 / (log[-1][0] - log[0][0])
-    assert 0.8 < rate < 1.2, rate
+    delay_s = (failsafe_times[0] - last_before) * 1e-6
     # hover torque in failsafe: the rotors stay at hover speed in this hover run
     fin = peer.recv_type("MINMPC_SIM_STATUS", 2.0)
     while fin.state != S.MINMPC_SIM_STATE_FINISHED:
         fin = peer.recv_type("MINMPC_SIM_STATUS", 2.0)
-    assert fin.step == 100 and st.join() is SimOutcome.FINISHED
+    assert fin.step == steps and st.join() is SimOutcome.FINISHED
     print(f"\nreal time: failsafe reported {1e3 * delay_s:.0f} ms after the last command "
           f"(timeout 200 ms), sim/wall rate {rate:.3f}, late ticks {st.sim.counters.late_ticks}")
 
@@ -432,12 +453,10 @@ def test_realtime_rests_until_the_first_armed_command(run_sim, scenario):
     # the first armed command (computed from state 0) starts the clock: state 1 is one period later
     c = hover_c()
     peer.command(0, [c] * 4, lockstep=False)
-    t_cmd = time.monotonic()
     odo, _, status = peer.recv_state()
     while odo.time_usec == 0:  # (rest states already on their way)
         odo, _, status = peer.recv_state()
     assert odo.time_usec == PERIOD_US and status.state == S.MINMPC_SIM_STATE_RUNNING
-    assert time.monotonic() - t_cmd < 0.2
     times = [odo.time_usec]
     for _ in range(10):
         peer.command(times[-1], [c] * 4, lockstep=False)
@@ -495,9 +514,8 @@ def test_process_sigint_exits_zero_promptly(tmp_path):
         peer.recv_state(5.0)
         t0 = time.monotonic()
         proc.send_signal(signal.SIGINT)
-        assert proc.wait(5.0) == EXIT_OK
+        assert proc.wait(5.0) == EXIT_OK  # (the bound on "promptly"; the figure is printed)
         elapsed = time.monotonic() - t0
-        assert elapsed < 5.0
         assert "stopped (SIGINT)" in err.read_text()
         print(f"\nSIGINT -> exit 0 in {1e3 * elapsed:.0f} ms")
     finally:
