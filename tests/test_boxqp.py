@@ -363,3 +363,129 @@ def test_a_state_row_like_the_tube_is_met_with_kkt_residuals_below_tolerance(rec
     print(f"\nstate row: stationarity {stat:.1e}, equality {eq:.1e}, bounds {ineq:.1e}, complementarity "
           f"{max(comp, comp_rows):.1e}; the row moves the solution by {np.max(np.abs(w - w_box)):.2f}")
     assert max(stat, eq, ineq, comp, comp_rows, dual) <= TOL + 1e-10
+
+
+def _tube_like_row(d, w_box, margin):
+    """One upper-sided row n'p ≤ b per stage (stages 1..N), b = the box solution's largest n'p − margin."""
+    n = np.array([0.6, 0.8, 0.0])
+    proj = np.array([n @ w_box[i * NZ:i * NZ + 3] for i in range(N + 1)])
+    b = proj[1:].max() - margin
+    Cg, Dg = np.zeros((N + 1, 1, NX)), np.zeros((N + 1, 1, NU))
+    Cg[:, 0, :3] = n
+    lg, ug = np.full((N + 1, 1), -np.inf), np.full((N + 1, 1), b)
+    ug[0, 0] = np.inf  # x0 is given
+    return n, b, (Cg, Dg, lg, ug)
+
+
+def _solve_rows(gs, d, rows, w0=None):
+    gs.A[:], gs.B[:], gs.c[:] = d["lin"]
+    gs._linearized = True
+    w = (d["guess"] if w0 is None else w0).copy()
+    res = gs.solve_bounded(*d["hess"], *d["grads"], d["x0"], d["lbw"], d["ubw"], w, IpmSettings(), rows=rows)
+    return res, w
+
+
+def _hard_row(recorded, margin):
+    """The tube-like row (margin below the box solution) solved hard: (solver, QP, n, b, rows, result, w,
+    the largest multiplier of the row, nw)."""
+    solver, qps = recorded
+    gs = _general_solver(solver, 1)
+    d = qps[len(qps) // 2]
+    _, w_box, _ = _solve(solver, d, IpmSettings(active_set_factorizations=0), False)
+    n, b, rows = _tube_like_row(d, w_box, margin)
+    hard, w_hard = _solve_rows(gs, d, rows)
+    nw = N * NZ + NX
+    return gs, d, n, b, rows, hard, w_hard, float(gs.lam[2 * nw + (N + 1):].max()), nw
+
+
+def test_a_soft_row_with_a_weight_above_its_multiplier_is_the_hard_row(recorded):
+    """The L1 penalty is exact: where the hard row is feasible and the weight exceeds the row's multiplier
+    the soft QP has the hard QP's solution, with no slack."""
+    gs, d, n, b, rows, hard, w_hard, lam_max, nw = _hard_row(recorded, 0.01)
+    assert hard.status is IpmStatus.SOLVED and lam_max > 1e-3
+    weight = np.full((N + 1, 1), 10.0 * lam_max)
+    soft, w_soft = _solve_rows(gs, d, (*rows, np.zeros((N + 1, 1)), weight))
+    print(f"\nsoft row, weight 10x its multiplier {lam_max:.3g}: max |w_soft - w_hard| = "
+          f"{np.max(np.abs(w_soft - w_hard)):.1e}, max slack {soft.max_slack:.1e}, {soft.iterations} iterations "
+          f"(hard {hard.iterations})")
+    assert soft.status is IpmStatus.SOLVED
+    # two interior-point solutions to KKT residuals of 1e-8 (scaled) of one QP
+    assert np.max(np.abs(w_soft - w_hard)) < 1e-6
+    assert soft.max_slack < 1e-7
+    assert float(gs.lam[2 * nw + (N + 1):].max()) == pytest.approx(lam_max, rel=1e-4)
+
+
+def test_a_soft_row_below_its_multiplier_is_violated_at_its_price(recorded):
+    """With a weight ρ below what the hard row needs, the violated soft row costs exactly ρ per unit: the
+    solution is the one of the QP without the row and with ρ n'p added to the cost of each stage where
+    the row is violated (a second, independent QP), and its multiplier is ρ there."""
+    gs, d, n, b, rows, _, _, lam_max, nw = _hard_row(recorded, 0.05)
+    solver = recorded[0]
+    rho = 0.2 * lam_max
+    soft, w_soft = _solve_rows(gs, d, (*rows, np.zeros((N + 1, 1)), np.full((N + 1, 1), rho)))
+    assert soft.status is IpmStatus.SOLVED, soft
+    vals = np.array([n @ w_soft[i * NZ:i * NZ + 3] for i in range(N + 1)])
+    violated = vals - b > 1e-6
+    violated[0] = False
+    assert violated.sum() >= 2  # the price is too low to meet the row everywhere
+    assert soft.max_slack == pytest.approx(float((vals[1:] - b).max()), abs=1e-7)
+    lam_rows = gs.lam[2 * nw + (N + 1):]
+    assert np.allclose(lam_rows[violated], rho, rtol=1e-6)  # λ = ρ where violated
+    assert np.all(lam_rows <= rho * (1 + 1e-6))  # 0 ≤ λ ≤ ρ everywhere
+    # the second QP: no row, ρ n'p on the violated stages' gradients, the same bounds.  Where the soft
+    # row is met with slack the two QPs differ only in rows that are inactive (λ = 0), so they share the
+    # solution if the active rows agree: meet or violate nowhere at the boundary (checked above: the soft
+    # solution's rows are off b by more than 1e-6 or are violated)
+    on_b = np.abs(vals[1:] - b) <= 1e-6
+    assert not on_b.any(), "a row on its bound: the second QP would need its multiplier, pick another QP"
+    q, r, qN = (np.array(a, copy=True) for a in d["grads"])
+    for i in np.flatnonzero(violated):
+        if i < N:
+            q[i, :3] += rho * n
+        else:
+            qN[:3] += rho * n
+    rs = solver.ocp._fast
+    rs.A[:], rs.B[:], rs.c[:] = d["lin"]
+    rs._linearized = True
+    w_lin = d["guess"].copy()
+    res = rs.solve_bounded(*d["hess"], q, r, qN, d["x0"], d["lbw"], d["ubw"], w_lin,
+                           IpmSettings(active_set_factorizations=0))
+    assert res.status is IpmStatus.SOLVED
+    print(f"\nsoft row at 0.2x its multiplier: {int(violated.sum())} stages violated by up to "
+          f"{soft.max_slack:.3g}; vs the priced QP max |dw| = {np.max(np.abs(w_soft - w_lin)):.1e}")
+    assert np.max(np.abs(w_soft - w_lin)) < 1e-6  # two solutions to 1e-8 KKT residuals of one QP
+
+
+def test_a_soft_row_keeps_an_infeasible_qp_solvable(recorded):
+    """A row no input can meet (the position at stage 1 pushed 0.5 scaled units off where x0 and the dynamics put
+    it): hard, the interior point cannot converge; soft, it solves, violates the row by what it must."""
+    solver, qps = recorded
+    gs = _general_solver(solver, 1)
+    d = qps[len(qps) // 2]
+    _, w_box, _ = _solve(solver, d, IpmSettings(active_set_factorizations=0), False)
+    n = np.array([1.0, 0.0, 0.0])
+    Cg, Dg = np.zeros((N + 1, 1, NX)), np.zeros((N + 1, 1, NU))
+    Cg[:, 0, :3] = n
+    lg, ug = np.full((N + 1, 1), -np.inf), np.full((N + 1, 1), np.inf)
+    b = float(n @ w_box[NZ:NZ + 3]) - 0.5  # (in the row's scaled units, like everything in the QP)
+    ug[1, 0] = b
+    hard, _ = _solve_rows(gs, d, (Cg, Dg, lg, ug))
+    assert hard.status is not IpmStatus.SOLVED
+    soft, w = _solve_rows(gs, d, (Cg, Dg, lg, ug, np.zeros((N + 1, 1)), np.full((N + 1, 1), 1e3)))
+    assert soft.status is IpmStatus.SOLVED, soft
+    v = float(n @ w[NZ:NZ + 3])
+    print(f"\ninfeasible row: hard {hard.status.name} after {hard.iterations} iterations; soft solved in "
+          f"{soft.iterations}, violation {v - b:.3f} (slack {soft.max_slack:.3f})")
+    assert v - b > 0.1 and soft.max_slack == pytest.approx(v - b, abs=1e-7)
+
+
+def test_soft_row_weights_are_checked(recorded):
+    solver, qps = recorded
+    gs = _general_solver(solver, 1)
+    d = qps[0]
+    _, b, rows = _tube_like_row(d, d["guess"], 0.0)
+    bad = np.full((N + 1, 1), -1.0)
+    with pytest.raises(ValueError, match="L1 weights zu must be finite and >= 0"):
+        _solve_rows(gs, d, (*rows, np.zeros((N + 1, 1)), bad))
+    with pytest.raises(ValueError, match=r"zl must have shape \(51, 1\)"):
+        _solve_rows(gs, d, (*rows, np.zeros((N, 1)), np.zeros((N + 1, 1))))

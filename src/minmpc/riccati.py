@@ -145,7 +145,9 @@ class BoundedQpResult:
     iterations plus the active-set method's), the final KKT residuals (scaled, max norms):
     ``stationarity``, ``equality`` (dynamics and x0), ``inequality`` (slack equations, or the
     bounds' violation for the active-set method), ``complementarity`` (max s·λ); ``method``
-    which solved it, ``"active-set"`` or ``"ipm"``."""
+    which solved it, ``"active-set"`` or ``"ipm"``; ``max_slack`` the largest slack ξ of a soft
+    general row at the solution (its violation in the row's scaled units; 0 when no row is soft
+    or none is violated)."""
 
     status: IpmStatus
     iterations: int
@@ -155,6 +157,7 @@ class BoundedQpResult:
     complementarity: float
     method: str = "ipm"
     active_set_iterations: int = 0
+    max_slack: float = 0.0
 
 
 def _source(lin: ca.Function, nx: int, nu: int) -> str:
@@ -191,7 +194,7 @@ class RiccatiSolver:
         self._lib.mpc_factor.argtypes = [ctypes.c_int] + [vp] * 10
         self._lib.mpc_solve.argtypes = [ctypes.c_int] + [vp] * 15
         self._lib.mpc_ipm_work.argtypes = [ctypes.c_int, ctypes.c_int, lp, lp]
-        self._lib.mpc_ipm.argtypes = [ctypes.c_int] + [vp] * 13 + [ctypes.c_int] + [vp] * 14
+        self._lib.mpc_ipm.argtypes = [ctypes.c_int] + [vp] * 13 + [ctypes.c_int] + [vp] * 16
         self._lib.mpc_pdas.argtypes = [ctypes.c_int] + [vp] * 23
         self._lib.mpc_pdas_prepare.argtypes = [ctypes.c_int] + [vp] * 16
         for f in (self._lib.mpc_lin_work, self._lib.mpc_lin, self._lib.mpc_factor, self._lib.mpc_solve,
@@ -223,7 +226,7 @@ class RiccatiSolver:
         self._ipm_K = np.zeros((N, nu, nx))
         self._ipm_work = np.zeros(int(nd.value))
         self._ipm_iwork = np.zeros(int(ni.value), dtype=np.intc)
-        self._ipm_stats = np.zeros(6)
+        self._ipm_stats = np.zeros(7)
         self._ipm_opt = np.zeros(5)
         self._w_as = np.zeros(N * (nx + nu) + nx)
         self._held = 0  # rows of the active set factorized by prepare_active_set for this linearization
@@ -233,6 +236,7 @@ class RiccatiSolver:
         """The last :meth:`solve_bounded`'s multipliers: lower bounds of w at [0, nw), upper at [nw, 2 nw),
         then the general rows' lower sides (N+1, ng) and upper sides (N+1, ng), flattened."""
         self._no_rows = np.zeros(1)  # stands in for the general rows' arrays when there are none
+        self._zero_weights = np.zeros((N + 1, self.ng))  # every general row hard
 
         def ptr(a: np.ndarray) -> int:
             return a.ctypes.data
@@ -247,7 +251,8 @@ class RiccatiSolver:
                            ptr(self._ipm_work), ptr(self._ipm_iwork), ptr(self._ipm_stats))
 
     def linearize(self, w: np.ndarray) -> None:
-        """Preparation: A_i, B_i, c_i at the iterate ``w`` (N (nx+nu) + nx,) scaled; fills :attr:`A`, :attr:`B`, :attr:`c`."""
+        """Preparation: A_i, B_i, c_i at the iterate ``w`` (N (nx+nu) + nx,) scaled; fills :attr:`A`,
+        :attr:`B`, :attr:`c`."""
         w = np.ascontiguousarray(w, dtype=float)
         self._factorized = False  # the factors belong to the previous linearization
         self._held = 0
@@ -344,11 +349,16 @@ class RiccatiSolver:
         ``lam_in`` must be the one given there); with neither the active-set method is not
         tried.  The solution's multipliers are left in :attr:`lam`.
 
-        ``rows`` = (Cg (N+1, ng, nx), Dg (N+1, ng, nu), lg (N+1, ng), ug (N+1, ng)): the general
-        per-stage rows lg ≤ Cg_i x_i + Dg_i u_i ≤ ug (±inf: that side absent; stage N's Dg is
-        ignored), required when the solver was built with ``general_rows`` > 0.  The interior
-        point takes them; the active-set method does not yet, so with general rows it is not
-        tried.
+        ``rows`` = (Cg (N+1, ng, nx), Dg (N+1, ng, nu), lg (N+1, ng), ug (N+1, ng)[, zl (N+1, ng),
+        zu (N+1, ng)]): the general per-stage rows lg ≤ Cg_i x_i + Dg_i u_i ≤ ug (±inf: that side
+        absent; stage N's Dg is ignored), required when the solver was built with
+        ``general_rows`` > 0.  ``zl``/``zu`` (default 0: hard) soften a side with that L1 weight
+        (> 0, scaled cost per scaled unit of violation): the row may then be violated at that
+        price, so the QP stays feasible, and where the hard QP is feasible and the weight exceeds
+        its multiplier the solution is the hard one (an exact penalty); ``max_slack`` of the
+        result reports the largest violation.  The interior point takes the rows; the active-set
+        method does not yet, so while any side is finite it is not tried (with every side ±inf
+        it is, as without rows).
         """
         if not self._linearized:
             raise RuntimeError("RiccatiSolver.solve_bounded() before linearize()")
@@ -357,19 +367,26 @@ class RiccatiSolver:
         st = settings
         ng = self.ng
         if ng:
-            if rows is None or len(rows) != 4:
-                raise ValueError(f"solve_bounded: this solver has {ng} general rows per stage; pass rows=(Cg, Dg, lg, ug)")
-            shapes = ((self.N + 1, ng, self.nx), (self.N + 1, ng, self.nu), (self.N + 1, ng), (self.N + 1, ng))
+            if rows is None or len(rows) not in (4, 6):
+                raise ValueError(f"solve_bounded: this solver has {ng} general rows per stage; pass "
+                                 "rows=(Cg, Dg, lg, ug) or (Cg, Dg, lg, ug, zl, zu)")
+            if len(rows) == 4:
+                rows = (*rows, self._zero_weights, self._zero_weights)
+            shapes = ((self.N + 1, ng, self.nx), (self.N + 1, ng, self.nu)) + ((self.N + 1, ng),) * 4
             rows = tuple(np.ascontiguousarray(a, dtype=float) for a in rows)
-            for name, a, shp in zip(("Cg", "Dg", "lg", "ug"), rows, shapes):
+            for name, a, shp in zip(("Cg", "Dg", "lg", "ug", "zl", "zu"), rows, shapes):
                 if a.shape != shp:
                     raise ValueError(f"solve_bounded: {name} must have shape {shp}, got {a.shape}")
+            for name, a in zip(("zl", "zu"), rows[4:]):
+                if not (np.all(np.isfinite(a)) and np.all(a >= 0.0)):
+                    raise ValueError(f"solve_bounded: the L1 weights {name} must be finite and >= 0")
             p_rows = tuple(self._ptr(a) for a in rows)
-            prepared, w_free = False, None  # (the active-set method takes boxes only, for now)
+            if np.isfinite(rows[2]).any() or np.isfinite(rows[3]).any():
+                prepared, w_free = False, None  # (the active-set method takes boxes only, for now)
         else:
             if rows is not None:
                 raise ValueError("solve_bounded: rows given to a solver built without general rows")
-            p_rows = (self._ptr(self._no_rows),) * 4
+            p_rows = (self._ptr(self._no_rows),) * 6
         if lam_in is None:
             self._lam_warm[:] = 0.0
         else:
@@ -406,4 +423,4 @@ class RiccatiSolver:
         code = self._lib.mpc_ipm(*head[:14], ng, *p_rows, head[14], self._ptr(w_io), self._ptr(self.lam),
                                  *self._p_ipm_fac)
         return BoundedQpResult(IpmStatus(code), n_as + int(s[0]), float(s[1]), float(s[2]), float(s[3]),
-                               float(s[4]), "ipm", n_as)
+                               float(s[4]), "ipm", n_as, float(s[6]))

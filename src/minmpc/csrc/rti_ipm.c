@@ -37,13 +37,22 @@
  *   σ_c = (μ_aff/μ)³ and Mehrotra's second-order term −Δs_aff Δλ_aff).
  *   One step length for primal and dual, 0.995 of the way to the boundary.
  *
+ * Soft general rows (the tube constraint's exact penalty).  A side of a general row with an L1 weight
+ * ρ > 0 (zl, zu) is softened: s = σ (d'z − b) + ξ ≥ 0 with its own slack ξ ≥ 0 (multiplier ν) and the
+ * cost ρ ξ, so that the QP stays feasible whatever the row asks and, for ρ above the row's multiplier
+ * of the hard QP, has the hard QP's solution where that is feasible (an exact penalty).  Stationarity
+ * in ξ, ρ − λ − ν = 0, keeps 0 ≤ λ ≤ ρ.  In the Newton system ξ and ν are eliminated row by row: with
+ * D = ν/ξ and e = rc_ξ/ξ − r_ξ (rc_ξ = target − ξ ν, r_ξ = ρ − λ − ν) the row enters as a hard row
+ * would with λ/s replaced by λ/(s + λ/D) and (rc − λ r_s)/s by (rc − λ r_s − λ e/D)/(s + λ/D); then
+ * Δξ = (Δλ + e)/D, Δs = σ d'Δz + Δξ + r_s, Δν = r_ξ − Δλ.
+ *
  * Convergence, every one ≤ tol:
- *   stationarity  max_i |r_d(u_i) + B_i'π_i|, with the co-states π from the
+ *   stationarity  max_i |r_d(u_i) + B_i'π_i| and max |r_ξ|, with the co-states π from the
  *                 backward sweep that makes the x-rows of the gradient exact
  *                 (π_{N−1} = r_d(x_N), π_{i−1} = r_d(x_i) + A_i'π_i);
  *   equality      max |A_i x_i + B_i u_i + c_i − x_{i+1}| and |x_0 − x0|;
  *   inequality    max |r_s|;
- *   complementarity  max s λ.
+ *   complementarity  max s λ and max ξ ν.
  */
 
 #define IPM_TAU 0.995 /* fraction to the boundary */
@@ -51,8 +60,8 @@
 /* Doubles and ints of work for mpc_ipm with N stages and ng general rows per stage. */
 int mpc_ipm_work(int N, int ng, long long *nd, long long *ni) {
     const long long nw = (long long)N * NZ + NX, m = 2 * nw + 2 * (long long)(N + 1) * ng;
-    /* sig G rd gh dz (nw each), e ((N+1) NX), pi (N NX), k (N NU), 8 arrays of m rows, Hd */
-    *nd = 5 * nw + (long long)(N + 1) * NX + (long long)N * NX + (long long)N * NU + 8 * m
+    /* sig G rd gh dz (nw each), e ((N+1) NX), pi (N NX), k (N NU), 15 arrays of m rows, Hd */
+    *nd = 5 * nw + (long long)(N + 1) * NX + (long long)N * NX + (long long)N * NU + 15 * m
           + (ng ? (long long)(N + 1) * NZ * NZ : 0);
     *ni = m;
     return 0;
@@ -182,23 +191,38 @@ static double max_step(int m, const double *v, const double *dv, double alpha) {
     return alpha;
 }
 
+/* One step length for every variable: the largest α ≤ 1 keeping s, λ (and ξ, ν of the soft sides, which
+ * are 0 with zero steps on the hard ones) strictly positive, by the fraction to the boundary. */
+static double step_length(int m, int nsoft, const double *s, const double *ds, const double *l, const double *dl,
+                          const double *xi, const double *dxi, const double *nu, const double *dnu) {
+    double alpha = max_step(m, s, ds, 1.0);
+    alpha = max_step(m, l, dl, alpha);
+    if (nsoft) {
+        alpha = max_step(m, xi, dxi, alpha);
+        alpha = max_step(m, nu, dnu, alpha);
+    }
+    return alpha;
+}
+
 /*
  * opt:   [tol, max_iter, warm_dual, mu0, s_floor]
  *   warm_dual = 1 starts the multipliers from lam (clipped below at mu0 / s),
  *   else λ = mu0 / s; the slacks start at max(σ (d'z − b), s_floor) from the primal guess in w.
  * w:     in, the primal guess (its x0 part is replaced by x0); out, the solution.
  * lam:   2 nw, multipliers of the lower bounds at [0, nw) and the upper at [nw, 2 nw) (0 where
- *        no bound); in with warm_dual, out always.
+ *        no bound), then the general rows' (row_lam); in with warm_dual, out always.
+ * zl, zu: (N+1) ng, the L1 weights of the general rows' lower and upper sides: > 0 soft, 0 hard.
  * P, Lst, Huxst, K: factor storage as for mpc_factor (the caller's, apart from the fast path's).
- * stats: out, [iterations, stationarity, equality, inequality, complementarity, μ].
+ * stats: out, [iterations, stationarity, equality, inequality, complementarity, μ, max ξ (0: none soft)].
  * Returns 0 converged, 1 the iteration limit, 2 a reduced Hessian not positive definite,
  * 3 a non-finite value.
  */
 int mpc_ipm(int N, const double *A, const double *B, const double *c, const double *Q, const double *S,
             const double *R, const double *QN, const double *q, const double *r, const double *qN,
             const double *x0, const double *lbw, const double *ubw, int ng, const double *Cg, const double *Dg,
-            const double *lg, const double *ug, const double *opt, double *w, double *lam,
-            double *P, double *Lst, double *Huxst, double *K, double *work, int *iwork, double *stats) {
+            const double *lg, const double *ug, const double *zl, const double *zu, const double *opt,
+            double *w, double *lam, double *P, double *Lst, double *Huxst, double *K, double *work, int *iwork,
+            double *stats) {
     const int nw = N * NZ + NX, ngt = (N + 1) * ng;
     const double tol = opt[0], mu0 = opt[3], s_floor = opt[4];
     const int max_iter = (int)opt[1], warm_dual = opt[2] != 0.0;
@@ -206,7 +230,10 @@ int mpc_ipm(int N, const double *A, const double *B, const double *c, const doub
     double *e = dz + nw, *pi = e + (N + 1) * NX, *kk = pi + N * NX;
     const int mmax = 2 * nw + 2 * ngt;
     double *sg = kk + N * NU, *bb = sg + mmax, *s = bb + mmax, *l = s + mmax, *ds = l + mmax;
-    double *dl = ds + mmax, *rs = dl + mmax, *rc = rs + mmax, *Hd = rc + mmax;
+    double *dl = ds + mmax, *rs = dl + mmax, *rc = rs + mmax;
+    /* the soft sides' weight (0: hard), slack ξ, multiplier ν, their steps and residuals */
+    double *wt = rc + mmax, *xi = wt + mmax, *nu = xi + mmax, *dxi = nu + mmax, *dnu = dxi + mmax;
+    double *rxi = dnu + mmax, *rcx = rxi + mmax, *Hd = rcx + mmax;
     int *idx = iwork;
 
     /* the rows: every finite bound past x0 (lower rows first at each index, then upper), then every
@@ -216,16 +243,31 @@ int mpc_ipm(int N, const double *A, const double *B, const double *c, const doub
         if (isfinite(lbw[j])) { idx[m] = j; sg[m] = 1.0; bb[m] = lbw[j]; ++m; }
         if (isfinite(ubw[j])) { idx[m] = j; sg[m] = -1.0; bb[m] = ubw[j]; ++m; }
     }
+    const int mbox = m;
     for (int r = 0; r < ngt; ++r) {
-        if (isfinite(lg[r])) { idx[m] = -1 - r; sg[m] = 1.0; bb[m] = lg[r]; ++m; }
-        if (isfinite(ug[r])) { idx[m] = -1 - r; sg[m] = -1.0; bb[m] = ug[r]; ++m; }
+        if (isfinite(lg[r])) { idx[m] = -1 - r; sg[m] = 1.0; bb[m] = lg[r]; wt[m] = zl[r] > 0.0 ? zl[r] : 0.0; ++m; }
+        if (isfinite(ug[r])) { idx[m] = -1 - r; sg[m] = -1.0; bb[m] = ug[r]; wt[m] = zu[r] > 0.0 ? zu[r] : 0.0; ++m; }
     }
+    for (int k = 0; k < mbox; ++k) wt[k] = 0.0;
+    int nsoft = 0;
     memcpy(w, x0, NX * sizeof(double));
     for (int k = 0; k < m; ++k) {
-        s[k] = fmax(sg[k] * (row_dot(idx, k, N, ng, Cg, Dg, w) - bb[k]), s_floor);
+        const double v = sg[k] * (row_dot(idx, k, N, ng, Cg, Dg, w) - bb[k]);
         const double lw = warm_dual ? lam[row_lam(idx, k, sg[k], nw, ngt)] : 0.0;
-        l[k] = fmax(lw, mu0 / s[k]);
+        xi[k] = nu[k] = dxi[k] = dnu[k] = rxi[k] = rcx[k] = 0.0;
+        if (wt[k] > 0.0) {
+            /* a soft side starts with its slack ξ absorbing the guess' violation, λ and ν inside (0, ρ) */
+            ++nsoft;
+            xi[k] = fmax(-v, 0.0) + s_floor;
+            s[k] = v + xi[k];
+            l[k] = fmin(fmax(lw, mu0 / s[k]), 0.5 * wt[k]);
+            nu[k] = fmax(wt[k] - l[k], mu0 / xi[k]);
+        } else {
+            s[k] = fmax(v, s_floor);
+            l[k] = fmax(lw, mu0 / s[k]);
+        }
     }
+    const int mpairs = m + nsoft;
 
     int it = 0, code = 1;
     double res_st = 0, res_eq = 0, res_in = 0, res_cp = 0, mu = 0;
@@ -234,16 +276,23 @@ int mpc_ipm(int N, const double *A, const double *B, const double *c, const doub
         cost_gradient(N, Q, S, R, QN, q, r, qN, w, G);
         memcpy(rd, G, nw * sizeof(double));
         res_in = 0.0, res_cp = 0.0, mu = 0.0;
+        double res_xi = 0.0;
         for (int k = 0; k < m; ++k) {
             row_axpy(idx, k, N, ng, Cg, Dg, -sg[k] * l[k], rd);
-            rs[k] = sg[k] * (row_dot(idx, k, N, ng, Cg, Dg, w) - bb[k]) - s[k];
+            rs[k] = sg[k] * (row_dot(idx, k, N, ng, Cg, Dg, w) - bb[k]) + xi[k] - s[k];
             res_in = fmax(res_in, fabs(rs[k]));
             res_cp = fmax(res_cp, s[k] * l[k]);
             mu += s[k] * l[k];
+            if (wt[k] > 0.0) {
+                rxi[k] = wt[k] - l[k] - nu[k];
+                res_xi = fmax(res_xi, fabs(rxi[k]));
+                res_cp = fmax(res_cp, xi[k] * nu[k]);
+                mu += xi[k] * nu[k];
+            }
         }
-        mu = m > 0 ? mu / m : 0.0;
+        mu = mpairs > 0 ? mu / mpairs : 0.0;
         res_eq = dyn_residual(N, A, B, c, x0, w, e);
-        res_st = stat_residual(N, A, B, rd, pi);
+        res_st = fmax(stat_residual(N, A, B, rd, pi), res_xi);
         if (!(isfinite(res_st) && isfinite(res_eq) && isfinite(res_in) && isfinite(res_cp))) { code = 3; break; }
         if (res_st <= tol && res_eq <= tol && res_in <= tol && res_cp <= tol) { code = 0; break; }
         if (it >= max_iter) { code = 1; break; }
@@ -251,41 +300,73 @@ int mpc_ipm(int N, const double *A, const double *B, const double *c, const doub
         /* the Newton system's Hessian: one factorization for both solves */
         memset(sig, 0, nw * sizeof(double));
         if (ng) memset(Hd, 0, (size_t)(N + 1) * NZ * NZ * sizeof(double));
-        for (int k = 0; k < m; ++k) row_hess(idx, k, N, ng, Cg, Dg, l[k] / s[k], sig, Hd);
+        for (int k = 0; k < m; ++k)
+            row_hess(idx, k, N, ng, Cg, Dg, wt[k] > 0.0 ? l[k] / (s[k] + l[k] * xi[k] / nu[k]) : l[k] / s[k], sig, Hd);
         if (factor_core(N, N, A, B, Q, S, R, QN, sig, ng ? Hd : NULL, P, Lst, Huxst, K)) { code = 2; break; }
 
         /* predictor (affine scaling): target s λ = 0 */
         for (int pass = 0; pass < 2; ++pass) {
             if (pass == 0) {
-                for (int k = 0; k < m; ++k) rc[k] = -s[k] * l[k];
+                for (int k = 0; k < m; ++k) {
+                    rc[k] = -s[k] * l[k];
+                    rcx[k] = -xi[k] * nu[k];
+                }
             } else {
                 /* corrector: centring σ_c μ and Mehrotra's second-order term, from the predictor's step */
-                double alpha = max_step(m, s, ds, 1.0);
-                alpha = max_step(m, l, dl, alpha);
+                double alpha = step_length(m, nsoft, s, ds, l, dl, xi, dxi, nu, dnu);
                 double mu_aff = 0.0;
-                for (int k = 0; k < m; ++k) mu_aff += (s[k] + alpha * ds[k]) * (l[k] + alpha * dl[k]);
-                mu_aff = m > 0 ? mu_aff / m : 0.0;
+                for (int k = 0; k < m; ++k) {
+                    mu_aff += (s[k] + alpha * ds[k]) * (l[k] + alpha * dl[k]);
+                    if (wt[k] > 0.0) mu_aff += (xi[k] + alpha * dxi[k]) * (nu[k] + alpha * dnu[k]);
+                }
+                mu_aff = mpairs > 0 ? mu_aff / mpairs : 0.0;
                 const double ratio = mu > 0.0 ? mu_aff / mu : 0.0, sigma = ratio * ratio * ratio;
-                for (int k = 0; k < m; ++k) rc[k] = sigma * mu - s[k] * l[k] - ds[k] * dl[k];
+                for (int k = 0; k < m; ++k) {
+                    rc[k] = sigma * mu - s[k] * l[k] - ds[k] * dl[k];
+                    if (wt[k] > 0.0) rcx[k] = sigma * mu - xi[k] * nu[k] - dxi[k] * dnu[k];
+                }
             }
             memcpy(gh, rd, nw * sizeof(double));
-            for (int k = 0; k < m; ++k) row_axpy(idx, k, N, ng, Cg, Dg, -sg[k] * (rc[k] - l[k] * rs[k]) / s[k], gh);
+            for (int k = 0; k < m; ++k) {
+                double cst;
+                if (wt[k] > 0.0) {
+                    const double D = nu[k] / xi[k], ek = rcx[k] / xi[k] - rxi[k];
+                    cst = (rc[k] - l[k] * rs[k] - l[k] * ek / D) / (s[k] + l[k] / D);
+                } else {
+                    cst = (rc[k] - l[k] * rs[k]) / s[k];
+                }
+                row_axpy(idx, k, N, ng, Cg, Dg, -sg[k] * cst, gh);
+            }
             /* LQ in Δz: affine terms e_{i+1} and Δx_0 = e_0 */
             lq_solve(N, A, B, e + NX, P, Lst, Huxst, K, gh, NZ, gh + NX, NZ, gh + N * NZ, e, kk, dz);
             for (int k = 0; k < m; ++k) {
                 const double dd = sg[k] * row_dot(idx, k, N, ng, Cg, Dg, dz);
-                ds[k] = dd + rs[k];
-                dl[k] = (rc[k] - l[k] * rs[k]) / s[k] - l[k] / s[k] * dd;
+                if (wt[k] > 0.0) {
+                    const double D = nu[k] / xi[k], ek = rcx[k] / xi[k] - rxi[k], den = s[k] + l[k] / D;
+                    dl[k] = (rc[k] - l[k] * rs[k] - l[k] * ek / D) / den - l[k] / den * dd;
+                    dxi[k] = (dl[k] + ek) / D;
+                    dnu[k] = rxi[k] - dl[k];
+                    ds[k] = dd + dxi[k] + rs[k];
+                } else {
+                    ds[k] = dd + rs[k];
+                    dl[k] = (rc[k] - l[k] * rs[k]) / s[k] - l[k] / s[k] * dd;
+                }
             }
         }
-        double alpha = max_step(m, s, ds, 1.0);
-        alpha = max_step(m, l, dl, alpha);
+        const double alpha = step_length(m, nsoft, s, ds, l, dl, xi, dxi, nu, dnu);
         for (int j = 0; j < nw; ++j) w[j] += alpha * dz[j];
         for (int k = 0; k < m; ++k) {
             s[k] += alpha * ds[k];
             l[k] += alpha * dl[k];
+            if (wt[k] > 0.0) {
+                xi[k] += alpha * dxi[k];
+                nu[k] += alpha * dnu[k];
+            }
         }
     }
+    double xi_max = 0.0;
+    for (int k = 0; k < m; ++k)
+        if (wt[k] > 0.0) xi_max = fmax(xi_max, xi[k]);
     memset(lam, 0, (2 * nw + 2 * ngt) * sizeof(double));
     for (int k = 0; k < m; ++k) lam[row_lam(idx, k, sg[k], nw, ngt)] = l[k];
     stats[0] = it;
@@ -294,6 +375,7 @@ int mpc_ipm(int N, const double *A, const double *B, const double *c, const doub
     stats[3] = res_in;
     stats[4] = res_cp;
     stats[5] = mu;
+    stats[6] = xi_max;
     return code;
 }
 
