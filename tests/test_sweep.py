@@ -218,6 +218,14 @@ def test_dask_cluster_gives_the_pool_results(pool_sweep, tmp_path):
     ({"scheduler": "tcp://dask.example.org:8786"}, r"SweepSpec\.scheduler: refusing non-loopback"),
     ({"scheduler": "0.0.0.0:8786"}, r"SweepSpec\.scheduler: refusing non-loopback"),
     ({"scheduler": "inproc://127.0.0.1/1/2"}, r"SweepSpec\.scheduler: protocol 'inproc'"),
+    ({"pilots": ("bang-bang@x",)}, r"SweepSpec\.pilots: unknown pilot 'bang-bang@x'"),
+    ({"delays_ms": (20.0,)}, r"SweepSpec\.delays_ms: an injected solver delay acts only through the deadline"),
+    ({"delays_ms": (-1.0,), "deadline": True}, r"SweepSpec\.delays_ms must be distinct numbers in \[0, 1000\]"),
+    ({"delays_ms": (0.0, 0.0)}, r"SweepSpec\.delays_ms must be distinct"),
+    ({"delays_ms": ()}, r"SweepSpec\.delays_ms must be distinct"),
+    ({"sitl_pilots": ("frozen@0",)}, r"SweepSpec\.sitl_pilots: 'frozen@0' is not one of the pilots"),
+    ({"arenas": ("/nonexistent/y.toml",)}, r"SweepSpec\.arenas: file not found"),
+    ({"arenas": (SCENARIO,)}, r"SweepSpec\.arenas: two arenas share a name: helix-novice, helix-novice"),
 ])
 def test_spec_validation_names_the_field(tmp_path, kw, match):
     with pytest.raises(ValueError, match=match):
@@ -248,6 +256,10 @@ def test_remote_scheduler_needs_allow_remote(tmp_path, capsys):
     ["--workers", "0"],
     ["--steps", "-3"],
     ["--scenario", "no-such-scenario"],
+    ["--scenario", "helix-novice,no-such-scenario"],
+    ["--delays-ms", "20,x"],
+    ["--delays-ms", "20", "--no-deadline"],
+    ["--pilots", "adversaries", "--sitl-pilots", "novice"],
 ])
 def test_cli_bad_arguments_exit_2(tmp_path, argv):
     full = argv if not argv else [*argv, "--out", str(tmp_path / "o")]
@@ -266,6 +278,23 @@ def test_cli_tiny_sweep(tmp_path, capsys):
     assert np.load(out / "experienced-nb5" / "solve_times_ms.npy").shape == (3,)
     for name in ("sweep.csv", "sweep.json", "fig7_solve_times.png"):
         assert (out / name).is_file()
+
+
+def test_cli_adversaries_expand_to_the_issue_set(tmp_path, capsys):
+    from minmpc.adversary import ADVERSARY_GRID
+    from minmpc.sweep import build_parser
+
+    args = build_parser().parse_args(["--pilots", "novice,adversaries,frozen@0", "--out", str(tmp_path)])
+    assert args.pilots == ("novice", *ADVERSARY_GRID)  # frozen@0 is in the set once
+    out = tmp_path / "cli"
+    rc = main(["--scenario", "helix-novice,eight-climb", "--pilots", "thrust-cut", "--nb", "10", "--steps", "3",
+               "--no-deadline", "--workers", "1", "--quiet", "--out", str(out)])
+    assert rc == 0
+    table = capsys.readouterr().out
+    assert "eight-climb" in table and "thrust-cut" in table and "met by every point" in table
+    for arena in ("helix-novice", "eight-climb"):
+        s = json.loads((out / arena / "thrust-cut-nb10" / "summary.json").read_text())
+        assert s["steps"] == 3 and s["scenario"] == f"{arena}:thrust-cut-nb10"
 
 
 def test_failing_point_is_reported_and_the_others_still_run(tmp_path, capsys):

@@ -56,7 +56,7 @@ from minmpc.proto.frames import rotation_zyx
 from minmpc.proto.manual import neutral_sticks
 from minmpc.model import StateIndex
 
-__all__ = ["ADVERSARY_PRESETS", "AdversaryError", "AdversaryKind", "AdversaryPilot", "AdversarySpec",
+__all__ = ["ADVERSARY_GRID", "ADVERSARY_PRESETS", "AdversaryError", "AdversaryKind", "AdversaryPilot", "AdversarySpec",
            "adversary_spec", "is_adversary_name", "direction_to_sticks"]
 
 # Step of the central differences that give the signed distance's gradient, m: far below any
@@ -159,6 +159,11 @@ ADVERSARY_PRESETS: dict[str, AdversarySpec] = {
     "input-loss": AdversarySpec(AdversaryKind.TOWARD_OBSTACLES, loss_at_s=5.0, loss_s=1.5),
 }
 """Named specs beyond ``<kind>[@<seed>]``."""
+
+ADVERSARY_GRID: tuple[str, ...] = (
+    "toward-obstacles", "bang-bang@0", "bang-bang@1", "bang-bang@2", "random@0", "random@1", "random@2",
+    "random@3", "random@4", "thrust-swing", "thrust-cut", "frozen@0", "frozen@1", "input-loss")
+"""The adversarial pilot set of issue 15's grid (``minmpc sweep --pilots adversaries``)."""
 
 
 def is_adversary_name(name: str) -> bool:

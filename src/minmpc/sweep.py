@@ -1,18 +1,33 @@
-"""``minmpc sweep`` — a grid of in-process runs over the virtual horizon N_b and the pilot, with Fig. 7.
+"""``minmpc sweep`` — a grid of runs over arenas, pilots, N_b and solver delays, with Fig. 7 and the grid figure.
 
-The grid is N_b × pilots (default N_b ∈ {1, 5, 10, 20, 30, 40, 50}, pilots
-novice and experienced) on one base scenario (default ``helix-novice``).  Each
-grid point is the base scenario with ``[blender].virtual_horizon = N_b`` and
-``[pilot].profile = <pilot>`` (everything else unchanged), flown by
-:func:`minmpc.inproc.run_scenario_inproc` into ``DIR/<pilot>-nb<N_b>/``
-(``summary.json``, ``log.mcap``, and ``solve_times_ms.npy``: the per-step RTI
-solution time prep + feedback, ms, shape (steps,)).
+The grid is arenas × pilots × N_b × injected solver delays (default: the
+``helix-novice`` arena, pilots novice and experienced, N_b ∈ {1, 5, 10, 20,
+30, 40, 50}, no delay).  A pilot is an emulated profile (novice, experienced)
+or an adversarial pilot of :mod:`minmpc.adversary` by name (``bang-bang@3``:
+kind and seed; ``input-loss``).  Each grid point is its arena's scenario with
+``[blender].virtual_horizon = N_b`` and that pilot (everything else
+unchanged), flown by :func:`minmpc.inproc.run_scenario_inproc` with
+``inject_solver_delay_s`` = the delay (fault injection: every RTI feedback
+that much slower) into ``DIR/[<arena>/]<pilot>-nb<N_b>[-delay<ms>ms]/``
+(the arena folder only with several arenas; ``summary.json``, ``log.mcap``, and
+``solve_times_ms.npy``: the per-step RTI solution time prep + feedback, ms,
+shape (steps,)).
+
+``--sitl-pilots P,...``: those pilots' undelayed points on every arena also run
+as real-time SITL (``minmpc.sitl``: simulator, service and pilot processes,
+wall clock, the service's 15 ms deadline whatever ``--no-deadline`` says) into
+``...-sitl/``, one at a time after the in-process points (each needs the
+machine's cores to itself).  The SITL pilot process reads the variant's
+scenario file, written beside the run as ``scenario.toml``.
 
 The points run in parallel on a local process pool (default: one worker per
 CPU) or, with ``--scheduler ADDRESS``, on a running Dask cluster.  At the end
-``DIR/sweep.csv`` and ``DIR/sweep.json`` hold one row per point and
-``DIR/fig7_solve_times.png`` is the paper's Fig. 7: violin plots of the
-solution times per N_b, one panel per pilot, central bars at the means.
+``DIR/sweep.csv`` and ``DIR/sweep.json`` hold one row per point,
+``DIR/fig7_solve_times.png`` is the paper's Fig. 7 (violin plots of the
+solution times per N_b, one panel per pilot, central bars at the means) and
+``DIR/grid_deviation_clearance.png`` shows max deviation / r and minimum
+obstacle clearance per pilot, one column per arena, against the targets
+(deviation ≤ 1.1 r, clearance > 0).
 
 Reproducibility: with ``--no-deadline`` (deadline ∞) a run does not depend on
 the machine's speed, so the local pool, a Dask cluster and a direct
@@ -22,8 +37,9 @@ else Δt = 15 ms) a slow step applies the previous stage-1 input (paper IV.D),
 so results then depend on how loaded the machine is — note that parallel
 points compete for the same cores and their solution times include that.
 
-Exit codes: 0 when every point ran (collisions are results, shown in the
-table), 1 if any point failed or the sweep was interrupted, 2 on bad arguments.
+Exit codes: 0 when every point ran (collisions and missed targets are
+results, shown in the table and listed under it), 1 if any point failed or
+the sweep was interrupted, 2 on bad arguments.
 """
 
 from __future__ import annotations
@@ -48,6 +64,7 @@ from pathlib import Path
 
 import numpy as np
 
+from minmpc.adversary import ADVERSARY_GRID, is_adversary_name
 from minmpc.model import ROTOR_FACTORS
 from minmpc.ocp import OcpSettings
 from minmpc.pilot import PILOT_PROFILES
@@ -58,8 +75,9 @@ log = logging.getLogger(__name__)
 __all__ = [
     "DEFAULT_NB", "DEFAULT_PILOTS", "DEFAULT_SCENARIO", "HORIZON_N", "TIMING_KEYS", "CSV_COLUMNS",
     "PointOutcome", "PointResult", "PointTask", "SweepError", "SweepResult", "SweepSpec",
-    "comparable_summary", "fig_solve_times", "main", "point_dir_name", "run_point", "run_sweep",
-    "scenario_variant", "write_outputs",
+    "POINT_MODES", "TARGET_DEVIATION_OVER_R", "TARGET_FRACTION_OUTSIDE",
+    "comparable_summary", "fig_grid", "fig_solve_times", "main", "point_dir_name", "run_point", "run_sweep",
+    "scenario_variant", "variant_toml", "write_outputs",
 ]
 
 DEFAULT_SCENARIO = "helix-novice"
@@ -79,7 +97,8 @@ DASK_CONNECT_TIMEOUT_S = 10.0
 CSV_COLUMNS: tuple[str, ...] = (
     "pilot", "nb", "outcome", "steps", "max_deviation_m", "fraction_outside_tube", "lambda_mean",
     "min_obstacle_clearance_m", "collided", "overruns", "solver_failures",
-    "rti_median_ms", "rti_p99_ms", "rti_mean_ms", "wall_s", "error")
+    "rti_median_ms", "rti_p99_ms", "rti_mean_ms", "wall_s", "error",
+    "arena", "delay_ms", "mode", "rotor_factor", "deadline", "max_deviation_over_r", "tube_radius_m")
 """Columns of ``sweep.csv`` (and keys of each row of ``sweep.json``); empty/null when a point failed."""
 
 
@@ -96,9 +115,23 @@ class PointOutcome(enum.Enum):
     FAILED = "failed"
 
 
-def point_dir_name(pilot: str, nb: int) -> str:
-    """Run folder of one grid point inside the sweep directory, e.g. ``novice-nb10``."""
-    return f"{pilot}-nb{nb}"
+TARGET_DEVIATION_OVER_R = 1.1
+"""Issue 15's target over the whole grid: max deviation ≤ 1.1 r (and no collision, ≤ 1 % of steps outside B)."""
+TARGET_FRACTION_OUTSIDE = 0.01
+MAX_INJECTED_DELAY_MS = 1000.0
+
+POINT_MODES = ("inproc", "sitl-realtime")
+
+
+def point_dir_name(pilot: str, nb: int, delay_ms: float = 0.0, mode: str = "inproc", arena: str = "") -> str:
+    """Run folder of one grid point inside the sweep directory, e.g. ``novice-nb10``,
+    ``eight-climb/bang-bang@3-nb10-delay20ms-sitl`` (arena folder only when given)."""
+    name = f"{pilot}-nb{nb}"
+    if delay_ms:
+        name += f"-delay{delay_ms:g}ms"
+    if mode != "inproc":
+        name += "-sitl"
+    return f"{arena}/{name}" if arena else name
 
 
 # ----------------------------------------------------------------------------- spec
@@ -138,7 +171,13 @@ class SweepSpec:
     * ``out_dir``: sweep directory; point ``(pilot, nb)`` writes ``out_dir/<pilot>-nb<nb>/``;
     * ``nb``: virtual horizons N_b (intervals, integers in 1..N = 50, no duplicates), run and
       tabulated in this order (Fig. 7 sorts them);
-    * ``pilots``: emulated pilot profiles (from :data:`minmpc.pilot.PILOT_PROFILES`), one panel each;
+    * ``pilots``: emulated pilot profiles (from :data:`minmpc.pilot.PILOT_PROFILES`) or adversarial pilot
+      names (:func:`minmpc.adversary.adversary_spec`), one Fig. 7 panel each;
+    * ``arenas``: further base scenarios (TOML files): the grid runs on ``scenario`` and each of these,
+      point folders then under ``out_dir/<arena name>/``;
+    * ``delays_ms``: injected solver delays, ms, each in [0, 1000] (:class:`minmpc.ocp.OcpSettings`
+      ``inject_delay_s``), 0 = none; a delay needs ``deadline`` (it acts through the overrun rule);
+    * ``sitl_pilots``: pilots (from ``pilots``) whose undelayed points also run as real-time SITL;
     * ``steps``: controller steps of 15 ms per run (None: the scenario's duration, 1333 for 20 s);
     * ``deadline``: True keeps the RTI overrun deadline (the scenario's, else Δt); False uses ∞,
       which makes the runs deterministic;
@@ -158,6 +197,9 @@ class SweepSpec:
     scheduler: str | None = None
     allow_remote: bool = False
     rotor_factor: str | None = None
+    arenas: tuple[Path, ...] = ()
+    delays_ms: tuple[float, ...] = (0.0,)
+    sitl_pilots: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         # normalize sequences/paths so that a spec built from lists is still hashable and comparable
@@ -165,8 +207,29 @@ class SweepSpec:
         object.__setattr__(self, "out_dir", Path(self.out_dir))
         object.__setattr__(self, "nb", tuple(self.nb))
         object.__setattr__(self, "pilots", tuple(self.pilots))
+        object.__setattr__(self, "arenas", tuple(Path(a) for a in self.arenas))
+        object.__setattr__(self, "delays_ms", tuple(self.delays_ms))
+        object.__setattr__(self, "sitl_pilots", tuple(self.sitl_pilots))
         if not self.scenario.is_file():
             raise ValueError(f"SweepSpec.scenario: file not found: {self.scenario}")
+        for a in self.arenas:
+            if not a.is_file():
+                raise ValueError(f"SweepSpec.arenas: file not found: {a}")
+        names = [a.stem for a in self.all_arenas]
+        if len(set(names)) != len(names):
+            raise ValueError(f"SweepSpec.arenas: two arenas share a name: {', '.join(names)}")
+        if not self.delays_ms or len(set(self.delays_ms)) != len(self.delays_ms) or not all(
+                not isinstance(d, bool) and isinstance(d, (int, float)) and 0 <= d <= MAX_INJECTED_DELAY_MS
+                for d in self.delays_ms):
+            raise ValueError(f"SweepSpec.delays_ms must be distinct numbers in [0, {MAX_INJECTED_DELAY_MS:g}] ms, "
+                             f"got {self.delays_ms!r}")
+        object.__setattr__(self, "delays_ms", tuple(float(d) for d in self.delays_ms))
+        if not self.deadline and any(self.delays_ms):
+            raise ValueError("SweepSpec.delays_ms: an injected solver delay acts only through the deadline; "
+                             "without one (deadline=False, --no-deadline) it would only slow the runs down")
+        for p in self.sitl_pilots:
+            if p not in self.pilots:
+                raise ValueError(f"SweepSpec.sitl_pilots: {p!r} is not one of the pilots ({', '.join(self.pilots)})")
         if not self.nb:
             raise ValueError("SweepSpec.nb must list at least one virtual horizon N_b")
         for v in self.nb:
@@ -178,8 +241,9 @@ class SweepSpec:
         if not self.pilots:
             raise ValueError("SweepSpec.pilots must list at least one pilot")
         for p in self.pilots:
-            if p not in PILOT_PROFILES:
-                raise ValueError(f"SweepSpec.pilots: unknown pilot {p!r} (known: {', '.join(PILOT_PROFILES)})")
+            if p not in PILOT_PROFILES and not is_adversary_name(p):
+                raise ValueError(f"SweepSpec.pilots: unknown pilot {p!r} (known: {', '.join(PILOT_PROFILES)}, "
+                                 f"or an adversary <kind>[@<seed>] of minmpc.adversary)")
         if len(set(self.pilots)) != len(self.pilots):
             raise ValueError(f"SweepSpec.pilots has duplicates: {self.pilots}")
         if self.rotor_factor is not None and self.rotor_factor not in ROTOR_FACTORS:
@@ -202,16 +266,31 @@ class SweepSpec:
                     f"only 127.0.0.1/localhost are allowed unless allow_remote=True (--allow-remote)")
 
     @property
+    def all_arenas(self) -> tuple[Path, ...]:
+        """``scenario`` then ``arenas``: the arena axis."""
+        return (self.scenario, *self.arenas)
+
+    @property
     def points(self) -> tuple[tuple[str, int], ...]:
-        """The grid as (pilot, nb) pairs, pilot-major, in the order of ``pilots`` and ``nb``."""
+        """The (pilot, nb) pairs of the grid, pilot-major, in the order of ``pilots`` and ``nb``."""
         return tuple((p, nb) for p in self.pilots for nb in self.nb)
 
     def tasks(self) -> tuple[PointTask, ...]:
-        """One :class:`PointTask` per grid point (same order as :attr:`points`)."""
-        return tuple(PointTask(scenario_path=str(self.scenario.resolve()), pilot=p, nb=nb, steps=self.steps,
-                               deadline=self.deadline, out_dir=str((self.out_dir / point_dir_name(p, nb)).resolve()),
-                               rotor_factor=self.rotor_factor)
-                     for p, nb in self.points)
+        """One :class:`PointTask` per grid point: arena-major, then pilot, N_b, delay; then the SITL points."""
+        many = len(self.all_arenas) > 1
+        out: list[PointTask] = []
+        for mode in POINT_MODES:
+            for arena in self.all_arenas:
+                for p, nb in self.points:
+                    for d in self.delays_ms:
+                        if mode != "inproc" and (p not in self.sitl_pilots or d):
+                            continue
+                        label = point_dir_name(p, nb, d, mode, arena.stem if many else "")
+                        out.append(PointTask(
+                            scenario_path=str(arena.resolve()), pilot=p, nb=nb, steps=self.steps,
+                            deadline=self.deadline or mode != "inproc", out_dir=str((self.out_dir / label).resolve()),
+                            rotor_factor=self.rotor_factor, arena=arena.stem, delay_ms=d, mode=mode, label=label))
+        return tuple(out)
 
 
 # ----------------------------------------------------------------------------- one point
@@ -220,19 +299,79 @@ class SweepSpec:
 def scenario_variant(base, pilot: str, nb: int):
     """``base`` (a :class:`minmpc.sim.scenario.Scenario`) flown by ``pilot`` with N_b = ``nb``.
 
-    Only ``[pilot].profile`` (max tilt kept) and ``[blender].virtual_horizon``
-    change; the name gets a ``:<pilot>-nb<nb>`` suffix so that each point's
-    summary and log say which variant they are.  Raises ValueError for a
-    replay pilot or an unknown profile (the Scenario/PilotSpec checks).
+    Only the pilot (max tilt kept) and ``[blender].virtual_horizon`` change; an
+    adversary name (:func:`minmpc.adversary.adversary_spec`) gives
+    ``profile = "adversary"`` with that spec.  The name gets a
+    ``:<pilot>-nb<nb>`` suffix so that each point's summary and log say which
+    variant they are.  Raises ValueError for a replay pilot or an unknown
+    profile (the Scenario/PilotSpec checks).
     """
+    from minmpc.adversary import adversary_spec
     from minmpc.sim.scenario import PilotSpec
 
     blender = dict(base.blender)
     blender["virtual_horizon"] = int(nb)
-    return dataclasses.replace(
-        base, name=f"{base.name}:{point_dir_name(pilot, nb)}",
-        pilot=PilotSpec(profile=pilot, max_tilt_deg=base.pilot.max_tilt_deg),
-        blender=tuple(sorted(blender.items())))
+    if pilot not in PILOT_PROFILES and is_adversary_name(pilot):
+        spec = PilotSpec(profile="adversary", max_tilt_deg=base.pilot.max_tilt_deg, adversary=adversary_spec(pilot))
+    else:
+        spec = PilotSpec(profile=pilot, max_tilt_deg=base.pilot.max_tilt_deg)
+    return dataclasses.replace(base, name=f"{base.name}:{point_dir_name(pilot, nb)}", pilot=spec,
+                               blender=tuple(sorted(blender.items())))
+
+
+def variant_toml(base_path: Path, pilot: str, nb: int) -> str:
+    """The scenario file of :func:`scenario_variant` (for the processes of a SITL run, which read a file):
+    ``base_path``'s TOML with its name, ``[pilot]`` and ``[blender].virtual_horizon`` replaced; a
+    relative ``replay_file`` of the base is made absolute."""
+    import tomllib
+
+    from minmpc.adversary import adversary_spec
+
+    data = tomllib.loads(Path(base_path).read_text())
+    data["name"] = f"{data['name']}:{point_dir_name(pilot, nb)}"
+    old = data.get("pilot", {})
+    new: dict = {"max_tilt_deg": old["max_tilt_deg"]} if "max_tilt_deg" in old else {}
+    if pilot not in PILOT_PROFILES and is_adversary_name(pilot):
+        spec = adversary_spec(pilot)
+        new["profile"] = "adversary"
+        new["kind"] = spec.kind.value
+        for f in dataclasses.fields(spec):  # only what differs from the defaults: the file stays readable
+            v = getattr(spec, f.name)
+            if f.name != "kind" and v != f.default:
+                new[f.name] = v
+    else:
+        new["profile"] = pilot
+    data["pilot"] = new
+    data.setdefault("blender", {})["virtual_horizon"] = int(nb)
+    return _toml_dumps(data)
+
+
+def _toml_value(v: object) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        if isinstance(v, float) and not math.isfinite(v):
+            raise ValueError(f"cannot write {v!r} to a scenario file")
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v)  # a JSON string is a TOML basic string
+    if isinstance(v, list):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise ValueError(f"cannot write {type(v).__name__} {v!r} to a scenario file")
+
+
+def _toml_dumps(data: dict) -> str:
+    """The scenario schema's TOML: top-level keys, then tables of plain values, then arrays of tables."""
+    lines = [f"{k} = {_toml_value(v)}" for k, v in data.items() if not isinstance(v, (dict, list)) or (
+        isinstance(v, list) and not any(isinstance(x, dict) for x in v))]
+    for k, v in data.items():
+        if isinstance(v, dict):
+            lines += ["", f"[{k}]"] + [f"{kk} = {_toml_value(vv)}" for kk, vv in v.items()]
+    for k, v in data.items():
+        if isinstance(v, list) and any(isinstance(x, dict) for x in v):
+            for item in v:
+                lines += ["", f"[[{k}]]"] + [f"{kk} = {_toml_value(vv)}" for kk, vv in item.items()]
+    return "\n".join(lines) + "\n"
 
 
 def comparable_summary(summary: dict) -> dict:
@@ -255,10 +394,16 @@ class PointTask:
     deadline: bool
     out_dir: str
     rotor_factor: str | None = None
+    arena: str = ""
+    delay_ms: float = 0.0
+    mode: str = "inproc"
+    label: str = ""
 
-    @property
-    def label(self) -> str:
-        return point_dir_name(self.pilot, self.nb)
+    def __post_init__(self) -> None:
+        if self.mode not in POINT_MODES:
+            raise ValueError(f"PointTask.mode must be one of {', '.join(POINT_MODES)}, got {self.mode!r}")
+        if not self.label:
+            object.__setattr__(self, "label", point_dir_name(self.pilot, self.nb, self.delay_ms, self.mode))
 
 
 @dataclass(frozen=True)
@@ -279,10 +424,22 @@ class PointResult:
     solve_times_ms: np.ndarray
     wall_s: float
     error: str = ""
+    arena: str = ""
+    delay_ms: float = 0.0
+    mode: str = "inproc"
+    rotor_factor: str | None = None
+    deadline: bool | None = None
+    tube_radius_m: float | None = None
+    label: str = ""
+
+    def __post_init__(self) -> None:
+        if not self.label:
+            object.__setattr__(self, "label", point_dir_name(self.pilot, self.nb, self.delay_ms, self.mode))
 
     @property
-    def label(self) -> str:
-        return point_dir_name(self.pilot, self.nb)
+    def key(self) -> tuple[str, str, int, float, str]:
+        """(arena, pilot, nb, delay_ms, mode): the point's place in the grid."""
+        return (self.arena, self.pilot, self.nb, self.delay_ms, self.mode)
 
     @property
     def failed(self) -> bool:
@@ -301,39 +458,77 @@ class PointResult:
             "rti_median_ms": rti.get("median"), "rti_p99_ms": rti.get("p99"),
             "rti_mean_ms": float(np.mean(t)) if t.size else None,
             "wall_s": self.wall_s, "error": self.error,
+            "arena": self.arena, "delay_ms": self.delay_ms, "mode": self.mode, "rotor_factor": self.rotor_factor,
+            "deadline": self.deadline, "tube_radius_m": self.tube_radius_m,
+            "max_deviation_over_r": (s["max_deviation_m"] / self.tube_radius_m
+                                     if s.get("max_deviation_m") is not None and self.tube_radius_m else None),
         }
 
+    def meets_targets(self) -> bool:
+        """Issue 15's targets on this point: no collision, max deviation ≤ 1.1 r, ≤ 1 % of steps outside B
+        (False for a point without a summary)."""
+        r = self.row()
+        return (r["collided"] is False and r["max_deviation_over_r"] is not None
+                and r["max_deviation_over_r"] <= TARGET_DEVIATION_OVER_R
+                and r["fraction_outside_tube"] <= TARGET_FRACTION_OUTSIDE)
 
-def _failed(task: PointTask, exc: BaseException, wall_s: float = math.nan) -> PointResult:
+
+def _task_fields(task: PointTask) -> dict:
+    """The :class:`PointResult` fields a task fixes (its place in the grid and its settings)."""
+    return dict(pilot=task.pilot, nb=task.nb, arena=task.arena, delay_ms=task.delay_ms, mode=task.mode,
+                rotor_factor=task.rotor_factor, deadline=task.deadline, label=task.label)
+
+
+def _failed(task: PointTask, exc: BaseException, wall_s: float = math.nan,
+            outcome: PointOutcome = PointOutcome.FAILED) -> PointResult:
     msg = str(exc) if isinstance(exc, SweepError) else f"{task.label}: {type(exc).__name__}: {exc}"
-    return PointResult(pilot=task.pilot, nb=task.nb, outcome=PointOutcome.FAILED, summary={},
-                       solve_times_ms=np.zeros(0), wall_s=wall_s, error=msg)
+    return PointResult(outcome=outcome, summary={}, solve_times_ms=np.zeros(0), wall_s=wall_s, error=msg,
+                       **_task_fields(task))
 
 
 def run_point(task: PointTask) -> PointResult:
     """Fly one grid point in this process (the worker function of both back ends).
 
-    Writes ``summary.json``, ``log.mcap`` and ``solve_times_ms.npy`` into
-    ``task.out_dir``.  Raises :class:`SweepError` naming the point if the
-    scenario cannot be loaded or the run raises.
+    In process (``mode`` "inproc"): writes ``summary.json``, ``log.mcap`` and
+    ``solve_times_ms.npy`` into ``task.out_dir``.  ``mode`` "sitl-realtime":
+    writes the variant's ``scenario.toml`` there and runs it as real-time SITL
+    (the three processes' logs, the service's ``summary.json`` and
+    ``log.mcap``), the solution times then read from the log.  Raises
+    :class:`SweepError` naming the point if the scenario cannot be loaded or
+    the run raises.
     """
-    from minmpc.inproc import RunOptions, run_scenario_inproc
     from minmpc.sim.scenario import open_scenario
 
     t0 = time.perf_counter()
     try:
-        variant = scenario_variant(open_scenario(task.scenario_path, task.rotor_factor), task.pilot, task.nb)
+        base = open_scenario(task.scenario_path, task.rotor_factor)
         out = Path(task.out_dir)
-        res = run_scenario_inproc(variant, out, RunOptions(
-            steps=task.steps, deadline_s=None if task.deadline else math.inf))
-        times = np.array([1e3 * (r.prep_s + r.feedback_s) for r in res.records], dtype=np.float64)
+        if task.mode == "inproc":
+            from minmpc.inproc import RunOptions, run_scenario_inproc
+
+            res = run_scenario_inproc(scenario_variant(base, task.pilot, task.nb), out, RunOptions(
+                steps=task.steps, deadline_s=None if task.deadline else math.inf,
+                inject_solver_delay_s=task.delay_ms / 1000.0))
+            summary, outcome = res.summary, res.outcome.value
+            times = np.array([1e3 * (r.prep_s + r.feedback_s) for r in res.records], dtype=np.float64)
+        else:
+            from minmpc.service.runlog import read_steps
+            from minmpc.sitl import SitlOptions, run_scenario_sitl
+
+            out.mkdir(parents=True, exist_ok=True)
+            path = out / "scenario.toml"
+            path.write_text(variant_toml(Path(task.scenario_path), task.pilot, task.nb))
+            summary = run_scenario_sitl(path, out, SitlOptions(realtime=True, steps=task.steps,
+                                                               rotor_factor=task.rotor_factor))
+            outcome = summary["outcome"]
+            times = np.array([m["solver"]["total_ms"] for m in read_steps(out / "log.mcap")], dtype=np.float64)
         np.save(out / "solve_times_ms.npy", times)
     except Exception as exc:
         # a plain message travels back through any pickler; the traceback stays in this worker's log
         log.exception("sweep point %s failed", task.label)
         raise SweepError(f"{task.label}: {type(exc).__name__}: {exc}") from None
-    return PointResult(pilot=task.pilot, nb=task.nb, outcome=PointOutcome(res.outcome.value),
-                       summary=res.summary, solve_times_ms=times, wall_s=time.perf_counter() - t0)
+    return PointResult(outcome=PointOutcome(outcome), summary=summary, solve_times_ms=times,
+                       wall_s=time.perf_counter() - t0, tube_radius_m=base.tube_radius_m, **_task_fields(task))
 
 
 # ----------------------------------------------------------------------------- back ends
@@ -433,11 +628,40 @@ class SweepResult:
         return not self.interrupted and all(
             p.outcome not in (PointOutcome.FAILED, PointOutcome.INTERRUPTED) for p in self.points)
 
-    def point(self, pilot: str, nb: int) -> PointResult:
+    def point(self, pilot: str, nb: int, *, arena: str | None = None, delay_ms: float = 0.0,
+              mode: str = "inproc") -> PointResult:
+        """The point (pilot, nb[, arena, delay, mode]); ``arena`` None: the first arena's."""
+        want_arena = self.spec.all_arenas[0].stem if arena is None else arena
         for p in self.points:
-            if p.pilot == pilot and p.nb == nb:
+            if p.key == (want_arena, pilot, nb, float(delay_ms), mode):
                 return p
-        raise KeyError((pilot, nb))
+        raise KeyError((want_arena, pilot, nb, delay_ms, mode))
+
+    @property
+    def misses(self) -> tuple[PointResult, ...]:
+        """Points that ran and miss a target (:meth:`PointResult.meets_targets`)."""
+        return tuple(p for p in self.points if p.summary and not p.meets_targets())
+
+
+def _run_serial(tasks: Sequence[PointTask]) -> Iterator[tuple[PointTask, PointResult]]:
+    """Run ``tasks`` one after the other in this process (real-time SITL points: each needs the cores)."""
+    for task in tasks:
+        try:
+            yield task, run_point(task)
+        except Exception as exc:
+            yield task, _failed(task, exc)
+
+
+def _run_all(spec: SweepSpec, tasks: Sequence[PointTask]) -> Iterator[tuple[PointTask, PointResult]]:
+    """The in-process points on the pool or cluster, then the SITL points serially; closes the back end."""
+    inproc = [t for t in tasks if t.mode == "inproc"]
+    runner = _run_dask(inproc, spec.scheduler) if spec.scheduler else _run_local(inproc, spec.workers)
+    try:
+        if inproc:
+            yield from runner
+    finally:
+        runner.close()  # shuts the pool down / closes the Dask client even on an exception
+    yield from _run_serial([t for t in tasks if t.mode != "inproc"])
 
 
 def run_sweep(spec: SweepSpec, *, progress: bool = False) -> SweepResult:
@@ -454,10 +678,11 @@ def run_sweep(spec: SweepSpec, *, progress: bool = False) -> SweepResult:
     spec.out_dir.mkdir(parents=True, exist_ok=True)
     tasks = spec.tasks()
     where = f"Dask scheduler {spec.scheduler}" if spec.scheduler else f"{min(spec.workers, len(tasks))} local workers"
-    log.info("sweep: %d points (%s x N_b %s) on %s -> %s", len(tasks), ",".join(spec.pilots),
-             ",".join(map(str, spec.nb)), where, spec.out_dir)
-    runner = _run_dask(tasks, spec.scheduler) if spec.scheduler else _run_local(tasks, spec.workers)
-    done: dict[tuple[str, int], PointResult] = {}
+    log.info("sweep: %d points (arenas %s x %s x N_b %s x delay %s ms; SITL %s) on %s -> %s", len(tasks),
+             ",".join(a.stem for a in spec.all_arenas), ",".join(spec.pilots), ",".join(map(str, spec.nb)),
+             ",".join(f"{d:g}" for d in spec.delays_ms), ",".join(spec.sitl_pilots) or "none", where, spec.out_dir)
+    runner = _run_all(spec, tasks)
+    done: dict[str, PointResult] = {}
     interrupted = False
     console = Console(stderr=True)
     t0 = time.perf_counter()
@@ -467,9 +692,10 @@ def run_sweep(spec: SweepSpec, *, progress: bool = False) -> SweepResult:
         job = bar.add_task("sweep", total=len(tasks))
         try:
             for task, res in runner:
-                done[(task.pilot, task.nb)] = res
+                done[task.label] = res
                 if res.failed:
-                    log.error("sweep point pilot=%s N_b=%d failed: %s", task.pilot, task.nb, res.error)
+                    log.error("sweep point %s (pilot=%s N_b=%d) failed: %s", task.label, task.pilot, task.nb,
+                              res.error)
                 bar.update(job, advance=1, description=f"sweep (last: {task.label} {res.outcome.value})")
         except KeyboardInterrupt:
             interrupted = True
@@ -477,9 +703,8 @@ def run_sweep(spec: SweepSpec, *, progress: bool = False) -> SweepResult:
         finally:
             runner.close()  # shuts the pool down / closes the Dask client even on an exception
     wall = time.perf_counter() - t0
-    points = tuple(done.get((t.pilot, t.nb)) or PointResult(
-        pilot=t.pilot, nb=t.nb, outcome=PointOutcome.INTERRUPTED, summary={}, solve_times_ms=np.zeros(0),
-        wall_s=math.nan, error="not finished: sweep interrupted") for t in tasks)
+    points = tuple(done.get(t.label) or _failed(t, SweepError("not finished: sweep interrupted"),
+                                                  outcome=PointOutcome.INTERRUPTED) for t in tasks)
     result = SweepResult(spec=spec, points=points, wall_s=wall, interrupted=interrupted)
     write_outputs(result)
     return result
@@ -499,8 +724,9 @@ def _json_value(v: object) -> object:
     return None if isinstance(v, float) and not math.isfinite(v) else v
 
 
-def write_outputs(result: SweepResult) -> tuple[Path, Path, Path]:
-    """Write ``sweep.csv``, ``sweep.json`` and ``fig7_solve_times.png`` into the sweep directory."""
+def write_outputs(result: SweepResult) -> tuple[Path, Path, Path, Path]:
+    """Write ``sweep.csv``, ``sweep.json``, ``fig7_solve_times.png`` (the first arena's undelayed
+    in-process points: Fig. 7 is one arena's solution times) and ``grid_deviation_clearance.png``."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
 
     out = result.spec.out_dir
@@ -516,14 +742,88 @@ def write_outputs(result: SweepResult) -> tuple[Path, Path, Path]:
     json_path.write_text(json.dumps({
         "scenario": str(s.scenario), "nb": list(s.nb), "pilots": list(s.pilots), "steps": s.steps,
         "deadline": s.deadline, "backend": s.scheduler or "local", "wall_s": result.wall_s,
-        "interrupted": result.interrupted,
+        "interrupted": result.interrupted, "arenas": [str(a) for a in s.all_arenas],
+        "delays_ms": list(s.delays_ms), "sitl_pilots": list(s.sitl_pilots), "rotor_factor": s.rotor_factor,
+        "targets": {"max_deviation_over_r": TARGET_DEVIATION_OVER_R, "fraction_outside_tube": TARGET_FRACTION_OUTSIDE,
+                    "collisions": 0},
+        "misses": [p.label for p in result.misses],
         "points": [{k: _json_value(v) for k, v in r.items()} for r in rows],
     }, indent=2) + "\n")
-    fig = fig_solve_times(result.points)
+    first = s.all_arenas[0].stem
+    fig = fig_solve_times([p for p in result.points if (p.arena or first) == first and p.delay_ms == 0
+                           and p.mode == "inproc"])
     FigureCanvasAgg(fig)
     fig_path = out / "fig7_solve_times.png"
     fig.savefig(fig_path, dpi=150)
-    return csv_path, json_path, fig_path
+    grid = fig_grid(result.points)
+    FigureCanvasAgg(grid)
+    grid_path = out / "grid_deviation_clearance.png"
+    grid.savefig(grid_path, dpi=150)
+    return csv_path, json_path, fig_path, grid_path
+
+
+def _series_name(p: PointResult) -> str:
+    """One marker series of the grid figure per N_b, delay and mode."""
+    name = f"N_b {p.nb}"
+    if p.delay_ms:
+        name += f", +{p.delay_ms:g} ms solver"
+    if p.mode != "inproc":
+        name += ", real-time SITL"
+    return name
+
+
+def fig_grid(results: SweepResult | Iterable[PointResult]):
+    """Max deviation / r (top row) and minimum obstacle clearance, m (bottom row) per pilot, one column
+    per arena, one marker series per (N_b, delay, mode) with the targets drawn (1.1 r; clearance 0).
+
+    Each series is a Line2D with gid ``"<arena>|dev|<series>"`` / ``"<arena>|clr|<series>"`` whose
+    x are the pilots' indices (the axis' tick labels) and y the values; a point that collided is also
+    marked by a red cross (gid ``"<arena>|collided"``).  Points without a summary are left out.
+    Returns a :class:`matplotlib.figure.Figure` (no pyplot state).
+    """
+    from matplotlib.figure import Figure
+
+    pts = [p for p in (results.points if isinstance(results, SweepResult) else results) if p.summary]
+    arenas = list(dict.fromkeys(p.arena for p in pts)) or [""]
+    pilots = list(dict.fromkeys(p.pilot for p in pts))
+    series = list(dict.fromkeys(_series_name(p) for p in pts))
+    xs = {pl: i for i, pl in enumerate(pilots)}
+    fig = Figure(figsize=(max(4.0, 0.45 * len(pilots) + 1.5) * len(arenas), 6.5), layout="constrained")
+    axes = fig.subplots(2, len(arenas), sharex="col", squeeze=False)
+    offsets = {name: (i - (len(series) - 1) / 2) * min(0.6 / max(len(series), 1), 0.15)
+               for i, name in enumerate(series)}
+    for j, arena in enumerate(arenas):
+        top, bottom = axes[0][j], axes[1][j]
+        mine = [p for p in pts if p.arena == arena]
+        for name in series:
+            sel = [p for p in mine if _series_name(p) == name]
+            if not sel:
+                continue
+            x = [xs[p.pilot] + offsets[name] for p in sel]
+            dev = [p.row()["max_deviation_over_r"] for p in sel]
+            clr = [p.summary["min_obstacle_clearance_m"] for p in sel]
+            top.plot(x, dev, "o", label=name, gid=f"{arena}|dev|{name}")
+            bottom.plot(x, clr, "o", label=name, gid=f"{arena}|clr|{name}")
+        hit = [p for p in mine if p.summary.get("collided")]
+        if hit:
+            bottom.plot([xs[p.pilot] + offsets[_series_name(p)] for p in hit],
+                        [p.summary["min_obstacle_clearance_m"] for p in hit], "x", color="red", markersize=10,
+                        gid=f"{arena}|collided")
+        top.axhline(TARGET_DEVIATION_OVER_R, color="red", linestyle="--", linewidth=1)
+        top.axhline(1.0, color="grey", linestyle=":", linewidth=1)
+        bottom.axhline(0.0, color="red", linestyle="--", linewidth=1)
+        top.set_title(arena or "arena")
+        top.set_ylabel("max deviation / r")
+        bottom.set_ylabel("min obstacle clearance [m]")
+        bottom.set_xticks(range(len(pilots)), pilots, rotation=60, ha="right", fontsize="small")
+        for ax in (top, bottom):
+            ax.grid(True, axis="y", alpha=0.3)
+            ax.set_xlim(-0.6, len(pilots) - 0.4)
+    if series:
+        axes[0][0].legend(fontsize="x-small", loc="best")
+    fig.suptitle("adversarial grid: max deviation / r (target <= 1.1) and min clearance (target > 0)",
+                 fontsize=10)
+    return fig
 
 
 # ----------------------------------------------------------------------------- Fig. 7
@@ -634,18 +934,42 @@ def _str_list(text: str) -> tuple[str, ...]:
     return tuple(v.strip() for v in text.split(",") if v.strip())
 
 
+def _pilot_list(text: str) -> tuple[str, ...]:
+    """``--pilots``: names, the word ``adversaries`` standing for :data:`minmpc.adversary.ADVERSARY_GRID`."""
+    out: list[str] = []
+    for v in _str_list(text):
+        out += ADVERSARY_GRID if v == "adversaries" else [v]
+    return tuple(dict.fromkeys(out))
+
+
+def _float_list(text: str) -> tuple[float, ...]:
+    try:
+        return tuple(float(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="minmpc sweep", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--scenario", default=DEFAULT_SCENARIO,
-                   help=f"base scenario: TOML file or built-in name (default {DEFAULT_SCENARIO}); "
-                        "its pilot and [blender].virtual_horizon are replaced per point")
+    p.add_argument("--scenario", type=_str_list, default=(DEFAULT_SCENARIO,),
+                   help=f"base scenarios (the arena axis), comma-separated TOML files or built-in names "
+                        f"(default {DEFAULT_SCENARIO}; e.g. helix-novice,eight-climb,helix-cw-shaft); "
+                        "their pilot and [blender].virtual_horizon are replaced per point")
     p.add_argument("--nb", type=_int_list, default=DEFAULT_NB,
                    help=f"virtual horizons N_b, comma-separated intervals of Δt = 15 ms, each in 1..N={HORIZON_N} "
                         f"(default {','.join(map(str, DEFAULT_NB))})")
-    p.add_argument("--pilots", type=_str_list, default=DEFAULT_PILOTS,
-                   help=f"emulated pilots, comma-separated, from {','.join(PILOT_PROFILES)} "
+    p.add_argument("--pilots", type=_pilot_list, default=DEFAULT_PILOTS,
+                   help=f"pilots, comma-separated: emulated ({','.join(PILOT_PROFILES)}) or adversarial "
+                        f"(<kind>[@<seed>], kinds toward-obstacles, bang-bang, random, thrust-swing, thrust-cut, "
+                        f"frozen; or input-loss); 'adversaries' = the issue-15 set {','.join(ADVERSARY_GRID)} "
                         f"(default {','.join(DEFAULT_PILOTS)})")
+    p.add_argument("--delays-ms", type=_float_list, default=(0.0,),
+                   help="solver fault injection: every RTI feedback this many ms slower, comma-separated, "
+                        f"each in [0, {MAX_INJECTED_DELAY_MS:g}] (default 0 = none)")
+    p.add_argument("--sitl-pilots", type=_pilot_list, default=(),
+                   help="pilots (from --pilots) whose undelayed points also run as real-time SITL, one at a "
+                        "time after the in-process points (default none)")
     p.add_argument("--steps", type=int, default=None,
                    help="15 ms controller steps per run (default: the scenario's duration, 1333 = 20 s)")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1,
@@ -664,7 +988,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress bar (it is also off when stderr is not a TTY)")
     p.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)")
     p.add_argument("--out", required=True, metavar="DIR",
-                   help="sweep directory: DIR/<pilot>-nb<N_b>/, sweep.csv, sweep.json, fig7_solve_times.png")
+                   help="sweep directory: DIR/[<arena>/]<pilot>-nb<N_b>[-delay<ms>ms][-sitl]/ (the arena folder "
+                        "with several arenas), sweep.csv, sweep.json, fig7_solve_times.png, "
+                        "grid_deviation_clearance.png")
     return p
 
 
@@ -677,28 +1003,37 @@ def _print_table(result: SweepResult) -> None:
     from rich.markup import escape
     from rich.table import Table
 
-    table = Table(title=f"minmpc sweep: {result.spec.scenario.stem}, {len(result.points)} points, "
-                        f"{result.wall_s:.1f} s wall")
-    for name in ("pilot", "N_b", "outcome", "max dev [m]", "outside tube [%]", "λ mean",
-                 "RTI median [ms]", "RTI p99 [ms]", "collided", "wall [s]"):
+    arenas = ", ".join(a.stem for a in result.spec.all_arenas)
+    table = Table(title=f"minmpc sweep: {arenas}, {len(result.points)} points, {result.wall_s:.1f} s wall")
+    for name in ("arena", "pilot", "N_b", "delay [ms]", "mode", "outcome", "max dev [m]", "dev / r",
+                 "outside tube [%]", "min clearance [m]", "λ mean", "RTI median [ms]", "RTI p99 [ms]", "collided",
+                 "wall [s]"):
         # escape: rich would read "[m]" or "[ms]" as markup tags and drop the units
-        text = name in ("pilot", "outcome")
+        text = name in ("arena", "pilot", "outcome", "mode")
         # names and outcomes stay whole on a narrow terminal; the numeric headers may wrap instead
         table.add_column(escape(name), justify="left" if text else "right", no_wrap=text,
                          min_width=11 if text else None)
     for p in result.points:
         r = p.row()
         frac = r["fraction_outside_tube"]
-        table.add_row(p.pilot, str(p.nb), p.outcome.value, _fmt(r["max_deviation_m"], ".3f"),
-                      _fmt(None if frac is None else 100 * frac, ".1f"), _fmt(r["lambda_mean"], ".3f"),
+        table.add_row(p.arena, p.pilot, str(p.nb), f"{p.delay_ms:g}", p.mode, p.outcome.value,
+                      _fmt(r["max_deviation_m"], ".3f"), _fmt(r["max_deviation_over_r"], ".2f"),
+                      _fmt(None if frac is None else 100 * frac, ".1f"), _fmt(r["min_obstacle_clearance_m"], ".3f"),
+                      _fmt(r["lambda_mean"], ".3f"),
                       _fmt(r["rti_median_ms"], ".2f"), _fmt(r["rti_p99_ms"], ".2f"),
                       "-" if r["collided"] is None else ("yes" if r["collided"] else "no"), _fmt(p.wall_s, ".1f"))
     console = Console()
     if not console.is_terminal:
-        console = Console(width=160)  # a pipe gets 80 columns by default, too narrow for ten columns
+        console = Console(width=200)  # a pipe gets 80 columns by default, too narrow for fifteen columns
     console.print(table)
     for p in result.failed:
         console.print(f"failed: pilot={p.pilot} N_b={p.nb}: {p.error}", markup=False, highlight=False)
+    misses = result.misses
+    console.print(f"targets (0 collisions, max deviation <= {TARGET_DEVIATION_OVER_R} r, <= "
+                  f"{100 * TARGET_FRACTION_OUTSIDE:g} % outside B): "
+                  + ("met by every point" if not misses else f"missed by {len(misses)} of "
+                     f"{sum(1 for p in result.points if p.summary)}: " + ", ".join(p.label for p in misses)),
+                  markup=False, highlight=False)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -713,10 +1048,13 @@ def main(argv: list[str] | None = None) -> int:
 
     configure(args.verbose)
     try:
-        spec = SweepSpec(scenario=resolve_scenario(args.scenario), out_dir=Path(args.out), nb=args.nb,
+        if not args.scenario:
+            raise ValueError("--scenario must name at least one scenario")
+        arenas = [resolve_scenario(a) for a in args.scenario]
+        spec = SweepSpec(scenario=arenas[0], arenas=tuple(arenas[1:]), out_dir=Path(args.out), nb=args.nb,
                          pilots=args.pilots, steps=args.steps, deadline=not args.no_deadline,
                          workers=args.workers, scheduler=args.scheduler, allow_remote=args.allow_remote,
-                         rotor_factor=args.rotor_factor)
+                         rotor_factor=args.rotor_factor, delays_ms=args.delays_ms, sitl_pilots=args.sitl_pilots)
     except ValueError as exc:
         print(f"minmpc sweep: {exc}", file=sys.stderr)
         return 2
