@@ -61,12 +61,41 @@ def test_shipped_scenarios_share_the_world():
     assert a.pilot.profile != b.pilot.profile
 
 
+def helix_clearance_from_geometry() -> float:
+    """The helix-novice reference's clearance (vehicle radius 0.3 m subtracted), m, from the scenario file's
+    numbers by hand: the helix is the curve (R cos α, R sin α, z0 + (c / ω) α) about the z axis, R = 1,
+    z0 = 1, c / ω = 0.05 / 0.35 m/rad, α from 0 to 0.35 · s(20 s) = 6.65 rad (the speed ramp changes
+    when, not where).  Against each obstacle:
+
+    * pillar, radius 0.35 on the axis: R - 0.35 - 0.3 = 0.35;
+    * cylinder radius 0.3 at (0, 1.9): 1.9 - R - 0.3 - 0.3 = 0.30;
+    * box x in [-2.2, -1.6], |y| <= 0.4: 1.6 - R - 0.3 = 0.30 (at α = π);
+    * cylinder radius 0.35 at (1.69, -0.975): |(1.69, -0.975)| - R - 0.35 - 0.3 = 0.3011;
+    * the overhead box, |x| <= 0.25, y in [-1.6, -0.4], z in [2.3, 2.6]: the helix passes under it once,
+      where sin α <= -0.4 (α in [π + asin 0.4, 2π - asin 0.4]); its distance there is to the box's lower
+      edges, hypot(max(|cos α| - 0.25, 0), 2.3 - z(α)), least on the way out (x = 0.25 edge, α ≈ 5.06
+      rad, z ≈ 1.72 m): 0.2842, the smallest of all — the reference clears the arena by more (>= 0.7 m
+      below z = 3.5 and the walls at |x|, |y| = 3)."""
+    big_r, z0, dz_dalpha, rv = 1.0, 1.0, 0.05 / 0.35, 0.3
+    others = [big_r - 0.35 - rv, 1.9 - big_r - 0.3 - rv, 1.6 - big_r - rv, math.hypot(1.69, -0.975) - big_r - 0.35 - rv]
+    alpha = np.linspace(math.pi + math.asin(0.4), 2 * math.pi - math.asin(0.4), 1_000_001)
+    under = np.hypot(np.maximum(np.abs(np.cos(alpha)) - 0.25, 0.0), 2.3 - (z0 + dz_dalpha * alpha)) - rv
+    assert 0.35 * 19.0 > alpha[-1]  # the flight gets past the box (s(20 s) = 19 s)
+    return float(min(*others, under.min()))
+
+
+def test_clearance_by_hand_is_the_overhead_box():
+    assert helix_clearance_from_geometry() == pytest.approx(0.28421, abs=1e-5)
+
+
 def test_shipped_reference_is_safe_but_tight():
-    """Clearance of the reference (vehicle radius subtracted) is 0.284 m: >= r = 0.175 m, and every outer
-    obstacle is within 0.7 m of the path, so straying ~0.3 m out of the tube hits something."""
+    """Clearance of the reference (vehicle radius subtracted) is 0.284 m (derived by hand above; the sampled
+    minimum can only lie above the curve's, by at most (0.35 m/s · dt / 2)² / (2 · 0.58 m) = 3e-6 m at
+    dt = 10 ms, hence 1e-5): >= r = 0.175 m, and every outer obstacle is within 0.7 m of the path, so
+    straying ~0.3 m out of the tube hits something."""
     sc = load_scenario(builtin_scenario("helix-novice"))
-    assert sc.reference_clearance_m() == pytest.approx(0.2842, abs=5e-4)
-    assert sc.reference_clearance_m(dt_s=0.001) == pytest.approx(0.2842, abs=5e-4)
+    assert sc.reference_clearance_m() == pytest.approx(helix_clearance_from_geometry(), abs=1e-5)
+    assert sc.reference_clearance_m(dt_s=0.001) == pytest.approx(helix_clearance_from_geometry(), abs=1e-5)
     t = np.arange(0, 2001) * 0.01
     p = sc.reference.position_m(t)
     surface = np.min(np.stack([ob.signed_distance_m(p) for ob in sc.world.obstacles]), axis=1)
