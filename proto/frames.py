@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from minmpc.model import NX, StateIndex
+from minmpc.layout import NX, StateIndex
 
 T_NED_ENU = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
 T_FRD_FLU = np.diag([1.0, -1.0, -1.0])

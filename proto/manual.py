@@ -1,4 +1,4 @@
-"""Pilot input on the wire -> normalized sticks (:class:`minmpc.pilot.StickInput`).
+"""Pilot input on the wire -> normalized sticks (:class:`minmpc.layout.StickInput`).
 
 MANUAL_CONTROL (as QGroundControl and PX4 send it, and MAVSDK's manual_control):
 
@@ -26,7 +26,7 @@ from __future__ import annotations
 import enum
 from dataclasses import dataclass
 
-from minmpc.pilot import StickInput
+from minmpc.layout import StickInput
 
 INT16_MAX = 32767
 UINT16_MAX = 65535

@@ -21,12 +21,24 @@ from __future__ import annotations
 
 import math
 import os
+import platform
 from pathlib import Path
 
 import numpy as np
 
 from minmpc.model import NU, NX
 from minmpc.sim.scenario import builtin_scenario, open_scenario
+
+
+def cpu_name() -> str:
+    """The CPU model as /proc/cpuinfo names it (platform.processor() elsewhere)."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
 
 
 def percentile_stats(ms: np.ndarray) -> dict[str, float]:
@@ -110,7 +122,6 @@ def run_bench(steps: int = 1333, scenario: Path | None = None, compare: bool = T
     ``speedup_vs_hpipm_median``), so that the ratios are measured in one run.  ``targets`` checks
     issue 13's: bounded median ≤ 2× unbounded, bounded p99 ≤ 3 ms, no bounded step over Δt.
     """
-    from minmpc.cli import cpu_name
     from minmpc.ocp import OcpSettings, QpPath
 
     dt_ms = OcpSettings().dt_s * 1e3

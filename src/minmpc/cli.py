@@ -11,7 +11,6 @@ import argparse
 import json
 import logging
 import math
-import platform
 import sys
 from pathlib import Path
 
@@ -26,17 +25,6 @@ def _resolve_scenario(arg: str) -> Path:
     from minmpc.sim.scenario import resolve_scenario
 
     return resolve_scenario(arg)
-
-
-def cpu_name() -> str:
-    """The CPU model as /proc/cpuinfo names it (platform.processor() elsewhere)."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def _cmd_scenario_run(args: argparse.Namespace) -> int:

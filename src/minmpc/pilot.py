@@ -44,21 +44,13 @@ from typing import Callable, Protocol
 
 import numpy as np
 
+from .layout import StickInput  # (defined without numerics for the wire layer; re-exported here)
 from .model import NU, NX, QuadrotorModel, QuadrotorParams, StateIndex
 from .ocp import INPUT_NAMES, STATE_NAMES, LsqCost, OcpSettings, RtiOcp, selection
 
 
 class PilotError(ValueError):
     """A pilot could not be configured (bad profile, bad stick file)."""
-
-
-@dataclass(frozen=True)
-class StickInput:
-    """Normalized sticks: roll, pitch in [-1, 1] (+ = right / forward), thrust in [0, 1]."""
-
-    roll: float
-    pitch: float
-    thrust: float
 
 
 @dataclass(frozen=True)
