@@ -11,8 +11,10 @@ service's resident memory (``VmRSS`` of ``/proc/<pid>/status``) every
 * RSS of the service and of its recorder process (``rss_mib``,
   ``recorder_rss_mib``) at the first sample 3 s after start-up (imports and loading the
   compiled code take ~1 s), at the end, its peak, and the slope of a
-  least-squares line through the samples after the first minute, per wall
-  hour and per simulated hour: memory must not grow with time;
+  least-squares line through the samples (all after start-up, with its
+  standard error, and those after the first minute), per wall hour and per
+  simulated hour, and as growth per control step (KiB): memory must not grow
+  with time;
 * the largest RTI step time (``summary.json`` ``rti_ms.max``).
 
 The report is printed as JSON and written to ``DIR/soak.json``.  A full hour
@@ -50,25 +52,78 @@ def _rss_mib(pid: int) -> float | None:
     return None
 
 
+RECORDER_MODULE = "minmpc.service.recorder"
+"""What the service's recorder runs as (``python -m minmpc.service.recorder``): the child to sample, not the
+compiler the service may start to build its code at start-up."""
+
+
 def _children(pid: int) -> list[int]:
-    """Child processes of ``pid`` (the service's recorder), from /proc; [] where the kernel does not say."""
+    """The recorder processes among ``pid``'s children (``-m`` :data:`RECORDER_MODULE`), from /proc; []
+    where the kernel does not say."""
     try:
-        return [int(c) for c in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
+        kids = [int(c) for c in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
     except (OSError, ValueError):
         return []
+    out = []
+    for c in kids:
+        try:
+            argv = Path(f"/proc/{c}/cmdline").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        if RECORDER_MODULE.encode() in argv:
+            out.append(c)
+    return out
+
+
+STEPS_PER_SIMULATED_H = 3600.0 / 0.015
+"""Control steps in one simulated hour (Δt = 15 ms)."""
+
+
+def _slope_mib_per_h(arr: np.ndarray) -> tuple[float | None, float | None]:
+    """Least-squares slope of RSS (MiB) over wall time (h) of ``arr`` (n, 2) [s, MiB], and its standard
+    error (MiB/h); (None, None) with fewer than 3 samples (the error: None with fewer than 4) or no spread
+    in time."""
+    if len(arr) < 3 or np.ptp(arr[:, 0]) <= 0:
+        return None, None
+    t_h = arr[:, 0] / 3600.0
+    (slope, icept), res, *_ = np.polyfit(t_h, arr[:, 1], 1, full=True)
+    if len(arr) < 4:
+        return float(slope), None
+    sigma2 = float(res[0]) / (len(arr) - 2) if len(res) else 0.0
+    return float(slope), float(np.sqrt(sigma2 / np.sum((t_h - t_h.mean()) ** 2)))
 
 
 def _rss_report(samples: list[tuple[float, float]], speed: float) -> dict:
-    """Start / end / peak RSS (MiB) after :data:`STARTUP_S`, and the slope after the first minute (MiB/h)."""
+    """RSS (MiB) of ``samples`` [(s since start, MiB)] after :data:`STARTUP_S`: start / end / peak, and the
+    least-squares slope over all of them (``slope_mib_per_h``, with its standard error) and over those after
+    the first minute, per wall hour and per simulated hour (``speed``: simulated s per wall s); the steady
+    slope as growth per control step (``growth_kib_per_step``), the figure a leak of something per step
+    shows up in whatever the run's length, over all samples and over their second half."""
     arr = np.array(samples) if samples else np.zeros((0, 2))
     arr = arr[arr[:, 0] >= STARTUP_S] if len(arr) else arr  # after imports and the JIT build
     late = arr[arr[:, 0] >= 60.0] if len(arr) else arr
-    slope = float(np.polyfit(late[:, 0] / 3600.0, late[:, 1], 1)[0]) if len(late) >= 3 else None
-    # per hour of *flight*: a lockstep run flies faster than real time, so a wall-clock slope overstates it
-    slope_sim = slope / speed if slope is not None and speed > 0 else None
+    slope_all, stderr_all = _slope_mib_per_h(arr)
+    slope, _ = _slope_mib_per_h(late)
+
+    def per_sim_h(x: float | None) -> float | None:
+        # per hour of *flight*: a lockstep run flies faster than real time, so a wall-clock slope overstates it
+        return x / speed if x is not None and speed > 0 else None
+
+    # the second half of the samples: start-up growth (allocator arenas, the first chunks' buffers) has
+    # settled there, a leak has not
+    half, half_err = _slope_mib_per_h(arr[len(arr) // 2:])
+
+    def kib_per_step(x: float | None) -> float | None:
+        x = per_sim_h(x)
+        return None if x is None else 1024.0 * x / STEPS_PER_SIMULATED_H
+
     return {"start": float(arr[0, 1]) if len(arr) else None, "end": float(arr[-1, 1]) if len(arr) else None,
             "peak": float(arr[:, 1].max()) if len(arr) else None, "samples": len(arr),
-            "slope_mib_per_h_after_1_min": slope, "slope_mib_per_simulated_h": slope_sim}
+            "slope_mib_per_h": slope_all, "slope_stderr_mib_per_h": stderr_all,
+            "slope_mib_per_h_after_1_min": slope, "slope_mib_per_simulated_h": per_sim_h(slope),
+            "growth_kib_per_step": kib_per_step(slope_all), "growth_stderr_kib_per_step": kib_per_step(stderr_all),
+            "growth_kib_per_step_second_half": kib_per_step(half),
+            "growth_stderr_kib_per_step_second_half": kib_per_step(half_err)}
 
 
 def run_soak(out_dir: Path, duration_s: float = 3600.0, sample_s: float = 5.0,
