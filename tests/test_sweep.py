@@ -13,6 +13,9 @@ from __future__ import annotations
 import csv
 import json
 import math
+import os
+import signal
+import threading
 import time
 
 import numpy as np
@@ -311,3 +314,43 @@ def test_failing_point_is_reported_and_the_others_still_run(tmp_path, capsys):
     assert by[("experienced", 1)]["outcome"] == "failed" and by[("experienced", 1)]["max_deviation_m"] is None
     assert "experienced-nb1" in by[("experienced", 1)]["error"]
     assert (out / "fig7_solve_times.png").is_file()  # drawn from the points that ran
+
+
+def _pool_workers() -> list[int]:
+    """PIDs of this process's spawned pool workers (children running multiprocessing's spawn_main), from /proc."""
+    me, pids = os.getpid(), []
+    for d in os.listdir("/proc"):
+        if not d.isdigit():
+            continue
+        try:
+            ppid = int(open(f"/proc/{d}/stat").read().rsplit(")", 1)[1].split()[1])
+            cmd = open(f"/proc/{d}/cmdline", "rb").read()
+        except (OSError, IndexError, ValueError):
+            continue
+        if ppid == me and b"spawn_main" in cmd:
+            pids.append(int(d))
+    return pids
+
+
+def test_a_killed_worker_costs_no_point(tmp_path, caplog):
+    """SIGKILL one of the two pool workers while they run: the pool is rebuilt, the rest of the grid runs, and
+    the points that were running are re-run alone, so every point completes with the same numbers."""
+    spec = _spec(tmp_path / "kill", nb=(1, 5, 10), pilots=("experienced",), steps=200)
+    box: dict = {}
+    th = threading.Thread(target=lambda: box.setdefault("res", run_sweep(spec)))
+    th.start()
+    deadline = time.monotonic() + 120.0
+    while len(workers := _pool_workers()) < 2 and time.monotonic() < deadline and th.is_alive():
+        time.sleep(0.05)
+    assert len(workers) == 2, "the pool's two workers did not start within 120 s"
+    os.kill(workers[0], signal.SIGKILL)
+    th.join(600.0)
+    assert not th.is_alive()
+    res = box["res"]
+    assert "a sweep worker died: rebuilding the pool" in caplog.text  # the kill did break the pool
+    assert res.ok and [p.outcome for p in res.points] == [PointOutcome.COMPLETED] * 3
+    base = load_scenario(SCENARIO)
+    for p in res.points:
+        direct = run_scenario_inproc(scenario_variant(base, "experienced", p.nb), None,
+                                     RunOptions(steps=200, deadline_s=math.inf, write_log=False))
+        assert comparable_summary(p.summary) == comparable_summary(direct.summary), p.label

@@ -539,6 +539,12 @@ def _init_pool_worker(level: int) -> None:
     logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s[worker]: %(message)s")
 
 
+def _new_pool(workers: int) -> cf.ProcessPoolExecutor:
+    # spawn, not fork: the parent may hold threads (rich's refresh thread, CasADi) that fork would copy mid-state
+    return cf.ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
+                                  initializer=_init_pool_worker, initargs=(logging.getLogger().level,))
+
+
 def _run_local(tasks: Sequence[PointTask], workers: int) -> Iterator[tuple[PointTask, PointResult]]:
     """Run ``tasks`` on a local process pool; yield (task, result) in completion order.
 
@@ -546,30 +552,58 @@ def _run_local(tasks: Sequence[PointTask], workers: int) -> Iterator[tuple[Point
     pre-queues submitted work, and a queued point would still start after a
     Ctrl-C.  This way an interrupt only has to wait for the running points
     (which receive the terminal's SIGINT too and stop at their current step).
+
+    A worker that dies (a crash in compiled code, a kill) breaks the whole pool
+    and fails every point it was running, not only its own.  The pool is then
+    rebuilt and the rest of the grid goes on; the points that were running are
+    re-run at the end one at a time, each in a fresh one-worker pool, so only a
+    point that kills its worker again is FAILED ("its worker process died").
     """
-    # spawn, not fork: the parent may hold threads (rich's refresh thread, CasADi) that fork would copy mid-state
-    ctx = multiprocessing.get_context("spawn")
     n = min(workers, len(tasks))
-    pool = cf.ProcessPoolExecutor(max_workers=n, mp_context=ctx, initializer=_init_pool_worker,
-                                  initargs=(logging.getLogger().level,))
+    pool = _new_pool(n)
     queue = list(reversed(tasks))  # pop() from the end = grid order
     running: dict[cf.Future, PointTask] = {}
+    suspects: list[PointTask] = []  # running when a worker died: which of them it was is unknown
     try:
         while queue or running:
-            while queue and len(running) < n:
+            broken = False
+            while queue and len(running) < n and not broken:
                 task = queue.pop()
                 try:
                     running[pool.submit(run_point, task)] = task
-                except Exception as exc:  # BrokenProcessPool: a worker died and the pool takes no more work
-                    yield task, _failed(task, exc)
-            done, _ = cf.wait(running, return_when=cf.FIRST_COMPLETED)
-            for fut in done:
-                task = running.pop(fut)
-                try:
-                    res = fut.result()
-                except Exception as exc:  # SweepError from the point, or BrokenProcessPool if a worker died
-                    res = _failed(task, exc)
-                yield task, res
+                except cf.process.BrokenProcessPool:  # the pool broke meanwhile: it takes no more work
+                    suspects.append(task)
+                    broken = True
+            if running:
+                done, _ = cf.wait(running, return_when=cf.FIRST_COMPLETED)
+                for fut in done:
+                    task = running.pop(fut)
+                    try:
+                        res = fut.result()
+                    except cf.process.BrokenProcessPool:
+                        suspects.append(task)
+                        broken = True
+                        continue
+                    except Exception as exc:  # SweepError from the point
+                        res = _failed(task, exc)
+                    yield task, res
+            if broken:
+                log.warning("a sweep worker died: rebuilding the pool; %d point(s) re-run alone at the end",
+                            len(suspects) + len(running))
+                suspects += running.values()  # a broken pool fails all its futures
+                running.clear()
+                pool.shutdown(wait=True, cancel_futures=True)
+                pool = _new_pool(n)
+        for task in suspects:
+            solo = _new_pool(1)
+            try:
+                yield task, solo.submit(run_point, task).result()
+            except cf.process.BrokenProcessPool:
+                yield task, _failed(task, SweepError(f"{task.label}: its worker process died (run alone)"))
+            except Exception as exc:
+                yield task, _failed(task, exc)
+            finally:
+                solo.shutdown(wait=True, cancel_futures=True)
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
 
