@@ -489,3 +489,30 @@ def test_soft_row_weights_are_checked(recorded):
         _solve_rows(gs, d, (*rows, np.zeros((N + 1, 1)), bad))
     with pytest.raises(ValueError, match=r"zl must have shape \(51, 1\)"):
         _solve_rows(gs, d, (*rows, np.zeros((N, 1)), np.zeros((N + 1, 1))))
+
+
+@pytest.mark.parametrize("margin,weight", [(0.01, None), (0.01, 10.0), (0.05, 0.2)],
+                         ids=["hard", "soft-above-multiplier", "soft-below-multiplier"])
+def test_the_active_set_method_takes_general_rows_as_the_interior_point_does(recorded, margin, weight):
+    """The tube-like row hard, soft with a weight of 10x its multiplier (the hard solution) and of 0.2x (priced
+    where violated): the active-set method settles each QP itself, with the interior point's solution."""
+    gs, d, n, b, rows, hard, w_hard, lam_max, nw = _hard_row(recorded, margin)
+    if weight is not None:
+        rows = (*rows, np.zeros((N + 1, 1)), np.full((N + 1, 1), weight * lam_max))
+    _, w_ipm = _solve_rows(gs, d, rows)
+    lam_ipm = gs.lam[2 * nw:].copy()
+    gs.A[:], gs.B[:], gs.c[:] = d["lin"]
+    w = d["guess"].copy()
+    # cold (no previous active set, as every recorded QP here): 5-6 factorizations, more than the 4 of
+    # the default, which counts on the previous sample's active set
+    res = gs.solve_bounded(*d["hess"], *d["grads"], d["x0"], d["lbw"], d["ubw"], w,
+                           IpmSettings(active_set_factorizations=8), w_free=d["w_free"], rows=rows)
+    print(f"\n{res.method} in {res.active_set_iterations} factorizations: max |w - w_ipm| = "
+          f"{np.max(np.abs(w - w_ipm)):.1e}, max slack {res.max_slack:.3g}, rows' max |dλ| = "
+          f"{np.max(np.abs(gs.lam[2 * nw:] - lam_ipm)):.1e}")
+    assert res.status is IpmStatus.SOLVED and res.method == "active-set", res
+    # two solutions to KKT residuals of 1e-8 (scaled) of one QP; multipliers ~300: relative 1e-6
+    assert np.max(np.abs(w - w_ipm)) < 1e-6
+    assert np.max(np.abs(gs.lam[2 * nw:] - lam_ipm)) < 1e-6 * max(1.0, lam_max)
+    vals = np.array([n @ w[i * NZ:i * NZ + 3] for i in range(N + 1)])
+    assert res.max_slack == pytest.approx(max(float((vals[1:] - b).max()), 0.0), abs=1e-7)

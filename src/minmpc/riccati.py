@@ -195,7 +195,7 @@ class RiccatiSolver:
         self._lib.mpc_solve.argtypes = [ctypes.c_int] + [vp] * 15
         self._lib.mpc_ipm_work.argtypes = [ctypes.c_int, ctypes.c_int, lp, lp]
         self._lib.mpc_ipm.argtypes = [ctypes.c_int] + [vp] * 13 + [ctypes.c_int] + [vp] * 16
-        self._lib.mpc_pdas.argtypes = [ctypes.c_int] + [vp] * 23
+        self._lib.mpc_pdas.argtypes = [ctypes.c_int] + [vp] * 13 + [ctypes.c_int] + [vp] * 16
         self._lib.mpc_pdas_prepare.argtypes = [ctypes.c_int] + [vp] * 16
         for f in (self._lib.mpc_lin_work, self._lib.mpc_lin, self._lib.mpc_factor, self._lib.mpc_solve,
                   self._lib.mpc_ipm_work, self._lib.mpc_ipm, self._lib.mpc_pdas,
@@ -356,9 +356,10 @@ class RiccatiSolver:
         (> 0, scaled cost per scaled unit of violation): the row may then be violated at that
         price, so the QP stays feasible, and where the hard QP is feasible and the weight exceeds
         its multiplier the solution is the hard one (an exact penalty); ``max_slack`` of the
-        result reports the largest violation.  The interior point takes the rows; the active-set
-        method does not yet, so while any side is finite it is not tried (with every side ±inf
-        it is, as without rows).
+        result reports the largest violation.  Both solvers take the rows (the active-set method
+        holds a row by ρ d d' and prices a soft side whose multiplier reaches its weight).  The
+        prepared factors hold the boxes alone: with a finite row, ``prepared=True`` starts the
+        active set afresh from ``lam_in`` and the violations of ``w_free`` (default: the guess).
         """
         if not self._linearized:
             raise RuntimeError("RiccatiSolver.solve_bounded() before linearize()")
@@ -381,8 +382,12 @@ class RiccatiSolver:
                 if not (np.all(np.isfinite(a)) and np.all(a >= 0.0)):
                     raise ValueError(f"solve_bounded: the L1 weights {name} must be finite and >= 0")
             p_rows = tuple(self._ptr(a) for a in rows)
-            if np.isfinite(rows[2]).any() or np.isfinite(rows[3]).any():
-                prepared, w_free = False, None  # (the active-set method takes boxes only, for now)
+            if prepared and (np.isfinite(rows[2]).any() or np.isfinite(rows[3]).any()):
+                # the prepared factors hold the boxes alone: start the active set afresh from lam_in, with the
+                # guess standing in for the unconstrained solution whose violations join it
+                prepared = False
+                if w_free is None:
+                    w_free = w_io.copy()
         else:
             if rows is not None:
                 raise ValueError("solve_bounded: rows given to a solver built without general rows")
@@ -406,12 +411,13 @@ class RiccatiSolver:
             if not prepared:
                 w_as[:] = w_free
             self._held = 0  # the factors change from here on
-            code = self._lib.mpc_pdas(*head, self._ptr(w_as), self._ptr(self.lam), *self._p_ipm_fac)
+            code = self._lib.mpc_pdas(*head[:14], ng, *p_rows, head[14], self._ptr(w_as), self._ptr(self.lam),
+                                      *self._p_ipm_fac)
             n_as = int(s[0])
             if code == 0:
                 w_io[:] = w_as
                 return BoundedQpResult(IpmStatus.SOLVED, n_as, float(s[1]), float(s[2]), float(s[3]),
-                                       float(s[4]), "active-set", n_as)
+                                       float(s[4]), "active-set", n_as, float(s[6]))
         self._ipm_opt[:] = (st.tol, st.max_iter, 1.0 if st.warm_dual else 0.0, st.mu0, st.s_floor)
         if code == 1:
             # the active-set method ran out of factorizations: its last iterate (the solution for its last

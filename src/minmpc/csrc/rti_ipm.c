@@ -22,7 +22,7 @@
  * lg ≤ C x_i + D u_i ≤ ug (the tube constraint to come) is the same row with
  * a dense d over z_i, whose d Σ d' is a rank-one addition to stage i's
  * Hessian (factor_core's Hd) instead of a diagonal entry.  Nothing else in
- * the method changes.  (The active-set method below takes boxes only.)
+ * the method changes.  (The active-set method below takes the same rows.)
  *
  * Iteration (all residuals in the scaled units of w):
  *   r_d   = H z + g − Σ σ λ d          (the gradient of the Lagrangian without the dynamics' term)
@@ -427,12 +427,18 @@ int mpc_ipm(int N, const double *A, const double *B, const double *c, const doub
  * preparation phase, and a sample whose active set did not change costs the
  * feedback phase only vector solves, as an unbounded one does.
  *
+ * General rows (lg ≤ d'z ≤ ug, as for mpc_ipm) join W as boxes do, held by ρ d d' in the factorization
+ * (factor_core's Hd); a soft side (weight ρ_w > 0 in zl, zu) whose multiplier would exceed ρ_w is
+ * "priced" instead: violated, its multiplier fixed at ρ_w (its L1 cost's gradient), with no term in the
+ * factors, until it is met again.  The chain rule and the input-first update concern boxes only.
+ *
  * opt:   [tol, max_factorizations, rho, max_solves_per_factorization, prefactored]
  *        prefactored = 1: W, its multipliers and the factors are mpc_pdas_prepare's (w in is unused)
  * w:     in, the unconstrained (fast-path) solution; out, the solution when 0 is returned.
  * lam:   in, the shifted multipliers (layout of mpc_ipm); out, the solution's when 0 is returned, the last
  *        working set's (clipped at 0) when 1 is (the interior point's warm start).
- * stats: [factorizations, stationarity, equality, inequality, complementarity, vector solves].
+ * stats: [factorizations, stationarity, equality, inequality, complementarity, vector solves, max ξ of
+ *        the priced rows].
  * Returns 0 solved, 1 the factorizations ran out, 2 not positive definite, 3 non-finite.
  */
 
@@ -514,37 +520,81 @@ int mpc_pdas_prepare(int N, const double *A, const double *B, const double *Q, c
     return pdas_factor(N, N, A, B, Q, S, R, QN, opt[2], iwork, sig, P, Lst, Huxst, K) ? -2 : n;
 }
 
+/* General row r's value d_r'v (stage i = r / ng: d = [Cg_r, Dg_r] over z_i), its d into v (coef d_r), its
+ * coef d_r d_r' into Hd: the interior point's row functions for the row alone. */
+static inline double grow_dot(int r, int N, int ng, const double *Cg, const double *Dg, const double *v) {
+    const int id = -1 - r;
+    return row_dot(&id, 0, N, ng, Cg, Dg, v);
+}
+
+static inline void grow_axpy(int r, int N, int ng, const double *Cg, const double *Dg, double coef, double *v) {
+    const int id = -1 - r;
+    row_axpy(&id, 0, N, ng, Cg, Dg, coef, v);
+}
+
 int mpc_pdas(int N, const double *A, const double *B, const double *c, const double *Q, const double *S,
              const double *R, const double *QN, const double *q, const double *r, const double *qN,
-             const double *x0, const double *lbw, const double *ubw, const double *opt, double *w, double *lam,
-             double *P, double *Lst, double *Huxst, double *K, double *work, int *iwork, double *stats) {
-    const int nw = N * NZ + NX;
+             const double *x0, const double *lbw, const double *ubw, int ng, const double *Cg, const double *Dg,
+             const double *lg, const double *ug, const double *zl, const double *zu, const double *opt, double *w,
+             double *lam, double *P, double *Lst, double *Huxst, double *K, double *work, int *iwork,
+             double *stats) {
+    const int nw = N * NZ + NX, ngt = (N + 1) * ng, mmax = 2 * nw + 2 * ngt;
     const double tol = opt[0], rho = opt[2];
     const int max_fact = (int)opt[1], max_solves = (int)opt[3];
     int factored = opt[4] != 0.0;
     double *sig = work, *G = sig + nw, *rd = G + nw, *gh = rd + nw, *mu = gh + nw;
     double *e = mu + nw, *pi = e + (N + 1) * NX, *kk = pi + N * NX;
+    double *mug = kk + N * NU;                 /* the general rows' multipliers (≥ 0 for the side held) */
+    double *Hd = kk + N * NU + 15 * mmax;      /* (where mpc_ipm keeps it: the held rows' ρ d d') */
     int *act = iwork; /* per entry of w: 0 free, +1 lower bound held, -1 upper bound held */
+    int *actg = iwork + nw; /* per general row: 0 free, ±1 the lower / upper side held, ±2 priced (soft, violated) */
     int code = 1, nfact = 0, nsolve = 0;
-    double res_st = 0, res_eq = 0, res_in = 0, res_cp = 0;
+    double res_st = 0, res_eq = 0, res_in = 0, res_cp = 0, xi_max = 0;
+#define GSIDE_B(r, a) ((a) > 0 ? lg[r] : ug[r])
+#define GSIDE_W(r, a) ((a) > 0 ? zl[r] : zu[r])
+#define GSIGN(a) ((a) > 0 ? 1.0 : -1.0)
 
     int pair[NU], state_in[NX];
     input_pairs(B, lbw, ubw, pair, state_in);
     if (!factored) {
         pdas_init(nw, lbw, ubw, lam, w, act, mu);
         chain_rule(N, pair, B, lbw, ubw, w, act, mu);
+        for (int g = 0; g < ngt; ++g) {
+            /* W's general rows: the previous solution's (priced if at their weight), and the violated ones */
+            actg[g] = 0;
+            mug[g] = 0.0;
+            const double ll = lam[2 * nw + g], lu = lam[2 * nw + ngt + g];
+            const double v = (isfinite(lg[g]) || isfinite(ug[g])) ? grow_dot(g, N, ng, Cg, Dg, w) : 0.0;
+            int a = 0;
+            double m0 = 0.0;
+            if (isfinite(lg[g]) && (ll > 0.0 || v < lg[g] - tol)) { a = 1; m0 = ll; }
+            else if (isfinite(ug[g]) && (lu > 0.0 || v > ug[g] + tol)) { a = -1; m0 = lu; }
+            if (a && GSIDE_W(g, a) > 0.0 && m0 >= GSIDE_W(g, a)) { a *= 2; m0 = GSIDE_W(g, a); }
+            actg[g] = a;
+            mug[g] = m0;
+        }
     }
     int top = N; /* the highest stage whose rows changed since the factors were computed */
     for (;;) {
         if (!factored) {
             if (nfact >= max_fact) break;
-            if (pdas_factor(N, top, A, B, Q, S, R, QN, rho, act, sig, P, Lst, Huxst, K)) { code = 2; break; }
+            for (int j = 0; j < nw; ++j) sig[j] = act[j] ? rho : 0.0;
+            if (ng) {
+                memset(Hd, 0, (size_t)(N + 1) * NZ * NZ * sizeof(double));
+                for (int g = 0; g < ngt; ++g)
+                    if (actg[g] == 1 || actg[g] == -1) {
+                        const int id = -1 - g;
+                        row_hess(&id, 0, N, ng, Cg, Dg, rho, sig, Hd);
+                    }
+            }
+            if (factor_core(N, top, A, B, Q, S, R, QN, sig, ng ? Hd : NULL, P, Lst, Huxst, K)) { code = 2; break; }
             ++nfact;
         }
         factored = 0;
         double viol = 0.0, cp = 0.0;
         for (int sol = 0; sol < max_solves; ++sol) {
-            /* the LQ problem in z itself: the cost's linear terms plus the held rows' −σλ − ρ b */
+            /* the LQ problem in z itself: the cost's linear terms plus the held rows' −σλ − ρ b, the priced
+             * rows' −σ ρ_w (their L1 cost's gradient) */
             for (int i = 0; i < N; ++i) {
                 memcpy(gh + i * NZ, q + i * NX, NX * sizeof(double));
                 memcpy(gh + i * NZ + NX, r + i * NU, NU * sizeof(double));
@@ -552,6 +602,11 @@ int mpc_pdas(int N, const double *A, const double *B, const double *c, const dou
             memcpy(gh + N * NZ, qN, NX * sizeof(double));
             for (int j = NX; j < nw; ++j)
                 if (act[j]) gh[j] += -act[j] * mu[j] - rho * (act[j] > 0 ? lbw[j] : ubw[j]);
+            for (int g = 0; g < ngt; ++g) {
+                const int a = actg[g];
+                if (a == 1 || a == -1) grow_axpy(g, N, ng, Cg, Dg, -GSIGN(a) * mug[g] - rho * GSIDE_B(g, a), gh);
+                else if (a) grow_axpy(g, N, ng, Cg, Dg, -GSIGN(a) * mug[g], gh);
+            }
             lq_solve(N, A, B, c, P, Lst, Huxst, K, gh, NZ, gh + NX, NZ, gh + N * NZ, x0, kk, w);
             ++nsolve;
             viol = 0.0, cp = 0.0;
@@ -561,6 +616,13 @@ int mpc_pdas(int N, const double *A, const double *B, const double *c, const dou
                     mu[j] -= act[j] * rho * d;
                     viol = fmax(viol, fabs(d));
                     cp = fmax(cp, fabs(mu[j] * d));
+                }
+            for (int g = 0; g < ngt; ++g)
+                if (actg[g] == 1 || actg[g] == -1) {
+                    const double d = grow_dot(g, N, ng, Cg, Dg, w) - GSIDE_B(g, actg[g]);
+                    mug[g] -= GSIGN(actg[g]) * rho * d;
+                    viol = fmax(viol, fabs(d));
+                    cp = fmax(cp, fabs(mug[g] * d));
                 }
             if (!isfinite(viol) || !isfinite(cp)) break;
             if (viol <= tol && cp <= tol) break;
@@ -584,7 +646,31 @@ int mpc_pdas(int N, const double *A, const double *B, const double *c, const dou
         }
         const int top_chain = chain_rule(N, pair, B, lbw, ubw, w, act, mu);
         if (top_chain >= 0) { changed = 1; if (top < top_chain) top = top_chain; }
-        if (changed) continue;
+        for (int g = 0; g < ngt; ++g) {
+            /* general rows: free → held when violated; held → free on a negative multiplier, → priced (a soft
+             * side) above its weight; priced → held once met (its weight is then more than it needs) */
+            const int was = actg[g];
+            if (!(isfinite(lg[g]) || isfinite(ug[g]))) continue;
+            const double v = grow_dot(g, N, ng, Cg, Dg, w);
+            if (was == 1 || was == -1) {
+                const double wt = GSIDE_W(g, was);
+                if (mug[g] < -tol) { actg[g] = 0; mug[g] = 0.0; }
+                else if (wt > 0.0 && mug[g] > wt + tol) { actg[g] = 2 * was; mug[g] = wt; }
+            } else if (was) {
+                const int side = was / 2;
+                if (GSIGN(side) * (v - GSIDE_B(g, side)) >= -tol) { actg[g] = side; mug[g] = GSIDE_W(g, side); }
+            } else if (isfinite(lg[g]) && v < lg[g] - tol) { actg[g] = 1; mug[g] = 0.0; }
+            else if (isfinite(ug[g]) && v > ug[g] + tol) { actg[g] = -1; mug[g] = 0.0; }
+            if (actg[g] != was) {
+                changed = 1;
+                /* a priced row's factors do not change (no ρ d d'), but held ↔ anything does */
+                if ((was == 1 || was == -1 || actg[g] == 1 || actg[g] == -1) && top < g / ng) top = g / ng;
+            }
+        }
+        if (changed) {
+            if (top < 0) factored = 1; /* only priced ↔ free changes: the same factors */
+            continue;
+        }
         if (viol > tol || cp > tol) break; /* the solves ran out on a fixed set: leave it to the interior point */
         /* solved: the residuals in the interior point's terms (slacks = the rows' values) */
         cost_gradient(N, Q, S, R, QN, q, r, qN, w, G);
@@ -599,21 +685,40 @@ int mpc_pdas(int N, const double *A, const double *B, const double *c, const dou
             if (isfinite(lbw[j])) res_in = fmax(res_in, lbw[j] - w[j]);
             if (isfinite(ubw[j])) res_in = fmax(res_in, w[j] - ubw[j]);
         }
+        for (int g = 0; g < ngt; ++g) {
+            const int a = actg[g];
+            if (!(isfinite(lg[g]) || isfinite(ug[g]))) continue;
+            const double v = grow_dot(g, N, ng, Cg, Dg, w);
+            if (a) grow_axpy(g, N, ng, Cg, Dg, -GSIGN(a) * mug[g], rd);
+            if (a == 1 || a == -1) res_cp = fmax(res_cp, fabs(mug[g] * (v - GSIDE_B(g, a))));
+            if (a == 2 || a == -2) {
+                xi_max = fmax(xi_max, -GSIGN(a) * (v - GSIDE_B(g, a / 2))); /* the slack: priced, not a residual */
+            } else {
+                if (isfinite(lg[g])) res_in = fmax(res_in, lg[g] - v);
+                if (isfinite(ug[g])) res_in = fmax(res_in, v - ug[g]);
+            }
+        }
         res_eq = dyn_residual(N, A, B, c, x0, w, e);
         res_st = stat_residual(N, A, B, rd, pi);
         code = (res_st <= tol && res_eq <= tol && res_in <= tol && res_cp <= tol) ? 0 : 1;
         break;
     }
     if (code == 0 || code == 1) {
-        memset(lam, 0, 2 * nw * sizeof(double));
+        memset(lam, 0, (size_t)mmax * sizeof(double));
         for (int j = NX; j < nw; ++j)
             if (act[j]) lam[(act[j] > 0 ? 0 : nw) + j] = fmax(mu[j], 0.0);
+        for (int g = 0; g < ngt; ++g)
+            if (actg[g]) lam[2 * nw + (actg[g] > 0 ? 0 : ngt) + g] = fmax(mug[g], 0.0);
     }
+#undef GSIDE_B
+#undef GSIDE_W
+#undef GSIGN
     stats[0] = nfact;
     stats[1] = res_st;
     stats[2] = res_eq;
     stats[3] = res_in;
     stats[4] = res_cp;
     stats[5] = nsolve;
+    stats[6] = xi_max;
     return code;
 }
