@@ -237,6 +237,7 @@ class RiccatiSolver:
         then the general rows' lower sides (N+1, ng) and upper sides (N+1, ng), flattened."""
         self._no_rows = np.zeros(1)  # stands in for the general rows' arrays when there are none
         self._zero_weights = np.zeros((N + 1, self.ng))  # every general row hard
+        self._rows_in: tuple[np.ndarray, ...] = ()  # the last call's rows, alive while the C code reads them
 
         def ptr(a: np.ndarray) -> int:
             return a.ctypes.data
@@ -331,6 +332,30 @@ class RiccatiSolver:
         self._held = max(int(n), 0)
         return self._held
 
+    def _row_pointers(self, rows: tuple[np.ndarray, ...] | None) -> tuple[tuple[int, ...], bool]:
+        """The general rows of :meth:`solve_bounded` checked and made contiguous: (the six addresses for
+        the C solvers, whether any side is finite).  The arrays are kept alive in ``self._rows_in``."""
+        ng = self.ng
+        if not ng:
+            if rows is not None:
+                raise ValueError("solve_bounded: rows given to a solver built without general rows")
+            return (self._ptr(self._no_rows),) * 6, False
+        if rows is None or len(rows) not in (4, 6):
+            raise ValueError(f"solve_bounded: this solver has {ng} general rows per stage; pass "
+                             "rows=(Cg, Dg, lg, ug) or (Cg, Dg, lg, ug, zl, zu)")
+        if len(rows) == 4:
+            rows = (*rows, self._zero_weights, self._zero_weights)
+        shapes = ((self.N + 1, ng, self.nx), (self.N + 1, ng, self.nu)) + ((self.N + 1, ng),) * 4
+        rows = tuple(np.ascontiguousarray(a, dtype=float) for a in rows)
+        for name, a, shp in zip(("Cg", "Dg", "lg", "ug", "zl", "zu"), rows, shapes):
+            if a.shape != shp:
+                raise ValueError(f"solve_bounded: {name} must have shape {shp}, got {a.shape}")
+        for name, a in zip(("zl", "zu"), rows[4:]):
+            if not (np.all(np.isfinite(a)) and np.all(a >= 0.0)):
+                raise ValueError(f"solve_bounded: the L1 weights {name} must be finite and >= 0")
+        self._rows_in = rows
+        return tuple(self._ptr(a) for a in rows), bool(np.isfinite(rows[2]).any() or np.isfinite(rows[3]).any())
+
     def solve_bounded(self, Q: np.ndarray, S: np.ndarray, R: np.ndarray, QN: np.ndarray, q: np.ndarray,
                       r: np.ndarray, qN: np.ndarray, x0: np.ndarray, lbw: np.ndarray, ubw: np.ndarray,
                       w_io: np.ndarray, settings: IpmSettings = IpmSettings(),
@@ -367,31 +392,13 @@ class RiccatiSolver:
             raise ValueError("solve_bounded: w_io must be a contiguous float64 array")
         st = settings
         ng = self.ng
-        if ng:
-            if rows is None or len(rows) not in (4, 6):
-                raise ValueError(f"solve_bounded: this solver has {ng} general rows per stage; pass "
-                                 "rows=(Cg, Dg, lg, ug) or (Cg, Dg, lg, ug, zl, zu)")
-            if len(rows) == 4:
-                rows = (*rows, self._zero_weights, self._zero_weights)
-            shapes = ((self.N + 1, ng, self.nx), (self.N + 1, ng, self.nu)) + ((self.N + 1, ng),) * 4
-            rows = tuple(np.ascontiguousarray(a, dtype=float) for a in rows)
-            for name, a, shp in zip(("Cg", "Dg", "lg", "ug", "zl", "zu"), rows, shapes):
-                if a.shape != shp:
-                    raise ValueError(f"solve_bounded: {name} must have shape {shp}, got {a.shape}")
-            for name, a in zip(("zl", "zu"), rows[4:]):
-                if not (np.all(np.isfinite(a)) and np.all(a >= 0.0)):
-                    raise ValueError(f"solve_bounded: the L1 weights {name} must be finite and >= 0")
-            p_rows = tuple(self._ptr(a) for a in rows)
-            if prepared and (np.isfinite(rows[2]).any() or np.isfinite(rows[3]).any()):
-                # the prepared factors hold the boxes alone: start the active set afresh from lam_in, with the
-                # guess standing in for the unconstrained solution whose violations join it
-                prepared = False
-                if w_free is None:
-                    w_free = w_io.copy()
-        else:
-            if rows is not None:
-                raise ValueError("solve_bounded: rows given to a solver built without general rows")
-            p_rows = (self._ptr(self._no_rows),) * 6
+        p_rows, rows_finite = self._row_pointers(rows)
+        if prepared and rows_finite:
+            # the prepared factors hold the boxes alone: start the active set afresh from lam_in, with the
+            # guess standing in for the unconstrained solution whose violations join it
+            prepared = False
+            if w_free is None:
+                w_free = w_io.copy()
         if lam_in is None:
             self._lam_warm[:] = 0.0
         else:
