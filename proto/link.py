@@ -269,6 +269,7 @@ class MavlinkUdp:
         self.mav.send(msg)
 
     def _pump(self, timeout_s: float) -> None:
+        """Read what the socket holds, within :attr:`budget`, into the queue of accepted messages."""
         if self._queue:
             return
         # (a poll, timeout 0, skips select: the socket is non-blocking and recvfrom says "nothing" itself)
@@ -290,54 +291,70 @@ class MavlinkUdp:
                 self.counters.reject("oversize")  # read to free the buffer, never parsed
                 continue
             n_bytes += len(data)
-            if self.peer is not None and addr != self.peer and self.url.mode == "udpout":
-                self.counters.reject("other_peer")  # not the address we talk to: never parsed
+            guarded = self._admit(data, addr)
+            if guarded is None:
                 continue
-            guarded = (self.peer_mode == "sticky" and self.peer is not None and addr != self.peer
-                       and time.monotonic() - self._peer_t < PEER_TAKEOVER_S)
-            if guarded and _header_ids(data) != self._peer_ids:
-                self.counters.reject("other_peer")  # sticky: not the peer's ids in the header; never parsed
-                continue
-            try:
-                msgs = self.mav.parse_buffer(data) or []
-            except mavlink.MAVError as exc:
-                self.counters.bad_frames += 1
-                self.counters.reject("parse")
-                log.debug("bad frame from %s: %s", addr, exc)
-                msgs = []
-            # A frame never spans datagrams: drop a truncated tail so that it
-            # cannot swallow the start of the next datagram.
-            if self.mav.buf_len() > 0:
-                self.counters.bad_frames += 1
-                self.counters.reject("truncated")
-            self.mav.buf, self.mav.buf_index = bytearray(), 0
-            self.mav.expected_length = mavlink.HEADER_LEN_V1 + 2
-            for m in msgs:
-                if m.get_type() == "BAD_DATA":
-                    if getattr(m, "reason", None) == SIGNATURE_REJECTED:
-                        self.counters.reject("signature")  # intact frame refused by the signing policy
-                        continue
-                    self.counters.bad_frames += 1
-                    self.counters.reject("bad_data")
-                    continue
-                if isinstance(m, mavlink.MAVLink_unknown):
-                    # no CRC extra for an unknown id: the bytes are unverified
-                    self.counters.bad_frames += 1
-                    self.counters.reject("unknown_msgid")
-                    continue
-                ids = (m.get_srcSystem(), m.get_srcComponent())
-                if guarded and ids != self._peer_ids:
-                    self.counters.reject("other_peer")  # sticky: someone else while the peer is alive
-                    continue
-                self.counters.frames_ok += 1
-                if self.url.mode == "udpin" and (self.peer_filter is None or self.peer_filter(m)):
-                    if self.peer != addr:
-                        log.debug("udpin %s: peer %s (%d/%d)", self.url, addr, *ids)
-                    self.peer, self._peer_ids = addr, ids
-                    self._peer_t = time.monotonic()
-                    if self.peer_mode == "recent":
-                        self._peers[addr] = self._peer_t
-                self._queue.append(m)
+            for m in self._parse_datagram(data, addr):
+                self._accept(m, addr, guarded)
+
+    def _admit(self, data: bytes, addr) -> bool | None:
+        """None: a datagram from another peer, counted and never parsed; else whether the sticky peer
+        guard applies to its messages (another address while the peer is alive)."""
+        if self.peer is not None and addr != self.peer and self.url.mode == "udpout":
+            self.counters.reject("other_peer")  # not the address we talk to: never parsed
+            return None
+        guarded = (self.peer_mode == "sticky" and self.peer is not None and addr != self.peer
+                   and time.monotonic() - self._peer_t < PEER_TAKEOVER_S)
+        if guarded and _header_ids(data) != self._peer_ids:
+            self.counters.reject("other_peer")  # sticky: not the peer's ids in the header; never parsed
+            return None
+        return guarded
+
+    def _parse_datagram(self, data: bytes, addr) -> list:
+        """The datagram's messages; a parse error or a truncated tail is counted, and the parser starts
+        the next datagram afresh (a frame never spans datagrams: a truncated tail must not swallow the
+        start of the next one)."""
+        try:
+            msgs = self.mav.parse_buffer(data) or []
+        except mavlink.MAVError as exc:
+            self.counters.bad_frames += 1
+            self.counters.reject("parse")
+            log.debug("bad frame from %s: %s", addr, exc)
+            msgs = []
+        if self.mav.buf_len() > 0:
+            self.counters.bad_frames += 1
+            self.counters.reject("truncated")
+        self.mav.buf, self.mav.buf_index = bytearray(), 0
+        self.mav.expected_length = mavlink.HEADER_LEN_V1 + 2
+        return msgs
+
+    def _accept(self, m, addr, guarded: bool) -> None:
+        """Queue one parsed message, or count why not; a udpin link learns its peer from it."""
+        if m.get_type() == "BAD_DATA":
+            if getattr(m, "reason", None) == SIGNATURE_REJECTED:
+                self.counters.reject("signature")  # intact frame refused by the signing policy
+                return
+            self.counters.bad_frames += 1
+            self.counters.reject("bad_data")
+            return
+        if isinstance(m, mavlink.MAVLink_unknown):
+            # no CRC extra for an unknown id: the bytes are unverified
+            self.counters.bad_frames += 1
+            self.counters.reject("unknown_msgid")
+            return
+        ids = (m.get_srcSystem(), m.get_srcComponent())
+        if guarded and ids != self._peer_ids:
+            self.counters.reject("other_peer")  # sticky: someone else while the peer is alive
+            return
+        self.counters.frames_ok += 1
+        if self.url.mode == "udpin" and (self.peer_filter is None or self.peer_filter(m)):
+            if self.peer != addr:
+                log.debug("udpin %s: peer %s (%d/%d)", self.url, addr, *ids)
+            self.peer, self._peer_ids = addr, ids
+            self._peer_t = time.monotonic()
+            if self.peer_mode == "recent":
+                self._peers[addr] = self._peer_t
+        self._queue.append(m)
 
     def recv(self, timeout_s: float = 0.0, types: tuple[str, ...] | None = None):
         """The next message (optionally of one of ``types``), or None after ``timeout_s`` s."""
