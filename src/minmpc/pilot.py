@@ -293,6 +293,25 @@ class StickSample:
     sticks: StickInput
 
 
+_STICK_RANGES = (("roll", -1.0, 1.0), ("pitch", -1.0, 1.0), ("thrust", 0.0, 1.0))
+
+
+def _stick_row(path: Path, lineno: int, row: list[str]) -> StickSample:
+    """One data line of a stick file, checked: 4 finite numbers, the sticks in their ranges."""
+    if len(row) != 4:
+        raise PilotError(f"{path}:{lineno}: expected 4 columns, got {len(row)}")
+    try:
+        t, *sticks = (float(c) for c in row)
+    except ValueError:
+        raise PilotError(f"{path}:{lineno}: non-numeric value in {row!r}") from None
+    if not all(math.isfinite(v) for v in (t, *sticks)):
+        raise PilotError(f"{path}:{lineno}: non-finite value in {row!r}")
+    for (name, lo, hi), v in zip(_STICK_RANGES, sticks):
+        if not lo <= v <= hi:
+            raise PilotError(f"{path}:{lineno}: {name} must be in [{lo:g}, {hi:g}], got {v}")
+    return StickSample(t, StickInput(*sticks))
+
+
 def load_stick_file(path: Path) -> list[StickSample]:
     """Read a stick CSV: header ``t_s, roll, pitch, thrust``; times strictly increasing.
 
@@ -313,23 +332,11 @@ def load_stick_file(path: Path) -> list[StickSample]:
         for lineno, row in enumerate(reader, start=2):
             if not row or all(not c.strip() for c in row):
                 continue
-            if len(row) != 4:
-                raise PilotError(f"{path}:{lineno}: expected 4 columns, got {len(row)}")
-            try:
-                t, r, p, th = (float(c) for c in row)
-            except ValueError:
-                raise PilotError(f"{path}:{lineno}: non-numeric value in {row!r}") from None
-            if not all(math.isfinite(v) for v in (t, r, p, th)):
-                raise PilotError(f"{path}:{lineno}: non-finite value in {row!r}")
-            if not (-1.0 <= r <= 1.0):
-                raise PilotError(f"{path}:{lineno}: roll must be in [-1, 1], got {r}")
-            if not (-1.0 <= p <= 1.0):
-                raise PilotError(f"{path}:{lineno}: pitch must be in [-1, 1], got {p}")
-            if not (0.0 <= th <= 1.0):
-                raise PilotError(f"{path}:{lineno}: thrust must be in [0, 1], got {th}")
-            if samples and t <= samples[-1].t_s:
-                raise PilotError(f"{path}:{lineno}: t_s must increase strictly ({t} after {samples[-1].t_s})")
-            samples.append(StickSample(t, StickInput(r, p, th)))
+            sample = _stick_row(path, lineno, row)
+            if samples and sample.t_s <= samples[-1].t_s:
+                raise PilotError(f"{path}:{lineno}: t_s must increase strictly ({sample.t_s} after "
+                                 f"{samples[-1].t_s})")
+            samples.append(sample)
     if not samples:
         raise PilotError(f"{path}: no samples")
     return samples
