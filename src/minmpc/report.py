@@ -591,6 +591,27 @@ def _z_range_m(ob: Obstacle) -> tuple[float, float]:
     return ob.min_m[2], ob.max_m[2]
 
 
+def _draw_paths(ax, axp, runs: Sequence[RunData]) -> tuple[list[Any], list[np.ndarray]]:
+    """Fig 3's paths, in 3-D (``ax``) and plan view (``axp``), with a cross where a run collided; returns
+    the legend handles and the points the axes must show."""
+    points = []
+    handles: list[Any] = []
+    for i, r in enumerate(runs):
+        (line,) = ax.plot(r.pos_m[:, 0], r.pos_m[:, 1], r.pos_m[:, 2], color=_color(i), lw=1.6,
+                          label=r.label, gid=f"trajectory:{i}", zorder=4)
+        axp.plot(r.pos_m[:, 0], r.pos_m[:, 1], color=_color(i), lw=1.4, gid=f"trajectory-xy:{i}", zorder=4)
+        handles.append(line)
+        points.append(r.pos_m)
+        hit = np.flatnonzero(r.collided)
+        if hit.size:
+            k = hit[0]
+            ax.scatter([r.pos_m[k, 0]], [r.pos_m[k, 1]], [r.pos_m[k, 2]], marker="x", s=80, color=_color(i),
+                       gid=f"collision:{i}", zorder=5)
+            axp.plot([r.pos_m[k, 0]], [r.pos_m[k, 1]], "x", ms=10, mew=2, color=_color(i), gid=f"collision-xy:{i}",
+                     zorder=5)
+    return handles, points
+
+
 def fig_trajectories(runs: Sequence[RunData], *, draw_tube: bool = True) -> Figure:
     """Fig 3: trajectories of ``runs`` in {I} (z up, m): a 3-D view and an x-y plan view.
 
@@ -620,21 +641,7 @@ def fig_trajectories(runs: Sequence[RunData], *, draw_tube: bool = True) -> Figu
     # would hide the path passing in front of it: draw in a fixed order instead,
     # obstacles at the back, then the tube, the reference, the paths and the goal.
     ax.computed_zorder = False
-    points = []
-    handles: list[Any] = []
-    for i, r in enumerate(runs):
-        (line,) = ax.plot(r.pos_m[:, 0], r.pos_m[:, 1], r.pos_m[:, 2], color=_color(i), lw=1.6,
-                          label=r.label, gid=f"trajectory:{i}", zorder=4)
-        axp.plot(r.pos_m[:, 0], r.pos_m[:, 1], color=_color(i), lw=1.4, gid=f"trajectory-xy:{i}", zorder=4)
-        handles.append(line)
-        points.append(r.pos_m)
-        hit = np.flatnonzero(r.collided)
-        if hit.size:
-            k = hit[0]
-            ax.scatter([r.pos_m[k, 0]], [r.pos_m[k, 1]], [r.pos_m[k, 2]], marker="x", s=80, color=_color(i),
-                       gid=f"collision:{i}", zorder=5)
-            axp.plot([r.pos_m[k, 0]], [r.pos_m[k, 1]], "x", ms=10, mew=2, color=_color(i), gid=f"collision-xy:{i}",
-                     zorder=5)
+    handles, points = _draw_paths(ax, axp, runs)
     any_obstacles = False
     any_hatched = False
     tube_radii = []
