@@ -14,9 +14,10 @@ answers whoever talks to it — QGroundControl, MAVProxy
 
 Identity.  HEARTBEAT type MAV_TYPE_QUADROTOR, autopilot
 MAV_AUTOPILOT_GENERIC, base_mode CUSTOM_MODE_ENABLED | MANUAL_INPUT_ENABLED
-(| SAFETY_ARMED when armed), custom_mode 65536 (PX4 layout, main mode MANUAL: MAVSDK and QGroundControl name it), system_status MAV_STATE_STANDBY
-(disarmed) / MAV_STATE_ACTIVE (armed) / MAV_STATE_CRITICAL (armed while the
-loop reports the simulator link lost, :meth:`GroundStationLink.set_sim_link_ok`).
+(| SAFETY_ARMED when armed), custom_mode 65536 (PX4 layout, main mode MANUAL:
+MAVSDK and QGroundControl name it), system_status MAV_STATE_STANDBY (disarmed) /
+MAV_STATE_ACTIVE (armed) / MAV_STATE_CRITICAL (armed while the loop reports the
+simulator link lost, :meth:`GroundStationLink.set_sim_link_ok`).
 HEARTBEAT's rate is fixed at 1 Hz; a change of the simulator-link health also
 sends HEARTBEAT and SYS_STATUS at once.
 
@@ -324,6 +325,26 @@ def _uint(v: float, bits: int) -> int:
 
 
 # ---------------------------------------------------------------------- the link
+
+
+def _qp_status_code(qp) -> int:
+    """The MINMPC_QP_STATUS code of a step's QP status: a :class:`minmpc.ocp.SolveStatus`, its value
+    ("ok", "qp_failed", "nan", "overrun") or the code itself."""
+    if hasattr(qp, "value"):
+        qp = qp.value
+    return QP_STATUS_CODES.get(qp, mavlink.MINMPC_QP_STATUS_QP_FAILED) if isinstance(qp, str) else int(qp)
+
+
+def _solver_times_us(solver: Mapping) -> tuple[float, float, float]:
+    """(prep, feedback, total) µs from a step's solver fields, in µs or ms; total defaults to prep + feedback."""
+    def us(name: str) -> float | None:
+        if f"{name}_us" in solver:
+            return float(solver[f"{name}_us"])
+        return float(solver[f"{name}_ms"]) * 1e3 if f"{name}_ms" in solver else None
+
+    prep_us, fb_us = us("prep") or 0.0, us("feedback") or 0.0
+    total_us = us("total")
+    return prep_us, fb_us, prep_us + fb_us if total_us is None else total_us
 
 
 @dataclass
@@ -850,7 +871,8 @@ class GroundStationLink:
         # an interval GET_MESSAGE_INTERVAL could not report back (int32 µs) is refused here, not later
         if s is None or not fits("MESSAGE_INTERVAL", "interval_us", interval_us) or interval_us < -1:
             return False
-        if message_id in PILOT_STATE_STREAMS and (interval_us == -1 or interval_us * 1e-6 > max(s.default_s, self.dt_s)):
+        slower = interval_us == -1 or interval_us * 1e-6 > max(s.default_s, self.dt_s)
+        if message_id in PILOT_STATE_STREAMS and slower:
             # streams are shared by every ground station: one sender must not starve the pilot bridge's
             # state (it needs every step), so these can be restored but neither slowed nor disabled
             self._rejected["pilot_stream_floor"] += 1
@@ -944,21 +966,11 @@ class GroundStationLink:
         t_ms = _uint(t_s * 1e3, 32)
         t_us = _uint(t_s * 1e6, 64)
         step = _uint(step, 32)
-        qp = solver.get("qp_status", 0)
-        if hasattr(qp, "value"):
-            qp = qp.value  # minmpc.ocp.SolveStatus
-        qp_code = QP_STATUS_CODES.get(qp, mavlink.MINMPC_QP_STATUS_QP_FAILED) if isinstance(qp, str) else int(qp)
+        qp_code = _qp_status_code(solver.get("qp_status", 0))
         self._last_qp_ok = qp_code == R.MINMPC_QP_STATUS_OK
         self._last_failures = int(solver.get("failures", 0))
         self._last_overruns = int(solver.get("overruns", 0))
-        prep_us = float(solver["prep_us"]) if "prep_us" in solver else float(solver.get("prep_ms", 0.0)) * 1e3
-        fb_us = float(solver["feedback_us"]) if "feedback_us" in solver else float(solver.get("feedback_ms", 0.0)) * 1e3
-        if "total_us" in solver:
-            total_us = float(solver["total_us"])
-        elif "total_ms" in solver:
-            total_us = float(solver["total_ms"]) * 1e3
-        else:
-            total_us = prep_us + fb_us
+        prep_us, fb_us, total_us = _solver_times_us(solver)
 
         def due(mid: int) -> bool:
             if streams is not None and mid not in streams:
