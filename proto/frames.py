@@ -22,6 +22,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from minmpc.layout import NX, StateIndex
 
@@ -97,19 +98,19 @@ def rotation_from_quat(q: tuple[float, float, float, float] | np.ndarray) -> np.
     ])
 
 
-def pos_enu_to_ned(p_enu_m: np.ndarray) -> np.ndarray:
+def pos_enu_to_ned(p_enu_m: ArrayLike) -> np.ndarray:
     return T_NED_ENU @ np.asarray(p_enu_m, float)
 
 
-def pos_ned_to_enu(p_ned_m: np.ndarray) -> np.ndarray:
+def pos_ned_to_enu(p_ned_m: ArrayLike) -> np.ndarray:
     return T_ENU_NED @ np.asarray(p_ned_m, float)
 
 
-def vec_flu_to_frd(v_flu: np.ndarray) -> np.ndarray:
+def vec_flu_to_frd(v_flu: ArrayLike) -> np.ndarray:
     return T_FRD_FLU @ np.asarray(v_flu, float)
 
 
-def vec_frd_to_flu(v_frd: np.ndarray) -> np.ndarray:
+def vec_frd_to_flu(v_frd: ArrayLike) -> np.ndarray:
     return T_FLU_FRD @ np.asarray(v_frd, float)
 
 

@@ -20,6 +20,7 @@ Pure Python: the wire layer loads no numerical core.
 from __future__ import annotations
 
 import math
+from typing import Any
 
 from minmpc.proto import mavlink_minmpc as mavlink
 
@@ -37,7 +38,7 @@ INT_RANGES: dict[str, tuple[int, int]] = {
 """Inclusive ranges of the dialect's integer wire types."""
 
 
-def _message_class(message: str) -> type:
+def _message_class(message: str) -> Any:  # a generated MAVLink_*_message class (fieldnames, fieldtypes)
     cls = getattr(mavlink, f"MAVLink_{message.lower()}_message", None)
     if cls is None:
         raise ValueError(f"no message {message!r} in the minmpc dialect")
