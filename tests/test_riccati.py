@@ -15,7 +15,6 @@ from __future__ import annotations
 import dataclasses
 import math
 
-import casadi as ca
 import numpy as np
 import pytest
 
@@ -151,8 +150,8 @@ def test_riccati_solves_the_equality_qp_exactly_and_matches_hpipm(pair):
 @pytest.mark.parametrize("qp_solver", ["hpipm", "ipm"])
 def test_an_active_bound_hands_the_step_over(pair, qp_solver):
     """A torque box that the unconstrained solution violates: with ``qp_solver="hpipm"`` HPIPM solves, with
-    the same result as HPIPM alone; with ``"ipm"`` the interior point does, within 1e-5 of HPIPM (which stops at its 1e-6
-    residual tolerance, as above; tests/test_boxqp.py compares with a tight HPIPM)."""
+    the same result as HPIPM alone; with ``"ipm"`` the interior point does, within 1e-5 of HPIPM (which stops
+    at its 1e-6 residual tolerance, as above; tests/test_boxqp.py compares with a tight HPIPM)."""
     fast, slow = pair
     if qp_solver == "hpipm":
         fast = _controller(True, "hpipm")
@@ -170,6 +169,7 @@ def test_an_active_bound_hands_the_step_over(pair, qp_solver):
     r_slow = slow.feedback(xi, lam, eta, nu, tau_box_nm=box)
     assert fast.ocp.counters.fast_path_fallbacks == before + 1
     assert np.all(np.abs(r_fast.tau_nm - hover) <= 0.001 + 1e-6 * P.tau_max_nm)
+    assert np.all(np.abs(r_slow.tau_nm - hover) <= 0.001 + 1e-6 * P.tau_max_nm)
     if qp_solver == "hpipm":
         assert r_fast.qp_path is QpPath.HPIPM
         np.testing.assert_array_equal(fast.ocp._w, slow.ocp._w)  # the same HPIPM call on the same data
