@@ -51,6 +51,7 @@ __all__ = [
     "BlendResult",
     "Blender",
     "BlenderSettings",
+    "edge_taper",
     "PhBlender",
     "one_minus_ph_index",
     "ph_index",
@@ -435,6 +436,34 @@ def one_minus_ph_index(d_sat_m: ArrayLike, r: float) -> float | np.ndarray:
     s = d / r
     lam = np.sqrt((r - d) * (r + d)) / r
     return _scalar_or_array(s * s / (1.0 + lam))
+
+
+# --------------------------------------------------------------------------- beyond the paper
+
+
+def edge_taper(d_max_m: float, radius_m: float, start_fraction: float) -> float:
+    """The safety layer's λ factor (``SafetySettings.mode`` ``tube`` / ``taper``; not in the paper).
+
+    Eq 8 never gives the pilot less than about √(1 − μ1²) of the weight (Table II: λ = 0.149 at
+    the edge), so a pilot pushing outwards keeps 15 % of the cost there.  The factor is 1 for
+    d_max ≤ ``start_fraction`` · r and falls smoothly (a cubic smoothstep in
+    s = (d_max − start r) / ((1 − start) r), continuous with its slope) to 0 at d_max = r, so λ·factor
+    reaches 0 where d_max reaches r and leaves the blending untouched closer in.
+
+    ``d_max_m`` eq 6's d_max (m, ≥ 0), ``radius_m`` r (> 0), ``start_fraction`` in [0, 1).
+    """
+    if not (math.isfinite(d_max_m) and d_max_m >= 0):
+        raise ValueError(f"edge_taper: d_max_m must be finite and >= 0, got {d_max_m!r}")
+    if not (math.isfinite(radius_m) and radius_m > 0):
+        raise ValueError(f"edge_taper: radius_m must be > 0, got {radius_m!r}")
+    if not (0.0 <= start_fraction < 1.0):
+        raise ValueError(f"edge_taper: start_fraction must lie in [0, 1), got {start_fraction!r}")
+    s = (d_max_m / radius_m - start_fraction) / (1.0 - start_fraction)
+    if s <= 0.0:
+        return 1.0
+    if s >= 1.0:
+        return 0.0
+    return 1.0 - s * s * (3.0 - 2.0 * s)
 
 
 # --------------------------------------------------------------------------- blender

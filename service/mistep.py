@@ -31,7 +31,8 @@ import numpy as np
 
 from minmpc.model import StateIndex
 from minmpc.ocp import RtiResult
-from minmpc.service.blender import BlenderSettings, BlendResult, PhBlender
+from minmpc.safety import tube_halfspaces
+from minmpc.service.blender import BlenderSettings, BlendResult, PhBlender, edge_taper
 from minmpc.service.controller import MixedInitiativeController
 from minmpc.sim.reference import Reference
 from minmpc.sim.world import World
@@ -108,17 +109,34 @@ class MiStep:
             self._blend = self.blender.initial()
         else:
             self._blend = self.blender.step(self.controller.predicted_positions(), self._ref_h)
+        if self.safety.mode.tube_rows:
+            # the tube's half-spaces, linearized at the same shifted prediction eq 5 reads
+            rows = tube_halfspaces(self.controller.predicted_positions(), self._ref_h,
+                                   self.blender.settings.radius_m, self.safety)
+            self.controller.ocp.set_tube_rows(rows)
         # λ is known now, so the weights are: the QP's matrix work is done before the state arrives
         lam, oml = self._mode_weights()
         self.controller.prepare_weights(lam, oml)
         self._prep_s += time.perf_counter() - t_rest
 
+    @property
+    def safety(self):
+        """The safety layer the controller was built with (:class:`minmpc.safety.SafetySettings`)."""
+        return self.controller.settings.ocp.safety
+
     def _mode_weights(self) -> tuple[float, float]:
-        """(λ, 1 − λ) of the prepared step by the blend mode (PH index, or the fixed no-blend λ)."""
+        """(λ, 1 − λ) of the prepared step by the blend mode (PH index, or the fixed no-blend λ), with the
+        safety layer's λ taper (:func:`minmpc.service.blender.edge_taper`) on blended steps."""
         b = self._blend
-        if self.mode.blend:
-            return b.lam, b.one_minus_lam
-        return self.mode.no_blend_lambda, 1.0 - self.mode.no_blend_lambda
+        if not self.mode.blend:
+            return self.mode.no_blend_lambda, 1.0 - self.mode.no_blend_lambda
+        sf = self.safety
+        if sf.mode.taper and not self._hold:
+            f = edge_taper(b.d_max_m, self.blender.settings.radius_m, sf.taper_start_fraction)
+            if f < 1.0:  # (f = 1: the blender's own pair, 1 − λ without cancellation)
+                lam = max(b.lam * f, self.blender.settings.lambda_floor)
+                return lam, 1.0 - lam
+        return b.lam, b.one_minus_lam
 
     @property
     def mode_lambda(self) -> float:
@@ -181,7 +199,9 @@ class MiStep:
                           lam=self._lam_used, d_res_m=b.d_res_m, d_max_m=b.d_max_m, d_sat_m=b.d_sat_m,
                           prep_s=res.prep_s, feedback_s=res.feedback_s, qp_status=res.status.value,
                           qp_iter=res.qp_iter, failures=c.solver_failures, overruns=c.overruns,
-                          clearance_m=clearance, collided=collided, lam_held=self._lam_held)
+                          clearance_m=clearance, collided=collided, lam_held=self._lam_held,
+                          safety_mode=self.safety.mode.value, tube_rows=res.tube_rows,
+                          tube_active=res.tube_active, tube_slack_m=res.tube_slack_m)
 
     def advance(self) -> None:
         """Shift the iterate; the next :meth:`prepare` is for step k + 1."""

@@ -397,6 +397,8 @@ def example_step(step: int, *, dt_s: float = EXAMPLE_DT_S) -> dict:
         },
         "clearance_m": NO_OBSTACLES_CLEARANCE_M if step % 50 == 0 else 0.8 + 0.3 * c,
         "collided": False,
+        "safety": {"mode": "tube", "tube_rows": 50 if step % 3 else 0, "tube_active": step % 3,
+                   "slack_m": 0.001 * (step % 3)},
     }
 
 

@@ -60,6 +60,13 @@ Schema (``#`` marks optional keys; everything else is required)::
     [model]                          # optional section: the one model setting every role uses
     rotor_factor = "jm"              # "jm" (default: 1/(1000 J_m)) | "paper-literal" (1/m as eq 9 prints)
 
+    [safety]                         # optional section: the safety layer beyond the paper (minmpc.safety)
+    mode = "blend-only"              # "blend-only" (default, the paper) | "tube" | "taper"
+    tube_radius_fraction = 0.9       # optional: SafetySettings' fields, validated there
+    activation_fraction = 0.6
+    taper_start_fraction = 0.6
+    radial_fraction = 0.8
+
 Unknown keys are errors (a typo must not be silently ignored).  Every error is a
 :class:`ScenarioError` whose message starts with the file name and names the
 field, e.g. ``helix-novice.toml: [reference].radius_m must be > 0, got -1``.
@@ -85,6 +92,7 @@ import numpy as np
 
 from minmpc.adversary import AdversarySpec
 from minmpc.model import QuadrotorModel, QuadrotorParams, RotorFactor, ROTOR_FACTORS
+from minmpc.safety import SAFETY_MODES, SafetySettings
 
 from .reference import FigureEightReference, HelixReference, Reference
 from .world import Arena, Box, Cylinder, Obstacle, World
@@ -165,7 +173,9 @@ class Scenario:
     * ``controller_deadline_s``: per-step compute deadline, s, or None for none;
     * ``rotor_factor``: the factor of eq (9)'s rotor row (:class:`minmpc.model.RotorFactor`);
       simulator, controller and pilot emulator all build their model from
-      :meth:`quadrotor_params`, so they cannot disagree.
+      :meth:`quadrotor_params`, so they cannot disagree;
+    * ``safety``: the ``[safety]`` section (:class:`minmpc.safety.SafetySettings`), None when absent
+      (the controller's own setting then applies: ``blend-only`` by default).
     """
 
     name: str
@@ -179,6 +189,7 @@ class Scenario:
     start_pos_m: tuple[float, float, float]
     controller_deadline_s: float | None = None
     rotor_factor: RotorFactor = RotorFactor.JM
+    safety: SafetySettings | None = None
 
     def __post_init__(self) -> None:
         if not (isinstance(self.name, str) and self.name):
@@ -195,6 +206,8 @@ class Scenario:
             raise ValueError(f"Scenario.controller_deadline_s must be > 0 or None, got {self.controller_deadline_s!r}")
         if not isinstance(self.rotor_factor, RotorFactor):
             raise ValueError(f"Scenario.rotor_factor must be a RotorFactor, got {self.rotor_factor!r}")
+        if self.safety is not None and not isinstance(self.safety, SafetySettings):
+            raise ValueError(f"Scenario.safety must be a SafetySettings or None, got {self.safety!r}")
 
     def quadrotor_params(self) -> QuadrotorParams:
         """The vehicle's parameters for this run (Table I, with this scenario's rotor factor)."""
@@ -433,6 +446,18 @@ def _parse_blender(t: _Table | None) -> tuple[tuple[str, float], ...]:
     return tuple(sorted(values.items()))
 
 
+def _parse_safety(t: _Table | None) -> SafetySettings | None:
+    if t is None:
+        return None
+    d = SafetySettings()
+    mode = t.string("mode", d.mode.value, choices=SAFETY_MODES)
+    # the keys are SafetySettings' fields (one definition: names, defaults and ranges live there)
+    fractions = {f.name: t.number(f.name, getattr(d, f.name)) for f in dataclasses.fields(SafetySettings)
+                 if f.name != "mode"}
+    t.finish()
+    return t.build(lambda: SafetySettings(mode=mode, **fractions))
+
+
 def _parse_obstacles(top: _Table) -> tuple[Obstacle, ...]:
     raw = top.raw("obstacles", [])
     if not isinstance(raw, list) or not all(isinstance(o, dict) for o in raw):
@@ -529,6 +554,7 @@ def load_scenario(path: str | Path) -> Scenario:
     mt = top.table("model", required=False) or _Table(file, "[model]", {})
     rotor_factor = RotorFactor(mt.string("rotor_factor", RotorFactor.JM.value, choices=ROTOR_FACTORS))
     mt.finish()
+    safety = _parse_safety(top.table("safety", required=False))
     top.finish()
 
     world = top.build(lambda: World(arena=arena, obstacles=obstacles, vehicle_radius_m=vehicle_radius))
@@ -537,7 +563,7 @@ def load_scenario(path: str | Path) -> Scenario:
     scenario = top.build(lambda: Scenario(
         name=name, path=p, duration_s=duration_s, seed=seed, reference=reference, pilot=pilot,
         blender=blender, world=world, start_pos_m=start_pos, controller_deadline_s=deadline,
-        rotor_factor=rotor_factor,
+        rotor_factor=rotor_factor, safety=safety,
     ))
     _check_reference_safety(file, scenario)
     logger.info("loaded scenario %r from %s: %.1f s, pilot %s, %d obstacles, reference clearance %.3f m",

@@ -15,6 +15,7 @@ from minmpc.service.blender import (
     Blender,
     BlenderSettings,
     PhBlender,
+    edge_taper,
     one_minus_ph_index,
     ph_index,
     residual_distance,
@@ -464,3 +465,40 @@ def test_validate_horizon():
     for bad in (0, 2.5, True):
         with pytest.raises(ValueError, match="prediction horizon N"):
             S.validate_horizon(bad)
+
+
+# --------------------------------------------------------------------------- the safety layer's λ taper
+
+
+def test_edge_taper_is_one_inside_zero_at_the_edge_smooth_and_monotone():
+    """edge_taper (safety modes tube/taper): 1 up to start·r, 0 at r, a C¹ smoothstep between."""
+    start = 0.6
+    assert edge_taper(0.0, R, start) == 1.0
+    assert edge_taper(start * R, R, start) == 1.0
+    assert edge_taper(R, R, start) == 0.0
+    assert edge_taper(2 * R, R, start) == 0.0  # (eq 6 caps d_max at r; beyond stays 0)
+    assert edge_taper(0.8 * R, R, start) == pytest.approx(0.5, abs=1e-12)  # the midpoint of a smoothstep
+    d = np.linspace(0.0, R, 2001)
+    f = np.array([edge_taper(x, R, start) for x in d])
+    assert np.all(np.diff(f) <= 0.0)
+    # slope continuous at both joints: the one-sided difference quotients vanish there (smoothstep's
+    # slope is 6 s (1 - s) / ((1 - start) r): at h = 1e-7 m from a joint it is ~1e-5 per m)
+    h = 1e-7
+    for joint in (start * R, R):
+        assert abs(edge_taper(joint - h, R, start) - edge_taper(joint, R, start)) / h < 1e-4
+        assert abs(edge_taper(min(joint + h, R), R, start) - edge_taper(joint, R, start)) / h < 1e-4
+    # the tapered λ at the edge: eq 8's 0.149 there (Table II) becomes 0
+    lam_edge = float(ph_index(richards_saturation(R, R, MU1, MU2, TH2, ZETA), R))
+    assert lam_edge == S.lambda_at_edge and 0.14 < lam_edge < 0.15
+    assert lam_edge * edge_taper(R, R, start) == 0.0
+
+
+@pytest.mark.parametrize("args, match", [
+    ((-0.01, R, 0.6), "edge_taper: d_max_m must be finite and >= 0"),
+    ((math.nan, R, 0.6), "edge_taper: d_max_m"),
+    ((0.1, 0.0, 0.6), "edge_taper: radius_m must be > 0"),
+    ((0.1, R, 1.0), r"edge_taper: start_fraction must lie in \[0, 1\)"),
+])
+def test_edge_taper_refuses_bad_arguments(args, match):
+    with pytest.raises(ValueError, match=match):
+        edge_taper(*args)

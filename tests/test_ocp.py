@@ -580,3 +580,89 @@ def test_qp_sizes_match_the_paper(ctrl):
     assert n_bounded == N * 4 + N * 4  # 200 rotor speeds + 200 torques
     np.testing.assert_allclose(ocp.scaling.x[OM], OMEGA_MAX, rtol=0, atol=0)
     np.testing.assert_allclose(ocp.scaling.u, TAU_MAX, rtol=0, atol=0)
+
+
+# ----------------------------------------------------------------------------- the tube's rows (minmpc.safety)
+
+
+def test_tube_rows_qp_matches_ipopt_on_the_same_qp():
+    """The QP with the tube's rows (OcpSettings.safety mode "tube", RtiOcp.set_tube_rows) against IPOPT on
+    the same QP, built here from the OCP's ingredients: the dynamics' linearization at the prepared iterate
+    (rti_prep), the cost's Hessian and gradient, the boxes with x̃0 fixed, and the rows as general
+    constraints with the bounds the feedback phase used.  A strong pilot tilt (0.35 rad, λ = 0.9) pulls the
+    plan 0.03 m sideways from a reference held at the start, against rows of r_c = 0.01 m, so they bind."""
+    from minmpc.safety import SafetySettings, TubeRows
+
+    c = make_controller(safety=SafetySettings(mode="tube"))
+    ocp = c.ocp
+    assert ocp.tube_rows_enabled
+    xi = hover_state(P, pos_m=np.zeros(3))
+    eta = np.zeros((N + 1, 3))
+    nu = np.array([0.35, 0.0, *([OMEGA_HOV] * 4)])
+    c.initialize(xi)
+    c.prepare()
+    w_lin = ocp._w.copy()
+    frame = np.zeros((N + 1, 3, 3))
+    frame[1:] = np.eye(3)[[1, 0, 2]] * np.array([1.0, 1.0, -1.0])[:, None]  # n = +y, e1 = +x, e2 = -z (right-handed)
+    rows = TubeRows(frame=frame, ref_pos_m=eta, stages=np.arange(1, N + 1), radius_m=0.01, radial_fraction=0.8)
+    ocp.set_tube_rows(rows)
+    r = c.feedback(xi, 0.9, eta, nu)
+    assert r.status is SolveStatus.OK and r.qp_path.value == "ipm"
+    assert r.tube_rows == N and r.tube_active > 0
+    w = ocp._w.copy()
+    # the reference QP
+    yref, yN = c.references(eta, nu)
+    ws, wt = c.weights(0.9)
+    H, g = ocp._hessian_gradient(yref, yN, ws, wt)
+    A, lba = ocp._prep_fn(w_lin)
+    lbw, ubw = ocp._lbw.copy(), ocp._ubw.copy()
+    x0 = xi / ocp.scaling.x
+    lbw[ocp._ix[0]] = ubw[ocp._ix[0]] = x0
+    G = np.zeros((N * 3, ocp._nw))
+    for k, i in enumerate(range(1, N + 1)):
+        G[3 * k:3 * k + 3, ocp._ix[i][0:3]] = ocp._Cg[i, :, 0:3]
+    lg, ug = ocp._lg[1:].ravel(), ocp._ug[1:].ravel()
+    x = ca.SX.sym("x", ocp._nw)  # sparse matrices throughout: IPOPT then takes well under a second
+    nlp = {"x": x, "f": 0.5 * ca.dot(x, ca.mtimes(ca.DM(H), x)) + ca.dot(ca.DM(g), x),
+           "g": ca.vertcat(ca.mtimes(ca.DM(A), x), ca.mtimes(ca.sparsify(ca.DM(G)), x))}
+    lbg = np.r_[np.asarray(ca.DM(lba)).ravel(), lg]
+    ubg = np.r_[np.asarray(ca.DM(lba)).ravel(), ug]
+    solver = ca.nlpsol("qp_ref", "ipopt", nlp, {"ipopt.print_level": 0, "print_time": False, "ipopt.tol": 1e-12,
+                                                  "ipopt.hessian_constant": "yes", "ipopt.jac_c_constant": "yes",
+                                                  "ipopt.jac_d_constant": "yes"})
+    ref = np.asarray(solver(x0=w_lin, lbx=lbw, ubx=ubw, lbg=lbg, ubg=ubg)["x"]).ravel()
+    assert solver.stats()["success"]
+    diff = float(np.abs(w - ref).max())
+    print(f"tube-row QP vs IPOPT: max |dw| = {diff:.2e} (scaled); rows met {r.tube_active}")
+    # both stop at KKT residuals of ~1e-8 (ours) and 1e-12 (IPOPT's) in scaled units; the solution of a
+    # well-conditioned convex QP moves by about the residual times the inverse Hessian's norm: 1e-5 leaves
+    # room for the latter while a row dropped or misplaced moves the plan by its 0.02 m (0.02 scaled)
+    assert diff < 1e-5
+    # the rows hold in the plan (to the interior point's tolerance), and the binding one is met
+    dev = rows.deviation_m(ocp.predicted_states()[:, 0:3])
+    assert np.all(np.abs(dev) <= rows.half_width_m + 1e-7)
+    assert float(dev[:, 0].max()) == pytest.approx(0.8 * 0.01, abs=1e-7)
+
+
+def test_a_step_without_rows_in_tube_mode_is_the_paper_step_bit_for_bit():
+    """Rows cleared (set_tube_rows(None)) or never set: the step is the blend-only OCP's, bit for bit."""
+    from minmpc.safety import SafetySettings
+
+    paper = make_controller()
+    tube = make_controller(safety=SafetySettings(mode="tube"))
+    xi = displaced_state()
+    out = []
+    for c, clear in ((paper, False), (tube, True)):
+        c.initialize(xi)
+        res = []
+        for k in range(5):
+            c.prepare()
+            if clear:
+                c.ocp.set_tube_rows(None)
+            res.append(c.feedback(xi, 0.7, helix_arc(), pilot_nu()))
+            c.shift()
+        out.append(res)
+    for a, b in zip(*out):
+        np.testing.assert_array_equal(a.tau_nm, b.tau_nm)
+        np.testing.assert_array_equal(a.x_pred, b.x_pred)
+        assert b.tube_rows == 0 and b.tube_slack_m == 0.0

@@ -257,7 +257,7 @@ def test_flatten():
     assert flat["mi_omega_khz_3"] == example_step(7)["mi"]["omega_khz"][3]
     assert flat["solver_qp_status"] == "ok"
     assert "pos_m" not in flat and "pilot" not in flat
-    assert len(flat) == 2 + 1 + 3 * 5 + 4 * 2 + 1 + 6 * 2 + 5 + 7 + 2  # schema_version..collided
+    assert len(flat) == 2 + 1 + 3 * 5 + 4 * 2 + 1 + 6 * 2 + 5 + 7 + 2 + 4  # schema_version..collided, safety
     assert flat["blend_lambda_held"] is False  # (step 7: only the example's step 0 is held)
     with pytest.raises(ValueError, match="twice"):
         flatten({"a_b": 1, "a": {"b": 2}})

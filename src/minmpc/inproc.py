@@ -126,7 +126,8 @@ class ClosedLoop:
         base = mi_settings or MiSettings()
         deadline = options.deadline_s or scenario.controller_deadline_s or base.ocp.dt_s
         self.mi_settings = dataclasses.replace(base, ocp=dataclasses.replace(
-            base.ocp, deadline_s=deadline, inject_delay_s=options.inject_solver_delay_s))
+            base.ocp, deadline_s=deadline, inject_delay_s=options.inject_solver_delay_s,
+            safety=scenario.safety or base.ocp.safety))  # a scenario's [safety] section, else the caller's
         self.blender_settings = BlenderSettings(**scenario.blender_overrides())
         self.blender_settings.validate_horizon(self.mi_settings.ocp.horizon_steps)
         self.controller = MixedInitiativeController(self.model, self.mi_settings).build()

@@ -43,6 +43,7 @@ import numpy as np
 from .jitcache import compiled
 from .riccati import IpmSettings, IpmStatus, RiccatiSolver, RiccatiStatus
 from .model import NU, NX, QuadrotorModel, Scaling, StateIndex
+from .safety import TUBE_ROWS_PER_STAGE, SafetySettings, TubeRows
 
 log = logging.getLogger(__name__)
 
@@ -65,6 +66,12 @@ class QpPath(enum.Enum):
     HPIPM = "hpipm"       # HPIPM through CasADi: the reference, or the fast path off, or a failed IPM
 
 
+TUBE_FREE_STAGES = 50
+
+TUBE_ACTIVE_TOL_M = 1e-6
+"""A tube row counts as met (``RtiResult.tube_active``) when the plan is this close to its bound, m: the
+interior point's 1e-8 (scaled; positions scale 1:1) with room, far below r = 0.175 m."""
+
 ACTIVE_BOUND_TOL = 1e-6
 """A solution entry this close to its bound (scaled units) counts as active in ``RtiResult.active_bounds``:
 above every solver's tolerance (the interior point's 1e-8, HPIPM's 1e-6 residuals), far below the bounds'
@@ -72,6 +79,29 @@ O(1) ranges."""
 
 QP_SOLVERS = ("ipm", "hpipm")
 """``OcpSettings.qp_solver``: who solves the QPs with an active bound (the fast path hands them over)."""
+
+
+TUBE_USABLE_FEASIBILITY = 1e-8
+TUBE_USABLE_STATIONARITY = 1e-2
+TUBE_USABLE_COMPLEMENTARITY = 1e-4
+
+
+def _tube_iterate_usable(ipm) -> bool:
+    """An interior point with the tube's rows that stopped short of its tolerance (a
+    :class:`minmpc.riccati.BoundedQpResult`) left an iterate worth flying: the dynamics, the
+    boxes and the rows met to ``TUBE_USABLE_FEASIBILITY`` (scaled), stationarity within
+    ``TUBE_USABLE_STATIONARITY`` and complementarity within ``TUBE_USABLE_COMPLEMENTARITY``.
+
+    Why: near the solution of a step with a binding row, the row's λ/s d dᵀ (λ/s ~ 1e10 and more)
+    dominates its stage's Hessian and the Riccati recursion's Cholesky factorization breaks down
+    (NOT_CONVEX) one or two iterations before the 1e-8 tolerance: bounds-stick-steps with the
+    paper-literal rotors, 29 of 1333 steps with residuals 1e-8-1e-5 in stationarity and 1e-12 in
+    complementarity, primal feasible to 1e-15.  HPIPM, the fallback otherwise, knows no rows:
+    a plan that ignores the tube is worse than a feasible plan a little short of optimal.
+    """
+    return (ipm.equality <= TUBE_USABLE_FEASIBILITY and ipm.inequality <= TUBE_USABLE_FEASIBILITY
+            and ipm.stationarity <= TUBE_USABLE_STATIONARITY
+            and ipm.complementarity <= TUBE_USABLE_COMPLEMENTARITY)
 
 
 class SettingsLocked(RuntimeError):
@@ -104,7 +134,12 @@ class OcpSettings:
     ``max_consecutive_failures`` solver failures (QP failed, NaN; an overrun is
     no failure of the solution) in a row re-initialize the guess;
     ``inject_delay_s`` (fault injection, tests and demonstrations only; default
-    0) makes every feedback phase this much slower, as a slow machine would.
+    0) makes every feedback phase this much slower, as a slow machine would;
+    ``safety`` the safety layer (:class:`minmpc.safety.SafetySettings`; default
+    ``blend-only``, the paper): with ``mode = "tube"`` the OCP is built with one
+    general row per stage for the tube's half-spaces (:meth:`RtiOcp.set_tube_rows`),
+    which go through the compiled interior point, so it needs ``qp_fast_path``
+    and ``qp_solver = "ipm"``.
     """
 
     horizon_steps: int = 50
@@ -119,6 +154,7 @@ class OcpSettings:
     deadline_s: float = 0.015
     max_consecutive_failures: int = 3
     inject_delay_s: float = 0.0
+    safety: SafetySettings = SafetySettings()
 
     def __post_init__(self) -> None:
         if isinstance(self.horizon_steps, bool) or not (isinstance(self.horizon_steps, int) and self.horizon_steps >= 1):
@@ -144,6 +180,11 @@ class OcpSettings:
         if not (isinstance(self.inject_delay_s, (int, float)) and math.isfinite(self.inject_delay_s)
                 and 0.0 <= self.inject_delay_s <= 1.0):
             raise ValueError(f"OcpSettings.inject_delay_s must be in [0, 1] s, got {self.inject_delay_s!r}")
+        if not isinstance(self.safety, SafetySettings):
+            raise ValueError(f"OcpSettings.safety must be a SafetySettings, got {self.safety!r}")
+        if self.safety.mode.tube_rows and not (self.qp_fast_path and self.qp_solver == "ipm"):
+            raise ValueError(f"OcpSettings.safety: mode {self.safety.mode.value!r} needs qp_fast_path=True and "
+                             f"qp_solver='ipm' (the tube's rows go through the compiled interior point)")
 
 
 @dataclass(frozen=True)
@@ -192,6 +233,9 @@ class RtiResult:
     qp_s: float = 0.0  # of feedback_s: inside the QP solver calls (Riccati C code, and HPIPM if it ran)
     factor_s: float = 0.0  # of prep_s: the Riccati factorization done in the preparation phase
     active_bounds: int = 0  # bounds the QP solution meets (within ACTIVE_BOUND_TOL, scaled); 0 on the fast path
+    tube_rows: int = 0  # tube half-spaces posed this step (OcpSettings.safety, RtiOcp.set_tube_rows)
+    tube_active: int = 0  # of those, met by the solution (within TUBE_ACTIVE_TOL_M)
+    tube_slack_m: float = 0.0  # the most the solution's plan exceeds r_c on a row stage (the softening used), m
 
     @property
     def total_s(self) -> float:
@@ -210,6 +254,11 @@ class FailureCounters:
     ipm_solves: int = 0  # ... by the compiled interior point (QpPath.IPM)
     ipm_failures: int = 0  # interior-point solves that did not converge: HPIPM took the step
     late_stage_max: int = 0  # the latest stage of a late solution applied on an overrun (1 = one period late)
+    tube_steps: int = 0  # steps with a tube half-space posed
+    tube_active_steps: int = 0  # ... with one met by the solution (the constraint shaped the plan)
+    tube_relaxed_steps: int = 0  # ... whose rows were relaxed to the free response to stay feasible
+    tube_dropped: int = 0  # ... the interior point failed and HPIPM solved without the rows
+    tube_inexact: int = 0  # ... the interior point stopped short of its tolerance at a usable iterate (kept)
 
     @property
     def solver_failures(self) -> int:
@@ -277,6 +326,18 @@ class RtiOcp:
         self._F_lin = lin
         self._lin_sx = lin_sx  # (a RiccatiSolver with general rows is built from it: tests/test_boxqp.py)
         self._fast = RiccatiSolver(lin_sx, N, nx, nu) if s.qp_fast_path else None
+        # the tube's half-spaces: one general row per stage, in a solver of their own (the box-only one keeps
+        # the active-set method and its prepared factors for the steps without a row posed)
+        ng = TUBE_ROWS_PER_STAGE
+        self._rows_solver = (RiccatiSolver(lin_sx, N, nx, nu, general_rows=ng) if s.safety.mode.tube_rows
+                             else None)
+        self._tube: TubeRows | None = None
+        self._Cg = np.zeros((N + 1, ng, nx))
+        self._Dg = np.zeros((N + 1, ng, nu))
+        self._lg = np.full((N + 1, ng), -np.inf)
+        self._ug = np.full((N + 1, ng), np.inf)
+        self._tube_lb_m = np.zeros((N + 1, ng))  # the rows' bounds as deviations lb <= e_ij'(p_i - pr_i) <= ub, m
+        self._tube_ub_m = np.zeros((N + 1, ng))
         lin_map = lin.map(N, "serial")
 
         # A sparsity: dense A_i, B_i blocks and −I on x_{i+1}
@@ -356,6 +417,7 @@ class RtiOcp:
         # the bounds' multipliers of the last solution (lower at [0, nw), upper at [nw, 2 nw)), shifted with
         # the iterate: the interior point's warm start
         self._lam = np.zeros(2 * self._nw)
+        self._lam_rows_in = np.zeros(2 * self._nw + 2 * (N + 1) * ng)  # the rows solver's warm start (rows cold)
         self._hess: tuple[np.ndarray, ...] | None = None  # Q, S, R, QN of the current factorization
         self._fact_w: tuple[np.ndarray, np.ndarray] | None = None  # weights of the current factorization
         self.late_factorizations = 0  # feedback phases that had to factorize (weights unknown at preparation)
@@ -454,6 +516,7 @@ class RtiOcp:
         if not self._have_guess:
             raise RuntimeError("initialize() the OCP before the first prepare()")
         t0 = time.perf_counter()
+        self._tube = None  # a step's tube rows are set for it after this linearization (set_tube_rows)
         if self._fast is not None:
             self._fast.linearize(self._w)
             self._A = None  # CasADi's QP data are built only when the fast path hands over to HPIPM
@@ -461,6 +524,92 @@ class RtiOcp:
             self._A, self._lba = self._prep_fn(self._w)
         self._prepared = True
         return time.perf_counter() - t0
+
+    @property
+    def tube_rows_enabled(self) -> bool:
+        """Built with the tube's rows (``OcpSettings.safety.mode = "tube"``)."""
+        return self._rows_solver is not None
+
+    def set_tube_rows(self, rows: TubeRows | None) -> float:
+        """Preparation: the tube half-spaces of this step (:func:`minmpc.safety.tube_halfspaces`), or None.
+
+        Rows n_i'(p_i − pʳ_i) ≤ r_c on ``rows.stages``; they hold for the next :meth:`feedback` only
+        (every :meth:`prepare` clears them).  A step with rows linearizes the rows solver at the same
+        iterate (preparation time, returned in seconds).  In the feedback phase each row's bound is
+        relaxed to the linearized free response's deviation where that exceeds r_c (the previous plan's
+        inputs from the measured state: a point the QP's dynamics and rows admit, so the QP stays
+        feasible); the relaxation is the step's ``tube_slack_m``.
+        """
+        if self._rows_solver is None:
+            raise RuntimeError("set_tube_rows(): this OCP was built without tube rows (OcpSettings.safety.mode)")
+        if not self._prepared:
+            raise RuntimeError("set_tube_rows() before prepare()")
+        t0 = time.perf_counter()
+        if rows is not None and rows.normal.shape != (self.horizon_steps + 1, 3):
+            raise ValueError(f"set_tube_rows: rows for N = {rows.normal.shape[0] - 1}, this OCP has "
+                             f"N = {self.horizon_steps}")
+        self._tube = rows if rows is not None and rows.active else None
+        if self._tube is not None:
+            self._rows_solver.linearize(self._w)
+            st = self._tube.stages
+            self._Cg[:] = 0.0
+            self._Cg[st, :, 0:3] = self._tube.frame[st] * self.scaling.x[StateIndex.POS]
+            self._lg[:] = -np.inf
+            self._ug[:] = np.inf
+        return time.perf_counter() - t0
+
+    def _tube_bounds(self, x0: np.ndarray) -> bool:
+        """The rows' bounds for the measured scaled state ``x0`` into ``_ug`` / ``_tube_ub_m``; True if relaxed.
+
+        The linearized free response — x_{i+1} = A_i x_i + B_i û_i + c_i from x0 with the previous plan's
+        inputs û — satisfies the QP's dynamics; a row whose r_c that point exceeds is relaxed to it, so the
+        QP has a feasible point (its boxes permitting, as without the rows)."""
+        tube, rs = self._tube, self._rows_solver
+        st = tube.stages
+        last = int(st[-1])
+        xs_pos = self.scaling.x[StateIndex.POS]
+        p_free = np.zeros((self.horizon_steps + 1, 3))
+        x = x0
+        U = self._w[self._iu[:last]]
+        for i in range(last):
+            x = rs.A[i] @ x + rs.B[i] @ U[i] + rs.c[i]
+            p_free[i + 1] = x[StateIndex.POS] * xs_pos
+        d_free = tube.deviation_m(p_free)  # (M, 3)
+        m = TUBE_FREE_STAGES
+        late = st > m
+        if np.any(late):
+            d_plan = tube.deviation_m(self._w[self._ix][:, StateIndex.POS] * xs_pos)
+            d_free[late] = np.where(np.abs(d_plan[late]) < np.abs(d_free[late]), d_plan[late], d_free[late])
+        hw = tube.half_width_m
+        excess = np.maximum(d_free - hw, 0.0)
+        excess_lo = np.maximum(-d_free - hw, 0.0)
+        if st.size >= 2 and st[-1] == self.horizon_steps and st[-2] == self.horizon_steps - 1:
+            # the last stage is the shifted plan's extrapolation (its last input held one more step), the
+            # only one no previous solution chose: no more relaxation there than on the stage before, or the
+            # excess would grow at the tail from step to step
+            excess[-1] = np.minimum(excess[-1], excess[-2])
+            excess_lo[-1] = np.minimum(excess_lo[-1], excess_lo[-2])
+        lo = -hw - excess_lo
+        hi = hw + excess
+        self._tube_lb_m[:] = -np.inf
+        self._tube_ub_m[:] = np.inf
+        self._tube_lb_m[st] = lo
+        self._tube_ub_m[st] = hi
+        ref_c = np.einsum("ijk,ik->ij", tube.frame[st], tube.ref_pos_m[st])  # e_ij'pr_i
+        self._lg[st] = lo + ref_c
+        self._ug[st] = hi + ref_c
+        return bool(np.any(excess > 0.0) or np.any(excess_lo > 0.0))
+
+    def _tube_violated(self, dev: np.ndarray) -> bool:
+        """A row broken by the plan deviations ``dev`` (M, 3) m (beyond TUBE_ACTIVE_TOL_M)."""
+        st = self._tube.stages
+        return bool(np.any(dev > self._tube_ub_m[st] + TUBE_ACTIVE_TOL_M)
+                    or np.any(dev < self._tube_lb_m[st] - TUBE_ACTIVE_TOL_M))
+
+    def _tube_plan_deviation(self, w: np.ndarray) -> np.ndarray:
+        """e_ij'(p_i − pʳ_i) of iterate ``w`` on the row stages, (M, 3) m."""
+        pos = w[self._ix][:, StateIndex.POS] * self.scaling.x[StateIndex.POS]
+        return self._tube.deviation_m(pos)
 
     def feedback(self, xi: np.ndarray, yref: np.ndarray, yref_terminal: np.ndarray,
                  weights: np.ndarray, weights_terminal: np.ndarray, prep_s: float = 0.0,
@@ -501,6 +650,8 @@ class RtiOcp:
         path = QpPath.HPIPM
         fast = None
         qp_s = 0.0
+        tube = self._tube
+        tube_relaxed = False
         if self._fast is not None:
             W = np.asarray(weights, float)
             WN = np.asarray(weights_terminal, float)
@@ -515,6 +666,10 @@ class RtiOcp:
                 fast = RiccatiStatus.BOUND_VIOLATED
             elif fast is None:
                 fast = self._fast.solve_factored(q, r, qN, x0, lbw, ubw, self._w_fast)
+            if tube is not None:
+                tube_relaxed = self._tube_bounds(x0)
+                if fast is RiccatiStatus.SOLVED and self._tube_violated(self._tube_plan_deviation(self._w_fast)):
+                    fast = RiccatiStatus.BOUND_VIOLATED  # a row the unconstrained plan breaks: the rows solver
             qp_s = time.perf_counter() - t_qp
             if fast is not RiccatiStatus.SOLVED:
                 self.counters.fast_path_fallbacks += 1
@@ -524,7 +679,10 @@ class RtiOcp:
                 qp_s += time.perf_counter() - t_qp
                 qp_iter = ipm.iterations
                 code = ipm.status.value
-                if ipm.status is IpmStatus.SOLVED:
+                inexact = tube is not None and ipm.status is not IpmStatus.SOLVED and _tube_iterate_usable(ipm)
+                if inexact:
+                    self.counters.tube_inexact += 1
+                if ipm.status is IpmStatus.SOLVED or inexact:
                     if ipm.method == "active-set":
                         path = QpPath.ACTIVE_SET
                         self.counters.active_set_solves += 1
@@ -544,7 +702,7 @@ class RtiOcp:
             lam_new = None  # no bound active: zero multipliers
         elif path is QpPath.IPM or path is QpPath.ACTIVE_SET:
             w_new = self._w_ipm.copy()
-            lam_new = self._fast.lam
+            lam_new = (self._fast if tube is None else self._rows_solver).lam[: 2 * self._nw]
         else:
             lam_new = None  # (HPIPM's multipliers are not kept: the next bounded step starts the IPM cold)
             t_qp = time.perf_counter()
@@ -559,6 +717,19 @@ class RtiOcp:
         if path is not QpPath.RICCATI and status is SolveStatus.OK:
             v = w_new[NX:]
             n_active = int(np.count_nonzero((v - lbw[NX:] <= ACTIVE_BOUND_TOL) | (ubw[NX:] - v <= ACTIVE_BOUND_TOL)))
+        tube_active, tube_slack = 0, 0.0
+        if tube is not None and status is SolveStatus.OK:
+            c = self.counters
+            c.tube_steps += 1
+            c.tube_relaxed_steps += tube_relaxed
+            if path is QpPath.HPIPM:
+                c.tube_dropped += 1  # (the interior point failed: HPIPM's solution knows no rows)
+            dev = self._tube_plan_deviation(w_new)
+            st = tube.stages
+            tube_active = int(np.count_nonzero((dev >= self._tube_ub_m[st] - TUBE_ACTIVE_TOL_M)
+                                               | (dev <= self._tube_lb_m[st] + TUBE_ACTIVE_TOL_M)))
+            c.tube_active_steps += tube_active > 0
+            tube_slack = max(0.0, float((np.abs(dev) - tube.half_width_m).max()))
         if status is SolveStatus.OK and prep_s + fb_s > self.deadline_s:
             status = SolveStatus.OVERRUN
         if status is SolveStatus.OK or status is SolveStatus.OVERRUN:
@@ -610,7 +781,9 @@ class RtiOcp:
         fb_s = time.perf_counter() - t0  # (the deadline above was judged at the QP's end)
         return RtiResult(tau_nm=tau, status=status, qp_iter=qp_iter, prep_s=prep_s, feedback_s=fb_s,
                          x_pred=x_pred, u_pred=u_pred, qp_status_code=code, qp_path=path, qp_s=qp_s,
-                         factor_s=factor_s, active_bounds=n_active)
+                         factor_s=factor_s, active_bounds=n_active,
+                         tube_rows=0 if tube is None else int(tube.stages.size), tube_active=tube_active,
+                         tube_slack_m=tube_slack)
 
     def _solve_ipm(self, q: np.ndarray, r: np.ndarray, qN: np.ndarray, x0: np.ndarray, lbw: np.ndarray,
                    ubw: np.ndarray, held: bool):
@@ -623,6 +796,15 @@ class RtiOcp:
         the shifted multipliers (``settings.ipm.warm_dual``).
         """
         self._w_ipm[:] = self._w
+        if self._tube is not None:
+            # the tube's rows: the interior point of the rows solver (its active-set method takes boxes only);
+            # the boxes' multipliers warm-start it, the rows' start cold (they change from step to step)
+            lam = self._lam_rows_in
+            lam[: 2 * self._nw] = self._lam
+            lam[2 * self._nw:] = 0.0
+            return self._rows_solver.solve_bounded(*self._hess, q, r, qN, x0, lbw, ubw, self._w_ipm,
+                                                   self.settings.ipm, lam_in=lam,
+                                                   rows=(self._Cg, self._Dg, self._lg, self._ug))
         return self._fast.solve_bounded(*self._hess, q, r, qN, x0, lbw, ubw, self._w_ipm,
                                         self.settings.ipm, lam_in=self._lam,
                                         w_free=None if held else self._w_fast, prepared=held)

@@ -41,6 +41,11 @@ report identical figures.  Definitions:
   ``torque_at_bound_fraction`` with any |τ| at τ̄, ``torque_abs_max_fraction``
   max |τ| / τ̄.  "At a bound" is within ``tolerance_fraction``
   (:data:`BOUND_TOLERANCE_FRACTION`) of the bound's range, or beyond it;
+* ``safety``: the safety layer beyond the paper (:mod:`minmpc.safety`): its
+  ``mode`` (of the latest step), ``tube_steps`` the steps with a tube
+  half-space posed, ``tube_active_steps`` those whose solution meets one (the
+  constraint shaped the plan), ``max_slack_m`` the most a plan exceeded the
+  rows' radius r_c on a row stage (the softening used; 0 if never);
 * ``pilot_metrics``: the pilot's own figures in this run: RMS deviation from
   the reference, RMS of its attitude inputs and of their rate of change.
 * ``skill`` (pilot-skill metrics, the paper's future work; one flight of one
@@ -113,6 +118,10 @@ class StepRecord:
     clearance_m: float
     collided: bool
     lam_held: bool = False    # λ was the initial hold (λ_initial, no residual read), not the blender's
+    safety_mode: str = "blend-only"  # minmpc.safety.SafetyMode of the controller
+    tube_rows: int = 0        # tube half-spaces posed this step (RtiResult.tube_rows)
+    tube_active: int = 0      # of those, met by the plan
+    tube_slack_m: float = 0.0  # the most the plan exceeds r_c on a row stage (the softening used), m
 
 
 TIMING_SIGNIFICANT_DIGITS = 3
@@ -264,6 +273,10 @@ class SummaryAccumulator:
         self._rti = TimingStats()
         self._prep = TimingStats()
         self._fb = TimingStats()
+        self._safety_mode = "blend-only"
+        self._tube_steps = 0
+        self._tube_active_steps = 0
+        self._tube_slack_max = 0.0
 
     def add(self, r: StepRecord) -> None:
         for name in ("prep_s", "feedback_s"):  # checked first: a rejected step leaves no partial sums
@@ -332,6 +345,10 @@ class SummaryAccumulator:
         self._rti.add(r.prep_s + r.feedback_s)
         self._prep.add(r.prep_s)
         self._fb.add(r.feedback_s)
+        self._safety_mode = r.safety_mode
+        self._tube_steps += r.tube_rows > 0
+        self._tube_active_steps += r.tube_active > 0
+        self._tube_slack_max = max(self._tube_slack_max, float(r.tube_slack_m))
         self.steps += 1
 
     def result(self, *, pilot: str, scenario: str, mode: str, blend: bool, wall_s: float) -> dict:
@@ -409,6 +426,8 @@ class SummaryAccumulator:
             },
             "follow": follow,
             "bounds": bounds,
+            "safety": {"mode": self._safety_mode, "tube_steps": self._tube_steps,
+                       "tube_active_steps": self._tube_active_steps, "max_slack_m": self._tube_slack_max},
             "skill": skill,
         }
 
@@ -450,4 +469,6 @@ def step_message(k: int, r: StepRecord) -> dict:
                    "qp_iter": int(r.qp_iter), "failures": int(r.failures), "overruns": int(r.overruns)},
         "clearance_m": float(min(r.clearance_m, NO_OBSTACLES_CLEARANCE_M)),
         "collided": bool(r.collided),
+        "safety": {"mode": r.safety_mode, "tube_rows": int(r.tube_rows), "tube_active": int(r.tube_active),
+                   "slack_m": float(r.tube_slack_m)},
     }

@@ -1,0 +1,190 @@
+"""The safety layer beyond the paper's blending: its one setting and the tube's linearized rows.
+
+The paper keeps the vehicle in the working-condition ball B = {p : ‖p − pʳ‖ ≤ r}
+only through the PH blender (eqs 5-8): the pilot's weight λ shrinks as the
+previous plan nears the boundary, but never to 0 (Table II: λ = 0.149 at the
+edge), and nothing in Problem 1 forbids leaving B.  :class:`SafetySettings`
+selects what is added (``mode``, :class:`SafetyMode`):
+
+* ``blend-only`` — the paper: the blending alone (the reproduction uses it;
+  nothing below runs, the controller is bit for bit the paper-faithful one);
+* ``tube`` — the ball as a constraint of the NMPC, linearized in the
+  preparation phase as one half-space per stage (:func:`tube_halfspaces`),
+  plus the λ taper of :func:`minmpc.service.blender.edge_taper`;
+* ``taper`` — the λ taper alone (no constraint).
+
+The linearization: with p̂_i the previous plan's position at stage i
+(shifted, the same prediction eq 5 reads) and pʳ_i the reference, the row is
+the first-order expansion of ‖p_i − pʳ_i‖ at p̂_i,
+
+    n_i'(p_i − pʳ_i) ≤ r_c,   n_i = (p̂_i − pʳ_i) / ‖p̂_i − pʳ_i‖,   r_c = ``tube_radius_fraction`` · r,
+
+exact along n_i and weaker than the ball sideways (the norm is convex, so its
+linearization underestimates it: the half-space contains the ball).  The
+rows are posed only on steps where some stage's predicted deviation exceeds
+``activation_fraction`` · r (steps far from the boundary stay on the Riccati
+fast path), and then on every stage 1..N (stage 0 is the measured state).
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["SAFETY_MODES", "TUBE_ROWS_PER_STAGE", "SafetyMode", "SafetySettings", "TubeRows", "tube_halfspaces"]
+
+_NO_DIRECTION_M = 1e-9
+"""A predicted deviation this small has no direction to linearize along: that stage gets no row, m."""
+
+
+class SafetyMode(enum.Enum):
+    """What keeps the vehicle in B besides the blending (module docstring)."""
+
+    BLEND_ONLY = "blend-only"
+    TUBE = "tube"
+    TAPER = "taper"
+
+    @property
+    def tube_rows(self) -> bool:
+        """The NMPC carries the tube's half-space rows."""
+        return self is SafetyMode.TUBE
+
+    @property
+    def taper(self) -> bool:
+        """λ is tapered to 0 as d_max reaches r (:func:`minmpc.service.blender.edge_taper`)."""
+        return self in (SafetyMode.TUBE, SafetyMode.TAPER)
+
+
+SAFETY_MODES: tuple[str, ...] = tuple(m.value for m in SafetyMode)
+
+
+@dataclass(frozen=True)
+class SafetySettings:
+    """The safety layer's one setting (``[safety]`` in a scenario; ``OcpSettings.safety``).
+
+    ``mode`` a :class:`SafetyMode` or its name (``"blend-only"`` default,
+    ``"tube"``, ``"taper"``); ``tube_radius_fraction`` r_c / r in (0, 1], the
+    radius the rows ask for, inside r to leave room for the linearization and
+    the model mismatch (default 0.9); ``activation_fraction`` in [0, 1): a stage
+    gets a row when its predicted deviation exceeds this fraction of r
+    (default 0.6); ``taper_start_fraction`` in [0, 1): the λ taper starts at
+    d_max = this fraction of r and reaches 0 at r (default 0.6).
+    """
+
+    mode: SafetyMode | str = SafetyMode.BLEND_ONLY
+    tube_radius_fraction: float = 0.9
+    activation_fraction: float = 0.6
+    taper_start_fraction: float = 0.6
+    radial_fraction: float = 0.8
+
+    def __post_init__(self) -> None:
+        mode = self.mode
+        if isinstance(mode, str) and mode in SAFETY_MODES:
+            object.__setattr__(self, "mode", SafetyMode(mode))
+        elif not isinstance(mode, SafetyMode):
+            raise ValueError(f"SafetySettings.mode must be one of {', '.join(SAFETY_MODES)}, got {mode!r}")
+
+        def fraction(name: str, lo_closed: bool, hi: float, hi_closed: bool) -> None:
+            v = getattr(self, name)
+            ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+            ok = ok and (v >= 0.0 if lo_closed else v > 0.0) and (v <= hi if hi_closed else v < hi)
+            if not ok:
+                rng = f"{'[' if lo_closed else '('}0, {hi:g}{']' if hi_closed else ')'}"
+                raise ValueError(f"SafetySettings.{name} must lie in {rng}, got {v!r}")
+
+        fraction("tube_radius_fraction", False, 1.0, True)
+        fraction("activation_fraction", True, 1.0, False)
+        fraction("taper_start_fraction", True, 1.0, False)
+        fraction("radial_fraction", False, 1.0, False)
+        if self.activation_fraction >= self.tube_radius_fraction:
+            raise ValueError(f"SafetySettings.activation_fraction ({self.activation_fraction!r}) must be below "
+                             f"tube_radius_fraction ({self.tube_radius_fraction!r}): a row must be posed before "
+                             f"the prediction reaches the radius it asks for")
+
+
+TUBE_ROWS_PER_STAGE = 3
+"""Rows per stage: |e_j'(p_i − pʳ_i)| ≤ r_c along the stage's frame (n_i, e1_i, e2_i)."""
+
+
+@dataclass(frozen=True)
+class TubeRows:
+    """The tube's rows for one step: |e_ij'(p_i − pʳ_i)| ≤ ``radius_m`` for j = 0, 1, 2 on ``stages``.
+
+    ``frame`` (N+1, 3, 3): row j of ``frame[i]`` is e_ij in {I}, e_i0 = n_i the linearization's
+    direction, e_i1 and e_i2 completing a right-handed orthonormal frame (zero where no row is
+    posed); ``ref_pos_m`` (N+1, 3) pʳ_i; ``stages`` (M,) the stages with rows (ascending, ≥ 1);
+    ``radius_m`` r_c.  Row 0's upper side is the ball's linearization; rows 1 and 2 bound the
+    plan's sideways motion, where the half-space alone would let it go anywhere (a box of half-width
+    r_c in the frame: it contains the ball, its corners √3 r_c out).
+    """
+
+    frame: np.ndarray
+    ref_pos_m: np.ndarray
+    stages: np.ndarray
+    radius_m: float
+    radial_fraction: float = 1.0
+
+    @property
+    def half_width_m(self) -> np.ndarray:
+        """(a, ℓ, ℓ) m: |n'd| ≤ a = ``radial_fraction`` · r_c, |e_j'd| ≤ ℓ = r_c √((1 − radial_fraction²) / 2),
+        so that every corner (±a, ±ℓ, ±ℓ) lies on the sphere of radius r_c."""
+        a = self.radial_fraction * self.radius_m
+        lat = self.radius_m * math.sqrt(max(1.0 - self.radial_fraction ** 2, 0.0) / 2.0)
+        return np.array([a, lat, lat])
+
+    @property
+    def active(self) -> bool:
+        return self.stages.size > 0
+
+    @property
+    def normal(self) -> np.ndarray:
+        """n_i (N+1, 3), the linearization's directions."""
+        return self.frame[:, 0, :]
+
+    def deviation_m(self, pos_m: np.ndarray) -> np.ndarray:
+        """e_ij'(p_i − pʳ_i) of positions ``pos_m`` (N+1, 3) on the rows' stages, (M, 3) m."""
+        s = self.stages
+        return np.einsum("ijk,ik->ij", self.frame[s], np.asarray(pos_m, float)[s] - self.ref_pos_m[s])
+
+
+def tube_halfspaces(pred_pos_m: np.ndarray, ref_pos_m: np.ndarray, radius_m: float,
+                    settings: SafetySettings) -> TubeRows:
+    """The linearized tube rows (module docstring) from the previous plan's positions.
+
+    ``pred_pos_m`` (N+1, 3) p̂_i, the shifted previous solution (row i at t_{k+i}); ``ref_pos_m``
+    (N+1, 3) pʳ_i; ``radius_m`` r of the blender (m, > 0).  Rows on stages i ≥ 1 with
+    ‖p̂_i − pʳ_i‖ > ``settings.activation_fraction`` · r, asking for ``settings.tube_radius_fraction`` · r.
+    """
+    pred = np.asarray(pred_pos_m, float)
+    ref = np.asarray(ref_pos_m, float)
+    if pred.ndim != 2 or pred.shape[1] != 3 or pred.shape != ref.shape:
+        raise ValueError(f"tube_halfspaces: pred_pos_m and ref_pos_m must both be (N+1, 3), got {pred.shape} "
+                         f"and {ref.shape}")
+    if not (np.all(np.isfinite(pred)) and np.all(np.isfinite(ref))):
+        raise ValueError("tube_halfspaces: positions must be finite")
+    if not (math.isfinite(radius_m) and radius_m > 0):
+        raise ValueError(f"tube_halfspaces: radius_m must be > 0, got {radius_m!r}")
+    dev = pred - ref
+    dist = np.linalg.norm(dev, axis=1)
+    if np.any(dist[1:] > settings.activation_fraction * radius_m):
+        # every stage then: rows only where the previous plan came near would leave the others free to
+        # swing out in this plan (and the next step would find them out, beyond help)
+        on = dist > _NO_DIRECTION_M
+    else:
+        on = np.zeros(dist.shape, bool)
+    on[0] = False  # stage 0 is the measured state: nothing left to constrain
+    stages = np.flatnonzero(on)
+    frame = np.zeros((dev.shape[0], 3, 3))
+    n = dev[stages] / dist[stages, None]
+    # e1 ⟂ n from the axis n is least aligned with (never parallel), e2 = n × e1
+    axis = np.eye(3)[np.argmin(np.abs(n), axis=1)]
+    e1 = np.cross(n, axis)
+    e1 /= np.linalg.norm(e1, axis=1)[:, None]
+    frame[stages, 0] = n
+    frame[stages, 1] = e1
+    frame[stages, 2] = np.cross(n, e1)
+    return TubeRows(frame=frame, ref_pos_m=ref.copy(), stages=stages,
+                    radius_m=settings.tube_radius_fraction * radius_m, radial_fraction=settings.radial_fraction)
