@@ -237,6 +237,11 @@ class ControlService:
         # this step's work besides the RTI by kind, s (the recorder's summary service_overhead_split_ms)
         self._split_s = dict.fromkeys(OVERHEAD_PARTS, 0.0)
         self.stale_commands = 0
+        self.skipped_states = 0  # real time: complete states passed over for a newer one already waiting
+        self._pending_state: tuple[int, np.ndarray] | None = None  # real time: the newest state, not yet flown
+        self._skip_warned_at = -math.inf
+        self._restart_log: str | None = None  # the simulator link's restore, logged at the restart it causes
+        self._prepared_for_s = 0.0  # the sample time the controller's last preparation was for, s
         self.pilot_timeouts = 0
         self.pilot_resends = 0
         self.outcome = "interrupted"
@@ -450,6 +455,9 @@ class ControlService:
             self._split_s["mavlink"] += time.perf_counter() - t0
             self._flush_deferred()
         if self._last_state_t is None:
+            if self._restart_log is not None:
+                log.warning("%s: controller restarted from the state at t=%.3f s", self._restart_log, t_s)
+                self._restart_log = None
             k0 = int(round(t_s / dt))
             applied = self._assembler.applied_tau_nm
             self.stepper.reset(xi, k0=k0, tau_nm=applied if k0 > 0 else None)
@@ -470,6 +478,14 @@ class ControlService:
                          self.takeover.settings.slew_nm_per_step, self.takeover.settings.doubling_steps)
             c0 = time.thread_time()
             prep_s += self._timed_prepare(t_s)  # (otherwise the last step prepared this one)
+            cpu_rti += time.thread_time() - c0
+        elif t_s > self._prepared_for_s + 0.5 * dt:
+            # real time, states passed over or dropped as stale: the plan and the reference move on to this
+            # state's sample (one shift and preparation per period missed), so the step is solved and
+            # recorded against the reference of its own time, not of the sample it was prepared for
+            c0 = time.thread_time()
+            while t_s > self._prepared_for_s + 0.5 * dt:
+                prep_s += self._timed_prepare(self._prepared_for_s + dt, shift=True)
             cpu_rti += time.thread_time() - c0
         self._last_state_t = t_us
         if lockstep:
@@ -551,6 +567,7 @@ class ControlService:
         if shift:
             self.stepper.advance()
         self.stepper.prepare(t_s)
+        self._prepared_for_s = t_s
         return time.perf_counter() - t0
 
     def _warm_up(self) -> None:
@@ -603,6 +620,7 @@ class ControlService:
                 "stale_states": int(self.sim_watch.stale_states),
                 "controller_restarts": int(self.controller_restarts),
                 "stale_commands": int(self.stale_commands),
+                "skipped_states": int(self.skipped_states),
                 "pilot_timeouts": int(self.pilot_timeouts),
                 "pilot_resends": int(self.pilot_resends),
                 "takeovers": int(self.takeover.takeovers),
@@ -635,8 +653,12 @@ class ControlService:
         self._last_state_t = None  # restart the controller from this state, as on arming
         if self.armed:
             self.controller_restarts += 1
-        log.warning("simulator link restored: controller restarted from the state at t=%.3f s (%d stale states "
-                    "dropped so far)", t_us * 1e-6, self.sim_watch.stale_states)
+        restored = f"simulator link restored at t={t_us * 1e-6:.3f} s ({self.sim_watch.stale_states} stale states " \
+                   "dropped so far)"
+        if self.armed:  # logged at the restart, with the state it flies from (the newest, if more are waiting)
+            self._restart_log = restored
+        else:
+            log.warning("%s", restored)
         self.gcs.set_sim_link_ok(True)
         self.gcs.statustext(mav.MAV_SEVERITY_INFO, "minmpc: simulator link back, controller restarted")
         self._publish_health()
@@ -656,6 +678,22 @@ class ControlService:
         if was_lost:
             self._on_sim_link_restored(t_us)
         return True
+
+    def _queue_newest_state(self, got: tuple[int, np.ndarray]) -> None:
+        """Real time: keep ``got`` (t_us, ξ) as the state to fly once the link has nothing newer.  A step
+        slower than Δt (a bound, a loaded core, ``--inject-solver-delay-ms``) leaves states waiting in the
+        socket; flying them in order put the service ever further behind, on states up to ``--sim-stale-s``
+        old (measured: a 20 ms solver hit the floor 1.3 s into a flight), so the older ones are passed over,
+        counted in ``skipped_states`` and logged once a second."""
+        if self._pending_state is not None:
+            self.skipped_states += 1
+            now = time.monotonic()
+            if now - self._skip_warned_at >= 1.0:
+                self._skip_warned_at = now
+                log.warning("state t=%.3f s passed over for the newer t=%.3f s already waiting (%d so far): "
+                            "the controller is slower than the simulator", self._pending_state[0] * 1e-6,
+                            got[0] * 1e-6, self.skipped_states)
+        self._pending_state = got
 
     def _poll_recorder(self, now: float) -> None:
         """Real time, until the recorder process says it is recording: take its answer if it has come
@@ -725,8 +763,13 @@ class ControlService:
                     # lockstep: the pilot must see state 0 too, so wait for a ground station first
                     self._handle_gcs_events(self.gcs.poll(0.01))
                     continue
-                m = self.sim.recv(0.005, ("ODOMETRY", "MINMPC_ROTOR_SPEED", "MINMPC_SIM_STATUS",
-                                          "MINMPC_COLLISION"))
+                pending = self._pending_state is not None
+                m = self.sim.recv(0.0 if pending else 0.005, ("ODOMETRY", "MINMPC_ROTOR_SPEED",
+                                                              "MINMPC_SIM_STATUS", "MINMPC_COLLISION"))
+                if m is None and pending:  # nothing newer waits: fly the newest state
+                    got, self._pending_state = self._pending_state, None
+                    self._on_state(*got)
+                    continue
                 if m is None:
                     if s.exit_with_sim and time.monotonic() - last_sim_rx > s.sim_timeout_s:
                         log.error("no message from the simulator for %.0f s", s.sim_timeout_s)
@@ -745,7 +788,11 @@ class ControlService:
                     got = self._assembler.add(m)
                     if got is not None and self._fresh_sim_state(got[0]) and (self._recorder_since is None
                                                                                or got[0] > 0):
-                        self._on_state(*got)  # (t > 0: the simulator's clock runs, a flight is in progress)
+                        # (t > 0: the simulator's clock runs, a flight is in progress)
+                        if s.lockstep_pilot:
+                            self._on_state(*got)
+                        else:
+                            self._queue_newest_state(got)
                 elif mt == "MINMPC_COLLISION":
                     log.warning("simulator reports a collision at t=%.3f s (obstacle %d)", m.time_usec * 1e-6,
                                 m.obstacle_index)
