@@ -326,6 +326,11 @@ def open_recorder(settings: RecorderSettings, scenario, config_provider: Callabl
     return holder[0]
 
 
+HEALTH_IN_SUMMARY = ("late_stage_max", "skipped_states")
+"""The service's deadline counts that the step records do not carry (``overruns`` they do): the latest stage
+of a late plan flown, and the states passed over for a newer one (proto/schemas/telemetry.schema.json)."""
+
+
 class Recorder:
     """Steps in, record out: the collision check, the summary, the MCAP log, the Zenoh topics.
 
@@ -351,6 +356,7 @@ class Recorder:
         self.split = {part: TimingStats() for part in SPLIT_PARTS}
         self.steps = 0
         self.config: dict = {}
+        self._health: dict = {}  # the service's latest health payload: its deadline counts go into the summary
         self.writer = None
         if settings.out_dir is not None:
             settings.out_dir.mkdir(parents=True, exist_ok=True)
@@ -375,6 +381,7 @@ class Recorder:
         return rec
 
     def health(self, payload: dict) -> None:
+        self._health = payload
         if self.telemetry is not None:
             self.telemetry.publish("health", payload)
 
@@ -392,6 +399,8 @@ class Recorder:
                 summary["service_overhead_ms"] = self.overhead.stats_ms()
                 summary["service_overhead_cpu_ms"] = self.overhead_cpu.stats_ms()
                 summary["service_overhead_split_ms"] = {part: st.stats_ms() for part, st in self.split.items()}
+                for key in HEALTH_IN_SUMMARY:  # (the service sends its final health just before the outcome)
+                    summary[key] = int(self._health.get(key, 0))
         except (ArithmeticError, ValueError) as exc:  # the steps already logged are kept: close the log anyway
             log.error("no summary of %d steps: %s", self.steps, exc)
             summary = None
