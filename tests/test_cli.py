@@ -63,6 +63,29 @@ def test_bad_fault_injection_is_one_line_and_exit_2(tmp_path):
     assert "Traceback" not in p.stderr and not (tmp_path / "o" / "summary.json").exists()
 
 
+def test_fault_injection_reaches_a_real_time_sitl_service(tmp_path):
+    """``--inject-solver-delay-ms`` with ``--sitl --realtime`` slows the service's solver: 20 ms against the
+    15 ms deadline makes every step flown an overrun, counted in the summary with the late stage flown."""
+    out = tmp_path / "rt"
+    p = _minmpc("scenario", "run", "helix-experienced", "--sitl", "--realtime", "--steps", "120", "--json",
+                "--no-report", "--inject-solver-delay-ms", "20", "--out", str(out), cwd=tmp_path)
+    assert p.returncode in (0, 1), p.stderr[-3000:]
+    s = json.loads(p.stdout)
+    assert s["steps"] > 0 and s["overruns"] >= s["steps"] and s["late_stage_max"] >= 1, s
+    assert "against the 15.0 ms deadline: its plan flies from stage" in (out / "service.log").read_text()
+
+
+def test_fault_injection_in_lockstep_sitl_is_refused(tmp_path):
+    """A lockstep service has no deadline: a slower solver there would change nothing but the wall time,
+    so the option is refused before any process starts (one line, exit 2)."""
+    p = _minmpc("scenario", "run", "helix-novice", "--sitl", "--inject-solver-delay-ms", "20", "--no-report",
+                "--out", str(tmp_path / "o"), cwd=tmp_path)
+    assert p.returncode == 2
+    assert p.stderr.strip().splitlines() == ["minmpc: SitlOptions.inject_solver_delay_s needs realtime: a lockstep "
+                                             "service has no deadline, so a slower solver would only slow the run"]
+    assert not (tmp_path / "o").exists()
+
+
 def test_missing_scenario_is_reported(tmp_path):
     p = _minmpc("scenario", "run", str(tmp_path / "nope.toml"), "--out", str(tmp_path / "o"), cwd=tmp_path)
     assert p.returncode == 2 and "not found" in p.stderr

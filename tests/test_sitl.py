@@ -5,10 +5,8 @@ from __future__ import annotations
 import json
 import math
 import signal
-import socket
 import subprocess
 import sys
-import textwrap
 import threading
 import time
 from pathlib import Path
@@ -16,10 +14,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from helpers.zenoh_sub import samples, zenoh_subscriber
 from minmpc.inproc import ClosedLoop, RunOptions
 from minmpc.service.runlog import read_steps, read_summary
 from minmpc.sim.scenario import builtin_scenario, load_scenario, open_scenario
-from minmpc.sitl import SitlError, SitlOptions, free_port, run_scenario_sitl
+from minmpc.sitl import SitlError, SitlOptions, run_scenario_sitl
 
 STEPS = 200
 TIMING_FIELDS = ("prep_ms", "feedback_ms", "total_ms")
@@ -139,46 +138,12 @@ def test_ctrl_c_stops_every_process(tmp_path):
     assert len(list(read_steps(out / "log.mcap"))) > 0
 
 
-SUBSCRIBER = textwrap.dedent("""
-    import json, sys, time, zenoh
-    port, out = sys.argv[1], sys.argv[2]
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"peer"')
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("scouting/gossip/enabled", "false")
-    # the subscriber listens and the service connects to it at start-up, so no
-    # message is lost to a connect-retry back-off
-    conf.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
-    conf.insert_json5("connect/endpoints", "[]")
-    with open(out, "w") as f, zenoh.open(conf) as s:
-        open(out + ".ready", "w").close()
-        def on(sample):
-            f.write(json.dumps({"key": str(sample.key_expr), "payload": json.loads(sample.payload.to_bytes())}) + "\\n")
-            f.flush()
-        sub = s.declare_subscriber("minmpc/sitlq/telemetry/**", on)
-        t_end = time.monotonic() + float(sys.argv[3])
-        while time.monotonic() < t_end:
-            time.sleep(0.05)
-""")
-
-
 def test_zenoh_telemetry_seen_by_an_independent_subscriber(tmp_path):
-    port = free_port(socket.SOCK_STREAM)
-    script = tmp_path / "sub.py"
-    script.write_text(SUBSCRIBER)
-    got = tmp_path / "got.jsonl"
-    sub = subprocess.Popen([sys.executable, str(script), str(port), str(got), "90"])
-    try:
-        deadline = time.monotonic() + 30
-        while not Path(str(got) + ".ready").exists() and time.monotonic() < deadline:
-            time.sleep(0.05)
-        out = tmp_path / "run"
+    out = tmp_path / "run"
+    with zenoh_subscriber(tmp_path, "minmpc/sitlq/telemetry/**") as (endpoint, got):
         run_scenario_sitl(builtin_scenario("helix-novice"), out,
-                          SitlOptions(steps=400, vehicle="sitlq", zenoh_connect=(f"tcp/127.0.0.1:{port}",)))
-    finally:
-        sub.send_signal(signal.SIGTERM)
-        sub.wait(10)
-    lines = [json.loads(x) for x in got.read_text().splitlines()]
+                          SitlOptions(steps=400, vehicle="sitlq", zenoh_connect=(endpoint,)))
+    lines = samples(got)
     keys = {x["key"] for x in lines}
     for topic in ("state", "pilot", "command", "blend", "solver", "prediction", "reference"):
         assert f"minmpc/sitlq/telemetry/{topic}" in keys

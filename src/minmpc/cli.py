@@ -40,8 +40,14 @@ def _cmd_scenario_run(args: argparse.Namespace) -> int:
         from minmpc.sitl import SitlError, SitlOptions, run_scenario_sitl
 
         try:
-            summary = run_scenario_sitl(sc.path, Path(args.out), SitlOptions(
-                realtime=args.realtime, blend=not args.no_blend, steps=args.steps, rotor_factor=args.rotor_factor))
+            opts_sitl = SitlOptions(realtime=args.realtime, blend=not args.no_blend, steps=args.steps,
+                                    rotor_factor=args.rotor_factor,
+                                    inject_solver_delay_s=args.inject_solver_delay_ms / 1000.0)
+        except ValueError as exc:
+            print(f"minmpc: {exc}", file=sys.stderr)
+            return EXIT_BAD_INPUT
+        try:
+            summary = run_scenario_sitl(sc.path, Path(args.out), opts_sitl)
         except SitlError as exc:
             print(f"minmpc: SITL run failed: {exc}", file=sys.stderr)
             return EXIT_RUN_FAILED
@@ -211,8 +217,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="do not draw the figures and report at the end (default: as 'minmpc report DIR')")
     add_rotor_factor_option(run)
     run.add_argument("--inject-solver-delay-ms", type=float, default=0.0, metavar="MS",
-                     help="fault injection (in process): make every RTI feedback phase this much slower, ms "
-                          "(default 0); steps over the deadline then fly their late plans (docs/controller.md)")
+                     help="fault injection: make every RTI feedback phase this much slower, ms (default 0); "
+                          "steps over the deadline then fly their late plans (docs/controller.md). In process, "
+                          "or with --sitl --realtime (passed to the service; lockstep has no deadline: exit 2)")
     run.set_defaults(func=_cmd_scenario_run)
     lst = scs.add_parser("list", help="list the built-in scenarios")
     lst.set_defaults(func=_cmd_scenario_list)

@@ -50,7 +50,10 @@ class SitlOptions:
     ``steps``: override the scenario's duration; ``on_started``: called with the children {name: Popen} once all
     three are started (tests use it to inject faults); ``pilot_port``: called with the service's ground-station
     port before the pilot starts, returns the port the pilot sends to (a relay in between, for loss tests);
-    ``rotor_factor``: ``--rotor-factor`` for all three processes ("jm" | "paper-literal"; None: the scenario's)."""
+    ``rotor_factor``: ``--rotor-factor`` for all three processes ("jm" | "paper-literal"; None: the scenario's);
+    ``inject_solver_delay_s``: fault injection, the service's every RTI feedback this much slower (s, in
+    [0, 1]; ``--inject-solver-delay-ms`` of ``minmpc service``); real time only, since a lockstep service has
+    no deadline and a slower solver would change nothing but the wall time."""
 
     realtime: bool = False
     blend: bool = True
@@ -63,6 +66,18 @@ class SitlOptions:
     on_started: Callable[[dict[str, subprocess.Popen]], None] | None = None
     pilot_port: Callable[[int], int] | None = None
     rotor_factor: str | None = None
+    inject_solver_delay_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        from minmpc.ocp import OcpSettings
+
+        try:  # the range is OcpSettings' (one definition), checked before any process starts
+            OcpSettings(inject_delay_s=self.inject_solver_delay_s)
+        except ValueError as exc:
+            raise ValueError(f"SitlOptions.inject_solver_delay_s: {exc}") from None
+        if self.inject_solver_delay_s > 0 and not self.realtime:
+            raise ValueError("SitlOptions.inject_solver_delay_s needs realtime: a lockstep service has no deadline, "
+                             "so a slower solver would only slow the run")
 
 
 @dataclass
@@ -119,6 +134,8 @@ def run_scenario_sitl(scenario: Path, out_dir: Path, options: SitlOptions = Sitl
         svc_args.append("--lockstep-pilot")
     if not options.blend:
         svc_args.append("--no-blend")
+    if options.inject_solver_delay_s > 0:
+        svc_args += ["--inject-solver-delay-ms", repr(1e3 * options.inject_solver_delay_s)]
     if options.zenoh:
         svc_args += ["--zenoh-listen", f"tcp/127.0.0.1:{zenoh_port}"]
         for ep in options.zenoh_connect:
