@@ -66,7 +66,13 @@ class QpPath(enum.Enum):
     HPIPM = "hpipm"       # HPIPM through CasADi: the reference, or the fast path off, or a failed IPM
 
 
-TUBE_FREE_STAGES = 50
+TUBE_RELAX_STAGES = 5
+"""The tube rows' feasibility relaxation (:meth:`RtiOcp.set_tube_rows`) follows the linearized free response
+on stages 1..5 (75 ms: the torques reach the position through the rotors, the attitude and the velocity, so
+these stages are all but fixed by the measured state) and only shrinks after them.  Measured on
+bounds-stick-steps with the paper-literal rotors: relaxing every stage to the free response let the
+excess grow at the plan's tail step after step (max deviation 0.17-0.38 m over seven settings); with 5,
+0.10-0.12 m and no step relaxed (0 and 15 gave the same flight)."""
 
 TUBE_ACTIVE_TOL_M = 1e-6
 """A tube row counts as met (``RtiResult.tube_active``) when the plan is this close to its bound, m: the
@@ -417,7 +423,8 @@ class RtiOcp:
         # the bounds' multipliers of the last solution (lower at [0, nw), upper at [nw, 2 nw)), shifted with
         # the iterate: the interior point's warm start
         self._lam = np.zeros(2 * self._nw)
-        self._lam_rows_in = np.zeros(2 * self._nw + 2 * (N + 1) * ng)  # the rows solver's warm start (rows cold)
+        self._lam_rows_in = np.zeros(2 * self._nw + 2 * (N + 1) * ng)  # the rows solver's warm start
+        self._lam_rows = np.zeros((2, N + 1, ng))  # the last tube solve's row multipliers, shifted with the iterate
         self._hess: tuple[np.ndarray, ...] | None = None  # Q, S, R, QN of the current factorization
         self._fact_w: tuple[np.ndarray, np.ndarray] | None = None  # weights of the current factorization
         self.late_factorizations = 0  # feedback phases that had to factorize (weights unknown at preparation)
@@ -451,6 +458,7 @@ class RtiOcp:
         for i in range(self.horizon_steps):
             self._w[self._iu[i]] = ut
         self._lam[:] = 0.0
+        self._lam_rows[:] = 0.0
         self._have_guess = True
         self._prepared = False
 
@@ -487,6 +495,7 @@ class RtiOcp:
             self._lam[:] = snap[1]
         else:
             self._lam[:] = 0.0
+            self._lam_rows[:] = 0.0
         self._prepared = False
 
     def predicted_states(self) -> np.ndarray:
@@ -507,6 +516,8 @@ class RtiOcp:
             L = half[: N * nz].reshape(N, nz)
             L[:-1] = L[1:].copy()
             L[-1, :NX] = half[N * nz:]
+        R = self._lam_rows  # (the rows' multipliers too: the next step's rows are close to these, a stage on)
+        R[:, :-1] = R[:, 1:].copy()
         self._prepared = False
 
     # ----------------------------------------------------------------- phases
@@ -559,11 +570,14 @@ class RtiOcp:
         return time.perf_counter() - t0
 
     def _tube_bounds(self, x0: np.ndarray) -> bool:
-        """The rows' bounds for the measured scaled state ``x0`` into ``_ug`` / ``_tube_ub_m``; True if relaxed.
+        """The rows' bounds for the measured scaled state ``x0`` into ``_lg``/``_ug`` (and in metres
+        ``_tube_lb_m``/``_tube_ub_m``); True if relaxed.
 
         The linearized free response — x_{i+1} = A_i x_i + B_i û_i + c_i from x0 with the previous plan's
-        inputs û — satisfies the QP's dynamics; a row whose r_c that point exceeds is relaxed to it, so the
-        QP has a feasible point (its boxes permitting, as without the rows)."""
+        inputs û — satisfies the QP's dynamics; on stages 1..TUBE_RELAX_STAGES a row that point breaks is
+        relaxed to it (the vehicle already outside, or heading out faster than any input can stop within
+        75 ms), after them by no more than the stage before.  Not a guarantee of feasibility: a QP that
+        has none goes to HPIPM without the rows (``FailureCounters.tube_dropped``)."""
         tube, rs = self._tube, self._rows_solver
         st = tube.stages
         last = int(st[-1])
@@ -575,20 +589,18 @@ class RtiOcp:
             x = rs.A[i] @ x + rs.B[i] @ U[i] + rs.c[i]
             p_free[i + 1] = x[StateIndex.POS] * xs_pos
         d_free = tube.deviation_m(p_free)  # (M, 3)
-        m = TUBE_FREE_STAGES
-        late = st > m
-        if np.any(late):
-            d_plan = tube.deviation_m(self._w[self._ix][:, StateIndex.POS] * xs_pos)
-            d_free[late] = np.where(np.abs(d_plan[late]) < np.abs(d_free[late]), d_plan[late], d_free[late])
         hw = tube.half_width_m
         excess = np.maximum(d_free - hw, 0.0)
         excess_lo = np.maximum(-d_free - hw, 0.0)
-        if st.size >= 2 and st[-1] == self.horizon_steps and st[-2] == self.horizon_steps - 1:
-            # the last stage is the shifted plan's extrapolation (its last input held one more step), the
-            # only one no previous solution chose: no more relaxation there than on the stage before, or the
-            # excess would grow at the tail from step to step
-            excess[-1] = np.minimum(excess[-1], excess[-2])
-            excess_lo[-1] = np.minimum(excess_lo[-1], excess_lo[-2])
+        # beyond the first TUBE_RELAX_STAGES stages the inputs have had time to act: there the relaxation may
+        # only shrink along the horizon (relaxing every stage to the free response let the excess of the
+        # linearization's gaps and of the plan's extrapolated tail grow from step to step)
+        late = st > TUBE_RELAX_STAGES
+        if np.any(late):
+            k = int(np.argmax(late))
+            for ex in (excess, excess_lo):
+                head = ex[k - 1] if k > 0 else np.zeros(ex.shape[1])
+                ex[k:] = np.minimum.accumulate(np.vstack([head, ex[k:]]), axis=0)[1:]
         lo = -hw - excess_lo
         hi = hw + excess
         self._tube_lb_m[:] = -np.inf
@@ -703,6 +715,8 @@ class RtiOcp:
         elif path is QpPath.IPM or path is QpPath.ACTIVE_SET:
             w_new = self._w_ipm.copy()
             lam_new = (self._fast if tube is None else self._rows_solver).lam[: 2 * self._nw]
+            if tube is not None:
+                self._lam_rows[:] = self._rows_solver.lam[2 * self._nw:].reshape(self._lam_rows.shape)
         else:
             lam_new = None  # (HPIPM's multipliers are not kept: the next bounded step starts the IPM cold)
             t_qp = time.perf_counter()
@@ -735,6 +749,7 @@ class RtiOcp:
         if status is SolveStatus.OK or status is SolveStatus.OVERRUN:
             if lam_new is None:
                 self._lam[:] = 0.0
+                self._lam_rows[:] = 0.0
             else:
                 # the warm start keeps the multipliers of the bounds the solution meets: the interior
                 # point's inactive rows carry λ ~ μ/s > 0, which would read as active to the active-set method
@@ -797,11 +812,11 @@ class RtiOcp:
         """
         self._w_ipm[:] = self._w
         if self._tube is not None:
-            # the tube's rows: the interior point of the rows solver (its active-set method takes boxes only);
-            # the boxes' multipliers warm-start it, the rows' start cold (they change from step to step)
+            # the tube's rows: the interior point of the rows solver (its active-set method takes boxes only),
+            # warm-started by the boxes' and the rows' shifted multipliers (the rows turn a little each step)
             lam = self._lam_rows_in
             lam[: 2 * self._nw] = self._lam
-            lam[2 * self._nw:] = 0.0
+            lam[2 * self._nw:] = self._lam_rows.ravel()
             return self._rows_solver.solve_bounded(*self._hess, q, r, qN, x0, lbw, ubw, self._w_ipm,
                                                    self.settings.ipm, lam_in=lam,
                                                    rows=(self._Cg, self._Dg, self._lg, self._ug))
