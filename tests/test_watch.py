@@ -4,6 +4,7 @@ fall ever further behind (loopback Zenoh, a publisher in this process, the real 
 from __future__ import annotations
 
 import json
+import select
 import signal
 import socket
 import subprocess
@@ -46,7 +47,9 @@ def test_watch_drops_its_oldest_samples_behind_a_slow_reader_and_stays_fresh():
                               f"tcp/127.0.0.1:{port}", "--topic", "state"],
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL)
     try:
-        time.sleep(1.0)  # connected and flowing
+        # connected and flowing: the first sample is out (bounded: a watch that prints nothing fails here)
+        assert select.select([watch.stdout], [], [], 30.0)[0], "the watch printed nothing within 30 s"
+        watch.stdout.readline()
         lags = []
         t_end = time.monotonic() + READ_S
         while time.monotonic() < t_end:  # a reader that takes 20 ms a line, 50 lines/s against 1000 samples/s
