@@ -15,8 +15,9 @@ peer from the first valid frame it receives (the service sends HEARTBEAT at
 1 Hz); it sends nothing before that.  It then keeps that peer while it is
 alive (:mod:`minmpc.proto.link` peer_mode ``"sticky"``): datagrams from any
 other address are dropped and counted as the link's ``other_peer`` rejection,
-so a stray sender can neither redirect the state nor command the vehicle.  A frame from the peer's own system/component id (a
-restarted service, on a new port) takes over at once; anyone may after the peer
+so a stray sender can neither redirect the state nor command the vehicle.  A
+frame from the peer's own system/component id (a restarted service, on a new
+port) takes over at once; anyone may after the peer
 has sent nothing valid for ``PEER_TAKEOVER_S`` (2 s; the service sends
 HEARTBEAT at 1 Hz).  At exit the ``outcome`` log line ends with the link counters as JSON
 (``link counters {"frames_ok": …, "bad_frames": …, "datagrams": …,
@@ -641,78 +642,102 @@ class Simulator:
         # The clock is held (the vehicle rests at its start, state 0 re-published every period) until
         # the first armed command: a service that is not yet armed, or not yet started, must find the
         # vehicle where the scenario starts it, at t = 0 with the reference, not falling in FAILSAFE.
-        resting = True
-        rest_since = t0
-        next_rest_pub = t0 + s.period_s
-        held = self.tau_hover_nm.copy()  # the last valid command (ZOH)
-        last_cmd = t0
-        failsafe = False
+        clk = _RealtimeClock(t0=t0, rest_since=t0, next_rest_pub=t0 + s.period_s, held=self.tau_hover_nm.copy(),
+                             last_cmd=t0)
         pending = [first] if first is not None else []
         while True:
-            while True:
-                # (recomputed each pass: the first armed command starts the clock inside this loop)
-                tick = next_rest_pub if resting else t0 + (self.step + 1) * s.period_s
-                if self._stop.is_set():
-                    return SimOutcome.INTERRUPTED
-                now = time.monotonic()
-                self._heartbeat(now)
-                if pending:
-                    msg = pending.pop()
-                elif now >= tick:
-                    break
-                else:
-                    msg = self.link.recv(min(tick - now, POLL_S))
-                if msg is None:
-                    continue
-                if msg.get_type() != "HIL_ACTUATOR_CONTROLS":
-                    self._handle_other(msg)
-                    continue
-                if resting and not int(msg.mode) & ARMED:
-                    # disarmed on the ground: the rotors stay off and the vehicle rests (not applied)
-                    self.counters.commands_disarmed += 1
-                    continue
-                decision = self.accept_command(msg, None)
-                if decision.tau_nm is None:
-                    continue  # rejected (counted): the previous torque, or the rest, is kept
-                if resting:
-                    resting = False
-                    t0 = time.monotonic()  # sim time 0 is now: this command was computed from state 0
-                    log.info("real time: first armed command after %.3f s at rest (%d disarmed commands "
-                             "ignored meanwhile): the clock starts, t = 0 is now", t0 - rest_since,
-                             self.counters.commands_disarmed)
-                held = decision.tau_nm
-                last_cmd = time.monotonic()
-                self._had_command = True
-            if resting:
+            got = self._realtime_receive(clk, pending)
+            if isinstance(got, SimOutcome):
+                return got
+            tick, now = got
+            if clk.resting:
                 # Nothing is integrated: the state stays the start state, its time stays 0.
-                next_rest_pub += s.period_s
-                if next_rest_pub <= now:  # fell behind: no burst of identical states
-                    next_rest_pub = now + s.period_s
+                clk.next_rest_pub += s.period_s
+                if clk.next_rest_pub <= now:  # fell behind: no burst of identical states
+                    clk.next_rest_pub = now + s.period_s
                 self.counters.rest_states += 1
                 self._publish()
                 continue
             if now - tick > s.period_s:
                 self.counters.late_ticks += 1
-            if now - last_cmd > s.command_timeout_s:
-                if not failsafe:
-                    failsafe = True
-                    self.counters.failsafe_entries += 1
-                    log.warning("real time: no valid rotor command for %.3f s (--command-timeout-s %g) at t=%.3f s: "
-                                "FAILSAFE, holding hover torque %.4f N·m", now - last_cmd, s.command_timeout_s,
-                                self.time_usec * 1e-6, self.tau_hover_nm[0])
-                self.sim_state = mavlink.MINMPC_SIM_STATE_FAILSAFE
-                tau = self.tau_hover_nm
-            else:
-                if failsafe:
-                    failsafe = False
-                    log.info("real time: commands resumed at t=%.3f s, leaving FAILSAFE", self.time_usec * 1e-6)
-                self.sim_state = mavlink.MINMPC_SIM_STATE_RUNNING
-                tau = held
-            self.step_once(tau)
+            self.step_once(self._realtime_torque(clk, now))
             done = self._finish_if_done()
             if done is not None:
                 return done
             self._publish()
+
+    def _realtime_receive(self, clk: "_RealtimeClock", pending: list) -> tuple[float, float] | SimOutcome:
+        """Handle what arrives until the next tick (the next rest publication while resting, else the end
+        of the current period); returns (that tick, now), or INTERRUPTED."""
+        s = self.settings
+        assert self.link is not None
+        while True:
+            # (recomputed each pass: the first armed command starts the clock inside this loop)
+            tick = clk.next_rest_pub if clk.resting else clk.t0 + (self.step + 1) * s.period_s
+            if self._stop.is_set():
+                return SimOutcome.INTERRUPTED
+            now = time.monotonic()
+            self._heartbeat(now)
+            if pending:
+                msg = pending.pop()
+            elif now >= tick:
+                return tick, now
+            else:
+                msg = self.link.recv(min(tick - now, POLL_S))
+            if msg is None:
+                continue
+            if msg.get_type() != "HIL_ACTUATOR_CONTROLS":
+                self._handle_other(msg)
+                continue
+            if clk.resting and not int(msg.mode) & ARMED:
+                # disarmed on the ground: the rotors stay off and the vehicle rests (not applied)
+                self.counters.commands_disarmed += 1
+                continue
+            decision = self.accept_command(msg, None)
+            if decision.tau_nm is None:
+                continue  # rejected (counted): the previous torque, or the rest, is kept
+            if clk.resting:
+                clk.resting = False
+                clk.t0 = time.monotonic()  # sim time 0 is now: this command was computed from state 0
+                log.info("real time: first armed command after %.3f s at rest (%d disarmed commands "
+                         "ignored meanwhile): the clock starts, t = 0 is now", clk.t0 - clk.rest_since,
+                         self.counters.commands_disarmed)
+            clk.held = decision.tau_nm
+            clk.last_cmd = time.monotonic()
+            self._had_command = True
+
+    def _realtime_torque(self, clk: "_RealtimeClock", now: float) -> np.ndarray:
+        """The torque of this period: the last valid command (zero-order hold), or hover torque in FAILSAFE
+        once no valid command came for ``command_timeout_s``."""
+        s = self.settings
+        if now - clk.last_cmd > s.command_timeout_s:
+            if not clk.failsafe:
+                clk.failsafe = True
+                self.counters.failsafe_entries += 1
+                log.warning("real time: no valid rotor command for %.3f s (--command-timeout-s %g) at t=%.3f s: "
+                            "FAILSAFE, holding hover torque %.4f N·m", now - clk.last_cmd, s.command_timeout_s,
+                            self.time_usec * 1e-6, self.tau_hover_nm[0])
+            self.sim_state = mavlink.MINMPC_SIM_STATE_FAILSAFE
+            return self.tau_hover_nm
+        if clk.failsafe:
+            clk.failsafe = False
+            log.info("real time: commands resumed at t=%.3f s, leaving FAILSAFE", self.time_usec * 1e-6)
+        self.sim_state = mavlink.MINMPC_SIM_STATE_RUNNING
+        return clk.held
+
+
+@dataclass
+class _RealtimeClock:
+    """The real-time loop's state: resting (clock held at t = 0) until the first armed command, the wall time
+    of sim time 0 (``t0``), the next rest publication, the held command and when it came, FAILSAFE."""
+
+    t0: float
+    rest_since: float
+    next_rest_pub: float
+    held: np.ndarray
+    last_cmd: float
+    resting: bool = True
+    failsafe: bool = False
 
 
 # ---------------------------------------------------------------------- command line
@@ -732,8 +757,9 @@ def build_parser(prog: str = "minmpc sim") -> argparse.ArgumentParser:
         epilog=f"Exit codes: {EXIT_OK} finished or stopped by SIGINT/SIGTERM, {EXIT_BAD_INPUT} bad input "
                f"(scenario, option, link), {EXIT_COLLIDED} collision, {EXIT_TIMEOUT} timeout (no peer, or no "
                "lockstep command).  Real time: at rest (clock held at t = 0) until the first armed "
-               "command; FAILSAFE (no valid command for --command-timeout-s after that) holds hover torque on every rotor: rotor speeds converge "
-               "to hover, the attitude is not stabilized, the vehicle coasts and falls if tilted.")
+               "command; FAILSAFE (no valid command for --command-timeout-s after that) holds hover torque on "
+               "every rotor: rotor speeds converge to hover, the attitude is not stabilized, the vehicle "
+               "coasts and falls if tilted.")
     parser.add_argument("scenario", help="scenario TOML file or built-in name (see `minmpc scenario list`)")
     parser.add_argument("--link", required=True, metavar="udpin:127.0.0.1:PORT",
                         help="where to listen (loopback only; PORT 0 = ephemeral, logged at start)")
