@@ -101,14 +101,16 @@ def test_grid_figure_plots_the_table(grid):
         assert f"{arena}|collided" not in lines  # nothing collided
 
 
-def test_variant_file_reads_back_as_the_variant(tmp_path):
+@pytest.mark.parametrize("safety_mode", [None, "tube"])
+def test_variant_file_reads_back_as_the_variant(tmp_path, safety_mode):
     for arena in ARENAS:
         base = load_scenario(arena)
         path = tmp_path / f"{arena.stem}.toml"
-        path.write_text(variant_toml(arena, "input-loss@3", 5))
-        got, want = load_scenario(path), scenario_variant(base, "input-loss@3", 5)
-        assert (got.name, got.pilot, got.blender, got.reference, got.world, got.start_pos_m) == (
-            want.name, want.pilot, want.blender, want.reference, want.world, want.start_pos_m)
+        path.write_text(variant_toml(arena, "input-loss@3", 5, safety_mode))
+        got, want = load_scenario(path), scenario_variant(base, "input-loss@3", 5, safety_mode)
+        assert (got.name, got.pilot, got.blender, got.reference, got.world, got.start_pos_m, got.safety) == (
+            want.name, want.pilot, want.blender, want.reference, want.world, want.start_pos_m, want.safety)
+        assert (got.safety is None) == (safety_mode is None)
 
 
 def test_a_slowed_solver_overruns_every_step_and_blending_still_holds(tmp_path):

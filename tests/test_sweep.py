@@ -229,6 +229,8 @@ def test_dask_cluster_gives_the_pool_results(pool_sweep, tmp_path):
     ({"sitl_pilots": ("frozen@0",)}, r"SweepSpec\.sitl_pilots: 'frozen@0' is not one of the pilots"),
     ({"arenas": ("/nonexistent/y.toml",)}, r"SweepSpec\.arenas: file not found"),
     ({"arenas": (SCENARIO,)}, r"SweepSpec\.arenas: two arenas share a name: helix-novice, helix-novice"),
+    ({"safety_modes": ("armour",)}, r"SweepSpec\.safety_modes: unknown mode 'armour'"),
+    ({"safety_modes": ("tube", "tube")}, r"SweepSpec\.safety_modes has duplicates"),
 ])
 def test_spec_validation_names_the_field(tmp_path, kw, match):
     with pytest.raises(ValueError, match=match):
@@ -263,6 +265,7 @@ def test_remote_scheduler_needs_allow_remote(tmp_path, capsys):
     ["--delays-ms", "20,x"],
     ["--delays-ms", "20", "--no-deadline"],
     ["--pilots", "adversaries", "--sitl-pilots", "novice"],
+    ["--safety-modes", "tube,armour"],
 ])
 def test_cli_bad_arguments_exit_2(tmp_path, argv):
     full = argv if not argv else [*argv, "--out", str(tmp_path / "o")]
@@ -298,6 +301,15 @@ def test_cli_adversaries_expand_to_the_issue_set(tmp_path, capsys):
     for arena in ("helix-novice", "eight-climb"):
         s = json.loads((out / arena / "thrust-cut-nb10" / "summary.json").read_text())
         assert s["steps"] == 3 and s["scenario"] == f"{arena}:thrust-cut-nb10"
+    # the safety axis reaches the controller: each point's own summary reports the mode it flew
+    out = tmp_path / "modes"
+    assert main(["--pilots", "frozen@0", "--nb", "10", "--steps", "3", "--safety-modes", "blend-only,tube",
+                 "--no-deadline", "--workers", "1", "--quiet", "--out", str(out)]) == 0
+    for mode in ("blend-only", "tube"):
+        s = json.loads((out / f"frozen@0-nb10-{mode}" / "summary.json").read_text())
+        assert s["safety"]["mode"] == mode and s["scenario"] == f"helix-novice:frozen@0-nb10-{mode}"
+    rows = list(csv.DictReader((out / "sweep.csv").open()))
+    assert [r["safety_mode"] for r in rows] == ["blend-only", "tube"]
 
 
 def test_failing_point_is_reported_and_the_others_still_run(tmp_path, capsys):

@@ -13,7 +13,10 @@ that much slower) into ``DIR/[<arena>/]<pilot>-nb<N_b>[-delay<ms>ms]/``
 ``solve_times_ms.npy``: the per-step RTI solution time prep + feedback, ms,
 shape (steps,)).
 
-``--sitl-pilots P,...``: those pilots' undelayed points on every arena also run
+``--safety-modes M,...`` adds the safety layer as an axis (:mod:`minmpc.safety`:
+``blend-only`` = the paper, ``tube``, ``taper``; folder suffix ``-<mode>``).
+
+``--sitl-pilots P,...``: those pilots' points on every arena (every delay) also run
 as real-time SITL (``minmpc.sitl``: simulator, service and pilot processes,
 wall clock, the service's 15 ms deadline whatever ``--no-deadline`` says) into
 ``...-sitl/``, one at a time after the in-process points (each needs the
@@ -68,6 +71,7 @@ from minmpc.adversary import ADVERSARY_GRID, is_adversary_name
 from minmpc.model import ROTOR_FACTORS
 from minmpc.ocp import OcpSettings
 from minmpc.pilot import PILOT_PROFILES
+from minmpc.safety import SAFETY_MODES
 from minmpc.sim.scenario import add_rotor_factor_option
 
 log = logging.getLogger(__name__)
@@ -98,7 +102,8 @@ CSV_COLUMNS: tuple[str, ...] = (
     "pilot", "nb", "outcome", "steps", "max_deviation_m", "fraction_outside_tube", "lambda_mean",
     "min_obstacle_clearance_m", "collided", "overruns", "solver_failures",
     "rti_median_ms", "rti_p99_ms", "rti_mean_ms", "wall_s", "error",
-    "arena", "delay_ms", "mode", "rotor_factor", "deadline", "max_deviation_over_r", "tube_radius_m")
+    "arena", "delay_ms", "mode", "rotor_factor", "deadline", "max_deviation_over_r", "tube_radius_m",
+    "safety_mode", "tube_steps", "tube_slack_max_m")
 """Columns of ``sweep.csv`` (and keys of each row of ``sweep.json``); empty/null when a point failed."""
 
 
@@ -123,10 +128,13 @@ MAX_INJECTED_DELAY_MS = 1000.0
 POINT_MODES = ("inproc", "sitl-realtime")
 
 
-def point_dir_name(pilot: str, nb: int, delay_ms: float = 0.0, mode: str = "inproc", arena: str = "") -> str:
+def point_dir_name(pilot: str, nb: int, delay_ms: float = 0.0, mode: str = "inproc", arena: str = "",
+                   safety_mode: str | None = None) -> str:
     """Run folder of one grid point inside the sweep directory, e.g. ``novice-nb10``,
-    ``eight-climb/bang-bang@3-nb10-delay20ms-sitl`` (arena folder only when given)."""
+    ``eight-climb/bang-bang@3-nb10-tube-delay20ms-sitl`` (arena folder and safety mode only when given)."""
     name = f"{pilot}-nb{nb}"
+    if safety_mode:
+        name += f"-{safety_mode}"
     if delay_ms:
         name += f"-delay{delay_ms:g}ms"
     if mode != "inproc":
@@ -177,7 +185,9 @@ class SweepSpec:
       point folders then under ``out_dir/<arena name>/``;
     * ``delays_ms``: injected solver delays, ms, each in [0, 1000] (:class:`minmpc.ocp.OcpSettings`
       ``inject_delay_s``), 0 = none; a delay needs ``deadline`` (it acts through the overrun rule);
-    * ``sitl_pilots``: pilots (from ``pilots``) whose undelayed points also run as real-time SITL;
+    * ``sitl_pilots``: pilots (from ``pilots``) whose points also run as real-time SITL;
+    * ``safety_modes``: safety layers (:data:`minmpc.safety.SAFETY_MODES`: blend-only = the paper, tube,
+      taper) to fly each point with, ``[safety].mode`` replaced (empty: each arena's own ``[safety]``);
     * ``steps``: controller steps of 15 ms per run (None: the scenario's duration, 1333 for 20 s);
     * ``deadline``: True keeps the RTI overrun deadline (the scenario's, else Δt); False uses ∞,
       which makes the runs deterministic;
@@ -200,6 +210,7 @@ class SweepSpec:
     arenas: tuple[Path, ...] = ()
     delays_ms: tuple[float, ...] = (0.0,)
     sitl_pilots: tuple[str, ...] = ()
+    safety_modes: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         # normalize sequences/paths so that a spec built from lists is still hashable and comparable
@@ -210,6 +221,12 @@ class SweepSpec:
         object.__setattr__(self, "arenas", tuple(Path(a) for a in self.arenas))
         object.__setattr__(self, "delays_ms", tuple(self.delays_ms))
         object.__setattr__(self, "sitl_pilots", tuple(self.sitl_pilots))
+        object.__setattr__(self, "safety_modes", tuple(self.safety_modes))
+        for m in self.safety_modes:
+            if m not in SAFETY_MODES:
+                raise ValueError(f"SweepSpec.safety_modes: unknown mode {m!r} (known: {', '.join(SAFETY_MODES)})")
+        if len(set(self.safety_modes)) != len(self.safety_modes):
+            raise ValueError(f"SweepSpec.safety_modes has duplicates: {self.safety_modes}")
         if not self.scenario.is_file():
             raise ValueError(f"SweepSpec.scenario: file not found: {self.scenario}")
         for a in self.arenas:
@@ -276,30 +293,34 @@ class SweepSpec:
         return tuple((p, nb) for p in self.pilots for nb in self.nb)
 
     def tasks(self) -> tuple[PointTask, ...]:
-        """One :class:`PointTask` per grid point: arena-major, then pilot, N_b, delay; then the SITL points."""
+        """One :class:`PointTask` per grid point: arena-major, then pilot, N_b, safety mode, delay; then the
+        SITL points in the same order."""
         many = len(self.all_arenas) > 1
         out: list[PointTask] = []
         for mode in POINT_MODES:
             for arena in self.all_arenas:
                 for p, nb in self.points:
-                    for d in self.delays_ms:
-                        if mode != "inproc" and (p not in self.sitl_pilots or d):
-                            continue
-                        label = point_dir_name(p, nb, d, mode, arena.stem if many else "")
-                        out.append(PointTask(
-                            scenario_path=str(arena.resolve()), pilot=p, nb=nb, steps=self.steps,
-                            deadline=self.deadline or mode != "inproc", out_dir=str((self.out_dir / label).resolve()),
-                            rotor_factor=self.rotor_factor, arena=arena.stem, delay_ms=d, mode=mode, label=label))
+                    for sm in self.safety_modes or (None,):
+                        for d in self.delays_ms:
+                            if mode != "inproc" and p not in self.sitl_pilots:
+                                continue
+                            label = point_dir_name(p, nb, d, mode, arena.stem if many else "", sm)
+                            out.append(PointTask(
+                                scenario_path=str(arena.resolve()), pilot=p, nb=nb, steps=self.steps,
+                                deadline=self.deadline or mode != "inproc",
+                                out_dir=str((self.out_dir / label).resolve()), rotor_factor=self.rotor_factor,
+                                arena=arena.stem, delay_ms=d, mode=mode, label=label, safety_mode=sm))
         return tuple(out)
 
 
 # ----------------------------------------------------------------------------- one point
 
 
-def scenario_variant(base, pilot: str, nb: int):
+def scenario_variant(base, pilot: str, nb: int, safety_mode: str | None = None):
     """``base`` (a :class:`minmpc.sim.scenario.Scenario`) flown by ``pilot`` with N_b = ``nb``.
 
-    Only the pilot (max tilt kept) and ``[blender].virtual_horizon`` change; an
+    Only the pilot (max tilt kept), ``[blender].virtual_horizon`` and, when
+    ``safety_mode`` is given, ``[safety].mode`` (the base's other safety fields kept) change; an
     adversary name (:func:`minmpc.adversary.adversary_spec`) gives
     ``profile = "adversary"`` with that spec.  The name gets a
     ``:<pilot>-nb<nb>`` suffix so that each point's summary and log say which
@@ -315,11 +336,16 @@ def scenario_variant(base, pilot: str, nb: int):
         spec = PilotSpec(profile="adversary", max_tilt_deg=base.pilot.max_tilt_deg, adversary=adversary_spec(pilot))
     else:
         spec = PilotSpec(profile=pilot, max_tilt_deg=base.pilot.max_tilt_deg)
-    return dataclasses.replace(base, name=f"{base.name}:{point_dir_name(pilot, nb)}", pilot=spec,
-                               blender=tuple(sorted(blender.items())))
+    safety = base.safety
+    if safety_mode is not None:
+        from minmpc.safety import SafetySettings
+
+        safety = dataclasses.replace(base.safety or SafetySettings(), mode=safety_mode)
+    return dataclasses.replace(base, name=f"{base.name}:{point_dir_name(pilot, nb, safety_mode=safety_mode)}",
+                               pilot=spec, blender=tuple(sorted(blender.items())), safety=safety)
 
 
-def variant_toml(base_path: Path, pilot: str, nb: int) -> str:
+def variant_toml(base_path: Path, pilot: str, nb: int, safety_mode: str | None = None) -> str:
     """The scenario file of :func:`scenario_variant` (for the processes of a SITL run, which read a file):
     ``base_path``'s TOML with its name, ``[pilot]`` and ``[blender].virtual_horizon`` replaced; a
     relative ``replay_file`` of the base is made absolute."""
@@ -328,7 +354,7 @@ def variant_toml(base_path: Path, pilot: str, nb: int) -> str:
     from minmpc.adversary import adversary_spec
 
     data = tomllib.loads(Path(base_path).read_text())
-    data["name"] = f"{data['name']}:{point_dir_name(pilot, nb)}"
+    data["name"] = f"{data['name']}:{point_dir_name(pilot, nb, safety_mode=safety_mode)}"
     old = data.get("pilot", {})
     new: dict = {"max_tilt_deg": old["max_tilt_deg"]} if "max_tilt_deg" in old else {}
     if pilot not in PILOT_PROFILES and is_adversary_name(pilot):
@@ -343,6 +369,8 @@ def variant_toml(base_path: Path, pilot: str, nb: int) -> str:
         new["profile"] = pilot
     data["pilot"] = new
     data.setdefault("blender", {})["virtual_horizon"] = int(nb)
+    if safety_mode is not None:
+        data.setdefault("safety", {})["mode"] = safety_mode
     return _toml_dumps(data)
 
 
@@ -398,6 +426,7 @@ class PointTask:
     delay_ms: float = 0.0
     mode: str = "inproc"
     label: str = ""
+    safety_mode: str | None = None
 
     def __post_init__(self) -> None:
         if self.mode not in POINT_MODES:
@@ -431,15 +460,16 @@ class PointResult:
     deadline: bool | None = None
     tube_radius_m: float | None = None
     label: str = ""
+    safety_mode: str | None = None
 
     def __post_init__(self) -> None:
         if not self.label:
             object.__setattr__(self, "label", point_dir_name(self.pilot, self.nb, self.delay_ms, self.mode))
 
     @property
-    def key(self) -> tuple[str, str, int, float, str]:
-        """(arena, pilot, nb, delay_ms, mode): the point's place in the grid."""
-        return (self.arena, self.pilot, self.nb, self.delay_ms, self.mode)
+    def key(self) -> tuple[str, str, int, float, str, str | None]:
+        """(arena, pilot, nb, delay_ms, mode, safety_mode): the point's place in the grid."""
+        return (self.arena, self.pilot, self.nb, self.delay_ms, self.mode, self.safety_mode)
 
     @property
     def failed(self) -> bool:
@@ -460,6 +490,10 @@ class PointResult:
             "wall_s": self.wall_s, "error": self.error,
             "arena": self.arena, "delay_ms": self.delay_ms, "mode": self.mode, "rotor_factor": self.rotor_factor,
             "deadline": self.deadline, "tube_radius_m": self.tube_radius_m,
+            # the mode the run reports (its summary's), the grid's axis value when it has none
+            "safety_mode": s.get("safety", {}).get("mode", self.safety_mode),
+            "tube_steps": s.get("safety", {}).get("tube_steps"),
+            "tube_slack_max_m": s.get("safety", {}).get("max_slack_m"),
             "max_deviation_over_r": (s["max_deviation_m"] / self.tube_radius_m
                                      if s.get("max_deviation_m") is not None and self.tube_radius_m else None),
         }
@@ -476,7 +510,8 @@ class PointResult:
 def _task_fields(task: PointTask) -> dict:
     """The :class:`PointResult` fields a task fixes (its place in the grid and its settings)."""
     return dict(pilot=task.pilot, nb=task.nb, arena=task.arena, delay_ms=task.delay_ms, mode=task.mode,
-                rotor_factor=task.rotor_factor, deadline=task.deadline, label=task.label)
+                rotor_factor=task.rotor_factor, deadline=task.deadline, label=task.label,
+                safety_mode=task.safety_mode)
 
 
 def _failed(task: PointTask, exc: BaseException, wall_s: float = math.nan,
@@ -506,7 +541,7 @@ def run_point(task: PointTask) -> PointResult:
         if task.mode == "inproc":
             from minmpc.inproc import RunOptions, run_scenario_inproc
 
-            res = run_scenario_inproc(scenario_variant(base, task.pilot, task.nb), out, RunOptions(
+            res = run_scenario_inproc(scenario_variant(base, task.pilot, task.nb, task.safety_mode), out, RunOptions(
                 steps=task.steps, deadline_s=None if task.deadline else math.inf,
                 inject_solver_delay_s=task.delay_ms / 1000.0))
             summary, outcome = res.summary, res.outcome.value
@@ -517,9 +552,10 @@ def run_point(task: PointTask) -> PointResult:
 
             out.mkdir(parents=True, exist_ok=True)
             path = out / "scenario.toml"
-            path.write_text(variant_toml(Path(task.scenario_path), task.pilot, task.nb))
+            path.write_text(variant_toml(Path(task.scenario_path), task.pilot, task.nb, task.safety_mode))
             summary = run_scenario_sitl(path, out, SitlOptions(realtime=True, steps=task.steps,
-                                                               rotor_factor=task.rotor_factor))
+                                                               rotor_factor=task.rotor_factor,
+                                                               inject_solver_delay_s=task.delay_ms / 1000.0))
             outcome = summary["outcome"]
             times = np.array([m["solver"]["total_ms"] for m in read_steps(out / "log.mcap")], dtype=np.float64)
         np.save(out / "solve_times_ms.npy", times)
@@ -663,13 +699,13 @@ class SweepResult:
             p.outcome not in (PointOutcome.FAILED, PointOutcome.INTERRUPTED) for p in self.points)
 
     def point(self, pilot: str, nb: int, *, arena: str | None = None, delay_ms: float = 0.0,
-              mode: str = "inproc") -> PointResult:
-        """The point (pilot, nb[, arena, delay, mode]); ``arena`` None: the first arena's."""
+              mode: str = "inproc", safety_mode: str | None = None) -> PointResult:
+        """The point (pilot, nb[, arena, delay, mode, safety mode]); ``arena`` None: the first arena's."""
         want_arena = self.spec.all_arenas[0].stem if arena is None else arena
         for p in self.points:
-            if p.key == (want_arena, pilot, nb, float(delay_ms), mode):
+            if p.key == (want_arena, pilot, nb, float(delay_ms), mode, safety_mode):
                 return p
-        raise KeyError((want_arena, pilot, nb, delay_ms, mode))
+        raise KeyError((want_arena, pilot, nb, delay_ms, mode, safety_mode))
 
     @property
     def misses(self) -> tuple[PointResult, ...]:
@@ -760,7 +796,8 @@ def _json_value(v: object) -> object:
 
 def write_outputs(result: SweepResult) -> tuple[Path, Path, Path, Path]:
     """Write ``sweep.csv``, ``sweep.json``, ``fig7_solve_times.png`` (the first arena's undelayed
-    in-process points: Fig. 7 is one arena's solution times) and ``grid_deviation_clearance.png``."""
+    in-process points of the first safety mode: Fig. 7 is one arena's solution times) and
+    ``grid_deviation_clearance.png``."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
 
     out = result.spec.out_dir
@@ -778,14 +815,16 @@ def write_outputs(result: SweepResult) -> tuple[Path, Path, Path, Path]:
         "deadline": s.deadline, "backend": s.scheduler or "local", "wall_s": result.wall_s,
         "interrupted": result.interrupted, "arenas": [str(a) for a in s.all_arenas],
         "delays_ms": list(s.delays_ms), "sitl_pilots": list(s.sitl_pilots), "rotor_factor": s.rotor_factor,
+        "safety_modes": list(s.safety_modes),
         "targets": {"max_deviation_over_r": TARGET_DEVIATION_OVER_R, "fraction_outside_tube": TARGET_FRACTION_OUTSIDE,
                     "collisions": 0},
         "misses": [p.label for p in result.misses],
         "points": [{k: _json_value(v) for k, v in r.items()} for r in rows],
     }, indent=2) + "\n")
     first = s.all_arenas[0].stem
+    first_mode = s.safety_modes[0] if s.safety_modes else None
     fig = fig_solve_times([p for p in result.points if (p.arena or first) == first and p.delay_ms == 0
-                           and p.mode == "inproc"])
+                           and p.mode == "inproc" and p.safety_mode == first_mode])
     FigureCanvasAgg(fig)
     fig_path = out / "fig7_solve_times.png"
     fig.savefig(fig_path, dpi=150)
@@ -797,8 +836,10 @@ def write_outputs(result: SweepResult) -> tuple[Path, Path, Path, Path]:
 
 
 def _series_name(p: PointResult) -> str:
-    """One marker series of the grid figure per N_b, delay and mode."""
+    """One marker series of the grid figure per N_b, safety mode, delay and mode."""
     name = f"N_b {p.nb}"
+    if p.safety_mode:
+        name += f", {p.safety_mode}"
     if p.delay_ms:
         name += f", +{p.delay_ms:g} ms solver"
     if p.mode != "inproc":
@@ -1002,8 +1043,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="solver fault injection: every RTI feedback this many ms slower, comma-separated, "
                         f"each in [0, {MAX_INJECTED_DELAY_MS:g}] (default 0 = none)")
     p.add_argument("--sitl-pilots", type=_pilot_list, default=(),
-                   help="pilots (from --pilots) whose undelayed points also run as real-time SITL, one at a "
+                   help="pilots (from --pilots) whose points also run as real-time SITL, one at a "
                         "time after the in-process points (default none)")
+    p.add_argument("--safety-modes", type=_str_list, default=(),
+                   help=f"safety layers to fly every point with, comma-separated, from {','.join(SAFETY_MODES)} "
+                        "(blend-only = the paper's blending alone; default: each scenario's [safety], itself "
+                        "blend-only by default)")
     p.add_argument("--steps", type=int, default=None,
                    help="15 ms controller steps per run (default: the scenario's duration, 1333 = 20 s)")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1,
@@ -1039,18 +1084,18 @@ def _print_table(result: SweepResult) -> None:
 
     arenas = ", ".join(a.stem for a in result.spec.all_arenas)
     table = Table(title=f"minmpc sweep: {arenas}, {len(result.points)} points, {result.wall_s:.1f} s wall")
-    for name in ("arena", "pilot", "N_b", "delay [ms]", "mode", "outcome", "max dev [m]", "dev / r",
+    for name in ("arena", "pilot", "N_b", "safety", "delay [ms]", "mode", "outcome", "max dev [m]", "dev / r",
                  "outside tube [%]", "min clearance [m]", "λ mean", "RTI median [ms]", "RTI p99 [ms]", "collided",
                  "wall [s]"):
         # escape: rich would read "[m]" or "[ms]" as markup tags and drop the units
-        text = name in ("arena", "pilot", "outcome", "mode")
+        text = name in ("arena", "pilot", "outcome", "mode", "safety")
         # names and outcomes stay whole on a narrow terminal; the numeric headers may wrap instead
         table.add_column(escape(name), justify="left" if text else "right", no_wrap=text,
                          min_width=11 if text else None)
     for p in result.points:
         r = p.row()
         frac = r["fraction_outside_tube"]
-        table.add_row(p.arena, p.pilot, str(p.nb), f"{p.delay_ms:g}", p.mode, p.outcome.value,
+        table.add_row(p.arena, p.pilot, str(p.nb), r["safety_mode"] or "-", f"{p.delay_ms:g}", p.mode, p.outcome.value,
                       _fmt(r["max_deviation_m"], ".3f"), _fmt(r["max_deviation_over_r"], ".2f"),
                       _fmt(None if frac is None else 100 * frac, ".1f"), _fmt(r["min_obstacle_clearance_m"], ".3f"),
                       _fmt(r["lambda_mean"], ".3f"),
@@ -1058,7 +1103,7 @@ def _print_table(result: SweepResult) -> None:
                       "-" if r["collided"] is None else ("yes" if r["collided"] else "no"), _fmt(p.wall_s, ".1f"))
     console = Console()
     if not console.is_terminal:
-        console = Console(width=200)  # a pipe gets 80 columns by default, too narrow for fifteen columns
+        console = Console(width=210)  # a pipe gets 80 columns by default, too narrow for sixteen columns
     console.print(table)
     for p in result.failed:
         console.print(f"failed: pilot={p.pilot} N_b={p.nb}: {p.error}", markup=False, highlight=False)
@@ -1088,7 +1133,8 @@ def main(argv: list[str] | None = None) -> int:
         spec = SweepSpec(scenario=arenas[0], arenas=tuple(arenas[1:]), out_dir=Path(args.out), nb=args.nb,
                          pilots=args.pilots, steps=args.steps, deadline=not args.no_deadline,
                          workers=args.workers, scheduler=args.scheduler, allow_remote=args.allow_remote,
-                         rotor_factor=args.rotor_factor, delays_ms=args.delays_ms, sitl_pilots=args.sitl_pilots)
+                         rotor_factor=args.rotor_factor, delays_ms=args.delays_ms, sitl_pilots=args.sitl_pilots,
+                         safety_modes=args.safety_modes)
     except ValueError as exc:
         print(f"minmpc sweep: {exc}", file=sys.stderr)
         return 2
