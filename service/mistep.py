@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from minmpc.model import StateIndex
-from minmpc.ocp import RtiResult
+from minmpc.ocp import RtiResult, SolveStatus
 from minmpc.safety import tube_halfspaces
 from minmpc.service.blender import BlenderSettings, BlendResult, PhBlender, edge_taper
 from minmpc.service.controller import MixedInitiativeController
@@ -72,6 +72,7 @@ class MiStep:
         self._since_reset = 0  # steps prepared since the last reset (the initial hold counts these)
         self._hold = False  # the prepared step is inside the initial hold
         self._lam_held = False  # the last command's λ was the hold's (for its record)
+        self._late = False  # the last command's RTI step overran (the safety layer waits for one on time)
 
     @property
     def dt_s(self) -> float:
@@ -91,6 +92,7 @@ class MiStep:
         self._blend = None
         self._lam_used = None
         self._lam_held = False
+        self._late = False
 
     def set_blender(self, settings: BlenderSettings) -> None:
         settings.validate_horizon(self.horizon_steps)
@@ -131,7 +133,9 @@ class MiStep:
         if not self.mode.blend:
             return self.mode.no_blend_lambda, 1.0 - self.mode.no_blend_lambda
         sf = self.safety
-        if sf.mode.taper and not self._hold:
+        # (not after an overrun: with late plans the taper's quick weight changes made it worse,
+        # helix-experienced with every feedback 40 ms slow: 0.50 m against blending alone's 0.24 m)
+        if sf.mode.taper and not self._hold and not self._late:
             f = edge_taper(b.d_max_m, self.blender.settings.radius_m, sf.taper_start_fraction)
             if f < 1.0:  # (f = 1: the blender's own pair, 1 − λ without cancellation)
                 lam = max(b.lam * f, self.blender.settings.lambda_floor)
@@ -175,8 +179,10 @@ class MiStep:
         self._lam_used = lam
         # held: the λ the QP uses is the hold's (not the no-blend λ, not lowered by the cap)
         self._lam_held = self._hold and self.mode.blend and lam == self._blend.lam
-        return self.controller.feedback(xi, lam, self._ref_h, nu_ref, prep_s=self._prep_s, one_minus_lam=oml,
-                                        tau_box_nm=tau_box_nm, t_start_s=t_start)
+        res = self.controller.feedback(xi, lam, self._ref_h, nu_ref, prep_s=self._prep_s, one_minus_lam=oml,
+                                       tau_box_nm=tau_box_nm, t_start_s=t_start)
+        self._late = res.status is SolveStatus.OVERRUN
+        return res
 
     def record(self, t_s: float, xi: np.ndarray, nu_ref: np.ndarray, res: RtiResult, *,
                check_world: bool = True) -> StepRecord:

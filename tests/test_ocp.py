@@ -666,3 +666,24 @@ def test_a_step_without_rows_in_tube_mode_is_the_paper_step_bit_for_bit():
         np.testing.assert_array_equal(a.tau_nm, b.tau_nm)
         np.testing.assert_array_equal(a.x_pred, b.x_pred)
         assert b.tube_rows == 0 and b.tube_slack_m == 0.0
+
+
+def test_no_tube_rows_on_the_step_after_an_overrun():
+    """A late plan flies from a later stage than it planned to start at: rows holding it at their bound would
+    turn that timing error into the next step's relaxation, so the step after an overrun poses none."""
+    from minmpc.safety import SafetySettings, tube_halfspaces
+
+    c = make_controller(safety=SafetySettings(mode="tube", activation_fraction=0.0), deadline_s=1e-9)
+    xi = displaced_state()
+    c.initialize(xi)
+    c.prepare()
+    rows = tube_halfspaces(c.predicted_positions(), helix_arc(), 0.175, c.settings.ocp.safety)
+    assert rows.active  # (the plan sits 0.1 m off the arc: rows on every stage)
+    c.ocp.set_tube_rows(rows)
+    r = c.feedback(xi, 0.5, helix_arc(), pilot_nu())
+    assert r.status is SolveStatus.OVERRUN and r.tube_rows == N  # a deadline of 1 ns: every step is late
+    c.shift()
+    c.prepare()
+    c.ocp.set_tube_rows(tube_halfspaces(c.predicted_positions(), helix_arc(), 0.175, c.settings.ocp.safety))
+    r = c.feedback(xi, 0.5, helix_arc(), pilot_nu())
+    assert r.tube_rows == 0 and c.counters.tube_skipped_late == 1

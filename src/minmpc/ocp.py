@@ -101,8 +101,8 @@ def _tube_iterate_usable(ipm) -> bool:
     Why: near the solution of a step with a binding row, the row's λ/s d dᵀ (λ/s ~ 1e10 and more)
     dominates its stage's Hessian and the Riccati recursion's Cholesky factorization breaks down
     (NOT_CONVEX) one or two iterations before the 1e-8 tolerance: bounds-stick-steps with the
-    paper-literal rotors, 29 of 1333 steps with residuals 1e-8-1e-5 in stationarity and 1e-12 in
-    complementarity, primal feasible to 1e-15.  HPIPM, the fallback otherwise, knows no rows:
+    paper-literal rotors, 209 of 1059 row steps, with residuals up to 1e-3 in stationarity and 1e-8
+    in complementarity, primal feasible to 1e-15.  HPIPM, the fallback otherwise, knows no rows:
     a plan that ignores the tube is worse than a feasible plan a little short of optimal.
     """
     return (ipm.equality <= TUBE_USABLE_FEASIBILITY and ipm.inequality <= TUBE_USABLE_FEASIBILITY
@@ -265,6 +265,7 @@ class FailureCounters:
     tube_relaxed_steps: int = 0  # ... whose rows were relaxed to the free response to stay feasible
     tube_dropped: int = 0  # ... the interior point failed and HPIPM solved without the rows
     tube_inexact: int = 0  # ... the interior point stopped short of its tolerance at a usable iterate (kept)
+    tube_skipped_late: int = 0  # steps whose rows were not posed because the step before overran
 
     @property
     def solver_failures(self) -> int:
@@ -429,6 +430,7 @@ class RtiOcp:
         self._fact_w: tuple[np.ndarray, np.ndarray] | None = None  # weights of the current factorization
         self.late_factorizations = 0  # feedback phases that had to factorize (weights unknown at preparation)
         self._overrun_warned_at = -math.inf  # overruns are logged once a second
+        self._last_late = False  # the last feedback overran (the tube's rows wait for a step on time)
         self._factor_s = 0.0  # the last prepare_weights' time
         self._C = np.hstack([self._cx, self._cu])
         self._A: ca.DM | None = None
@@ -459,6 +461,7 @@ class RtiOcp:
             self._w[self._iu[i]] = ut
         self._lam[:] = 0.0
         self._lam_rows[:] = 0.0
+        self._last_late = False
         self._have_guess = True
         self._prepared = False
 
@@ -560,6 +563,13 @@ class RtiOcp:
             raise ValueError(f"set_tube_rows: rows for N = {rows.normal.shape[0] - 1}, this OCP has "
                              f"N = {self.horizon_steps}")
         self._tube = rows if rows is not None and rows.active else None
+        if self._tube is not None and self._last_late:
+            # the last step overran: its late plan flies from a later stage than the one it planned to
+            # start at, and a plan held at the rows' bound then leaves by that timing error, which the
+            # next relaxation makes its new bound (helix-experienced with every feedback 40 ms slow: 1.4 m
+            # and a collision with the rows against 0.24 m without); no rows until the steps are on time
+            self.counters.tube_skipped_late += 1
+            self._tube = None
         if self._tube is not None:
             self._rows_solver.linearize(self._w)
             st = self._tube.stages
@@ -746,6 +756,7 @@ class RtiOcp:
             tube_slack = max(0.0, float((np.abs(dev) - tube.half_width_m).max()))
         if status is SolveStatus.OK and prep_s + fb_s > self.deadline_s:
             status = SolveStatus.OVERRUN
+        self._last_late = status is SolveStatus.OVERRUN
         if status is SolveStatus.OK or status is SolveStatus.OVERRUN:
             if lam_new is None:
                 self._lam[:] = 0.0
