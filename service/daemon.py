@@ -44,9 +44,12 @@ Links lost and recovered (:mod:`minmpc.service.linkloss`, docs/sitl.md "Link los
   motor health clear, STATUSTEXT CRITICAL ``minmpc: simulator link lost``
   once).  The next fresh state restores it and the controller restarts from
   that state (as on arming), never from the iterate prepared before the gap.
+  The newest state is flown: one passed over because a newer one was already
+  waiting (a step slower than Δt) is counted in ``skipped_states``.
 
 Counters (rejected input by reason, bad frames of both links, link-loss
-events, stale states and commands, solver failures, overruns) go to the
+events, stale and skipped states, stale commands, solver failures, overruns and
+the latest late stage flown) go to the
 Zenoh topic ``health`` at 1 Hz of the wall clock and at every link-loss
 transition.
 
