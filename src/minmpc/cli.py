@@ -53,7 +53,9 @@ def _cmd_scenario_run(args: argparse.Namespace) -> int:
             return EXIT_RUN_FAILED
         print(json.dumps(summary, indent=2) if args.json else
               f"{sc.name} (SITL): {summary['outcome']}; {summary['steps']} steps, max deviation "
-              f"{summary['max_deviation_m']:.3f} m, lambda mean {summary['lambda_mean']:.3f}; wrote {args.out}")
+              f"{summary['max_deviation_m']:.3f} m, lambda mean {summary['lambda_mean']:.3f}, overruns "
+              f"{summary['overruns']} (latest stage flown {summary.get('late_stage_max', 0)}, "
+              f"{summary.get('skipped_states', 0)} states passed over); wrote {args.out}")
         _report(args)
         return EXIT_OK if summary["outcome"] == "completed" else EXIT_RUN_FAILED
     deadline = math.inf if args.no_deadline else None
