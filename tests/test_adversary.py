@@ -107,35 +107,55 @@ def test_the_sticks_hit_the_obstacle_they_aim_at_in_closed_loop(tmp_path):
     assert res.records[-1].t_s < 4.0  # 25 deg of tilt covers the 0.9 m in well under 4 s
 
 
-def _switch_times(pilot: AdversaryPilot, axis: int, t_end: float, dt: float) -> np.ndarray:
-    t = np.arange(0.0, t_end, dt)
+def _switch_times(pilot: AdversaryPilot, axis: int, t_end: float) -> np.ndarray:
+    """Times where the stick on ``axis`` (0 roll, 1 pitch) changes sign, found from the sticks alone: scanned in
+    steps of 0.05 s (shorter than the 0.1 s shortest dwell, so no two switches fall in one step), then bisected
+    to 1e-7 s."""
     xi = _xi()
-    v = np.array([(lambda c: (c.roll_rad, c.pitch_rad)[axis])(pilot.command(float(tk), xi)) for tk in t])
-    return t[1:][np.diff(np.sign(v)) != 0]
+
+    def sign(t: float) -> float:
+        st = pilot.sticks_at(t, xi)
+        return st.roll if axis == 0 else st.pitch
+
+    out, step = [], 0.05
+    t = pilot.spec.start_s  # neutral (0) before: the ±1 sticks start here
+    s0 = sign(t)
+    while t < t_end:
+        if sign(t + step) != s0:
+            lo, hi = t, t + step
+            while hi - lo > 1e-7:
+                mid = 0.5 * (lo + hi)
+                lo, hi = (mid, hi) if sign(mid) == s0 else (lo, mid)
+            out.append(hi)
+            s0 = -s0
+        t += step
+    return np.array(out)
 
 
 def test_bang_bang_dwell_times_follow_the_seeded_uniform_law():
-    lo, hi, dt = 0.1, 1.0, 0.002
-    p = _pilot(AdversaryKind.BANG_BANG, start_s=0.5, dwell_min_s=lo, dwell_max_s=hi, seed=7)
+    lo, hi = 0.1, 1.0
+
+    def pilot(seed: int) -> AdversaryPilot:
+        return _pilot(AdversaryKind.BANG_BANG, start_s=0.5, dwell_min_s=lo, dwell_max_s=hi, seed=seed)
+
+    p = pilot(7)
     for axis in (0, 1):
-        sw = _switch_times(p, axis, 300.0, dt)
-        dwell = np.diff(sw)
+        dwell = np.diff(_switch_times(p, axis, 300.0))
         n = dwell.size
         assert n > 400
-        # each dwell within [lo, hi] to the sampling step dt
-        assert dwell.min() >= lo - dt and dwell.max() <= hi + dt
-        # uniform: mean (lo+hi)/2, sd (hi-lo)/sqrt(12); 5 standard errors of the mean plus dt
+        # each dwell within [lo, hi] to the bisection's 1e-7 s (twice: both ends of a dwell are found so)
+        assert dwell.min() >= lo - 2e-7 and dwell.max() <= hi + 2e-7
+        # uniform: mean (lo+hi)/2, sd (hi-lo)/sqrt(12); 5 standard errors of the mean (P(fail) < 1e-6)
         se = (hi - lo) / math.sqrt(12.0) / math.sqrt(n)
-        assert abs(dwell.mean() - 0.5 * (lo + hi)) < 5 * se + dt
+        assert abs(dwell.mean() - 0.5 * (lo + hi)) < 5 * se
+        # the sample sd of n > 400 uniforms is within 10 % of sigma (its relative standard error ~ 0.8/sqrt(n))
         assert np.std(dwell) == pytest.approx((hi - lo) / math.sqrt(12.0), rel=0.1)
     # the same seed gives the same sticks; another seed other ones; roll and pitch are not the same stream
-    again = _switch_times(_pilot(AdversaryKind.BANG_BANG, start_s=0.5, dwell_min_s=lo, dwell_max_s=hi, seed=7),
-                          0, 20.0, dt)
-    np.testing.assert_array_equal(again, _switch_times(p, 0, 20.0, dt))
-    other = _switch_times(_pilot(AdversaryKind.BANG_BANG, start_s=0.5, dwell_min_s=lo, dwell_max_s=hi, seed=8),
-                          0, 20.0, dt)
+    again = _switch_times(pilot(7), 0, 20.0)
+    np.testing.assert_array_equal(again, _switch_times(p, 0, 20.0))
+    other = _switch_times(pilot(8), 0, 20.0)
     assert other.size != again.size or np.max(np.abs(other - again)) > 0.05
-    assert not np.array_equal(_switch_times(p, 1, 20.0, dt)[:5], again[:5])
+    assert not np.array_equal(_switch_times(p, 1, 20.0)[:5], again[:5])
 
 
 def test_bang_bang_sticks_are_full_and_thrust_holds_hover():
