@@ -101,15 +101,14 @@ Clock modes
   far ahead of the resting vehicle, no run that ends before arming), as
   in lockstep.  If no valid command arrived for ``command_timeout_s`` (0.5 s;
   PX4's COM_RC_LOSS_T is of this order; counted from the clock start, so
-  never while at rest) the simulator enters **FAILSAFE**: it applies the hover
-  torque τ_hov to every rotor, so each rotor speed converges to Ω_hov (time
-  constant 1 / (k (2 C_D Ω_hov + d)) ≈ 0.57 s for the default parameters) and
-  the total thrust to m·g along the *body* z axis.  Nothing stabilizes the
-  attitude: body rates and velocity persist (the model has no drag), the
-  rotor speed differences still present produce moments while they converge,
-  and a tilted vehicle accelerates sideways and loses height because only
-  ``m g cos φ cos θ`` of the thrust is vertical.  In short: rotor speeds held
-  at hover, the vehicle coasts and falls if tilted; it is not a landing.  The
+  never while at rest) the simulator enters **FAILSAFE** and flies what the
+  vehicle's own autopilot would (``failsafe``, :mod:`minmpc.sim.failsafe`):
+  ``hold`` (the default) levels the vehicle and damps its velocity, as PX4's
+  and ArduPilot's Hold modes do when their offboard controller falls silent,
+  so a restarted controller finds it level and nearly still, close to where
+  it was; ``hover-torque`` applies the hover torque τ_hov to every rotor (each
+  rotor speed converges to Ω_hov, nothing stabilizes the attitude, a tilted
+  vehicle coasts and falls).  It is not a landing.  The
   next valid command ends FAILSAFE (state RUNNING).  A disarmed command
   after the clock started is zero torque as in lockstep: the vehicle falls.
   A process that falls behind the wall clock catches up by integrating the
@@ -148,6 +147,7 @@ from minmpc.model import NU, QuadrotorModel, StateIndex, hover_state
 from minmpc.proto import mavlink_minmpc as mavlink
 from minmpc.proto.frames import state_to_ned
 from minmpc.proto.link import LinkError, LinkUrl, MavlinkUdp
+from minmpc.sim.failsafe import FAILSAFE_MODES, FailsafeMode, HoldFailsafe
 from minmpc.sim.plant import QuadrotorPlant
 from minmpc.sim.scenario import Scenario, ScenarioError, add_rotor_factor_option, open_scenario
 from minmpc.sim.world import CollisionCheck
@@ -215,6 +215,8 @@ class SimSettings:
     * ``lockstep_timeout_s``: lockstep: give up (exit 4) after this long without its command;
     * ``command_timeout_s``: real time: FAILSAFE after this long without a valid command, counted from
       the first armed command (until then the clock is held and the vehicle rests at its start);
+    * ``failsafe``: what FAILSAFE flies (:class:`~minmpc.sim.failsafe.FailsafeMode`: level hold, or hover
+      torque);
     * ``start_timeout_s``: both modes: give up (exit 4) if no peer frame arrives in this time;
     * ``heartbeat_period_s``: HEARTBEAT (+ SIM_STATUS) period once a peer is known.
     """
@@ -228,6 +230,7 @@ class SimSettings:
     resend_s: float = 0.25
     lockstep_timeout_s: float = 30.0
     command_timeout_s: float = 0.5
+    failsafe: FailsafeMode = FailsafeMode.HOLD
     start_timeout_s: float = 30.0
     heartbeat_period_s: float = 1.0
 
@@ -242,6 +245,9 @@ class SimSettings:
             raise ValueError(f"SimSettings.link must be a udpin URL (the simulator binds its port), got {self.link!r}")
         if not isinstance(self.lockstep, bool):
             raise ValueError(f"SimSettings.lockstep must be a bool, got {self.lockstep!r}")
+        if not isinstance(self.failsafe, FailsafeMode):
+            raise ValueError(f"SimSettings.failsafe must be a FailsafeMode ({', '.join(FAILSAFE_MODES)}), "
+                             f"got {self.failsafe!r}")
         for name in ("period_s", "plant_dt_s", "resend_s", "lockstep_timeout_s", "command_timeout_s",
                      "start_timeout_s", "heartbeat_period_s"):
             _positive(name, getattr(self, name))
@@ -365,6 +371,8 @@ class Simulator:
         p = self.model.params
         self.tau_max_nm = p.tau_max_nm
         self.tau_hover_nm = np.full(NU, p.tau_hover_nm)
+        self._hold = (HoldFailsafe(p, self.settings.period_s) if self.settings.failsafe is FailsafeMode.HOLD
+                      else None)
         self.plant = QuadrotorPlant(self.model, hover_state(p, np.asarray(scenario.start_pos_m, float)),
                                     period_s=self.settings.period_s, plant_dt_s=self.settings.plant_dt_s)
         self.n_steps = self.settings.n_steps(scenario)
@@ -707,18 +715,19 @@ class Simulator:
             self._had_command = True
 
     def _realtime_torque(self, clk: "_RealtimeClock", now: float) -> np.ndarray:
-        """The torque of this period: the last valid command (zero-order hold), or hover torque in FAILSAFE
-        once no valid command came for ``command_timeout_s``."""
+        """The torque of this period: the last valid command (zero-order hold), or in FAILSAFE, once no valid
+        command came for ``command_timeout_s``, the failsafe's (``SimSettings.failsafe``)."""
         s = self.settings
         if now - clk.last_cmd > s.command_timeout_s:
             if not clk.failsafe:
                 clk.failsafe = True
                 self.counters.failsafe_entries += 1
+                what = ("level hold (attitude level, velocity damped)" if self._hold is not None
+                        else f"holding hover torque {self.tau_hover_nm[0]:.4f} N·m")
                 log.warning("real time: no valid rotor command for %.3f s (--command-timeout-s %g) at t=%.3f s: "
-                            "FAILSAFE, holding hover torque %.4f N·m", now - clk.last_cmd, s.command_timeout_s,
-                            self.time_usec * 1e-6, self.tau_hover_nm[0])
+                            "FAILSAFE, %s", now - clk.last_cmd, s.command_timeout_s, self.time_usec * 1e-6, what)
             self.sim_state = mavlink.MINMPC_SIM_STATE_FAILSAFE
-            return self.tau_hover_nm
+            return self.tau_hover_nm if self._hold is None else self._hold.torque_nm(self.plant.state)
         if clk.failsafe:
             clk.failsafe = False
             log.info("real time: commands resumed at t=%.3f s, leaving FAILSAFE", self.time_usec * 1e-6)
@@ -757,9 +766,7 @@ def build_parser(prog: str = "minmpc sim") -> argparse.ArgumentParser:
         epilog=f"Exit codes: {EXIT_OK} finished or stopped by SIGINT/SIGTERM, {EXIT_BAD_INPUT} bad input "
                f"(scenario, option, link), {EXIT_COLLIDED} collision, {EXIT_TIMEOUT} timeout (no peer, or no "
                "lockstep command).  Real time: at rest (clock held at t = 0) until the first armed "
-               "command; FAILSAFE (no valid command for --command-timeout-s after that) holds hover torque on "
-               "every rotor: rotor speeds converge to hover, the attitude is not stabilized, the vehicle "
-               "coasts and falls if tilted.")
+               "command; FAILSAFE (no valid command for --command-timeout-s after that) flies --failsafe.")
     parser.add_argument("scenario", help="scenario TOML file or built-in name (see `minmpc scenario list`)")
     parser.add_argument("--link", required=True, metavar="udpin:127.0.0.1:PORT",
                         help="where to listen (loopback only; PORT 0 = ephemeral, logged at start)")
@@ -788,6 +795,10 @@ def build_parser(prog: str = "minmpc sim") -> argparse.ArgumentParser:
     parser.add_argument("--command-timeout-s", type=float, default=d.command_timeout_s,
                         help=f"real time: FAILSAFE after this long without a valid command, s, counted from "
                              f"the first armed command (default {d.command_timeout_s:g})")
+    parser.add_argument("--failsafe", choices=FAILSAFE_MODES, default=d.failsafe.value,
+                        help="real time: what the vehicle flies in FAILSAFE: 'hold' levels it and damps its "
+                             "velocity, as a flight controller's Hold mode; 'hover-torque' holds every rotor at "
+                             "hover torque, the attitude unstabilized (default %(default)s)")
     parser.add_argument("--start-timeout-s", type=float, default=d.start_timeout_s,
                         help=f"exit {EXIT_TIMEOUT} if no frame from a peer arrives within this time, s "
                              f"(default {d.start_timeout_s:g})")
@@ -806,7 +817,8 @@ def main(argv: list[str] | None = None) -> int:
         settings = SimSettings(link=args.link, lockstep=args.lockstep, period_s=args.period_s,
                                plant_dt_s=args.plant_dt_s, duration_s=args.duration_s, steps=args.steps,
                                resend_s=args.resend_s, lockstep_timeout_s=args.lockstep_timeout_s,
-                               command_timeout_s=args.command_timeout_s, start_timeout_s=args.start_timeout_s)
+                               command_timeout_s=args.command_timeout_s, start_timeout_s=args.start_timeout_s,
+                               failsafe=FailsafeMode(args.failsafe))
         sim = Simulator(scenario, settings)
     except (ScenarioError, ValueError) as exc:
         log.error("%s", exc)

@@ -4,8 +4,8 @@ Real processes on 127.0.0.1 (free ports): the real-time simulator, a first
 service, a ground station in a thread of this process (fixed sticks,
 MANUAL_CONTROL at 25 Hz).  After FLY_S of flight the first service is killed;
 a second one is started at once with the same links and ``--arm`` (a daemon
-resuming a flight).  While nobody commands the simulator, its failsafe holds
-hover torque; the second service initializes from the current state and the
+resuming a flight).  While nobody commands the simulator, its failsafe levels
+the vehicle and damps its velocity (sim/failsafe.py); the second service initializes from the current state and the
 applied torque the simulator reports, and takes over under the slew limit of
 service/takeover.py.  What it commanded is read back from its MCAP log.
 """
@@ -76,7 +76,7 @@ def test_killed_service_restarted_mid_flight_takes_over_smoothly(tmp_path, machi
     t_take = float(m.group(1))
     held = np.array([float(v) for v in m.group(2).split()])
     sim_log = (tmp_path / "sim.log").read_text()
-    failsafe = "FAILSAFE, holding hover torque" in sim_log
+    failsafe = ": FAILSAFE, " in sim_log
     fs = re.search(r"no valid rotor command for ([0-9.]+) s .* at t=([0-9.]+) s: FAILSAFE", sim_log)
     # outage in sim time: from the last command the simulator applied to the first of the new service
     outage_s = t_take - (float(fs.group(2)) - float(fs.group(1))) if fs else float("nan")

@@ -428,8 +428,9 @@ class RiccatiSolver:
         self._ipm_opt[:] = (st.tol, st.max_iter, 1.0 if st.warm_dual else 0.0, st.mu0, st.s_floor)
         if code == 1:
             # the active-set method ran out of factorizations: its last iterate (the solution for its last
-            # working set) and that set's multipliers (left in self.lam) are a closer start than the guess
-            # and the shifted multipliers (bounds-stick-steps: 6.6 instead of 9.3 iterations on average)
+            # working set) and that set's multipliers (left in self.lam when its rows were met, else the
+            # shifted ones are) are a closer start than the guess and the shifted multipliers
+            # (bounds-stick-steps: 6.6 instead of 9.3 iterations on average)
             w_io[:] = self._w_as
         else:
             self.lam[:] = self._lam_warm

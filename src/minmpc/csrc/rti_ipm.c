@@ -436,7 +436,8 @@ int mpc_ipm(int N, const double *A, const double *B, const double *c, const doub
  *        prefactored = 1: W, its multipliers and the factors are mpc_pdas_prepare's (w in is unused)
  * w:     in, the unconstrained (fast-path) solution; out, the solution when 0 is returned.
  * lam:   in, the shifted multipliers (layout of mpc_ipm); out, the solution's when 0 is returned, the last
- *        working set's (clipped at 0) when 1 is (the interior point's warm start).
+ *        working set's (clipped at 0) when 1 is and that set's rows were met (the interior point's warm
+ *        start), else unchanged.
  * stats: [factorizations, stationarity, equality, inequality, complementarity, vector solves, max ξ of
  *        the priced rows].
  * Returns 0 solved, 1 the factorizations ran out, 2 not positive definite, 3 non-finite.
@@ -549,6 +550,7 @@ int mpc_pdas(int N, const double *A, const double *B, const double *c, const dou
     int *act = iwork; /* per entry of w: 0 free, +1 lower bound held, -1 upper bound held */
     int *actg = iwork + nw; /* per general row: 0 free, ±1 the lower / upper side held, ±2 priced (soft, violated) */
     int code = 1, nfact = 0, nsolve = 0;
+    int consistent = 0; /* the last working set's equality QP was solved: its multipliers mean something */
     double res_st = 0, res_eq = 0, res_in = 0, res_cp = 0, xi_max = 0;
 #define GSIDE_B(r, a) ((a) > 0 ? lg[r] : ug[r])
 #define GSIDE_W(r, a) ((a) > 0 ? zl[r] : zu[r])
@@ -628,6 +630,7 @@ int mpc_pdas(int N, const double *A, const double *B, const double *c, const dou
             if (viol <= tol && cp <= tol) break;
         }
         if (!(isfinite(viol) && isfinite(cp))) { code = 3; break; }
+        consistent = viol <= tol && cp <= tol;
         /* the active-set update: violated free rows in (inputs first), negative held multipliers out */
         int changed = 0;
         top = -1;
@@ -703,7 +706,9 @@ int mpc_pdas(int N, const double *A, const double *B, const double *c, const dou
         code = (res_st <= tol && res_eq <= tol && res_in <= tol && res_cp <= tol) ? 0 : 1;
         break;
     }
-    if (code == 0 || code == 1) {
+    if (code == 0 || (code == 1 && consistent)) {
+        /* (after a working set whose rows the solves could not meet, dependent or contradictory ones, the
+         * multipliers are the augmented Lagrangian's runaway estimates: lam keeps its input instead) */
         memset(lam, 0, (size_t)mmax * sizeof(double));
         for (int j = NX; j < nw; ++j)
             if (act[j]) lam[(act[j] > 0 ? 0 : nw) + j] = fmax(mu[j], 0.0);
