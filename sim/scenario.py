@@ -522,7 +522,8 @@ def load_scenario(path: str | Path) -> Scenario:
     p = Path(path).expanduser().resolve()
     file = p.name
     if not p.is_file():
-        raise ScenarioError(f"{p}: scenario file not found")
+        hint = "" if Path(path).suffix else f" (nor a built-in scenario: {', '.join(list_builtin_scenarios())})"
+        raise ScenarioError(f"{p}: scenario file not found{hint}")
     try:
         with p.open("rb") as fh:
             data = tomllib.load(fh)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -142,3 +143,39 @@ def test_steps_must_be_positive():
         main(["bench", "--steps", "0"])
     assert e.value.code == 2
     assert build_parser().prog == "minmpc"
+
+
+@pytest.mark.parametrize("out,why", [
+    ("/dev/null", "exists and is not a directory"),
+    ("{file}/sub", r"cannot create the directory \(Not a directory\)"),
+    ("/proc/minmpc-no/such", r"cannot create the directory \(No such file or directory\)"),
+])
+def test_an_unwritable_out_is_one_line_and_exit_2(tmp_path, capsys, out, why):
+    """No traceback for an --out that cannot be a directory: one line naming the option, exit 2, nothing run."""
+    blocker = tmp_path / "a-file"
+    blocker.write_text("x")
+    out = out.format(file=blocker)
+    assert main(["scenario", "run", "helix-novice", "--out", out, "--steps", "2"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith(f"minmpc: --out {out}: ")
+    assert re.search(why, err), err
+
+
+def test_version_and_verbose_on_either_side_of_the_subcommand(capsys):
+    from minmpc import __version__
+
+    with pytest.raises(SystemExit) as e:
+        main(["--version"])
+    assert e.value.code == 0 and capsys.readouterr().out.strip() == f"minmpc {__version__}"
+    a = build_parser().parse_args(["-v", "scenario", "list"])
+    b = build_parser().parse_args(["scenario", "list", "-vv"])
+    c = build_parser().parse_args(["scenario", "list"])
+    assert (a.verbose, b.verbose, c.verbose) == (1, 2, 0)
+
+
+def test_an_unknown_scenario_name_lists_the_built_in_ones(tmp_path, capsys):
+    assert main(["scenario", "run", "helix-nope", "--out", str(tmp_path / "o"), "--steps", "2"]) == 2
+    err = capsys.readouterr().err
+    assert "helix-nope: scenario file not found (nor a built-in scenario: " in err and "helix-novice" in err
+    assert main(["bench", "--scenario", str(tmp_path / "none.toml"), "--steps", "5"]) == 2
+    assert "none.toml: scenario file not found" in capsys.readouterr().err

@@ -2,7 +2,8 @@
 
 Every subcommand has ``--help`` stating units and defaults.  Exit codes: 0 on
 success, 1 when a run ends in a collision or is interrupted, 2 on bad input
-(unreadable scenario, bad option).
+(unreadable scenario, bad option, an output path that cannot be written),
+always as one line on stderr.
 """
 
 from __future__ import annotations
@@ -11,14 +12,46 @@ import argparse
 import json
 import logging
 import math
+import os
 import sys
 from pathlib import Path
+
+from minmpc import __version__
 
 log = logging.getLogger("minmpc")
 
 EXIT_OK = 0
 EXIT_RUN_FAILED = 1
 EXIT_BAD_INPUT = 2
+
+
+class OutputPathError(OSError):
+    """An ``--out`` path that cannot be written (exists as a file, under a file, not permitted)."""
+
+
+def output_dir(arg: str, option: str = "--out") -> Path:
+    """The directory ``arg``, created if needed; :class:`OutputPathError` saying why not in one line."""
+    path = Path(arg)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except FileExistsError:
+        raise OutputPathError(f"{option} {arg}: exists and is not a directory") from None
+    except OSError as exc:
+        raise OutputPathError(f"{option} {arg}: cannot create the directory ({exc.strerror})") from None
+    if not path.is_dir():
+        raise OutputPathError(f"{option} {arg}: not a directory")
+    if not os.access(path, os.W_OK):
+        raise OutputPathError(f"{option} {arg}: not writable")
+    return path
+
+
+def output_file(arg: str, option: str = "--out") -> Path:
+    """The file ``arg`` to be written: its directory made (:func:`output_dir`), itself not a directory."""
+    path = Path(arg)
+    output_dir(str(path.parent), option)
+    if path.is_dir():
+        raise OutputPathError(f"{option} {arg}: is a directory")
+    return path
 
 
 def _resolve_scenario(arg: str) -> Path:
@@ -47,7 +80,7 @@ def _cmd_scenario_run(args: argparse.Namespace) -> int:
             print(f"minmpc: {exc}", file=sys.stderr)
             return EXIT_BAD_INPUT
         try:
-            summary = run_scenario_sitl(sc.path, Path(args.out), opts_sitl)
+            summary = run_scenario_sitl(sc.path, output_dir(args.out), opts_sitl)
         except SitlError as exc:
             print(f"minmpc: SITL run failed: {exc}", file=sys.stderr)
             return EXIT_RUN_FAILED
@@ -66,7 +99,7 @@ def _cmd_scenario_run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"minmpc: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    out = Path(args.out)
+    out = output_dir(args.out)
     result = run_scenario_inproc(sc, out, opts)
     if args.json:
         print(json.dumps(result.summary, indent=2))
@@ -140,7 +173,7 @@ def _cmd_log_export(args: argparse.Namespace) -> int:
     src = _run_log(args.log)
     if src is None:
         return EXIT_BAD_INPUT
-    out = Path(args.out) if args.out else src.parent
+    out = output_dir(args.out) if args.out else src.parent
     for p in export_csv(src, out):
         print(p)
     return EXIT_OK
@@ -163,7 +196,7 @@ def _cmd_log_sticks(args: argparse.Namespace) -> int:
         pil = msg["pilot"]
         thrust_n = 4.0 * params.c_t * float(pil["omega_khz"][0]) ** 2
         samples.append(StickSample(float(msg["t_s"]), mapping.to_sticks(pil["roll_rad"], pil["pitch_rad"], thrust_n)))
-    write_stick_file(Path(args.out), samples)
+    write_stick_file(output_file(args.out), samples)
     print(f"wrote {len(samples)} stick samples to {args.out}")
     return EXIT_OK
 
@@ -176,6 +209,11 @@ def build_parser() -> argparse.ArgumentParser:
         description="Mixed-initiative real-time NMPC for a human-piloted quadrotor (Carlos, Franchi, Oriolo, "
                     "RA-L 2021). Frames: z-up inertial, FLU body; rotor speeds in kHz, torques in N·m.")
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)")
+    parser.add_argument("--version", action="version", version=f"minmpc {__version__}")
+    # -v also after the subcommand (minmpc scenario run ... -v); SUPPRESS keeps a -v given before it
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("-v", "--verbose", action="count", default=argparse.SUPPRESS,
+                        help="more log output (-vv for debug)")
     sub = parser.add_subparsers(dest="command", required=True)
 
     for name, what in (("sim", "the quadrotor simulator process (MAVLink, lockstep or real time)"),
@@ -189,10 +227,10 @@ def build_parser() -> argparse.ArgumentParser:
                        ("joystick", "a USB gamepad bridged to MANUAL_CONTROL for the service"),
                        ("rerun", "a flight (run log or live telemetry) as a Rerun recording (.rrd)")):
         sub.add_parser(name, help=f"{what}; see 'minmpc {name} --help'", add_help=False)
-    sc = sub.add_parser("scenario", help="run or list scenarios")
+    sc = sub.add_parser("scenario", help="run or list scenarios", parents=[common])
     scs = sc.add_subparsers(dest="scenario_command", required=True)
     run = scs.add_parser(
-        "run", help="run one scenario",
+        "run", parents=[common], help="run one scenario",
         description="Run a scenario's closed loop (Δt = 15 ms controller, 1 ms RK4 plant) and write "
                     "DIR/summary.json and DIR/log.mcap (per-step log, JSON-schema'd MCAP).")
     run.add_argument("path", help="scenario TOML file, or a built-in name (see 'minmpc scenario list')")
@@ -223,11 +261,11 @@ def build_parser() -> argparse.ArgumentParser:
                           "steps over the deadline then fly their late plans (docs/controller.md). In process, "
                           "or with --sitl --realtime (passed to the service; lockstep has no deadline: exit 2)")
     run.set_defaults(func=_cmd_scenario_run)
-    lst = scs.add_parser("list", help="list the built-in scenarios")
+    lst = scs.add_parser("list", help="list the built-in scenarios", parents=[common])
     lst.set_defaults(func=_cmd_scenario_list)
 
     bench = sub.add_parser(
-        "bench", help="time the RTI step on the helix-novice closed loop",
+        "bench", parents=[common], help="time the RTI step on the helix-novice closed loop",
         description="Run the helix-novice closed loop in process (no log) and report RTI step times in ms "
                     "(median, p90, p99, max of prep + feedback as seen from Python), their split "
                     "(linearization, Riccati factorization, QP solver calls, Python), the share of steps the "
@@ -244,14 +282,15 @@ def build_parser() -> argparse.ArgumentParser:
                        help="skip the second run with HPIPM on every step (default: fly it and report the ratio)")
     bench.set_defaults(func=_cmd_bench)
 
-    lg = sub.add_parser("log", help="run logs")
+    lg = sub.add_parser("log", help="run logs", parents=[common])
     lgs = lg.add_subparsers(dest="log_command", required=True)
-    exp = lgs.add_parser("export", help="export a run's MCAP log as CSV (steps.csv, summary.csv)")
+    exp = lgs.add_parser("export", parents=[common],
+                         help="export a run's MCAP log as CSV (steps.csv, summary.csv)")
     exp.add_argument("log", help="a run directory (containing log.mcap) or an .mcap file")
     exp.add_argument("--csv", action="store_true", default=True, help="CSV output (the only format; default)")
     exp.add_argument("--out", default=None, help="output directory (default: next to the log)")
     exp.set_defaults(func=_cmd_log_export)
-    stk = lgs.add_parser("sticks", help="turn a run's pilot inputs into a replayable stick CSV",
+    stk = lgs.add_parser("sticks", parents=[common], help="turn a run's pilot inputs into a replayable stick CSV",
                          description="Write the pilot's νʳ of a run as normalized sticks (t_s, roll, pitch, thrust; "
                                      "roll/pitch in [-1, 1] = ±max tilt, thrust in [0, 1] of 4 C_T Ω̄²).")
     stk.add_argument("log", help="a run directory (containing log.mcap) or an .mcap file")
@@ -294,6 +333,12 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("minmpc: interrupted", file=sys.stderr)
         return EXIT_RUN_FAILED
+    except (OutputPathError, ValueError) as exc:
+        # bad input found once running (a scenario, a stick file, a setting: ScenarioError, PilotError and
+        # the settings' checks are ValueErrors naming what is wrong): one line; the traceback with -vv
+        log.debug("bad input", exc_info=exc)
+        print(f"minmpc: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
 
 
 if __name__ == "__main__":
