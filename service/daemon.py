@@ -217,7 +217,8 @@ class ControlService:
             deadline = math.inf  # simulated time waits for us: a slow step is not late
         mi = MiSettings()
         self.mi_settings = dataclasses.replace(mi, ocp=dataclasses.replace(
-            mi.ocp, deadline_s=deadline, inject_delay_s=settings.inject_solver_delay_s))
+            mi.ocp, deadline_s=deadline, inject_delay_s=settings.inject_solver_delay_s,
+            safety=scenario.safety or mi.ocp.safety))  # the scenario's [safety] section (minmpc.safety)
         self.controller = MixedInitiativeController(self.model, self.mi_settings).build()
         self.blender = PhBlender(self.params.blender_settings())
         self.stepper = MiStep(self.controller, self.blender, scenario.reference, scenario.world, self._blend_mode())

@@ -62,6 +62,7 @@ import numpy as np
 from minmpc import __version__
 from minmpc.model import StateIndex
 from minmpc.ocp import SolveStatus
+from minmpc.safety import SAFETY_MODES
 from minmpc.proto import jsonwire
 from minmpc.sim.world import World
 from minmpc.summary import StepRecord, SummaryAccumulator, TimingStats, step_message
@@ -126,6 +127,7 @@ def step_layout(horizon_steps: int) -> _Layout:
         ("k", 1), ("t_s", 1), ("xi", 16), ("ref_pos_m", 3), ("pilot_nu", 6), ("tau_nm", 4), ("mi_stage1", 6),
         ("lam", 1), ("d_res_m", 1), ("d_max_m", 1), ("d_sat_m", 1), ("prep_s", 1), ("feedback_s", 1),
         ("qp_status", 1), ("qp_iter", 1), ("failures", 1), ("overruns", 1), ("lam_held", 1),
+        ("safety_mode", 1), ("tube_rows", 1), ("tube_active", 1), ("tube_slack_m", 1),
         ("sticks", 3), ("input_age_s", 1), ("stale", 1), ("tube_radius_m", 1),
         ("overhead_s", 1), ("overhead_cpu_s", 1), ("split_s", len(SPLIT_PARTS)),
         ("has_href", 1), ("pred_pos_m", n3), ("href_pos_m", n3)))
@@ -173,9 +175,10 @@ class StepWire:
         b[L["pilot_nu"]] = rec.pilot_nu
         b[L["tau_nm"]] = rec.tau_nm
         b[L["mi_stage1"]] = rec.mi_stage1
-        b[L["lam"].start:L["lam_held"].stop] = (
+        b[L["lam"].start:L["tube_slack_m"].stop] = (
             rec.lam, rec.d_res_m, rec.d_max_m, rec.d_sat_m, rec.prep_s, rec.feedback_s,
-            QP_STATUSES.index(rec.qp_status), rec.qp_iter, rec.failures, rec.overruns, rec.lam_held)
+            QP_STATUSES.index(rec.qp_status), rec.qp_iter, rec.failures, rec.overruns, rec.lam_held,
+            SAFETY_MODES.index(rec.safety_mode), rec.tube_rows, rec.tube_active, rec.tube_slack_m)
         b[L["sticks"].start:L["has_href"].stop] = (
             *ex.sticks, ex.input_age_s, ex.stale, ex.tube_radius_m, ex.overhead_s, ex.overhead_cpu_s, *ex.split_s,
             ex.href_pos_m is not None)
@@ -200,12 +203,16 @@ class StepWire:
         code = int(s("qp_status"))
         if not 0 <= code < len(QP_STATUSES):
             raise ValueError(f"step frame with QP status code {code}")
+        if not 0 <= int(s("safety_mode")) < len(SAFETY_MODES):
+            raise ValueError(f"step frame with safety mode code {int(s('safety_mode'))}")
         rec = StepRecord(t_s=s("t_s"), xi=a("xi"), ref_pos_m=a("ref_pos_m"), pilot_nu=a("pilot_nu"),
                          tau_nm=a("tau_nm"), mi_stage1=a("mi_stage1"), lam=s("lam"), d_res_m=s("d_res_m"),
                          d_max_m=s("d_max_m"), d_sat_m=s("d_sat_m"), prep_s=s("prep_s"), feedback_s=s("feedback_s"),
                          qp_status=QP_STATUSES[code], qp_iter=int(s("qp_iter")), failures=int(s("failures")),
                          overruns=int(s("overruns")), clearance_m=math.nan, collided=False,
-                         lam_held=bool(s("lam_held")))
+                         lam_held=bool(s("lam_held")), safety_mode=SAFETY_MODES[int(s("safety_mode"))],
+                         tube_rows=int(s("tube_rows")), tube_active=int(s("tube_active")),
+                         tube_slack_m=s("tube_slack_m"))
         n1 = self.horizon_steps + 1
         ex = StepExtras(sticks=tuple(float(x) for x in v[L["sticks"]]), input_age_s=s("input_age_s"),
                         stale=bool(s("stale")), tube_radius_m=s("tube_radius_m"), overhead_s=s("overhead_s"),

@@ -202,3 +202,26 @@ def test_tube_mode_without_a_row_posed_flies_the_paper_controller_bit_for_bit():
     for a, b in zip(paper.records, tube.records):
         np.testing.assert_array_equal(a.xi, b.xi)
         assert a.lam == b.lam
+
+
+def test_the_service_recorder_carries_the_safety_fields():
+    """A SITL service's steps reach its recorder (and so its summary) through StepWire: the mode and the
+    rows' activity survive the round trip exactly, and a bad mode code is refused."""
+    from minmpc.service.recorder import SPLIT_PARTS, StepExtras, StepWire
+    from minmpc.summary import StepRecord
+
+    wire = StepWire(N)
+    rec = StepRecord(t_s=1.5, xi=np.arange(16.0), ref_pos_m=np.ones(3), pilot_nu=np.zeros(6), tau_nm=np.zeros(4),
+                     mi_stage1=np.zeros(6), lam=0.3, d_res_m=0.1, d_max_m=0.1, d_sat_m=0.05, prep_s=1e-3,
+                     feedback_s=2e-3, qp_status="ok", qp_iter=9, failures=0, overruns=0, clearance_m=math.nan,
+                     collided=False, safety_mode="tube", tube_rows=50, tube_active=7, tube_slack_m=0.0125)
+    ex = StepExtras(sticks=(0.0, 0.0, 0.5), input_age_s=0.01, stale=False, tube_radius_m=R, overhead_s=1e-4,
+                    overhead_cpu_s=1e-4, split_s=(0.0,) * len(SPLIT_PARTS), pred_pos_m=np.zeros((N + 1, 3)),
+                    href_pos_m=None)
+    payload = wire.pack(3, rec, ex)
+    _, back, _ = wire.unpack(payload)
+    assert (back.safety_mode, back.tube_rows, back.tube_active, back.tube_slack_m) == ("tube", 50, 7, 0.0125)
+    v = np.frombuffer(payload, dtype=np.float64).copy()
+    v[wire.layout["safety_mode"].start] = 9
+    with pytest.raises(ValueError, match="step frame with safety mode code 9"):
+        wire.unpack(v.tobytes())
