@@ -26,8 +26,8 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = {"minmpc": ROOT / "src" / "minmpc", "minmpc.proto": ROOT / "proto", "minmpc.sim": ROOT / "sim",
             "minmpc.service": ROOT / "service"}
-APPS = frozenset({"cli", "inproc", "sitl", "sweep", "report", "rerunrec", "dashboard", "joystick", "bench", "soak",
-                  "servicebench", "watch", "pilotproc", "gcsclient", "__main__"})
+APPS = frozenset({"cli", "cliconv", "inproc", "sitl", "sweep", "report", "rerunrec", "dashboard", "joystick", "bench",
+                  "soak", "servicebench", "watch", "pilotproc", "gcsclient", "__main__"})
 """The modules of src/minmpc that are applications: command lines and the runs they drive."""
 FLOORS = ("layout", "wire", "core", "world", "service", "apps")
 
@@ -128,6 +128,14 @@ def test_the_checks_see_an_upward_import(tmp_path):
     edges = imports(mods)
     assert edges["minmpc.proto.bad"] == {"minmpc.service.controller"}
     assert FLOORS.index(floor("minmpc.service.controller")) > FLOORS.index(floor("minmpc.proto.bad"))
+
+
+def test_the_light_command_lines_load_no_casadi():
+    """``minmpc --help``, the joystick bridge and the telemetry tools start without the numerical core."""
+    code = ("import sys\nimport minmpc.cli, minmpc.cliconv, minmpc.joystick, minmpc.watch, minmpc.dashboard\n"
+            "print(' '.join(sorted(m for m in sys.modules if m.split('.')[0] == 'casadi')))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
+    assert out.stdout.strip() == "", out.stdout
 
 
 @pytest.mark.parametrize("floor_name", ["layout", "wire"])

@@ -12,46 +12,15 @@ import argparse
 import json
 import logging
 import math
-import os
 import sys
 from pathlib import Path
 
 from minmpc import __version__
+from minmpc.cliconv import EXIT_BAD_INPUT, EXIT_OK, EXIT_RUN_FAILED, OutputPathError, output_dir, output_file
+
+__all__ = ["EXIT_BAD_INPUT", "EXIT_OK", "EXIT_RUN_FAILED", "build_parser", "main"]
 
 log = logging.getLogger("minmpc")
-
-EXIT_OK = 0
-EXIT_RUN_FAILED = 1
-EXIT_BAD_INPUT = 2
-
-
-class OutputPathError(OSError):
-    """An ``--out`` path that cannot be written (exists as a file, under a file, not permitted)."""
-
-
-def output_dir(arg: str, option: str = "--out") -> Path:
-    """The directory ``arg``, created if needed; :class:`OutputPathError` saying why not in one line."""
-    path = Path(arg)
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-    except FileExistsError:
-        raise OutputPathError(f"{option} {arg}: exists and is not a directory") from None
-    except OSError as exc:
-        raise OutputPathError(f"{option} {arg}: cannot create the directory ({exc.strerror})") from None
-    if not path.is_dir():
-        raise OutputPathError(f"{option} {arg}: not a directory")
-    if not os.access(path, os.W_OK):
-        raise OutputPathError(f"{option} {arg}: not writable")
-    return path
-
-
-def output_file(arg: str, option: str = "--out") -> Path:
-    """The file ``arg`` to be written: its directory made (:func:`output_dir`), itself not a directory."""
-    path = Path(arg)
-    output_dir(str(path.parent), option)
-    if path.is_dir():
-        raise OutputPathError(f"{option} {arg}: is a directory")
-    return path
 
 
 def _resolve_scenario(arg: str) -> Path:

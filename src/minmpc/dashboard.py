@@ -58,6 +58,7 @@ from rich.panel import Panel
 from rich.table import Table
 from rich.text import Text
 
+from minmpc.cliconv import plain_text
 from minmpc.logsetup import configure
 from minmpc.proto.telemetry import (
     DEFAULT_ENDPOINT,
@@ -437,7 +438,7 @@ class TelemetryFeed:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="minmpc telemetry", description=__doc__,
+    p = argparse.ArgumentParser(prog="minmpc telemetry", description=plain_text(__doc__, paragraphs=1),
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--vehicle", default="quad1", help="vehicle id, the <vehicle> key chunk (default quad1)")
     p.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",

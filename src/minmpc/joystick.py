@@ -19,7 +19,7 @@ stick Y (1). Other drivers order axes differently (Linux ``xpad``: 0 left X,
 report roll, pitch, thrust as 0, 1, 2); ``--list`` shows what SDL sees.
 
 SDL reports an axis in [-1, 1] with X + = right and Y + = towards the pilot
-(stick pulled back / down). The sticks sent (:class:`minmpc.pilot.StickInput`):
+(stick pulled back / down). The sticks sent (:class:`minmpc.layout.StickInput`):
 
 * ``roll  = D(+a_roll)``   (+1 = full right);
 * ``pitch = D(-a_pitch)``  (+1 = stick pushed forward: SDL's Y sign is flipped);
@@ -68,9 +68,10 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
 
+from minmpc.cliconv import plain_text
 from minmpc.gcsclient import arm_vehicle, send_gcs_heartbeat
 from minmpc.logsetup import configure
-from minmpc.pilot import StickInput
+from minmpc.layout import StickInput
 from minmpc.proto.link import LinkError, LinkTimeout, MavlinkUdp
 from minmpc.proto.manual import encode_manual_control
 
@@ -431,7 +432,7 @@ class JoystickBridge:
 
 def build_parser() -> argparse.ArgumentParser:
     d = JoystickMapping()
-    p = argparse.ArgumentParser(prog="minmpc joystick", description=__doc__,
+    p = argparse.ArgumentParser(prog="minmpc joystick", description=plain_text(__doc__),
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--gcs", default="udpout:127.0.0.1:14550",
                    help="the service's ground-station link (default udpout:127.0.0.1:14550)")

@@ -23,6 +23,7 @@ import signal
 import sys
 import threading
 
+from minmpc.cliconv import plain_text
 from minmpc.proto.telemetry import DEFAULT_ENDPOINT, config_key, telemetry_wildcard, validate_vehicle
 
 
@@ -48,7 +49,7 @@ def _session_config(connect: list[str], allow_remote: bool):
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="minmpc watch", description=__doc__,
+    p = argparse.ArgumentParser(prog="minmpc watch", description=plain_text(__doc__),
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--vehicle", default="quad1", help="vehicle id (default quad1)")
     p.add_argument("--connect", action="append", default=None,
