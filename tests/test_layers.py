@@ -26,8 +26,8 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = {"minmpc": ROOT / "src" / "minmpc", "minmpc.proto": ROOT / "proto", "minmpc.sim": ROOT / "sim",
             "minmpc.service": ROOT / "service"}
-APPS = frozenset({"cli", "cliconv", "inproc", "sitl", "sweep", "report", "rerunrec", "dashboard", "joystick", "bench",
-                  "soak", "servicebench", "watch", "pilotproc", "gcsclient", "__main__"})
+APPS = frozenset({"cli", "cliconv", "inproc", "sitl", "sweep", "report", "rundata", "figures", "rerunrec", "dashboard",
+                  "joystick", "bench", "soak", "servicebench", "watch", "pilotproc", "gcsclient", "__main__"})
 """The modules of src/minmpc that are applications: command lines and the runs they drive."""
 FLOORS = ("layout", "wire", "core", "world", "service", "apps")
 

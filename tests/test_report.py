@@ -22,8 +22,8 @@ from matplotlib.patches import Circle, Rectangle
 
 from minmpc.inproc import RunOptions, run_scenario_inproc
 from minmpc.model import QuadrotorParams
+from minmpc.figures import FALLBACK_METRICS
 from minmpc.report import (
-    FALLBACK_METRICS,
     FIGURE_FILES,
     ReportError,
     RunData,
@@ -219,7 +219,8 @@ def test_scenario_file_beside_the_run_is_found_by_name(custom_run, tmp_path, mon
 
 def test_scenario_not_found_is_a_warning_and_shown_in_the_figure(custom_run, tmp_path, monkeypatch, caplog):
     _, run_dir = custom_run
-    d = _with_metadata(run_dir, tmp_path / "run", drop=("scenario_path",))  # neither a recorded path nor the file beside it
+    # neither a recorded path nor the file beside it
+    d = _with_metadata(run_dir, tmp_path / "run", drop=("scenario_path",))
     (tmp_path / "elsewhere").mkdir()
     monkeypatch.chdir(tmp_path / "elsewhere")
     with caplog.at_level(logging.WARNING, logger="minmpc.report"):
