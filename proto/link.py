@@ -141,7 +141,8 @@ class LinkUrl:
         except ValueError:
             raise LinkError(f"link URL host must be an IP address, got {host!r} in {url!r}") from None
         if not addr.is_loopback and not allow_remote:
-            raise LinkError(f"{url!r} is not a loopback address; pass allow_remote=True to use other hosts")
+            raise LinkError(f"{url!r} is not a loopback address; other hosts only with --allow-remote "
+                            "(allow_remote=True from Python)")
         return cls(mode, host, port)
 
     def __str__(self) -> str:
