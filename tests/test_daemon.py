@@ -107,6 +107,9 @@ def test_daemon_flies_in_real_time_with_a_ground_station(realtime_system):
 
 
 REST_S = 2.0  # 4x the simulator's failsafe timeout (0.5 s) before anyone arms
+REST_STATES = 21  # and at least this many rest states seen meanwhile (the simulator re-publishes every 15 ms)
+REST_WAIT_S = 120.0  # wall-clock bound on that: a loaded machine may take long to deliver them
+FLY_SIM_S = 2.0  # sim time flown after arming at least (133 steps; the hand-over comes at ~1.2 s)
 DT = 0.015
 
 
@@ -126,11 +129,13 @@ def test_readme_recipe_rests_until_armed_and_arming_with_live_sticks_ramps_lambd
     start = hover_state(QuadrotorParams(), np.asarray(sc.start_pos_m, float))
     _first_heartbeat(gcs, tmp)
 
-    def sticks_for(duration_s: float, arm: bool = False) -> list:
-        got, t_end, next_hb = [], time.monotonic() + duration_s, 0.0
+    def sticks_for(duration_s: float, arm: bool = False, until=lambda got: True) -> list:
+        """Stream sticks for ``duration_s`` of wall time and until ``until(got)`` holds (at most REST_WAIT_S)."""
+        t0 = time.monotonic()
+        got, t_end, next_hb = [], t0 + duration_s, 0.0
         if arm:
             gcs.send(gcs.mav.command_long_encode(1, 1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0))
-        while time.monotonic() < t_end:
+        while time.monotonic() < t_end or (not until(got) and time.monotonic() < t0 + REST_WAIT_S):
             if time.monotonic() >= next_hb:
                 _heartbeat(gcs)
                 next_hb = time.monotonic() + 1.0
@@ -140,21 +145,27 @@ def test_readme_recipe_rests_until_armed_and_arming_with_live_sticks_ramps_lambd
                 got.append(m)
         return got
 
-    rest = [m for m in sticks_for(REST_S) if m.get_type() == "LOCAL_POSITION_NED"]
-    flown = sticks_for(3.0, arm=True)
+    def lpn(got: list) -> list:
+        return [m for m in got if m.get_type() == "LOCAL_POSITION_NED"]
+
+    rest = lpn(sticks_for(REST_S, until=lambda got: len(lpn(got)) >= REST_STATES))
+    def flown_s(got: list) -> float:  # the flight's sim time in the newest LOCAL_POSITION_NED, s
+        return max((m.time_boot_ms for m in lpn(got)), default=0) / 1000.0
+
+    flown = sticks_for(3.0, arm=True, until=lambda got: flown_s(got) >= FLY_SIM_S)  # 3 s, and FLY_SIM_S flown
     acks = [m for m in flown if m.get_type() == "COMMAND_ACK"]
     assert acks and acks[0].result == mav.MAV_RESULT_ACCEPTED
     svc.send_signal(signal.SIGINT)
     assert svc.wait(15) == 0
     # at rest: sim time held at 0, the vehicle where the scenario starts it
-    assert len(rest) > 20, len(rest)
+    assert len(rest) >= REST_STATES, len(rest)
     start_ned = (start[1], start[0], -start[2])
     for m in rest:
         assert m.time_boot_ms == 0 and (m.vx, m.vy, m.vz) == (0.0, 0.0, 0.0)
         assert (m.x, m.y, m.z) == pytest.approx(start_ned, abs=1e-6)
     # the first step flown: t = 0, the start state (float32 on the wire)
     steps = list(read_steps(out / "log.mcap"))
-    assert len(steps) > 100
+    assert len(steps) > 100  # FLY_SIM_S of flight was seen: 133 steps
     sim_log = (tmp / "sim.log").read_text()
     assert "first armed command after" in sim_log, sim_log[-2000:]
     # no FAILSAFE before arming or while flown; the one 0.5 s after the service's Ctrl-C is the simulator's

@@ -284,7 +284,11 @@ def test_links_lost_and_recovered_in_real_time(tmp_path, machine):
         time.sleep(SIM_STOP_S)
         sim.send_signal(signal.SIGCONT)
         t["cont"] = time.monotonic()
+        with gcs.lock:
+            before_ms = gcs.attitude_t_ms  # no state is flown from the stop until the link is back
         assert gcs.wait_for(lambda: texts(SIM_BACK_TEXT), WAIT_S), (tmp_path / "svc.log").read_text()[-2000:]
+        # the first state flown after the stop (the notice leaves just before its ATTITUDE), then AFTER_S
+        assert gcs.wait_for(lambda: gcs.attitude_t_ms > before_ms, WAIT_S)
         assert wait_sim_time(gcs, gcs.attitude_t_ms * 1e-3 + AFTER_S, [sim, svc], WAIT_S)
         assert sim.poll() is None and svc.poll() is None
         svc.send_signal(signal.SIGINT)
@@ -411,7 +415,7 @@ def test_links_lost_and_recovered_in_real_time(tmp_path, machine):
     after = ts[i_gap + 1:]
     # control resumed: AFTER_S of sim time (the test waited for it); a state that came later than stale_s
     # (the restart's first solve on a loaded core) is dropped, and counted: see the health topic below
-    assert after[-1] - after[0] >= AFTER_S - DT - 1e-9
+    assert after[-1] - after[0] >= AFTER_S - DT - 1e-9, (after[0], after[-1], gcs.attitude_t_ms, svc_log[-3000:])
     sim_lost_log = re.findall(r"simulator link lost: no current state for [0-9]+ ms .* after t=([0-9.]+) s", svc_log)
     assert sim_lost_log == [f"{ts[i_gap]:.3f}"], (sim_lost_log, ts[i_gap])  # the last step before the stop
     print(f"simulator stopped {stop_s:.3f} s: steps jump {jump:.3f} s of sim time, "

@@ -296,7 +296,11 @@ def test_lockstep_resends_state_when_the_command_is_lost(run_sim):
     assert st.sim.counters.resends == 0
     odo, _, _ = peer.recv_state(30.0)  # nobody answered: the same state again
     # the first state left after the heartbeat arrived, so its resend cannot arrive before resend_s after it
-    assert odo.time_usec == 0 and time.monotonic() - t_hello >= resend_s and st.sim.counters.resends >= 1
+    assert odo.time_usec == 0 and time.monotonic() - t_hello >= resend_s
+    deadline = time.monotonic() + 30.0  # (the simulator counts the resend once it is out: wait for the count)
+    while st.sim.counters.resends == 0 and time.monotonic() < deadline:
+        time.sleep(0.001)
+    assert st.sim.counters.resends >= 1
     peer.command(0, [hover_c()] * 4)
     odo, _, _ = peer.recv_state()
     assert odo.time_usec == PERIOD_US

@@ -2,10 +2,12 @@
 core beside a CPU hog that this command starts and always stops (tests/helpers/load.py).
 
     python tests/helpers/slow_machine.py            # the timing-sensitive files below
-    python tests/helpers/slow_machine.py -k fuzz tests/test_fuzz.py   # or any pytest arguments
+    python tests/helpers/slow_machine.py -rfE       # options only: still those files
+    python tests/helpers/slow_machine.py tests/test_fuzz.py   # or the tests named
 
 The real-time tests that take the ``machine`` fixture already run a ``one-core-hog`` variant of their own;
-here they run ``idle`` only (``-k "not one-core-hog"``), since the whole run is pinned beside the hog.
+here they run ``idle`` only (``-k "not one-core-hog"``), since the whole run is pinned beside the hog (a ``-k``
+of your own replaces that one: pytest keeps the last).
 Exit status: pytest's (0 all passed, 1 some failed, 2..5 pytest's own), 2 if core 0 is not available.
 """
 
@@ -30,7 +32,9 @@ def main(argv: list[str]) -> int:
         print(f"slow_machine: core {CORE} is not available to this process", file=sys.stderr)
         return 2
     machine = pinned_machine()
-    args = argv or [str(TESTS / f) for f in TIMING_SENSITIVE]
+    # without a test path among the arguments (options only), the timing-sensitive files
+    named = [a for a in argv if not a.startswith("-") and Path(a.split("::")[0]).exists()]
+    args = argv if named else [*argv, *(str(TESTS / f) for f in TIMING_SENSITIVE)]
     with cpu_hog(machine):
         return machine.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-k",
                             "not one-core-hog", *args], cwd=TESTS.parent).returncode
