@@ -325,7 +325,8 @@ class AdversaryPilot:
             # no service in between (in process): its loss rule's stick side — the last sticks sent are
             # held for rc_loss_s, then hover-neutral sticks
             lost_for = t_s - float(self.spec.loss_at_s)  # type: ignore[arg-type]  # set: input_lost is True
-            held = self._held is not None and lost_for < self.spec.rc_loss_s
-            return self.sticks.to_command(self._held if held else neutral_sticks(self.hover_thrust))
+            last = self._held
+            held = last is not None and lost_for < self.spec.rc_loss_s
+            return self.sticks.to_command(last if held and last is not None else neutral_sticks(self.hover_thrust))
         self._held = self.sticks_at(t_s, xi)
         return self.sticks.to_command(self._held)

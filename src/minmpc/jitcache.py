@@ -113,7 +113,7 @@ def _cpu_identity() -> str:
 def compiled_library(name: str, src: str, flags: tuple[str, ...] = DEFAULT_FLAGS) -> Path:
     """The shared library built from the C source ``src`` (cached by its hash); returns its path."""
     cmd = tuple(_compiler())
-    parts = [src, " ".join(cmd), _compiler_identity(cmd), " ".join(flags), ca.__version__]
+    parts = [src, " ".join(cmd), _compiler_identity(cmd), " ".join(flags), str(getattr(ca, "__version__", ""))]
     if any(f.startswith(("-march=native", "-mtune=native", "-mcpu=native")) for f in flags):
         parts.append(_cpu_identity())  # a cache folder shared by several machines must not mix their code
     key = hashlib.sha256("\0".join(parts).encode()).hexdigest()[:24]
