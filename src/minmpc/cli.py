@@ -218,8 +218,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--steps", type=int, default=None,
                      help="number of 15 ms controller steps (default: duration_s / 0.015)")
     run.add_argument("--no-deadline", action="store_true",
-                     help="never treat a slow RTI step as an overrun (reproducible offline runs; default: "
-                          "steps slower than Δt = 15 ms apply the previous stage-1 input, paper IV.D)")
+                     help="never treat a slow RTI step as an overrun (reproducible offline runs; default: a "
+                          "step slower than Δt = 15 ms flies its late plan from the stage at which it is ready)")
     run.add_argument("--continue-after-collision", action="store_true",
                      help="keep flying after a collision (default: stop the run there)")
     run.add_argument("--no-report", action="store_true",
