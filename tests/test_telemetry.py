@@ -72,8 +72,8 @@ def sample_payload(topic: str, k: int) -> dict:
              "sim_link_lost": k % 5 == 0, "rejected": {"out_of_range": k, "other_target": 1},
              "rejected_inputs": k, "bad_frames": {"gcs": 2, "sim": k // 3}, "rejected_states": 0,
              "pilot_loss_events": k // 4, "sim_link_loss_events": k // 6, "stale_states": 3 * k,
-             "controller_restarts": k // 6, "stale_commands": 1, "pilot_timeouts": 0, "pilot_resends": k // 7,
-             "takeovers": k // 9, "solver_failures": k // 10,
+             "controller_restarts": k // 6, "stale_commands": 1, "skipped_states": k // 5,
+             "pilot_timeouts": 0, "pilot_resends": k // 7, "takeovers": k // 9, "solver_failures": k // 10,
              "overruns": k // 20, "gcs_poll_max_ms": 0.05 * k, "gcs_poll_cpu_max_ms": 0.04 * k, "late_stage_max": k // 20}
     else:  # pragma: no cover
         raise AssertionError(topic)
@@ -433,9 +433,12 @@ def test_end_to_end_with_subscriber_in_another_process(tmp_path):
                 p = sample_payload(t, k)
                 assert pub.publish(t, p)
                 sent[t].append(full(t, p))
-            # a controller publishes once per 15 ms step, not in a burst; with validate=True
-            # the drain thread needs ~0.26 ms a message, 8 topics ~2 ms a step
-            time.sleep(0.01)
+            # a controller publishes once per step, not in a burst: the next step's samples once the drain
+            # thread has put this step's (with validate=True ~0.26 ms a message; a loaded core takes longer,
+            # and a queue that overflowed would drop by design, which is test_full_queue_drops_...)
+            deadline = time.monotonic() + 30.0
+            while pub.stats()["queued"] and time.monotonic() < deadline:
+                time.sleep(0.001)
         total = N_PER_TOPIC * len(T.TOPICS)
         recs = sub.wait(lambda r: len(_events(r, "sample")) >= total, what=f"{total} samples")
 
