@@ -80,12 +80,15 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
 from minmpc import __version__
+from minmpc.cliconv import (EXIT_BAD_INPUT, EXIT_COLLIDED, EXIT_OK, EXIT_RUN_FAILED, add_common_options,
+                            add_scenario_arguments, configure_logging, exit_codes_epilog, in_option_terms,
+                            scenario_argument)
 from minmpc.heap import settle_heap
-from minmpc.logsetup import configure
 from minmpc.model import QuadrotorModel, hover_state
 from minmpc.pilot import StickMapping
 from minmpc.proto import mavlink_minmpc as mav
@@ -109,9 +112,22 @@ from minmpc.summary import StepRecord
 
 log = logging.getLogger("minmpc.service")
 
-EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_COLLIDED = 0, 1, 2, 3
+EXIT_FAILED = EXIT_RUN_FAILED
 _COMMAND = frame_encoder(mav.MAVLink_hil_actuator_controls_message)
 _UNUSED_CONTROLS = (0.0,) * 12  # HIL_ACTUATOR_CONTROLS.controls[4:16]: four rotors only
+
+
+
+@dataclass(frozen=True)
+class _StepTimes:
+    """A step's clocks, for its overhead: wall start (perf_counter s), thread CPU at the start and of the RTI's
+    own work, the wait for a lockstep pilot, the preparations so far (s)."""
+
+    t_busy: float
+    cpu_busy: float
+    cpu_rti: float
+    wait_s: float
+    prep_s: float
 
 
 @dataclass(frozen=True)
@@ -270,6 +286,8 @@ class ControlService:
         self._gcs_poll_cpu_max_s = 0.0  # the same in this thread's CPU time (the work, not the waits for a core)
         self._gcs_window_end = -math.inf  # end of the current control period's ground-station budget
         self._gcs_spent_s = 0.0  # ground-station time spent in it
+        self._last_sim_hb = 0.0  # when the loop last sent the simulator a HEARTBEAT (monotonic s)
+        self._last_health = -math.inf  # ... and published the health topic
         self.recorder: Recorder | RecorderProcess | None = None
         self._recorder_since: float | None = None  # real time: when run() started, until the recorder is ready
         if settings.recorder_in_process:
@@ -426,73 +444,19 @@ class ControlService:
     def _on_state(self, t_us: int, xi: np.ndarray) -> None:
         self._t_last_s = t_us * 1e-6
         if not self.armed:
-            # Disarmed: no rotor commands at all.  In real time the simulator then
-            # holds hover torque (its command-timeout failsafe); the controller
-            # restarts from the current state when armed.
-            if not self._warned_disarmed:
-                log.warning("disarmed: state received, no rotor commands sent until armed")
-                self._warned_disarmed = True
-            self._flush_deferred()
-            self.gcs.publish(t_us * 1e-6, xi, self._blend_payload(), self._solver_payload(), False,
-                             self.steps, tau_nm=self._last_tau())
+            self._on_state_disarmed(t_us, xi)
             return
         arrived = time.monotonic()
         t_busy = time.perf_counter()
         cpu_busy = time.thread_time()
-        wait_s = prep_s = 0.0
-        cpu_rti = 0.0  # thread CPU of the wait, the preparations and the feedback phase (not overhead)
+        wait_s = 0.0
         t_s = t_us * 1e-6
         dt = self.stepper.dt_s
         lockstep = self.settings.lockstep_pilot
-        if lockstep:
-            t0 = time.perf_counter()
-            self._handle_gcs_events(self.gcs.poll(0.0))  # inputs of earlier steps are not this step's
-
-            def publish_state(streams: frozenset[int] | None = PILOT_STATE_STREAMS) -> None:
-                self.gcs.publish(t_s, xi, self._blend_payload(), self._solver_payload(), self.armed,
-                                 self.steps, tau_nm=self._last_tau(), force_state=True, streams=streams)
-
-            # The pilot's view of the state first, with the other streams (BLEND/SOLVER of the last step)
-            # in the same datagram; the pilot answers while we do the last step's books.  (A resend below
-            # repeats the state only.)
-            publish_state(None)
-            self._split_s["mavlink"] += time.perf_counter() - t0
-            self._flush_deferred()
-        if self._last_state_t is None:
-            if self._restart_log is not None:
-                log.warning("%s: controller restarted from the state at t=%.3f s", self._restart_log, t_s)
-                self._restart_log = None
-            k0 = int(round(t_s / dt))
-            applied = self._assembler.applied_tau_nm
-            self.stepper.reset(xi, k0=k0, tau_nm=applied if k0 > 0 else None)
-            if k0 > 0 or self._ramp_at_start:
-                # Not the scenario's own start (--arm at t = 0, the paper's protocol: λ_initial held, then
-                # the PH index): a ground station arming with its sticks live, or a start mid-flight.  The
-                # pilot gets λ through the recovery filter from the hold's value, as after an input loss,
-                # not the PH index at once (a jump 0.5 -> 1 in one step).
-                b = self.stepper.blender.settings
-                self.authority.ramp_from(b.lambda_initial, b.lambda_initial_hold_steps)
-            self._ramp_at_start = False
-            if k0 > 0 and self.settings.takeover is not None:  # a flight in progress: from the torque applied now
-                held = applied if applied is not None else self._last_tau()
-                self.takeover.start(held)
-                log.info("taking over the flight at t=%.3f s from tau = %s N·m (slew limit %g N·m per step, "
-                         "doubling every %d steps)",
-                         t_s, np.array2string(held, precision=6, floatmode="fixed"),
-                         self.takeover.settings.slew_nm_per_step, self.takeover.settings.doubling_steps)
-            c0 = time.thread_time()
-            prep_s += self._timed_prepare(t_s)  # (otherwise the last step prepared this one)
-            cpu_rti += time.thread_time() - c0
-        elif t_s > self._prepared_for_s + 0.5 * dt:
-            # real time, states passed over or dropped as stale: the plan and the reference move on to this
-            # state's sample (one shift and preparation per period missed), so the step is solved and
-            # recorded against the reference of its own time, not of the sample it was prepared for
-            c0 = time.thread_time()
-            while t_s > self._prepared_for_s + 0.5 * dt:
-                prep_s += self._timed_prepare(self._prepared_for_s + dt, shift=True)
-            cpu_rti += time.thread_time() - c0
+        publish_state = self._publish_for_pilot(t_s, xi) if lockstep else None
+        prep_s, cpu_rti = self._begin_step(t_s, xi)  # cpu_rti: thread CPU of the RTI's own work (not overhead)
         self._last_state_t = t_us
-        if lockstep:
+        if publish_state is not None:
             t_w, c0 = time.perf_counter(), time.thread_time()
             got = self._wait_pilot_input(publish_state)
             wait_s = time.perf_counter() - t_w
@@ -523,6 +487,87 @@ class ControlService:
             self.stale_commands += 1
             log.warning("command for t=%.3f s left %.1f ms after its state", t_s,
                         1e3 * (time.monotonic() - arrived))
+        self._book_step(t_s, xi, nu, sticks, res, tau, stale,
+                        _StepTimes(t_busy=t_busy, cpu_busy=cpu_busy, cpu_rti=cpu_rti, wait_s=wait_s, prep_s=prep_s))
+
+    def _on_state_disarmed(self, t_us: int, xi: np.ndarray) -> None:
+        """Disarmed: no rotor commands at all, the state published.  In real time the simulator then flies its
+        own failsafe (sim/failsafe.py); the controller restarts from the current state when armed."""
+        if not self._warned_disarmed:
+            log.warning("disarmed: state received, no rotor commands sent until armed")
+            self._warned_disarmed = True
+        self._flush_deferred()
+        self.gcs.publish(t_us * 1e-6, xi, self._blend_payload(), self._solver_payload(), False,
+                         self.steps, tau_nm=self._last_tau())
+
+    def _publish_for_pilot(self, t_s: float, xi: np.ndarray) -> Callable[..., None]:
+        """Lockstep: the state to the pilot (with the last step's other streams), the last step to the
+        recorder; returns the state's (re)publisher for the wait for the pilot's input."""
+        t0 = time.perf_counter()
+        self._handle_gcs_events(self.gcs.poll(0.0))  # inputs of earlier steps are not this step's
+
+        def publish_state(streams: frozenset[int] | None = PILOT_STATE_STREAMS) -> None:
+            self.gcs.publish(t_s, xi, self._blend_payload(), self._solver_payload(), self.armed,
+                             self.steps, tau_nm=self._last_tau(), force_state=True, streams=streams)
+
+        # The pilot's view of the state first, with the other streams (BLEND/SOLVER of the last step)
+        # in the same datagram; the pilot answers while we do the last step's books.  (A resend below
+        # repeats the state only.)
+        publish_state(None)
+        self._split_s["mavlink"] += time.perf_counter() - t0
+        self._flush_deferred()
+        return publish_state
+
+    def _begin_step(self, t_s: float, xi: np.ndarray) -> tuple[float, float]:
+        """The controller's start at the first state (a reset, the λ ramp, a takeover), or the catch-up of
+        the preparation to a state later than the one prepared for; returns (preparation s, its thread CPU s)."""
+        dt = self.stepper.dt_s
+        prep_s = cpu = 0.0
+        if self._last_state_t is None:
+            self._start_controller(t_s, xi)
+            c0 = time.thread_time()
+            prep_s += self._timed_prepare(t_s)  # (otherwise the last step prepared this one)
+            cpu += time.thread_time() - c0
+        elif t_s > self._prepared_for_s + 0.5 * dt:
+            # real time, states passed over or dropped as stale: the plan and the reference move on to this
+            # state's sample (one shift and preparation per period missed), so the step is solved and
+            # recorded against the reference of its own time, not of the sample it was prepared for
+            c0 = time.thread_time()
+            while t_s > self._prepared_for_s + 0.5 * dt:
+                prep_s += self._timed_prepare(self._prepared_for_s + dt, shift=True)
+            cpu += time.thread_time() - c0
+        return prep_s, cpu
+
+    def _start_controller(self, t_s: float, xi: np.ndarray) -> None:
+        """Reset the controller at the state of ``t_s``; mid-flight, ramp λ and take over under the slew limit."""
+        if self._restart_log is not None:
+            log.warning("%s: controller restarted from the state at t=%.3f s", self._restart_log, t_s)
+            self._restart_log = None
+        k0 = int(round(t_s / self.stepper.dt_s))
+        applied = self._assembler.applied_tau_nm
+        self.stepper.reset(xi, k0=k0, tau_nm=applied if k0 > 0 else None)
+        if k0 > 0 or self._ramp_at_start:
+            # Not the scenario's own start (--arm at t = 0, the paper's protocol: λ_initial held, then
+            # the PH index): a ground station arming with its sticks live, or a start mid-flight.  The
+            # pilot gets λ through the recovery filter from the hold's value, as after an input loss,
+            # not the PH index at once (a jump 0.5 -> 1 in one step).
+            b = self.stepper.blender.settings
+            self.authority.ramp_from(b.lambda_initial, b.lambda_initial_hold_steps)
+        self._ramp_at_start = False
+        if k0 > 0 and self.settings.takeover is not None:  # a flight in progress: from the torque applied now
+            held = applied if applied is not None else self._last_tau()
+            self.takeover.start(held)
+            log.info("taking over the flight at t=%.3f s from tau = %s N·m (slew limit %g N·m per step, "
+                     "doubling every %d steps)",
+                     t_s, np.array2string(held, precision=6, floatmode="fixed"),
+                     self.takeover.settings.slew_nm_per_step, self.takeover.settings.doubling_steps)
+
+    def _book_step(self, t_s: float, xi: np.ndarray, nu: np.ndarray, sticks, res, tau: np.ndarray, stale: bool,
+                   times: "_StepTimes") -> None:
+        """After the command is out: the step's record, its telemetry (real time), parameter changes, the next
+        sample's preparation, and the step handed to the recorder at the next state with its timings."""
+        lockstep = self.settings.lockstep_pilot
+        dt = self.stepper.dt_s
         t0 = time.perf_counter()
         rec = self.stepper.record(t_s, xi, nu, res, check_world=False)  # (the recorder checks)
         if tau is not res.tau_nm and not np.array_equal(tau, res.tau_nm):
@@ -540,9 +585,9 @@ class ControlService:
             self._split_s["mavlink"] += time.perf_counter() - t0
             self._flush_deferred()  # the last step to the recorder, this one's command being out
         self._apply_params_if_changed()
-        cpu_work = time.thread_time() - cpu_busy - cpu_rti  # (before the next preparation, which is not overhead)
-        prep_s += self._timed_prepare(t_s + dt, shift=True)  # the next sample's, before its state arrives
-        busy = time.perf_counter() - t_busy - wait_s
+        cpu_work = time.thread_time() - times.cpu_busy - times.cpu_rti  # (before the next preparation)
+        prep_s = times.prep_s + self._timed_prepare(t_s + dt, shift=True)  # the next sample's, before its state
+        busy = time.perf_counter() - times.t_busy - times.wait_s
         overhead = max(busy - prep_s - res.feedback_s, 0.0)
         split = tuple(self._split_s.values())
         for part in self._split_s:
@@ -711,6 +756,44 @@ class ControlService:
 
     def run(self) -> int:
         s = self.settings
+        self._start()
+        t_wall = time.perf_counter()
+        last_sim_rx = time.monotonic()
+        code = EXIT_OK
+        try:
+            while not self._stop:
+                self._housekeeping(time.monotonic())
+                if s.lockstep_pilot and not self.gcs.connected:
+                    # lockstep: the pilot must see state 0 too, so wait for a ground station first
+                    self._handle_gcs_events(self.gcs.poll(0.01))
+                    continue
+                pending = self._pending_state is not None
+                m = self.sim.recv(0.0 if pending else 0.005, ("ODOMETRY", "MINMPC_ROTOR_SPEED",
+                                                              "MINMPC_SIM_STATUS", "MINMPC_COLLISION"))
+                if m is None and pending:  # nothing newer waits: fly the newest state
+                    got, self._pending_state = self._pending_state, None
+                    self._on_state(*got)
+                    continue
+                if m is None:
+                    if s.exit_with_sim and time.monotonic() - last_sim_rx > s.sim_timeout_s:
+                        log.error("no message from the simulator for %.0f s", s.sim_timeout_s)
+                        self.outcome = "interrupted"
+                        code = EXIT_FAILED
+                        break
+                    continue
+                last_sim_rx = time.monotonic()
+                done = self._on_sim_message(m)
+                if done is not None:
+                    code = done
+                    break
+        finally:
+            wall = time.perf_counter() - t_wall
+            self._finish(wall)
+        return code
+
+    def _start(self) -> None:
+        """Before the loop: the recorder's start (waited for in lockstep), the config and ports, the warm-up."""
+        s = self.settings
         if isinstance(self.recorder, RecorderProcess):
             if s.lockstep_pilot:
                 self.recorder.wait_ready()  # (RecorderError: main reports it)
@@ -732,91 +815,67 @@ class ControlService:
                  self.gcs.port, s.sim_url, s.vehicle)
         if not s.lockstep_pilot:
             self._warm_up()
-        t_wall = time.perf_counter()
-        last_sim_rx = time.monotonic()
-        last_sim_hb = 0.0
-        last_health = -math.inf
-        code = EXIT_OK
-        try:
-            while not self._stop:
-                now = time.monotonic()
-                if self._recorder_since is not None:
-                    self._poll_recorder(now)
-                self.gcs.tick()
-                if now >= self._gcs_window_end:  # the ground-station budget is per control period
-                    self._gcs_window_end, self._gcs_spent_s = now + self.stepper.dt_s, 0.0
-                budget = POLL_BUDGET_S - self._gcs_spent_s
-                if budget > 0:  # spent: input waits for the next period, the simulator link comes first
-                    cpu0 = time.thread_time()
-                    events = self.gcs.poll(0.0, budget_s=budget)
-                    spent = time.monotonic() - now
-                    self._gcs_spent_s += spent
-                    self._gcs_poll_max_s = max(self._gcs_poll_max_s, spent)
-                    self._gcs_poll_cpu_max_s = max(self._gcs_poll_cpu_max_s, time.thread_time() - cpu0)
-                    self._handle_gcs_events(events)
-                if now - last_sim_hb >= 1.0:
-                    self.sim.send(self.sim.mav.heartbeat_encode(mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_GENERIC,
-                                                                0, 0, mav.MAV_STATE_ACTIVE))
-                    last_sim_hb = now
-                if now - last_health >= 1.0:
-                    self._publish_health()
-                    last_health = now
-                if not s.lockstep_pilot and self.sim_watch.check(now):
-                    self._on_sim_link_lost()
-                if s.lockstep_pilot and not self.gcs.connected:
-                    # lockstep: the pilot must see state 0 too, so wait for a ground station first
-                    self._handle_gcs_events(self.gcs.poll(0.01))
-                    continue
-                pending = self._pending_state is not None
-                m = self.sim.recv(0.0 if pending else 0.005, ("ODOMETRY", "MINMPC_ROTOR_SPEED",
-                                                              "MINMPC_SIM_STATUS", "MINMPC_COLLISION"))
-                if m is None and pending:  # nothing newer waits: fly the newest state
-                    got, self._pending_state = self._pending_state, None
+
+    def _housekeeping(self, now: float) -> None:
+        """Each loop pass: the recorder's start, HEARTBEATs, the ground station within its per-period budget,
+        the health topic, the simulator link's watch."""
+        if self._recorder_since is not None:
+            self._poll_recorder(now)
+        self.gcs.tick()
+        if now >= self._gcs_window_end:  # the ground-station budget is per control period
+            self._gcs_window_end, self._gcs_spent_s = now + self.stepper.dt_s, 0.0
+        budget = POLL_BUDGET_S - self._gcs_spent_s
+        if budget > 0:  # spent: input waits for the next period, the simulator link comes first
+            cpu0 = time.thread_time()
+            events = self.gcs.poll(0.0, budget_s=budget)
+            spent = time.monotonic() - now
+            self._gcs_spent_s += spent
+            self._gcs_poll_max_s = max(self._gcs_poll_max_s, spent)
+            self._gcs_poll_cpu_max_s = max(self._gcs_poll_cpu_max_s, time.thread_time() - cpu0)
+            self._handle_gcs_events(events)
+        if now - self._last_sim_hb >= 1.0:
+            self.sim.send(self.sim.mav.heartbeat_encode(mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_GENERIC,
+                                                        0, 0, mav.MAV_STATE_ACTIVE))
+            self._last_sim_hb = now
+        if now - self._last_health >= 1.0:
+            self._publish_health()
+            self._last_health = now
+        if not self.settings.lockstep_pilot and self.sim_watch.check(now):
+            self._on_sim_link_lost()
+
+    def _on_sim_message(self, m) -> int | None:
+        """One message from the simulator; returns the exit code when it ends the service, else None."""
+        s = self.settings
+        mt = m.get_type()
+        if mt in ("ODOMETRY", "MINMPC_ROTOR_SPEED"):
+            t_us = int(m.time_usec)
+            if self.armed and self._last_state_t is not None and t_us <= self._last_state_t:
+                if self._last_cmd is not None and t_us == self._last_cmd[0] and mt == "ODOMETRY":
+                    _COMMAND.send(self.sim.mav, *self._last_cmd[1])  # the simulator re-sent: ours was lost
+                return None
+            got = self._assembler.add(m)
+            # (t > 0 while the recorder starts: the simulator's clock runs, a flight is in progress)
+            if got is not None and self._fresh_sim_state(got[0]) and (self._recorder_since is None or got[0] > 0):
+                if s.lockstep_pilot:
                     self._on_state(*got)
-                    continue
-                if m is None:
-                    if s.exit_with_sim and time.monotonic() - last_sim_rx > s.sim_timeout_s:
-                        log.error("no message from the simulator for %.0f s", s.sim_timeout_s)
-                        self.outcome = "interrupted"
-                        code = EXIT_FAILED
-                        break
-                    continue
-                last_sim_rx = time.monotonic()
-                mt = m.get_type()
-                if mt in ("ODOMETRY", "MINMPC_ROTOR_SPEED"):
-                    t_us = int(m.time_usec)
-                    if self.armed and self._last_state_t is not None and t_us <= self._last_state_t:
-                        if self._last_cmd is not None and t_us == self._last_cmd[0] and mt == "ODOMETRY":
-                            _COMMAND.send(self.sim.mav, *self._last_cmd[1])  # the simulator re-sent: ours was lost
-                        continue
-                    got = self._assembler.add(m)
-                    if got is not None and self._fresh_sim_state(got[0]) and (self._recorder_since is None
-                                                                               or got[0] > 0):
-                        # (t > 0: the simulator's clock runs, a flight is in progress)
-                        if s.lockstep_pilot:
-                            self._on_state(*got)
-                        else:
-                            self._queue_newest_state(got)
-                elif mt == "MINMPC_COLLISION":
-                    log.warning("simulator reports a collision at t=%.3f s (obstacle %d)", m.time_usec * 1e-6,
-                                m.obstacle_index)
-                    self.gcs.statustext(mav.MAV_SEVERITY_CRITICAL, "minmpc: collision")
-                elif mt == "MINMPC_SIM_STATUS":
-                    finished = m.state == mav.MINMPC_SIM_STATE_FINISHED
-                    if finished and not self._sim_finished:
-                        self.gcs.statustext(mav.MAV_SEVERITY_INFO, "minmpc: simulator finished its scenario")
-                    self._sim_finished = finished
-                    if finished and s.exit_with_sim:
-                        self.outcome = "completed"
-                        break
-                    if m.state == mav.MINMPC_SIM_STATE_COLLIDED and s.exit_with_sim:
-                        self.outcome = "collision"
-                        code = EXIT_COLLIDED
-                        break
-        finally:
-            wall = time.perf_counter() - t_wall
-            self._finish(wall)
-        return code
+                else:
+                    self._queue_newest_state(got)
+        elif mt == "MINMPC_COLLISION":
+            log.warning("simulator reports a collision at t=%.3f s (obstacle %d)", m.time_usec * 1e-6,
+                        m.obstacle_index)
+            self.gcs.statustext(mav.MAV_SEVERITY_CRITICAL, "minmpc: collision")
+        elif mt == "MINMPC_SIM_STATUS":
+            finished = m.state == mav.MINMPC_SIM_STATE_FINISHED
+            if finished and not self._sim_finished:
+                self.gcs.statustext(mav.MAV_SEVERITY_INFO, "minmpc: simulator finished its scenario")
+            self._sim_finished = finished
+            if finished and s.exit_with_sim:
+                self.outcome = "completed"
+                return EXIT_OK
+            if m.state == mav.MINMPC_SIM_STATE_COLLIDED and s.exit_with_sim:
+                self.outcome = "collision"
+                return EXIT_COLLIDED
+        return None
 
     def _finish(self, wall_s: float) -> None:
         self._flush_deferred()
@@ -842,18 +901,28 @@ class ControlService:
         log.info("service stopped after %d steps (%s)", self.steps, self.outcome)
 
 
+SERVICE_OPTIONS = {"gcs_url": "--gcs", "sim_url": "--sim", "inject_solver_delay_s": "--inject-solver-delay-ms",
+                   "out_dir": "--out", "signing_key_file": "--signing-key-file"}
+"""ServiceSettings' fields whose command-line option is not the field's name with dashes."""
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="minmpc service",
         description="The mixed-initiative controller daemon: MAVLink vehicle on the ground-station link, "
                     "rotor commands to the simulator, telemetry on Zenoh. Δt = 15 ms, N = 50; frames on the "
-                    "wire NED/FRD, rotor speeds kHz, torques N·m.")
-    p.add_argument("--scenario", default="helix-novice",
-                   help="scenario whose reference, world and blender settings to use (file or built-in name; "
-                        "default helix-novice)")
+                    "wire NED/FRD, rotor speeds kHz, torques N·m.  The scenario gives the reference, world and "
+                    "blender settings.",
+        epilog=exit_codes_epilog(
+            EXIT_OK, EXIT_RUN_FAILED, EXIT_BAD_INPUT, EXIT_COLLIDED,
+            say={EXIT_OK: "stopped by SIGINT/SIGTERM, or (--exit-with-sim) the simulator finished",
+                 EXIT_RUN_FAILED: "the simulator fell silent (--exit-with-sim) or the recorder failed",
+                 EXIT_COLLIDED: "the simulator reported a collision (--exit-with-sim)"}))
+    add_scenario_arguments(p, default="helix-novice")
     p.add_argument("--gcs", default="udpin:127.0.0.1:14550",
                    help="ground-station link URL (default udpin:127.0.0.1:14550, QGroundControl's port)")
-    p.add_argument("--sim", default="udpout:127.0.0.1:14560", help="simulator link URL (default udpout:127.0.0.1:14560)")
+    p.add_argument("--sim", default="udpout:127.0.0.1:14560",
+                   help="simulator link URL (default udpout:127.0.0.1:14560)")
     p.add_argument("--vehicle", default="quad1", help="vehicle id in Zenoh keys minmpc/<vehicle>/... (default quad1)")
     p.add_argument("--sysid", type=int, default=1, help="MAVLink system id of the vehicle (default 1; compid 1)")
     p.add_argument("--lockstep-pilot", action="store_true",
@@ -891,13 +960,15 @@ def build_parser() -> argparse.ArgumentParser:
     from minmpc.service.telemetry import add_zenoh_arguments
 
     add_zenoh_arguments(p)
-    p.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
+    add_common_options(p)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    configure(args.verbose)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    scenario_argument(parser, args)
+    configure_logging(args)
     try:
         scenario = open_scenario(args.scenario, args.rotor_factor)
         settings = ServiceSettings(gcs_url=args.gcs, sim_url=args.sim, vehicle=args.vehicle, sysid=args.sysid,
@@ -919,7 +990,7 @@ def main(argv: list[str] | None = None) -> int:
             service.params.set("MI_NO_BLEND", 1)
             service._apply_params_if_changed()
     except (ScenarioError, ValueError, OSError) as exc:
-        print(f"minmpc service: {exc}", file=sys.stderr)
+        print(f"minmpc service: {in_option_terms(parser, str(exc), SERVICE_OPTIONS)}", file=sys.stderr)
         return EXIT_BAD_INPUT
     signal.signal(signal.SIGINT, service.stop)
     signal.signal(signal.SIGTERM, service.stop)
