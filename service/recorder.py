@@ -93,8 +93,9 @@ OVERHEAD_PARTS = ("mavlink", "zenoh", "log", "record")
 MAVLink in and out on both links (parsing the state and the pilot's input excepted: they arrive before a step
 or during the wait), the Zenoh hand-off, the step log, the step record and its hand-off to the recorder;
 ``other`` is the rest (pilot authority, stick mapping, the takeover limit, the timing itself; the
-references and weights are the feedback phase's, the iterate's shift the preparation's).  With the recorder in its own process, ``zenoh`` and ``log`` are the service's share of
-them (health and config frames) and ``record`` is the step's hand-off."""
+references and weights are the feedback phase's, the iterate's shift the preparation's).  With the
+recorder in its own process, ``zenoh`` and ``log`` are the service's share of them (health and config
+frames) and ``record`` is the step's hand-off."""
 SPLIT_PARTS = (*OVERHEAD_PARTS, "other")
 
 KIND_STEP, KIND_HEALTH, KIND_CONFIG, KIND_FINAL = 1, 2, 3, 4
