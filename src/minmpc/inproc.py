@@ -162,7 +162,8 @@ class ClosedLoop:
             log_path = out_dir / "log.mcap"
             writer = RunLogWriter(log_path, validate=opt.validate_log, metadata={
                 "scenario": sc.name, "scenario_path": str(sc.path),
-                "rotor_factor": self.model.params.rotor_factor.value, "pilot": self.pilot.name, "mode": "inproc", "blend": str(opt.blend),
+                "rotor_factor": self.model.params.rotor_factor.value, "pilot": self.pilot.name, "mode": "inproc",
+                "blend": str(opt.blend),
                 "minmpc_version": __version__, "dt_s": repr(dt), "horizon_steps": str(N)})
         records: list[StepRecord] = []
         outcome = RunOutcome.COMPLETED
