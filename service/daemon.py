@@ -86,8 +86,8 @@ import numpy as np
 
 from minmpc import __version__
 from minmpc.cliconv import (EXIT_BAD_INPUT, EXIT_COLLIDED, EXIT_OK, EXIT_RUN_FAILED, add_common_options,
-                            add_scenario_arguments, configure_logging, exit_codes_epilog, in_option_terms,
-                            scenario_argument)
+                            add_scenario_arguments, configure_logging, delay_ms, exit_codes_epilog,
+                            in_option_terms, scenario_argument)
 from minmpc.heap import settle_heap
 from minmpc.model import QuadrotorModel, hover_state
 from minmpc.pilot import StickMapping
@@ -952,7 +952,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="MAVLink 2 signing on the ground-station link: PATH holds the 32-byte key as 64 hex "
                         "characters; everything sent is signed, unsigned input (except HEARTBEAT, RADIO_STATUS) "
                         "is rejected (docs/sitl.md, Message signing)")
-    p.add_argument("--inject-solver-delay-ms", type=float, default=0.0, metavar="MS",
+    p.add_argument("--inject-solver-delay-ms", type=delay_ms, default=0.0, metavar="MS",
                    help="fault injection for tests and demonstrations: make every RTI feedback phase this much "
                         "slower, ms (default 0). Steps then overrun the deadline (MI_DEADLINE_MS) and the "
                         "overrun rule flies the late plans (docs/controller.md)")

@@ -141,8 +141,10 @@ from types import FrameType
 
 import numpy as np
 
+from minmpc.cliconv import (EXIT_BAD_INPUT, EXIT_COLLIDED, EXIT_OK, EXIT_TIMEOUT, add_common_options,
+                            add_scenario_arguments, configure_logging, exit_codes_epilog, in_option_terms,
+                            scenario_argument)
 from minmpc.heap import settle_heap
-from minmpc.logsetup import configure
 from minmpc.model import NU, QuadrotorModel, StateIndex, hover_state
 from minmpc.proto import mavlink_minmpc as mavlink
 from minmpc.proto.frames import state_to_ned
@@ -165,10 +167,6 @@ SIM_SYSTEM_ID = 1
 SIM_COMPONENT_ID = 200
 """MAVLink component id of the simulator."""
 
-EXIT_OK = 0
-EXIT_BAD_INPUT = 2
-EXIT_COLLIDED = 3
-EXIT_TIMEOUT = 4
 
 TERMINAL_REPEATS = 3
 """How many times FINISHED / COLLIDED status is sent (UDP loss)."""
@@ -763,11 +761,14 @@ def build_parser(prog: str = "minmpc sim") -> argparse.ArgumentParser:
                     "rotors spin down; time_usec = sim time of the state the command was computed from), sends "
                     "ODOMETRY (LOCAL_NED pose, BODY_FRD velocity and rates), MINMPC_ROTOR_SPEED and "
                     "MINMPC_SIM_STATUS after every step, MINMPC_COLLISION on a collision, HEARTBEAT at 1 Hz.",
-        epilog=f"Exit codes: {EXIT_OK} finished or stopped by SIGINT/SIGTERM, {EXIT_BAD_INPUT} bad input "
-               f"(scenario, option, link), {EXIT_COLLIDED} collision, {EXIT_TIMEOUT} timeout (no peer, or no "
-               "lockstep command).  Real time: at rest (clock held at t = 0) until the first armed "
-               "command; FAILSAFE (no valid command for --command-timeout-s after that) flies --failsafe.")
-    parser.add_argument("scenario", help="scenario TOML file or built-in name (see `minmpc scenario list`)")
+        epilog=exit_codes_epilog(
+            EXIT_OK, EXIT_BAD_INPUT, EXIT_COLLIDED, EXIT_TIMEOUT,
+            say={EXIT_OK: "finished or stopped by SIGINT/SIGTERM",
+                 EXIT_BAD_INPUT: "bad input (scenario, option, link, port in use), one line on stderr",
+                 EXIT_TIMEOUT: "timeout (no peer, or no lockstep command)"},
+            extra="Real time: at rest (clock held at t = 0) until the first armed command; FAILSAFE (no valid "
+                  "command for --command-timeout-s after that) flies --failsafe."))
+    add_scenario_arguments(parser)
     parser.add_argument("--link", required=True, metavar="udpin:127.0.0.1:PORT",
                         help="where to listen (loopback only; PORT 0 = ephemeral, logged at start)")
     mode = parser.add_mutually_exclusive_group()
@@ -803,15 +804,17 @@ def build_parser(prog: str = "minmpc sim") -> argparse.ArgumentParser:
                         help=f"exit {EXIT_TIMEOUT} if no frame from a peer arrives within this time, s "
                              f"(default {d.start_timeout_s:g})")
     add_rotor_factor_option(parser)
-    parser.add_argument("-v", "--verbose", action="count", default=0, help="more logging (-v: DEBUG)")
-    parser.add_argument("-q", "--quiet", action="store_true", help="log warnings and errors only")
+    add_common_options(parser, base=logging.INFO)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``minmpc sim``: returns the exit code (see module docstring)."""
-    args = build_parser().parse_args(argv)
-    configure(0, logging.WARNING if args.quiet else (logging.DEBUG if args.verbose else logging.INFO))
+    """``minmpc sim``: returns the exit code (see module docstring); bad input is one plain line on stderr
+    (``minmpc sim: ...``), as every command's, not a log line."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    scenario_argument(parser, args)
+    configure_logging(args, base=logging.INFO)
     try:
         scenario = open_scenario(args.scenario, args.rotor_factor)
         settings = SimSettings(link=args.link, lockstep=args.lockstep, period_s=args.period_s,
@@ -821,12 +824,12 @@ def main(argv: list[str] | None = None) -> int:
                                failsafe=FailsafeMode(args.failsafe))
         sim = Simulator(scenario, settings)
     except (ScenarioError, ValueError) as exc:
-        log.error("%s", exc)
+        print(f"minmpc sim: {in_option_terms(parser, str(exc))}", file=sys.stderr)
         return EXIT_BAD_INPUT
     try:
         sim.open()
     except (LinkError, OSError) as exc:
-        log.error("cannot open %s: %s", args.link, exc)
+        print(f"minmpc sim: --link {args.link}: cannot open it ({exc})", file=sys.stderr)
         return EXIT_BAD_INPUT
 
     previous: dict[int, object] = {}

@@ -59,8 +59,8 @@ def test_bad_fault_injection_is_one_line_and_exit_2(tmp_path):
     p = _minmpc("scenario", "run", "helix-novice", "--steps", "2", "--no-report", "--inject-solver-delay-ms", "-5",
                 "--out", str(tmp_path / "o"), cwd=tmp_path)
     assert p.returncode == 2
-    assert p.stderr.strip().splitlines()[-1] == ("minmpc: RunOptions.inject_solver_delay_s: OcpSettings.inject_delay_s "
-                                                 "must be in [0, 1] s, got -0.005")
+    assert p.stderr.strip().splitlines()[-1] == ("minmpc scenario run: error: argument --inject-solver-delay-ms: "
+                                                 "must be in [0, 1000] ms, got -5")
     assert "Traceback" not in p.stderr and not (tmp_path / "o" / "summary.json").exists()
 
 
@@ -70,7 +70,7 @@ def test_fault_injection_reaches_a_real_time_sitl_service(tmp_path):
     out = tmp_path / "rt"
     p = _minmpc("scenario", "run", "helix-experienced", "--sitl", "--realtime", "--steps", "120", "--json",
                 "--no-report", "--inject-solver-delay-ms", "20", "--out", str(out), cwd=tmp_path)
-    assert p.returncode in (0, 1), p.stderr[-3000:]
+    assert p.returncode in (0, 3), p.stderr[-3000:]  # completed, or collided (exit 3, as minmpc sim)
     s = json.loads(p.stdout)
     assert s["steps"] > 0 and s["overruns"] >= s["steps"] and s["late_stage_max"] >= 1, s
     assert "against the 15.0 ms deadline: its plan flies from stage" in (out / "service.log").read_text()
@@ -82,8 +82,9 @@ def test_fault_injection_in_lockstep_sitl_is_refused(tmp_path):
     p = _minmpc("scenario", "run", "helix-novice", "--sitl", "--inject-solver-delay-ms", "20", "--no-report",
                 "--out", str(tmp_path / "o"), cwd=tmp_path)
     assert p.returncode == 2
-    assert p.stderr.strip().splitlines() == ["minmpc: SitlOptions.inject_solver_delay_s needs realtime: a lockstep "
-                                             "service has no deadline, so a slower solver would only slow the run"]
+    assert p.stderr.strip().splitlines() == ["minmpc: --inject-solver-delay-ms needs realtime (--realtime): a "
+                                             "lockstep service has no deadline, so a slower solver would only slow "
+                                             "the run"]
     assert not (tmp_path / "o").exists()
 
 
@@ -179,3 +180,108 @@ def test_an_unknown_scenario_name_lists_the_built_in_ones(tmp_path, capsys):
     assert "helix-nope: scenario file not found (nor a built-in scenario: " in err and "helix-novice" in err
     assert main(["bench", "--scenario", str(tmp_path / "none.toml"), "--steps", "5"]) == 2
     assert "none.toml: scenario file not found" in capsys.readouterr().err
+
+
+# ------------------------------------------------------------- one set of conventions (issue 16)
+
+HELP_COMMANDS = [["scenario", "run"], ["scenario", "list"], ["bench"], ["log", "export"], ["log", "sticks"],
+                 ["sim"], ["service"], ["pilot"], ["watch"], ["telemetry"], ["joystick"], ["rerun"], ["report"]]
+
+
+@pytest.mark.parametrize("cmd", HELP_COMMANDS, ids=" ".join)
+def test_every_subcommand_has_the_common_options_and_states_its_exit_codes(cmd, capsys):
+    with pytest.raises(SystemExit) as e:
+        main([*cmd, "--help"])
+    assert e.value.code == 0
+    out = capsys.readouterr().out
+    assert "-v, --verbose" in out and "-q, --quiet" in out and "warnings and errors only, no progress lines" in out
+    codes = " ".join(out.split("Exit codes: ", 1)[1].split())  # the epilog, unwrapped
+    assert codes.startswith("0 ") and " 2 bad input" in codes, codes
+    assert ":func:`" not in out and "``" not in out
+
+
+def test_scenario_run_states_collision_as_3(capsys):
+    with pytest.raises(SystemExit):
+        main(["scenario", "run", "--help"])
+    codes = " ".join(capsys.readouterr().out.split("Exit codes: ", 1)[1].split())
+    assert codes == ("0 the run completed, 1 interrupted, or (--sitl) a process failed or the run timed out, "
+                     "2 bad input (an option, a scenario, a path), one line on stderr, 3 the vehicle collided.")
+
+
+def test_common_options_before_a_process_command_reach_it(tmp_path, capsys):
+    """``minmpc -v report DIR`` is ``minmpc report -v DIR``; -q/-v after ``scenario run`` parse too."""
+    assert main(["-v", "report", str(tmp_path / "none")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1] == f"minmpc report: {tmp_path / 'none'}: no such run directory"
+    assert main(["-q", "-vv", "report", str(tmp_path / "none")]) == 2
+    a = build_parser().parse_args(["scenario", "run", "helix-novice", "--out", "o", "-v", "-q"])
+    assert (a.verbose, a.quiet) == (1, True)
+    b = build_parser().parse_args(["-q", "bench"])
+    assert (b.verbose, b.quiet) == (0, True)
+
+
+def test_the_scenario_by_either_spelling(tmp_path, capsys):
+    a = build_parser().parse_args(["scenario", "run", "--scenario", "helix-novice", "--out", "o"])
+    b = build_parser().parse_args(["scenario", "run", "helix-novice", "--out", "o"])
+    assert (a.scenario, a.scenario_option, b.scenario, b.scenario_option) == (None, "helix-novice", "helix-novice",
+                                                                               None)
+    with pytest.raises(SystemExit) as e:
+        main(["scenario", "run", "helix-novice", "--scenario", "helix-experienced", "--out", str(tmp_path / "o")])
+    assert e.value.code == 2
+    assert capsys.readouterr().err.strip().splitlines()[-1] == (
+        "minmpc scenario run: error: the scenario is given twice and differs: 'helix-novice' and --scenario "
+        "'helix-experienced'")
+    with pytest.raises(SystemExit) as e:
+        main(["sim", "--link", "udpin:127.0.0.1:0"])
+    assert e.value.code == 2
+    assert capsys.readouterr().err.strip().splitlines()[-1] == (
+        "minmpc sim: error: a scenario is needed: SCENARIO or --scenario SCENARIO (see 'minmpc scenario list')")
+    # the same value twice is no conflict; bench's default stays helix-novice
+    assert main(["scenario", "run", "helix-nope", "--scenario", "helix-nope", "--out", str(tmp_path / "o")]) == 2
+    assert "helix-nope: scenario file not found" in capsys.readouterr().err
+    args = build_parser().parse_args(["bench"])
+    from minmpc.cliconv import scenario_argument
+
+    assert scenario_argument(args.parser, args) == "helix-novice"
+
+
+def test_sim_bad_input_is_one_plain_line_in_option_terms(tmp_path):
+    """Not a timestamped log line naming SimSettings: 'minmpc sim: --option ...' and exit 2."""
+    p = _minmpc("sim", "helix-novice", "--link", "udpout:127.0.0.1:5", "-q", cwd=tmp_path)
+    assert p.returncode == 2
+    assert p.stderr.splitlines() == ["minmpc sim: --link must be a udpin URL (the simulator binds its port), got "
+                                     "'udpout:127.0.0.1:5'"]
+    p = _minmpc("sim", "--scenario", "helix-novice", "--link", "udpin:127.0.0.1:0", "--steps", "0", cwd=tmp_path)
+    assert p.returncode == 2
+    assert p.stderr.splitlines()[-1] == "minmpc sim: --steps must be an int >= 1 or None, got 0"
+
+
+def _drop_scenario(tmp_path: Path) -> Path:
+    """helix-replay with sticks at zero thrust: with --no-blend the vehicle falls to the floor in ~0.4 s."""
+    (tmp_path / "drop-sticks.csv").write_text("t_s,roll,pitch,thrust\n0.0,0.0,0.0,0.0\n30.0,0.0,0.0,0.0\n")
+    src = (Path(__file__).parents[1] / "sim" / "scenarios" / "helix-replay.toml").read_text()
+    path = tmp_path / "drop.toml"
+    path.write_text(re.sub(r'(?m)^replay_file = .*$', 'replay_file = "drop-sticks.csv"', src))
+    return path
+
+
+@pytest.mark.parametrize("mode", [[], ["--sitl"]], ids=["inproc", "sitl"])
+def test_a_collision_exits_3_in_both_modes(tmp_path, mode):
+    """scenario run says a collision as minmpc sim does: exit 3 (other failed runs: 1)."""
+    out = tmp_path / "o"
+    p = _minmpc("scenario", "run", str(_drop_scenario(tmp_path)), *mode, "--no-blend", "--steps", "200",
+                "--no-deadline", "--no-report", "--json", "--out", str(out), cwd=tmp_path)
+    assert p.returncode == 3, p.stderr[-2000:]
+    s = json.loads(p.stdout)
+    assert s["outcome"] == "collision" and s["collided"] and s["steps"] < 60, s["steps"]
+
+
+def test_no_op_flags_are_accepted_and_say_so(capsys):
+    with pytest.raises(SystemExit):
+        main(["log", "export", "--help"])
+    out = " ".join(capsys.readouterr().out.split())
+    assert "CSV output: the default and only format, so the flag changes nothing" in out
+    with pytest.raises(SystemExit):
+        main(["scenario", "run", "--help"])
+    out = " ".join(capsys.readouterr().out.split())
+    assert "the default, so the flag changes nothing (kept for scripts that spell it out)" in out

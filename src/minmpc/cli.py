@@ -1,9 +1,11 @@
 """``minmpc`` command line: scenario runs, benchmark, log export.
 
-Every subcommand has ``--help`` stating units and defaults.  Exit codes: 0 on
-success, 1 when a run ends in a collision or is interrupted, 2 on bad input
-(unreadable scenario, bad option, an output path that cannot be written),
-always as one line on stderr.
+Every subcommand has ``--help`` stating units, defaults and its exit codes, and
+the common options ``-v/--verbose`` and ``-q/--quiet`` (before or after the
+subcommand).  Exit codes (:mod:`minmpc.cliconv`): 0 on success, 1 when a run
+fails otherwise (a failed process, an interrupt), 2 on bad input (unreadable
+scenario, bad option, an output path that cannot be written), always as one
+line on stderr, 3 when the vehicle collided (as ``minmpc sim``).
 """
 
 from __future__ import annotations
@@ -12,13 +14,23 @@ import argparse
 import json
 import logging
 import math
+import re
 import sys
 from pathlib import Path
 
 from minmpc import __version__
-from minmpc.cliconv import EXIT_BAD_INPUT, EXIT_OK, EXIT_RUN_FAILED, OutputPathError, output_dir, output_file
+from minmpc.cliconv import (EXIT_BAD_INPUT, EXIT_COLLIDED, EXIT_OK, EXIT_RUN_FAILED, OutputPathError,
+                            add_common_options, add_scenario_arguments, configure_logging, delay_ms,
+                            exit_codes_epilog, in_option_terms, output_dir, output_file, scenario_argument)
 
-__all__ = ["EXIT_BAD_INPUT", "EXIT_OK", "EXIT_RUN_FAILED", "build_parser", "main"]
+__all__ = ["EXIT_BAD_INPUT", "EXIT_COLLIDED", "EXIT_OK", "EXIT_RUN_FAILED", "build_parser", "main"]
+
+RUN_OPTIONS = {"inject_solver_delay_s": "--inject-solver-delay-ms", "blend": "--no-blend",
+               "deadline_s": "--no-deadline", "stop_on_collision": "--continue-after-collision"}
+"""RunOptions' and SitlOptions' fields whose option is not the field's name with dashes."""
+
+OUTCOME_EXIT = {"completed": EXIT_OK, "collision": EXIT_COLLIDED}
+"""A run's outcome as its exit code; any other outcome (interrupted) is EXIT_RUN_FAILED."""
 
 log = logging.getLogger("minmpc")
 
@@ -30,11 +42,11 @@ def _resolve_scenario(arg: str) -> Path:
 
 
 def _cmd_scenario_run(args: argparse.Namespace) -> int:
-    from minmpc.inproc import RunOptions, RunOutcome, run_scenario_inproc
+    from minmpc.inproc import RunOptions, run_scenario_inproc
     from minmpc.sim.scenario import ScenarioError, open_scenario
 
     try:
-        sc = open_scenario(args.path, args.rotor_factor)
+        sc = open_scenario(args.scenario, args.rotor_factor)
     except (ScenarioError, ValueError) as exc:
         print(f"minmpc: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -46,7 +58,7 @@ def _cmd_scenario_run(args: argparse.Namespace) -> int:
                                     rotor_factor=args.rotor_factor,
                                     inject_solver_delay_s=args.inject_solver_delay_ms / 1000.0)
         except ValueError as exc:
-            print(f"minmpc: {exc}", file=sys.stderr)
+            print(f"minmpc: {in_option_terms(args.parser, str(exc), RUN_OPTIONS)}", file=sys.stderr)
             return EXIT_BAD_INPUT
         try:
             summary = run_scenario_sitl(sc.path, output_dir(args.out), opts_sitl)
@@ -59,14 +71,14 @@ def _cmd_scenario_run(args: argparse.Namespace) -> int:
               f"{summary['overruns']} (latest stage flown {summary.get('late_stage_max', 0)}, "
               f"{summary.get('skipped_states', 0)} states passed over); wrote {args.out}")
         _report(args)
-        return EXIT_OK if summary["outcome"] == "completed" else EXIT_RUN_FAILED
+        return OUTCOME_EXIT.get(summary["outcome"], EXIT_RUN_FAILED)
     deadline = math.inf if args.no_deadline else None
     try:
         opts = RunOptions(blend=not args.no_blend, steps=args.steps, deadline_s=deadline,
                           stop_on_collision=not args.continue_after_collision,
                           inject_solver_delay_s=args.inject_solver_delay_ms / 1000.0)
     except ValueError as exc:
-        print(f"minmpc: {exc}", file=sys.stderr)
+        print(f"minmpc: {in_option_terms(args.parser, str(exc), RUN_OPTIONS)}", file=sys.stderr)
         return EXIT_BAD_INPUT
     out = output_dir(args.out)
     result = run_scenario_inproc(sc, out, opts)
@@ -80,7 +92,7 @@ def _cmd_scenario_run(args: argparse.Namespace) -> int:
               f"RTI median {s['rti_ms']['median']:.2f} ms, p99 {s['rti_ms']['p99']:.2f} ms; "
               f"wrote {out / 'summary.json'}")
     _report(args)
-    return EXIT_OK if result.outcome is RunOutcome.COMPLETED else EXIT_RUN_FAILED
+    return OUTCOME_EXIT.get(result.outcome.value, EXIT_RUN_FAILED)
 
 
 def _report(args: argparse.Namespace) -> None:
@@ -170,19 +182,26 @@ def _cmd_log_sticks(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+PLAIN_EXITS = exit_codes_epilog(EXIT_OK, EXIT_BAD_INPUT)
+RUN_EXITS = exit_codes_epilog(EXIT_OK, EXIT_RUN_FAILED, EXIT_BAD_INPUT, EXIT_COLLIDED, say={
+    EXIT_OK: "the run completed",
+    EXIT_RUN_FAILED: "interrupted, or (--sitl) a process failed or the run timed out"})
+
+
 def build_parser() -> argparse.ArgumentParser:
     from minmpc.sim.scenario import add_rotor_factor_option
 
     parser = argparse.ArgumentParser(
         prog="minmpc",
         description="Mixed-initiative real-time NMPC for a human-piloted quadrotor (Carlos, Franchi, Oriolo, "
-                    "RA-L 2021). Frames: z-up inertial, FLU body; rotor speeds in kHz, torques in N·m.")
-    parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)")
+                    "RA-L 2021). Frames: z-up inertial, FLU body; rotor speeds in kHz, torques in N·m.",
+        epilog=exit_codes_epilog(EXIT_OK, EXIT_RUN_FAILED, EXIT_BAD_INPUT, EXIT_COLLIDED,
+                                 extra="Each subcommand's --help states its own."))
+    add_common_options(parser)
     parser.add_argument("--version", action="version", version=f"minmpc {__version__}")
-    # -v also after the subcommand (minmpc scenario run ... -v); SUPPRESS keeps a -v given before it
+    # -v/-q also after the subcommand (minmpc scenario run ... -v); inherit keeps a -v given before it
     common = argparse.ArgumentParser(add_help=False)
-    common.add_argument("-v", "--verbose", action="count", default=argparse.SUPPRESS,
-                        help="more log output (-vv for debug)")
+    add_common_options(common, inherit=True)
     sub = parser.add_subparsers(dest="command", required=True)
 
     for name, what in (("sim", "the quadrotor simulator process (MAVLink, lockstep or real time)"),
@@ -196,16 +215,17 @@ def build_parser() -> argparse.ArgumentParser:
                        ("joystick", "a USB gamepad bridged to MANUAL_CONTROL for the service"),
                        ("rerun", "a flight (run log or live telemetry) as a Rerun recording (.rrd)")):
         sub.add_parser(name, help=f"{what}; see 'minmpc {name} --help'", add_help=False)
-    sc = sub.add_parser("scenario", help="run or list scenarios", parents=[common])
+    sc = sub.add_parser("scenario", help="run or list scenarios", parents=[common], epilog=PLAIN_EXITS)
     scs = sc.add_subparsers(dest="scenario_command", required=True)
     run = scs.add_parser(
-        "run", parents=[common], help="run one scenario",
+        "run", parents=[common], help="run one scenario", epilog=RUN_EXITS,
         description="Run a scenario's closed loop (Δt = 15 ms controller, 1 ms RK4 plant) and write "
                     "DIR/summary.json and DIR/log.mcap (per-step log, JSON-schema'd MCAP).")
-    run.add_argument("path", help="scenario TOML file, or a built-in name (see 'minmpc scenario list')")
+    add_scenario_arguments(run)
     mode = run.add_mutually_exclusive_group()
     mode.add_argument("--inproc", action="store_true", default=True,
-                      help="plant, pilot, controller and blender in this one process (default)")
+                      help="plant, pilot, controller and blender in this one process: the default, so the "
+                           "flag changes nothing (kept for scripts that spell it out)")
     mode.add_argument("--sitl", action="store_true",
                       help="simulator, service and pilot as three processes talking MAVLink 2 on 127.0.0.1 "
                            "(lockstep unless --realtime)")
@@ -225,22 +245,24 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--no-report", action="store_true",
                      help="do not draw the figures and report at the end (default: as 'minmpc report DIR')")
     add_rotor_factor_option(run)
-    run.add_argument("--inject-solver-delay-ms", type=float, default=0.0, metavar="MS",
+    run.add_argument("--inject-solver-delay-ms", type=delay_ms, default=0.0, metavar="MS",
                      help="fault injection: make every RTI feedback phase this much slower, ms (default 0); "
                           "steps over the deadline then fly their late plans (docs/controller.md). In process, "
                           "or with --sitl --realtime (passed to the service; lockstep has no deadline: exit 2)")
-    run.set_defaults(func=_cmd_scenario_run)
-    lst = scs.add_parser("list", help="list the built-in scenarios", parents=[common])
+    run.set_defaults(func=_cmd_scenario_run, parser=run)
+    lst = scs.add_parser("list", help="list the built-in scenarios", parents=[common], epilog=PLAIN_EXITS)
     lst.set_defaults(func=_cmd_scenario_list)
 
     bench = sub.add_parser(
         "bench", parents=[common], help="time the RTI step on the helix-novice closed loop",
+        epilog=exit_codes_epilog(EXIT_OK, EXIT_RUN_FAILED, EXIT_BAD_INPUT,
+                                 say={EXIT_RUN_FAILED: "--service: the service process failed"}),
         description="Run the helix-novice closed loop in process (no log) and report RTI step times in ms "
                     "(median, p90, p99, max of prep + feedback as seen from Python), their split "
                     "(linearization, Riccati factorization, QP solver calls, Python), the share of steps the "
                     "Riccati fast path solved, and the same loop with HPIPM on every step for the ratio.")
     bench.add_argument("--steps", type=int, default=1333, help="RTI steps (default 1333 = 20 s; minimum 1)")
-    bench.add_argument("--scenario", default="helix-novice", help="scenario to fly (default helix-novice)")
+    add_scenario_arguments(bench, default="helix-novice")
     bench.add_argument("--json", action="store_true", help="print the figures as JSON")
     add_rotor_factor_option(bench)
     bench.add_argument("--service", action="store_true",
@@ -249,17 +271,20 @@ def build_parser() -> argparse.ArgumentParser:
                             "service's per-step work besides the RTI (summary service_overhead_ms)")
     bench.add_argument("--no-compare", action="store_true",
                        help="skip the second run with HPIPM on every step (default: fly it and report the ratio)")
-    bench.set_defaults(func=_cmd_bench)
+    bench.set_defaults(func=_cmd_bench, parser=bench)
 
-    lg = sub.add_parser("log", help="run logs", parents=[common])
+    lg = sub.add_parser("log", help="run logs", parents=[common], epilog=PLAIN_EXITS)
     lgs = lg.add_subparsers(dest="log_command", required=True)
-    exp = lgs.add_parser("export", parents=[common],
+    exp = lgs.add_parser("export", parents=[common], epilog=PLAIN_EXITS,
                          help="export a run's MCAP log as CSV (steps.csv, summary.csv)")
     exp.add_argument("log", help="a run directory (containing log.mcap) or an .mcap file")
-    exp.add_argument("--csv", action="store_true", default=True, help="CSV output (the only format; default)")
+    exp.add_argument("--csv", action="store_true", default=True,
+                     help="CSV output: the default and only format, so the flag changes nothing (kept for "
+                          "scripts that spell it out)")
     exp.add_argument("--out", default=None, help="output directory (default: next to the log)")
     exp.set_defaults(func=_cmd_log_export)
-    stk = lgs.add_parser("sticks", parents=[common], help="turn a run's pilot inputs into a replayable stick CSV",
+    stk = lgs.add_parser("sticks", parents=[common], epilog=PLAIN_EXITS,
+                         help="turn a run's pilot inputs into a replayable stick CSV",
                          description="Write the pilot's νʳ of a run as normalized sticks (t_s, roll, pitch, thrust; "
                                      "roll/pitch in [-1, 1] = ±max tilt, thrust in [0, 1] of 4 C_T Ω̄²).")
     stk.add_argument("log", help="a run directory (containing log.mcap) or an .mcap file")
@@ -284,17 +309,25 @@ PROCESS_COMMANDS = {
 }
 
 
+COMMON_FLAGS = re.compile(r"^(?:-v+|--verbose|-q|--quiet)$")
+"""The common options as they may stand before a process command (``minmpc -v report ...``)."""
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    if argv and argv[0] in PROCESS_COMMANDS:
+    lead = 0
+    while lead < len(argv) and COMMON_FLAGS.match(argv[lead]):
+        lead += 1
+    if lead < len(argv) and argv[lead] in PROCESS_COMMANDS:
         import importlib
 
-        return int(importlib.import_module(PROCESS_COMMANDS[argv[0]]).main(argv[1:]))
+        # the common options given before the command are the command's own (each has -v/-q)
+        return int(importlib.import_module(PROCESS_COMMANDS[argv[lead]]).main(argv[:lead] + argv[lead + 1:]))
     parser = build_parser()
     args = parser.parse_args(argv)
-    from minmpc.logsetup import configure
-
-    configure(args.verbose)
+    if hasattr(args, "scenario_option"):
+        scenario_argument(args.parser, args)
+    configure_logging(args)
     if getattr(args, "steps", None) is not None and args.steps < 1:
         parser.error("--steps must be >= 1")
     try:

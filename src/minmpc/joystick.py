@@ -68,9 +68,9 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
 
-from minmpc.cliconv import plain_text
+from minmpc.cliconv import (EXIT_BAD_INPUT, EXIT_OK, EXIT_RUN_FAILED, add_common_options, configure_logging,
+                            exit_codes_epilog, plain_text)
 from minmpc.gcsclient import arm_vehicle, send_gcs_heartbeat
-from minmpc.logsetup import configure
 from minmpc.layout import StickInput
 from minmpc.proto.link import LinkError, LinkTimeout, MavlinkUdp
 from minmpc.proto.manual import encode_manual_control
@@ -433,7 +433,12 @@ class JoystickBridge:
 def build_parser() -> argparse.ArgumentParser:
     d = JoystickMapping()
     p = argparse.ArgumentParser(prog="minmpc joystick", description=plain_text(__doc__),
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+                                formatter_class=argparse.RawDescriptionHelpFormatter,
+                                epilog=exit_codes_epilog(EXIT_OK, EXIT_RUN_FAILED, EXIT_BAD_INPUT, say={
+                                    EXIT_OK: "stopped by Ctrl-C/SIGTERM (or --list printed)",
+                                    EXIT_RUN_FAILED: "arming failed or the link failed",
+                                    EXIT_BAD_INPUT: "bad input (an option, no such joystick, too few axes), "
+                                                    "one line on stderr"}))
     p.add_argument("--gcs", default="udpout:127.0.0.1:14550",
                    help="the service's ground-station link (default udpout:127.0.0.1:14550)")
     p.add_argument("--device", type=int, default=0, metavar="INDEX", help="SDL joystick index (default 0)")
@@ -462,7 +467,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sysid", type=int, default=255, help=f"our MAVLink system id (default 255, compid "
                                                           f"{GCS_COMPONENT_ID})")
     p.add_argument("--target-system", type=int, default=1, help="the vehicle's system id (default 1)")
-    p.add_argument("-v", "--verbose", action="count", default=0, help="more log output on stderr (-vv debug)")
+    add_common_options(p)
     return p
 
 
@@ -482,7 +487,7 @@ def _print_devices() -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(None if argv is None else list(argv))
-    configure(args.verbose)  # input loss and recovery are warnings: visible by default
+    configure_logging(args)  # input loss and recovery are warnings: visible by default (-q too)
     if args.list:
         return _print_devices()
     try:

@@ -37,9 +37,10 @@ from pathlib import Path
 import numpy as np
 
 from minmpc.adversary import AdversaryPilot
+from minmpc.cliconv import (EXIT_BAD_INPUT, EXIT_OK, EXIT_RUN_FAILED, add_common_options, add_scenario_arguments,
+                            configure_logging, exit_codes_epilog, scenario_argument)
 from minmpc.gcsclient import arm_vehicle, send_gcs_heartbeat
 from minmpc.heap import settle_heap
-from minmpc.logsetup import configure
 from minmpc.ocp import OcpSettings
 from minmpc.pilot import PILOT_PROFILES, EmulatedPilot, Pilot, PilotError, ReplayPilot, StickMapping
 from minmpc.proto.frames import state_from_telemetry
@@ -197,10 +198,14 @@ def build_parser() -> argparse.ArgumentParser:
         prog="minmpc pilot",
         description="Fly the service from the ground-station side: read telemetry, run a pilot, send "
                     "MANUAL_CONTROL (x = pitch, +1000 forward; y = roll, +1000 right; z = thrust 0..1000 of "
-                    "4 C_T (0.09 kHz)^2).")
+                    "4 C_T (0.09 kHz)^2).  The scenario gives the emulator its reference.",
+        epilog=exit_codes_epilog(
+            EXIT_OK, EXIT_RUN_FAILED, EXIT_BAD_INPUT,
+            say={EXIT_OK: "stopped by SIGINT/SIGTERM",
+                 EXIT_RUN_FAILED: "no telemetry from the service for 60 s, or arming failed"}))
+    add_scenario_arguments(p, default="helix-novice")
     p.add_argument("--gcs", default="udpout:127.0.0.1:14550",
                    help="the service's ground-station link (default udpout:127.0.0.1:14550)")
-    p.add_argument("--scenario", default="helix-novice", help="scenario (reference for the emulator, default helix-novice)")
     p.add_argument("--profile", default=None,
                    help="novice | experienced | replay | adversary (default: the scenario's [pilot].profile; "
                         "adversary takes the scenario's [pilot] spec)")
@@ -213,13 +218,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--target-system", type=int, default=1, help="the vehicle's system id (default 1)")
     p.add_argument("--max-tilt-deg", type=float, default=None, help="full-stick tilt (default: the scenario's)")
     add_rotor_factor_option(p)
-    p.add_argument("-v", "--verbose", action="count", default=0)
+    add_common_options(p)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    configure(args.verbose)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    scenario_argument(parser, args)
+    configure_logging(args)
     try:
         sc = open_scenario(args.scenario, args.rotor_factor)
         mapping = StickMapping(sc.quadrotor_params(), math.radians(args.max_tilt_deg or sc.pilot.max_tilt_deg))
@@ -231,7 +238,7 @@ def main(argv: list[str] | None = None) -> int:
         link = MavlinkUdp(args.gcs, source_system=args.sysid, source_component=190)
     except (ScenarioError, PilotError, ValueError, OSError) as exc:
         print(f"minmpc pilot: {exc}", file=sys.stderr)
-        return 2
+        return EXIT_BAD_INPUT
     bridge = PilotBridge(link, pilot, mapping, target_system=args.target_system, lockstep=args.lockstep,
                          rate_hz=args.rate_hz)
     signal.signal(signal.SIGINT, bridge.stop)
@@ -243,7 +250,7 @@ def main(argv: list[str] | None = None) -> int:
         return bridge.run()
     except (LinkTimeout, RuntimeError) as exc:
         print(f"minmpc pilot: {exc}", file=sys.stderr)
-        return 1
+        return EXIT_RUN_FAILED
     finally:
         link.close()
 

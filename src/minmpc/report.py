@@ -63,6 +63,7 @@ from typing import Any
 
 from matplotlib.figure import Figure
 
+from minmpc.cliconv import EXIT_BAD_INPUT, EXIT_OK, add_common_options, configure_logging, exit_codes_epilog
 from minmpc.proto.logschema import NO_OBSTACLES_CLEARANCE_M
 
 from minmpc.figures import (_DPI, _lookup, _number, fig_distance_lambda, fig_inputs, fig_rotor_speeds,
@@ -76,9 +77,6 @@ __all__ = [
     "fig_distance_lambda", "fig_inputs", "fig_rotor_speeds", "fig_trajectories", "fig_trend",
     "has_trend", "load_run", "main", "report_after_run", "summary_table", "trend_metrics", "write_report",
 ]
-
-EXIT_OK = 0
-EXIT_BAD_INPUT = 2
 
 FIGURE_FILES = {
     "trajectories": "fig3_trajectories.png",
@@ -300,9 +298,12 @@ def build_parser() -> argparse.ArgumentParser:
                     "one pilot are given, and a summary table, from run directories written by 'minmpc scenario "
                     "run NAME --out DIR'. Several runs are overlaid. Units: positions m (frame {I}, z up), time "
                     "s, angles deg in the plots (rad in the log), rotor speeds kHz, torques N·m, solver times ms.",
-        epilog="Exit codes: 0 report written, 2 bad input (missing directory, no or unreadable log.mcap, a "
-               "cut run without summary). Example: minmpc report runs/novice runs/experienced --label novice "
-               "experienced --out runs/compare")
+        epilog=exit_codes_epilog(
+            EXIT_OK, EXIT_BAD_INPUT,
+            say={EXIT_OK: "report written", EXIT_BAD_INPUT: "bad input (missing directory, no or unreadable "
+                 "log.mcap, a cut run without summary, an --out that cannot be written), one line on stderr"},
+            extra="Example: minmpc report runs/novice runs/experienced --label novice experienced --out "
+                  "runs/compare"))
     p.add_argument("dirs", nargs="+", metavar="DIR",
                    help="run directory holding log.mcap (and summary.json), or a .mcap file")
     p.add_argument("--out", default=None,
@@ -316,16 +317,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scenario", default=None,
                    help="scenario (built-in name or TOML file) to draw obstacles and reference from, instead of "
                         "the one each log records (its scenario_path, else its scenario name)")
-    p.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)")
+    add_common_options(p)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     """``minmpc report DIR [DIR ...]``; returns the exit code (0 written, 2 bad input)."""
     args = build_parser().parse_args(argv)
-    from minmpc.logsetup import configure
-
-    configure(args.verbose)
+    configure_logging(args)
     try:
         path = write_report(args.dirs, args.out, labels=args.label, fmt=args.format, scenario=args.scenario)
     except ReportError as exc:

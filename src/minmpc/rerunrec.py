@@ -82,6 +82,8 @@ import math
 import sys
 import threading
 
+from minmpc.cliconv import (EXIT_BAD_INPUT, EXIT_OK, EXIT_RUN_FAILED, add_common_options, configure_logging,
+                            exit_codes_epilog)
 from minmpc.proto.telemetry import DEFAULT_ENDPOINT
 from minmpc.rerunlive import LiveRecorder, record_live
 from minmpc.rerunlog import convert_log, default_out
@@ -98,9 +100,7 @@ __all__ = [
     "tube_wireframe",
 ]
 
-EXIT_OK = 0
-EXIT_FAILED = 1
-EXIT_BAD_INPUT = 2
+EXIT_FAILED = EXIT_RUN_FAILED
 
 
 # ----------------------------------------------------------------------------- CLI
@@ -118,10 +118,13 @@ def build_parser() -> argparse.ArgumentParser:
                     "positions m in frame {I} (z up), time s on the 'sim_time' timeline, rotor speeds kHz, "
                     "λ in [0, 1]. "
                     f"Needs the optional Rerun SDK: {PIP_INSTALL}.",
-        epilog="Exit codes: 0 written; 1 live: no Zenoh session, or no telemetry recorded; 2 bad input (missing "
-               "run directory or log, a cut run without summary, bad option or endpoint, Rerun SDK missing). "
-               "Examples: minmpc rerun --from-log runs/novice; "
-               "minmpc rerun --live --connect tcp/127.0.0.1:7447 --vehicle quad1 --out live.rrd --duration-s 60")
+        epilog=exit_codes_epilog(
+            EXIT_OK, EXIT_RUN_FAILED, EXIT_BAD_INPUT,
+            say={EXIT_OK: "written", EXIT_RUN_FAILED: "live: no Zenoh session, or no telemetry recorded",
+                 EXIT_BAD_INPUT: "bad input (missing run directory or log, a cut run without summary, bad option "
+                                 "or endpoint, Rerun SDK missing), one line on stderr"},
+            extra="Examples: minmpc rerun --from-log runs/novice; minmpc rerun --live --connect "
+                  "tcp/127.0.0.1:7447 --vehicle quad1 --out live.rrd --duration-s 60"))
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--from-log", metavar="DIR", default=None,
                      help="run directory holding log.mcap (and summary.json), or a .mcap file")
@@ -139,7 +142,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration-s", type=float, default=None, metavar="S",
                    help="--live: stop after this many seconds of wall-clock time (default: until Ctrl-C)")
     p.add_argument("--allow-remote", action="store_true", help="--live: allow non-loopback endpoints")
-    p.add_argument("-v", "--verbose", action="count", default=0, help="more log output on stderr (-vv debug)")
+    add_common_options(p)
     return p
 
 
@@ -151,9 +154,7 @@ def _fail(msg: str, code: int) -> int:
 def main(argv: list[str] | None = None) -> int:
     """``minmpc rerun --from-log DIR | --live ...``; returns the exit code (0 written, 1 failed, 2 bad input)."""
     args = build_parser().parse_args(argv)
-    from minmpc.logsetup import configure
-
-    configure(args.verbose)
+    configure_logging(args)
     try:
         import_rerun()
     except RerunUnavailable as exc:

@@ -23,7 +23,8 @@ import signal
 import sys
 import threading
 
-from minmpc.cliconv import plain_text
+from minmpc.cliconv import (EXIT_BAD_INPUT, EXIT_OK, EXIT_RUN_FAILED, add_common_options, configure_logging,
+                            exit_codes_epilog, plain_text)
 from minmpc.proto.telemetry import DEFAULT_ENDPOINT, config_key, telemetry_wildcard, validate_vehicle
 
 
@@ -50,7 +51,10 @@ def _session_config(connect: list[str], allow_remote: bool):
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="minmpc watch", description=plain_text(__doc__),
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+                                formatter_class=argparse.RawDescriptionHelpFormatter,
+                                epilog=exit_codes_epilog(EXIT_OK, EXIT_RUN_FAILED, EXIT_BAD_INPUT, say={
+                                    EXIT_OK: "--count samples printed, or stopped by Ctrl-C/SIGTERM",
+                                    EXIT_RUN_FAILED: "--config: no reply within --timeout-s"}))
     p.add_argument("--vehicle", default="quad1", help="vehicle id (default quad1)")
     p.add_argument("--connect", action="append", default=None,
                    help=f"Zenoh endpoint of the service (default {DEFAULT_ENDPOINT}; repeatable)")
@@ -59,7 +63,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--config", action="store_true", help="print the live parameters and exit")
     p.add_argument("--timeout-s", type=float, default=10.0, help="--config: query timeout, s (default 10)")
     p.add_argument("--allow-remote", action="store_true", help="allow non-loopback endpoints")
+    add_common_options(p)
     args = p.parse_args(argv)
+    configure_logging(args)
     import zenoh
 
     try:
@@ -67,7 +73,7 @@ def main(argv: list[str] | None = None) -> int:
         conf = _session_config(args.connect or [DEFAULT_ENDPOINT], args.allow_remote)
     except ValueError as exc:
         print(f"minmpc watch: {exc}", file=sys.stderr)
-        return 2
+        return EXIT_BAD_INPUT
     done = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: done.set())
     signal.signal(signal.SIGTERM, lambda *_: done.set())
@@ -76,9 +82,9 @@ def main(argv: list[str] | None = None) -> int:
             for reply in session.get(config_key(vehicle), timeout=args.timeout_s):
                 if reply.ok is not None:
                     print(json.dumps(json.loads(reply.ok.payload.to_bytes())))
-                    return 0
+                    return EXIT_OK
             print(f"minmpc watch: no reply from {config_key(vehicle)}", file=sys.stderr)
-            return 1
+            return EXIT_RUN_FAILED
         n = dropped = 0
         lock = threading.Lock()
         ready = threading.Event()
