@@ -9,6 +9,7 @@ import subprocess
 import sys
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -18,7 +19,7 @@ from helpers.zenoh_sub import samples, zenoh_subscriber
 from minmpc.inproc import ClosedLoop, RunOptions
 from minmpc.service.runlog import read_steps, read_summary
 from minmpc.sim.scenario import builtin_scenario, load_scenario, open_scenario
-from minmpc.sitl import SitlError, SitlOptions, run_scenario_sitl
+from minmpc.sitl import SIM_LISTENING, SitlError, SitlOptions, run_scenario_sitl
 
 STEPS = 200
 TIMING_FIELDS = ("prep_ms", "feedback_ms", "total_ms")
@@ -33,12 +34,30 @@ def _without_timing(msg: dict) -> dict:
 
 @pytest.fixture(scope="module")
 def sitl_runs(tmp_path_factory):
+    """Two lockstep runs of one scenario started at the same instant (each child binds port 0 and says
+    which port it got, so they cannot race for one)."""
     scenario = builtin_scenario("helix-novice")
     a = tmp_path_factory.mktemp("sitl-a")
     b = tmp_path_factory.mktemp("sitl-b")
-    sa = run_scenario_sitl(scenario, a, SitlOptions(steps=STEPS, zenoh=False))
-    sb = run_scenario_sitl(scenario, b, SitlOptions(steps=STEPS, zenoh=False))
+    with ThreadPoolExecutor(2) as pool:
+        fa = pool.submit(run_scenario_sitl, scenario, a, SitlOptions(steps=STEPS, zenoh=False))
+        fb = pool.submit(run_scenario_sitl, scenario, b, SitlOptions(steps=STEPS, zenoh=False))
+        sa, sb = fa.result(), fb.result()
     return (a, sa), (b, sb)
+
+
+def test_two_runs_started_at_once_both_complete_on_ports_of_their_own(sitl_runs):
+    """No port is picked by the runner: the simulator's and the service's are the ones they bound, and the
+    two simultaneous runs got different ones."""
+    (a, sa), (b, sb) = sitl_runs
+    assert (sa["outcome"], sa["steps"], sb["outcome"], sb["steps"]) == ("completed", STEPS, "completed", STEPS)
+    ports = []
+    for d in (a, b):
+        sim_port = int(SIM_LISTENING.search((d / "sim.log").read_text()).group(1))
+        svc = json.loads((d / "service-ports.json").read_text())
+        ports.append((sim_port, svc["gcs"]))
+        assert 0 not in ports[-1]
+    assert len(set(ports[0]) | set(ports[1])) == 4, ports
 
 
 def test_lockstep_run_completes_and_writes_the_inproc_outputs(sitl_runs):
