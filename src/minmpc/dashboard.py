@@ -46,6 +46,7 @@ import argparse
 import collections
 import logging
 import math
+import os
 import sys
 import threading
 import time
@@ -58,8 +59,8 @@ from rich.panel import Panel
 from rich.table import Table
 from rich.text import Text
 
-from minmpc.cliconv import plain_text
-from minmpc.logsetup import configure
+from minmpc.cliconv import (EXIT_BAD_INPUT, EXIT_OK, EXIT_RUN_FAILED, add_common_options, configure_logging,
+                            exit_codes_epilog, plain_text)
 from minmpc.proto.telemetry import (
     DEFAULT_ENDPOINT,
     TOPICS,
@@ -439,7 +440,11 @@ class TelemetryFeed:
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="minmpc telemetry", description=plain_text(__doc__, paragraphs=1),
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+                                formatter_class=argparse.RawDescriptionHelpFormatter,
+                                epilog=exit_codes_epilog(EXIT_OK, EXIT_RUN_FAILED, EXIT_BAD_INPUT, say={
+                                    EXIT_OK: "--once: every topic arrived; live: stopped by Ctrl-C/SIGTERM",
+                                    EXIT_RUN_FAILED: "--once: no telemetry or a topic missing within --timeout-s, "
+                                                     "or no Zenoh session"}))
     p.add_argument("--vehicle", default="quad1", help="vehicle id, the <vehicle> key chunk (default quad1)")
     p.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
                    help=f"Zenoh endpoint of the service (default {DEFAULT_ENDPOINT}, the shipped config's "
@@ -452,8 +457,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--timeout-s", type=float, default=DEFAULT_TIMEOUT_S,
                    help=f"--once: wait at most this long for every topic, s (default {DEFAULT_TIMEOUT_S:g})")
     p.add_argument("--allow-remote", action="store_true", help="allow non-loopback endpoints")
-    p.add_argument("-v", "--verbose", action="count", default=0, help="more log output on stderr (-vv debug)")
+    add_common_options(p)
     return p
+
+
+PIPE_WIDTH = 120
+"""Columns of ``--once`` output when stdout is not a terminal and ``$COLUMNS`` is unset: the whole
+dashboard fits in 120 (rich's default of 80 cut its rows with an ellipsis)."""
+
+
+def make_console() -> Console:
+    """The console the dashboard prints on: the terminal's width, ``$COLUMNS``, else :data:`PIPE_WIDTH`."""
+    console = Console()
+    if not console.is_terminal and not os.environ.get("COLUMNS"):
+        console = Console(width=PIPE_WIDTH)
+    return console
 
 
 def _run_once(feed: TelemetryFeed, model: DashboardModel, console: Console, timeout_s: float,
@@ -492,7 +510,7 @@ def _run_live(feed: TelemetryFeed, model: DashboardModel, console: Console, refr
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    configure(args.verbose)
+    configure_logging(args)
     import zenoh
 
     from minmpc.service.telemetry import load_zenoh_config
@@ -508,8 +526,8 @@ def main(argv: list[str] | None = None) -> int:
         conf = load_zenoh_config(None, [], endpoints, allow_remote=args.allow_remote)
     except ValueError as exc:
         print(f"minmpc telemetry: {exc}", file=sys.stderr)
-        return 2
-    console = Console()
+        return EXIT_BAD_INPUT
+    console = make_console()
     once = args.once or not console.is_terminal
     stop = threading.Event()
     model = DashboardModel(vehicle, endpoints=endpoints)

@@ -121,6 +121,9 @@ def compiled_library(name: str, src: str, flags: tuple[str, ...] = DEFAULT_FLAGS
     if lib.exists():
         log.debug("%s: cached %s", name, lib)
     else:
+        # a progress line (minmpc.cliconv.PROGRESS_LOGGERS: shown by default, hidden by -q): the cold compile
+        # is the one silent wait of a first run
+        log.info("compiling the RTI solver (%s; first use, ~10 s; cached in %s)", name, lib.parent)
         _compile(src, lib, cmd, flags)
     return lib
 

@@ -1,0 +1,32 @@
+"""Long work says so (issue 16): the first JIT compile logs one line before it starts, and ``telemetry --once``
+into a pipe is not cut at 80 columns."""
+
+from __future__ import annotations
+
+import logging
+
+from minmpc import jitcache
+
+
+def test_a_cold_compile_says_so_before_it_starts(tmp_path, monkeypatch, caplog):
+    monkeypatch.setenv("MINMPC_CACHE_DIR", str(tmp_path))
+    src = "double minmpc_tiny(double x) { return 2.0 * x; }\n"
+    with caplog.at_level(logging.INFO, logger="minmpc.jitcache"):
+        lib = jitcache.compiled_library("tiny", src)
+    msgs = [r.getMessage() for r in caplog.records if r.name == "minmpc.jitcache"]
+    assert msgs[0] == f"compiling the RTI solver (tiny; first use, ~10 s; cached in {tmp_path})"
+    assert lib.exists() and lib.parent == tmp_path
+    caplog.clear()
+    with caplog.at_level(logging.INFO, logger="minmpc.jitcache"):
+        assert jitcache.compiled_library("tiny", src) == lib  # cached: silent
+    assert not [r for r in caplog.records if r.levelno >= logging.INFO]
+
+
+def test_telemetry_once_into_a_pipe_is_120_columns(monkeypatch):
+    from minmpc.dashboard import PIPE_WIDTH, make_console
+
+    monkeypatch.delenv("COLUMNS", raising=False)
+    console = make_console()  # pytest's captured stdout is no terminal
+    assert not console.is_terminal and console.width == PIPE_WIDTH == 120
+    monkeypatch.setenv("COLUMNS", "200")
+    assert make_console().width == 200
