@@ -585,15 +585,18 @@ def test_qp_sizes_match_the_paper(ctrl):
 # ----------------------------------------------------------------------------- the tube's rows (minmpc.safety)
 
 
-def test_tube_rows_qp_matches_ipopt_on_the_same_qp():
-    """The QP with the tube's rows (OcpSettings.safety mode "tube", RtiOcp.set_tube_rows) against IPOPT on
+@pytest.mark.parametrize("slack_weight", [0.0, 1e4])
+def test_tube_rows_qp_matches_ipopt_on_the_same_qp(slack_weight):
+    """The QP with the tube's rows, hard (slack_weight 0) or with the solver's exact L1 penalty (1e4 per m) (OcpSettings.safety mode "tube", RtiOcp.set_tube_rows) against IPOPT on
     the same QP, built here from the OCP's ingredients: the dynamics' linearization at the prepared iterate
     (rti_prep), the cost's Hessian and gradient, the boxes with x̃0 fixed, and the rows as general
     constraints with the bounds the feedback phase used.  A strong pilot tilt (0.35 rad, λ = 0.9) pulls the
-    plan 0.03 m sideways from a reference held at the start, against rows of r_c = 0.01 m, so they bind."""
+    plan 0.03 m sideways from a reference held at the start, against rows of r_c = 0.01 m, so they bind
+    (and at the L1 weight 1e4 the pull is worth more than keeping them: the soft rows give way).  For the
+    soft rows IPOPT gets explicit slacks σ ≥ 0 on both sides, priced at the same weight."""
     from minmpc.safety import SafetySettings, TubeRows
 
-    c = make_controller(safety=SafetySettings(mode="tube"))
+    c = make_controller(safety=SafetySettings(mode="tube", slack_weight=slack_weight))
     ocp = c.ocp
     assert ocp.tube_rows_enabled
     xi = hover_state(P, pos_m=np.zeros(3))
@@ -622,15 +625,21 @@ def test_tube_rows_qp_matches_ipopt_on_the_same_qp():
     for k, i in enumerate(range(1, N + 1)):
         G[3 * k:3 * k + 3, ocp._ix[i][0:3]] = ocp._Cg[i, :, 0:3]
     lg, ug = ocp._lg[1:].ravel(), ocp._ug[1:].ravel()
+    m = len(lg)
     x = ca.SX.sym("x", ocp._nw)  # sparse matrices throughout: IPOPT then takes well under a second
-    nlp = {"x": x, "f": 0.5 * ca.dot(x, ca.mtimes(ca.DM(H), x)) + ca.dot(ca.DM(g), x),
-           "g": ca.vertcat(ca.mtimes(ca.DM(A), x), ca.mtimes(ca.sparsify(ca.DM(G)), x))}
-    lbg = np.r_[np.asarray(ca.DM(lba)).ravel(), lg]
-    ubg = np.r_[np.asarray(ca.DM(lba)).ravel(), ug]
+    sl, su = ca.SX.sym("sl", m), ca.SX.sym("su", m)  # the soft rows' slacks (fixed at 0 for hard rows)
+    Gx = ca.mtimes(ca.sparsify(ca.DM(G)), x)
+    nlp = {"x": ca.vertcat(x, sl, su),
+           "f": 0.5 * ca.dot(x, ca.mtimes(ca.DM(H), x)) + ca.dot(ca.DM(g), x) + slack_weight * ca.sum1(sl + su),
+           "g": ca.vertcat(ca.mtimes(ca.DM(A), x), Gx + sl, Gx - su)}
+    lbg = np.r_[np.asarray(ca.DM(lba)).ravel(), lg, np.full(m, -np.inf)]
+    ubg = np.r_[np.asarray(ca.DM(lba)).ravel(), np.full(m, np.inf), ug]
+    s_hi = np.inf if slack_weight > 0 else 0.0
     solver = ca.nlpsol("qp_ref", "ipopt", nlp, {"ipopt.print_level": 0, "print_time": False, "ipopt.tol": 1e-12,
                                                   "ipopt.hessian_constant": "yes", "ipopt.jac_c_constant": "yes",
                                                   "ipopt.jac_d_constant": "yes"})
-    ref = np.asarray(solver(x0=w_lin, lbx=lbw, ubx=ubw, lbg=lbg, ubg=ubg)["x"]).ravel()
+    ref = np.asarray(solver(x0=np.r_[w_lin, np.zeros(2 * m)], lbx=np.r_[lbw, np.zeros(2 * m)],
+                            ubx=np.r_[ubw, np.full(2 * m, s_hi)], lbg=lbg, ubg=ubg)["x"]).ravel()[:ocp._nw]
     assert solver.stats()["success"]
     diff = float(np.abs(w - ref).max())
     print(f"tube-row QP vs IPOPT: max |dw| = {diff:.2e} (scaled); rows met {r.tube_active}")
@@ -638,10 +647,15 @@ def test_tube_rows_qp_matches_ipopt_on_the_same_qp():
     # well-conditioned convex QP moves by about the residual times the inverse Hessian's norm: 1e-5 leaves
     # room for the latter while a row dropped or misplaced moves the plan by its 0.02 m (0.02 scaled)
     assert diff < 1e-5
-    # the rows hold in the plan (to the interior point's tolerance), and the binding one is met
     dev = rows.deviation_m(ocp.predicted_states()[:, 0:3])
-    assert np.all(np.abs(dev) <= rows.half_width_m + 1e-7)
-    assert float(dev[:, 0].max()) == pytest.approx(0.8 * 0.01, abs=1e-7)
+    if slack_weight == 0.0:
+        # the rows hold in the plan (to the interior point's tolerance), and the binding one is met
+        assert np.all(np.abs(dev) <= rows.half_width_m + 1e-7) and r.tube_slack_m < 1e-7
+        assert float(dev[:, 0].max()) == pytest.approx(0.8 * 0.01, abs=1e-7)
+    else:
+        # soft: the pull is worth more than the weight, the plan breaks its rows, and says by how much
+        assert r.tube_slack_m == pytest.approx(float((np.abs(dev) - rows.half_width_m).max()), rel=1e-12)
+        assert r.tube_slack_m > 1e-3
 
 
 def test_a_step_without_rows_in_tube_mode_is_the_paper_step_bit_for_bit():

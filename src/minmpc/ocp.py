@@ -66,13 +66,15 @@ class QpPath(enum.Enum):
     HPIPM = "hpipm"       # HPIPM through CasADi: the reference, or the fast path off, or a failed IPM
 
 
-TUBE_RELAX_STAGES = 5
+TUBE_RELAX_STAGES = 40
 """The tube rows' feasibility relaxation (:meth:`RtiOcp.set_tube_rows`) follows the linearized free response
-on stages 1..5 (75 ms: the torques reach the position through the rotors, the attitude and the velocity, so
-these stages are all but fixed by the measured state) and only shrinks after them.  Measured on
-bounds-stick-steps with the paper-literal rotors: relaxing every stage to the free response let the
-excess grow at the plan's tail step after step (max deviation 0.17-0.38 m over seven settings); with 5,
-0.10-0.12 m and no step relaxed (0 and 15 gave the same flight)."""
+on stages 1..40 (0.6 s: the torques reach the position through the rotors — time constant 0.57 s with the
+paper-literal factor — the attitude and the velocity, so the early stages are all but fixed by the
+measured state) and only shrinks after them, down the last ten.  Measured with the paper-literal rotors:
+relaxing all 50 stages let the excess of the plan's extrapolated tail grow step after step
+(bounds-stick-steps: 0.72 m); 5 kept bounds-stick-steps at 0.10-0.12 m but left a thrust cut's QPs
+infeasible (74 of 695 row steps solved without the rows, 0.216 m); 40: 0.108-0.121 m on both over five
+settings."""
 
 TUBE_ACTIVE_TOL_M = 1e-6
 """A tube row counts as met (``RtiResult.tube_active``) when the plan is this close to its bound, m: the
@@ -345,6 +347,7 @@ class RtiOcp:
         self._ug = np.full((N + 1, ng), np.inf)
         self._tube_lb_m = np.zeros((N + 1, ng))  # the rows' bounds as deviations lb <= e_ij'(p_i - pr_i) <= ub, m
         self._tube_ub_m = np.zeros((N + 1, ng))
+        self._zl = np.zeros((N + 1, ng))  # the rows' L1 weights (SafetySettings.slack_weight; both sides alike)
         lin_map = lin.map(N, "serial")
 
         # A sparsity: dense A_i, B_i blocks and −I on x_{i+1}
@@ -549,10 +552,11 @@ class RtiOcp:
 
         Rows n_i'(p_i − pʳ_i) ≤ r_c on ``rows.stages``; they hold for the next :meth:`feedback` only
         (every :meth:`prepare` clears them).  A step with rows linearizes the rows solver at the same
-        iterate (preparation time, returned in seconds).  In the feedback phase each row's bound is
-        relaxed to the linearized free response's deviation where that exceeds r_c (the previous plan's
-        inputs from the measured state: a point the QP's dynamics and rows admit, so the QP stays
-        feasible); the relaxation is the step's ``tube_slack_m``.
+        iterate (preparation time, returned in seconds).  The rows are soft with the solver's exact L1
+        penalty (``SafetySettings.slack_weight`` > 0, the default): the QP stays feasible, and a row is
+        broken only where keeping it costs more than the weight; with weight 0 they are hard and the
+        feedback phase relaxes them to the linearized free response (:meth:`_tube_bounds`).  Either
+        way ``RtiResult.tube_slack_m`` is the most the plan exceeds its rows.
         """
         if self._rows_solver is None:
             raise RuntimeError("set_tube_rows(): this OCP was built without tube rows (OcpSettings.safety.mode)")
@@ -585,11 +589,25 @@ class RtiOcp:
 
         The linearized free response — x_{i+1} = A_i x_i + B_i û_i + c_i from x0 with the previous plan's
         inputs û — satisfies the QP's dynamics; on stages 1..TUBE_RELAX_STAGES a row that point breaks is
-        relaxed to it (the vehicle already outside, or heading out faster than any input can stop within
-        75 ms), after them by no more than the stage before.  Not a guarantee of feasibility: a QP that
+        relaxed to it (the vehicle already outside, or heading out faster than the rotors can turn it
+        within 0.6 s), after them by no more than the stage before.  Not a guarantee of feasibility: a QP that
         has none goes to HPIPM without the rows (``FailureCounters.tube_dropped``)."""
         tube, rs = self._tube, self._rows_solver
         st = tube.stages
+        hw = tube.half_width_m
+        ref_c = np.einsum("ijk,ik->ij", tube.frame[st], tube.ref_pos_m[st])  # e_ij'pr_i
+        weight = self.settings.safety.slack_weight
+        if weight > 0.0:
+            # the solver's exact L1 penalty keeps the QP feasible: the rows stay at r_c, soft
+            self._zl[:] = 0.0
+            self._zl[st] = weight
+            self._tube_lb_m[:] = -np.inf
+            self._tube_ub_m[:] = np.inf
+            self._tube_lb_m[st] = -hw
+            self._tube_ub_m[st] = hw
+            self._lg[st] = ref_c - hw
+            self._ug[st] = ref_c + hw
+            return False
         last = int(st[-1])
         xs_pos = self.scaling.x[StateIndex.POS]
         p_free = np.zeros((self.horizon_steps + 1, 3))
@@ -599,12 +617,11 @@ class RtiOcp:
             x = rs.A[i] @ x + rs.B[i] @ U[i] + rs.c[i]
             p_free[i + 1] = x[StateIndex.POS] * xs_pos
         d_free = tube.deviation_m(p_free)  # (M, 3)
-        hw = tube.half_width_m
         excess = np.maximum(d_free - hw, 0.0)
         excess_lo = np.maximum(-d_free - hw, 0.0)
         # beyond the first TUBE_RELAX_STAGES stages the inputs have had time to act: there the relaxation may
         # only shrink along the horizon (relaxing every stage to the free response let the excess of the
-        # linearization's gaps and of the plan's extrapolated tail grow from step to step)
+        # plan's extrapolated tail grow from step to step)
         late = st > TUBE_RELAX_STAGES
         if np.any(late):
             k = int(np.argmax(late))
@@ -617,7 +634,6 @@ class RtiOcp:
         self._tube_ub_m[:] = np.inf
         self._tube_lb_m[st] = lo
         self._tube_ub_m[st] = hi
-        ref_c = np.einsum("ijk,ik->ij", tube.frame[st], tube.ref_pos_m[st])  # e_ij'pr_i
         self._lg[st] = lo + ref_c
         self._ug[st] = hi + ref_c
         return bool(np.any(excess > 0.0) or np.any(excess_lo > 0.0))
@@ -828,9 +844,11 @@ class RtiOcp:
             lam = self._lam_rows_in
             lam[: 2 * self._nw] = self._lam
             lam[2 * self._nw:] = self._lam_rows.ravel()
+            rows = (self._Cg, self._Dg, self._lg, self._ug)
+            if self.settings.safety.slack_weight > 0.0:
+                rows = (*rows, self._zl, self._zl)
             return self._rows_solver.solve_bounded(*self._hess, q, r, qN, x0, lbw, ubw, self._w_ipm,
-                                                   self.settings.ipm, lam_in=lam,
-                                                   rows=(self._Cg, self._Dg, self._lg, self._ug))
+                                                   self.settings.ipm, lam_in=lam, rows=rows)
         return self._fast.solve_bounded(*self._hess, q, r, qN, x0, lbw, ubw, self._w_ipm,
                                         self.settings.ipm, lam_in=self._lam,
                                         w_free=None if held else self._w_fast, prepared=held)

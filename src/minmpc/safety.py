@@ -9,21 +9,28 @@ selects what is added (``mode``, :class:`SafetyMode`):
 * ``blend-only`` — the paper: the blending alone (the reproduction uses it;
   nothing below runs, the controller is bit for bit the paper-faithful one);
 * ``tube`` — the ball as a constraint of the NMPC, linearized in the
-  preparation phase as one half-space per stage (:func:`tube_halfspaces`),
-  plus the λ taper of :func:`minmpc.service.blender.edge_taper`;
+  preparation phase as three rows per stage (:func:`tube_halfspaces`), plus
+  the λ taper of :func:`minmpc.service.blender.edge_taper`;
 * ``taper`` — the λ taper alone (no constraint).
 
 The linearization: with p̂_i the previous plan's position at stage i
-(shifted, the same prediction eq 5 reads) and pʳ_i the reference, the row is
-the first-order expansion of ‖p_i − pʳ_i‖ at p̂_i,
+(shifted, the same prediction eq 5 reads) and pʳ_i the reference, the first
+row is the first-order expansion of ‖p_i − pʳ_i‖ at p̂_i, along
 
-    n_i'(p_i − pʳ_i) ≤ r_c,   n_i = (p̂_i − pʳ_i) / ‖p̂_i − pʳ_i‖,   r_c = ``tube_radius_fraction`` · r,
+    n_i = (p̂_i − pʳ_i) / ‖p̂_i − pʳ_i‖,
 
-exact along n_i and weaker than the ball sideways (the norm is convex, so its
-linearization underestimates it: the half-space contains the ball).  The
-rows are posed only on steps where some stage's predicted deviation exceeds
-``activation_fraction`` · r (steps far from the boundary stay on the Riccati
-fast path), and then on every stage 1..N (stage 0 is the measured state).
+exact along n_i and blind sideways (the norm is convex: its linearization
+underestimates it, the half-space contains the ball, and a plan can leave the
+ball along it).  So two more rows bound the sideways components, along e1_i
+and e2_i completing the frame: |n_i'd| ≤ a, |e_j'd| ≤ ℓ for d = p_i − pʳ_i,
+a = ``radial_fraction`` · r_c, ℓ = r_c √((1 − radial_fraction²)/2),
+r_c = ``tube_radius_fraction`` · r.  The box's corners lie on the sphere of
+radius r_c: every point the rows admit is inside that ball (an inner
+approximation).  The rows are posed only on steps where some stage's
+predicted deviation exceeds ``activation_fraction`` · r (steps far from the
+boundary stay on the Riccati fast path), and then on every stage 1..N
+(stage 0 is the measured state).  docs/controller.md has the softening and
+what is guaranteed.
 """
 
 from __future__ import annotations
@@ -71,7 +78,14 @@ class SafetySettings:
     the model mismatch (default 0.9); ``activation_fraction`` in [0, 1): a stage
     gets a row when its predicted deviation exceeds this fraction of r
     (default 0.6); ``taper_start_fraction`` in [0, 1): the λ taper starts at
-    d_max = this fraction of r and reaches 0 at r (default 0.6).
+    d_max = this fraction of r and reaches 0 at r (default 0.6); ``radial_fraction``
+    in (0, 1): a / r_c, the rows' half-width along the linearization's direction
+    (the sideways ones follow, module docstring; default 0.8); ``slack_weight``
+    ≥ 0: the rows' exact L1 penalty in the compiled QP solver, scaled cost per
+    metre of violation (default 1e4: measured, above a binding row's multiplier
+    in the flights of docs/controller.md, so a feasible QP keeps its rows hard);
+    0 makes the rows hard and relaxes them to the linearized free response
+    instead (:meth:`minmpc.ocp.RtiOcp.set_tube_rows`).
     """
 
     mode: SafetyMode | str = SafetyMode.BLEND_ONLY
@@ -79,6 +93,7 @@ class SafetySettings:
     activation_fraction: float = 0.6
     taper_start_fraction: float = 0.6
     radial_fraction: float = 0.8
+    slack_weight: float = 1e4
 
     def __post_init__(self) -> None:
         mode = self.mode
@@ -99,6 +114,9 @@ class SafetySettings:
         fraction("activation_fraction", True, 1.0, False)
         fraction("taper_start_fraction", True, 1.0, False)
         fraction("radial_fraction", False, 1.0, False)
+        w = self.slack_weight
+        if isinstance(w, bool) or not isinstance(w, (int, float)) or not (math.isfinite(w) and w >= 0.0):
+            raise ValueError(f"SafetySettings.slack_weight must be a finite number >= 0, got {w!r}")
         if self.activation_fraction >= self.tube_radius_fraction:
             raise ValueError(f"SafetySettings.activation_fraction ({self.activation_fraction!r}) must be below "
                              f"tube_radius_fraction ({self.tube_radius_fraction!r}): a row must be posed before "
