@@ -104,11 +104,11 @@ from minmpc.service.linkloss import SIM_STALE_S, PilotAuthority, SimLinkWatch
 from minmpc.service.mistep import BlendMode, MiStep
 from minmpc.service.params import ParamTable
 from minmpc.service.recorder import (OVERHEAD_PARTS, READY_TIMEOUT_S, Recorder, RecorderError, RecorderProcess,
-                                     RecorderSettings, StepExtras, open_recorder, solver_payload)
+                                     RecorderSettings, StepExtras, open_recorder)
 from minmpc.service.signing import load_signing_key
 from minmpc.service.takeover import TakeoverSettings, TorqueTakeover
 from minmpc.sim.scenario import Scenario, ScenarioError, add_rotor_factor_option, open_scenario
-from minmpc.summary import StepRecord
+from minmpc.summary import StepRecord, blend_fields, solver_payload
 
 log = logging.getLogger("minmpc.service")
 
@@ -645,7 +645,7 @@ class ControlService:
         r = self._last_rec if rec is None else rec
         if r is None:
             return {"lambda": self.params.get("MI_LAMBDA0"), "d_res_m": 0.0, "d_max_m": 0.0, "d_sat_m": 0.0}
-        return {"lambda": r.lam, "d_res_m": r.d_res_m, "d_max_m": r.d_max_m, "d_sat_m": r.d_sat_m}
+        return blend_fields(r)
 
     def _solver_payload(self, rec: StepRecord | None = None) -> dict:
         return solver_payload(self._last_rec if rec is None else rec)

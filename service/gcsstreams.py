@@ -252,7 +252,7 @@ class TelemetryStreams:
                     send(_ROT, (t_us, ned.omega_khz, tau))
                     sent.append("MINMPC_ROTOR_SPEED")
             if due(_BLEND):
-                lam = blend.get("lambda", blend.get("ph_lambda", blend.get("lam", math.nan)))
+                lam = blend.get("lambda", math.nan)  # (minmpc.summary.blend_fields' names)
                 send(_BLEND, (t_us, step, float(lam), float(blend.get("d_res_m", math.nan)),
                               float(blend.get("d_max_m", math.nan)), float(blend.get("d_sat_m", math.nan))))
                 sent.append("MINMPC_BLEND")

@@ -65,7 +65,8 @@ from minmpc.ocp import SolveStatus
 from minmpc.safety import SAFETY_MODES
 from minmpc.proto import jsonwire
 from minmpc.sim.world import World
-from minmpc.summary import StepRecord, SummaryAccumulator, TimingStats, step_message
+from minmpc.summary import (StepRecord, SummaryAccumulator, TimingStats, blend_fields, solver_payload, state_fields,
+                            step_message)
 
 log = logging.getLogger("minmpc.service.recorder")
 
@@ -430,8 +431,7 @@ def telemetry_topics(k: int, rec: StepRecord, ex: StepExtras) -> list[tuple[str,
     xi = rec.xi  # arrays go as they are (jsonwire encodes NumPy); none of them is written to again
     roll, pitch, thrust = ex.sticks
     topics = [
-        ("state", {**base, "pos_m": xi[0:3], "euler_rad": xi[3:6], "vel_body_mps": xi[6:9],
-                   "rate_body_radps": xi[9:12], "omega_khz": xi[12:16]}),
+        ("state", {**base, **state_fields(xi)}),
         ("pilot", {**base, "roll_rad": float(rec.pilot_nu[0]), "pitch_rad": float(rec.pilot_nu[1]),
                    "omega_khz": float(rec.pilot_nu[2]),
                    "sticks": {"roll": roll, "pitch": pitch, "thrust": thrust},
@@ -439,24 +439,13 @@ def telemetry_topics(k: int, rec: StepRecord, ex: StepExtras) -> list[tuple[str,
         ("command", {**base, "tau_nm": rec.tau_nm, "mi_roll_rad": float(rec.mi_stage1[0]),
                      "mi_pitch_rad": float(rec.mi_stage1[1]), "mi_omega_khz": rec.mi_stage1[2:],
                      "stale_state": bool(ex.stale)}),
-        ("blend", {**base, "lambda": rec.lam, "d_res_m": rec.d_res_m, "d_max_m": rec.d_max_m,
-                   "d_sat_m": rec.d_sat_m}),
+        ("blend", {**base, **blend_fields(rec)}),
         ("solver", {**base, **solver_payload(rec)}),
         ("prediction", {**base, "pos_m": np.ascontiguousarray(ex.pred_pos_m)}),
     ]
     if ex.href_pos_m is not None:
         topics.append(("reference", {**base, "pos_m": ex.href_pos_m}))
     return topics
-
-
-def solver_payload(r: StepRecord | None) -> dict:
-    """The ``solver`` topic's figures of a step (and MINMPC_SOLVER's): µs, status, iterations, counters."""
-    if r is None:
-        return {"prep_us": 0, "feedback_us": 0, "total_us": 0, "qp_status": "ok", "qp_iter": 0,
-                "failures": 0, "overruns": 0}
-    return {"prep_us": int(r.prep_s * 1e6), "feedback_us": int(r.feedback_s * 1e6),
-            "total_us": int((r.prep_s + r.feedback_s) * 1e6), "qp_status": r.qp_status,
-            "qp_iter": int(r.qp_iter), "failures": int(r.failures), "overruns": int(r.overruns)}
 
 
 # ----------------------------------------------------- the service's end of the pipe

@@ -72,6 +72,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from minmpc.layout import StateIndex
 from minmpc.proto.logschema import NO_OBSTACLES_CLEARANCE_M
 
 SUMMARY_SCHEMA_VERSION = 1
@@ -443,6 +444,32 @@ def summarize(records: list[StepRecord], *, pilot: str, scenario: str, mode: str
     return acc.result(pilot=pilot, scenario=scenario, mode=mode, blend=blend, wall_s=wall_s)
 
 
+# The step's fields, one definition each for the step log (step_message), the Zenoh telemetry
+# (minmpc.service.recorder.telemetry_topics) and the ground station's streams (minmpc.service.daemon).
+
+def state_fields(xi: np.ndarray) -> dict:
+    """ξ (16,) by name (ENU/FLU, SI but Ω in kHz): views into ``xi``, not copies."""
+    S = StateIndex
+    return {"pos_m": xi[S.POS], "euler_rad": xi[S.EULER], "vel_body_mps": xi[S.VEL_BODY],
+            "rate_body_radps": xi[S.RATE_BODY], "omega_khz": xi[S.OMEGA]}
+
+
+def blend_fields(r: StepRecord) -> dict:
+    """The PH blender's figures of a step: λ and eqs 5-7's distances, m."""
+    return {"lambda": float(r.lam), "d_res_m": float(r.d_res_m), "d_max_m": float(r.d_max_m),
+            "d_sat_m": float(r.d_sat_m)}
+
+
+def solver_payload(r: StepRecord | None) -> dict:
+    """The ``solver`` topic's figures of a step (and MINMPC_SOLVER's): µs, status, iterations, counters."""
+    if r is None:
+        return {"prep_us": 0, "feedback_us": 0, "total_us": 0, "qp_status": "ok", "qp_iter": 0,
+                "failures": 0, "overruns": 0}
+    return {"prep_us": int(r.prep_s * 1e6), "feedback_us": int(r.feedback_s * 1e6),
+            "total_us": int((r.prep_s + r.feedback_s) * 1e6), "qp_status": r.qp_status,
+            "qp_iter": int(r.qp_iter), "failures": int(r.failures), "overruns": int(r.overruns)}
+
+
 def step_message(k: int, r: StepRecord) -> dict:
     """The per-step log message of ``proto/schemas/step.schema.json``."""
     xi = r.xi
@@ -450,11 +477,7 @@ def step_message(k: int, r: StepRecord) -> dict:
         "schema_version": 1,
         "t_s": float(r.t_s),
         "step": int(k),
-        "pos_m": xi[0:3].tolist(),
-        "euler_rad": xi[3:6].tolist(),
-        "vel_body_mps": xi[6:9].tolist(),
-        "rate_body_radps": xi[9:12].tolist(),
-        "omega_khz": xi[12:16].tolist(),
+        **{name: v.tolist() for name, v in state_fields(xi).items()},
         "ref_pos_m": np.asarray(r.ref_pos_m).tolist(),
         "deviation_m": float(np.linalg.norm(xi[0:3] - r.ref_pos_m)),
         "pilot": {"roll_rad": float(r.pilot_nu[0]), "pitch_rad": float(r.pilot_nu[1]),
@@ -462,8 +485,7 @@ def step_message(k: int, r: StepRecord) -> dict:
         "tau_nm": np.asarray(r.tau_nm).tolist(),
         "mi": {"roll_rad": float(r.mi_stage1[0]), "pitch_rad": float(r.mi_stage1[1]),
                "omega_khz": np.asarray(r.mi_stage1[2:6]).tolist()},
-        "blend": {"lambda": float(r.lam), "lambda_held": bool(r.lam_held), "d_res_m": float(r.d_res_m),
-                  "d_max_m": float(r.d_max_m), "d_sat_m": float(r.d_sat_m)},
+        "blend": {**blend_fields(r), "lambda_held": bool(r.lam_held)},
         "solver": {"prep_ms": r.prep_s * 1e3, "feedback_ms": r.feedback_s * 1e3,
                    "total_ms": (r.prep_s + r.feedback_s) * 1e3, "qp_status": r.qp_status,
                    "qp_iter": int(r.qp_iter), "failures": int(r.failures), "overruns": int(r.overruns)},
