@@ -120,8 +120,8 @@ def test_mi_no_blend_set_in_flight_fixes_lambda_from_the_next_preparation():
 
 
 @pytest.mark.parametrize(("argv", "message"), [
-    (["--sysid", "0"], "minmpc service: ServiceSettings.sysid must be 1..255, got 0"),
-    (["--sim-stale-s", "-1"], "minmpc service: ServiceSettings.sim_stale_s must be positive"),
+    (["--sysid", "0"], "minmpc service: --sysid must be 1..255, got 0"),
+    (["--sim-stale-s", "-1"], "minmpc service: --sim-stale-s must be positive"),
     (["--scenario", "no-such-scenario"], "minmpc service: "),
 ])
 def test_main_refuses_bad_arguments_with_one_line_and_exit_2(argv, message, capsys):
