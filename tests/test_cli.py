@@ -185,7 +185,8 @@ def test_an_unknown_scenario_name_lists_the_built_in_ones(tmp_path, capsys):
 # ------------------------------------------------------------- one set of conventions (issue 16)
 
 HELP_COMMANDS = [["scenario", "run"], ["scenario", "list"], ["bench"], ["log", "export"], ["log", "sticks"],
-                 ["sim"], ["service"], ["pilot"], ["watch"], ["telemetry"], ["joystick"], ["rerun"], ["report"]]
+                 ["sim"], ["service"], ["pilot"], ["watch"], ["telemetry"], ["joystick"], ["rerun"], ["report"],
+                 ["soak"]]
 
 
 @pytest.mark.parametrize("cmd", HELP_COMMANDS, ids=" ".join)
@@ -285,3 +286,16 @@ def test_no_op_flags_are_accepted_and_say_so(capsys):
         main(["scenario", "run", "--help"])
     out = " ".join(capsys.readouterr().out.split())
     assert "the default, so the flag changes nothing (kept for scripts that spell it out)" in out
+
+
+@pytest.mark.parametrize("argv,line", [
+    (["--duration-s", "0"], "minmpc soak: --duration-s must be a positive number of seconds, got 0"),
+    (["--sample-s", "-1"], "minmpc soak: --sample-s must be a positive number of seconds, got -1"),
+    (["helix-nope"], "minmpc soak: "),
+])
+def test_soak_bad_input_is_one_line_and_exit_2(tmp_path, capsys, argv, line):
+    """Was exit 1 with 'run_soak: duration_s and sample_s must be positive'."""
+    assert main(["soak", "--out", str(tmp_path / "o"), *argv]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(line) and err.count("\n") == 1, err
+    assert not (tmp_path / "o").exists()

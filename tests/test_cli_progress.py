@@ -30,3 +30,16 @@ def test_telemetry_once_into_a_pipe_is_120_columns(monkeypatch):
     assert not console.is_terminal and console.width == PIPE_WIDTH == 120
     monkeypatch.setenv("COLUMNS", "200")
     assert make_console().width == 200
+
+
+def test_a_soak_says_how_it_goes_every_progress_period(tmp_path, monkeypatch, caplog):
+    """``minmpc soak`` flies ~50 min for its hour: a progress line every PROGRESS_S (60 s; 0.5 s here)."""
+    from minmpc import soak
+
+    monkeypatch.setattr(soak, "PROGRESS_S", 0.5)
+    with caplog.at_level(logging.INFO, logger="minmpc.soak"):
+        r = soak.run_soak(tmp_path / "soak", duration_s=3.0, sample_s=0.2)
+    assert r["outcome"] == "completed"
+    lines = [rec.getMessage() for rec in caplog.records if rec.name == "minmpc.soak"]
+    assert lines, "no progress line"
+    assert all(" min of wall time, 3 s simulated to fly in all; service RSS " in m for m in lines), lines

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import sys
 import threading
 import time
@@ -33,9 +34,16 @@ from pathlib import Path
 
 import numpy as np
 
-from minmpc.sim.scenario import builtin_scenario, resolve_scenario
+from minmpc.cliconv import (EXIT_BAD_INPUT, EXIT_COLLIDED, EXIT_OK, EXIT_RUN_FAILED, add_common_options,
+                            add_scenario_arguments, configure_logging, exit_codes_epilog, plain_text,
+                            scenario_argument)
+from minmpc.sim.scenario import builtin_scenario, open_scenario
 from minmpc.sitl import SitlError, SitlOptions, run_scenario_sitl
 
+log = logging.getLogger(__name__)
+
+PROGRESS_S = 60.0
+"""Wall seconds between two progress lines (INFO of ``minmpc.soak``: shown by default, hidden by ``-q``)."""
 
 STARTUP_S = 3.0
 """RSS samples taken in the first seconds (imports ~1 s, the cached compiled code, the first QP's allocations) are
@@ -150,11 +158,13 @@ def run_soak(out_dir: Path, duration_s: float = 3600.0, sample_s: float = 5.0,
                 if rec:  # (timed from its own start: the service starts it once its controller is built)
                     seen.setdefault("recorder", now)
                     recorder_samples.append((now - seen["recorder"], sum(rec)))
+                progress.tick(now, samples, recorder_samples)
                 stop.wait(sample_s)
 
         threading.Thread(target=loop, daemon=True).start()
 
     steps = int(round(duration_s / 0.015))
+    progress = _Progress(duration_s)
     t_wall = time.monotonic()
     try:
         summary = run_scenario_sitl(scenario or builtin_scenario("soak-circle"), out_dir,
@@ -187,22 +197,59 @@ def run_soak(out_dir: Path, duration_s: float = 3600.0, sample_s: float = 5.0,
     return report
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="minmpc soak", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+class _Progress:
+    """One line a minute of wall time (:data:`PROGRESS_S`) while a soak flies: a 50-minute run is not silent."""
+
+    def __init__(self, duration_s: float) -> None:
+        self.duration_s = duration_s
+        self.next_s = PROGRESS_S
+
+    def tick(self, now_s: float, samples: list[tuple[float, float]], recorder: list[tuple[float, float]]) -> None:
+        if now_s < self.next_s:
+            return
+        self.next_s = now_s + PROGRESS_S
+        rss = f"{samples[-1][1]:.1f} MiB (first {samples[0][1]:.1f})" if samples else "not read"
+        rec = f", recorder {recorder[-1][1]:.1f} MiB" if recorder else ""
+        log.info("soak: %.0f min of wall time, %g s simulated to fly in all; service RSS %s%s",
+                 now_s / 60.0, self.duration_s, rss, rec)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="minmpc soak", description=plain_text(__doc__), formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=exit_codes_epilog(EXIT_OK, EXIT_RUN_FAILED, EXIT_BAD_INPUT, EXIT_COLLIDED, say={
+            EXIT_OK: "the run completed (the report is printed and in DIR/soak.json)",
+            EXIT_RUN_FAILED: "interrupted, or a process failed or timed out"}))
+    add_scenario_arguments(p, default="soak-circle")
     p.add_argument("--out", required=True, help="output directory (logs, summary.json, soak.json)")
-    p.add_argument("--duration-s", type=float, default=3600.0, help="simulated seconds (default 3600)")
-    p.add_argument("--sample-s", type=float, default=5.0, help="RSS sampling period, wall seconds (default 5)")
-    p.add_argument("--scenario", default=None, help="scenario (default soak-circle)")
+    p.add_argument("--duration-s", type=float, default=3600.0, help="simulated seconds, > 0 (default 3600)")
+    p.add_argument("--sample-s", type=float, default=5.0,
+                   help="RSS sampling period, wall seconds, > 0 (default 5)")
+    add_common_options(p)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = build_parser()
     args = p.parse_args(argv)
+    scenario_argument(p, args)
+    configure_logging(args)
+    for opt, value in (("--duration-s", args.duration_s), ("--sample-s", args.sample_s)):
+        if not value > 0:
+            print(f"minmpc soak: {opt} must be a positive number of seconds, got {value:g}", file=sys.stderr)
+            return EXIT_BAD_INPUT
     try:
-        report = run_soak(Path(args.out), args.duration_s, args.sample_s,
-                          resolve_scenario(args.scenario) if args.scenario else None)
-    except (SitlError, ValueError) as exc:
+        scenario = open_scenario(args.scenario, None).path  # read once here: bad input before any process starts
+    except ValueError as exc:
         print(f"minmpc soak: {exc}", file=sys.stderr)
-        return 1
+        return EXIT_BAD_INPUT
+    try:
+        report = run_soak(Path(args.out), args.duration_s, args.sample_s, scenario)
+    except SitlError as exc:
+        print(f"minmpc soak: {exc}", file=sys.stderr)
+        return EXIT_RUN_FAILED
     print(json.dumps(report, indent=2))
-    return 0 if report["outcome"] == "completed" else 1
+    return {"completed": EXIT_OK, "collision": EXIT_COLLIDED}.get(report["outcome"], EXIT_RUN_FAILED)
 
 
 if __name__ == "__main__":
