@@ -186,14 +186,16 @@ def test_an_unknown_scenario_name_lists_the_built_in_ones(tmp_path, capsys):
 
 HELP_COMMANDS = [["scenario", "run"], ["scenario", "list"], ["bench"], ["log", "export"], ["log", "sticks"],
                  ["sim"], ["service"], ["pilot"], ["watch"], ["telemetry"], ["joystick"], ["rerun"], ["report"],
-                 ["soak"]]
+                 ["soak"], ["sweep"]]
 
 
 @pytest.mark.parametrize("cmd", HELP_COMMANDS, ids=" ".join)
 def test_every_subcommand_has_the_common_options_and_states_its_exit_codes(cmd, capsys):
-    with pytest.raises(SystemExit) as e:
-        main([*cmd, "--help"])
-    assert e.value.code == 0
+    try:
+        code = main([*cmd, "--help"])  # (minmpc sweep returns argparse's code instead of exiting)
+    except SystemExit as e:
+        code = e.code
+    assert code == 0
     out = capsys.readouterr().out
     assert "-v, --verbose" in out and "-q, --quiet" in out and "warnings and errors only, no progress lines" in out
     codes = " ".join(out.split("Exit codes: ", 1)[1].split())  # the epilog, unwrapped
@@ -299,3 +301,11 @@ def test_soak_bad_input_is_one_line_and_exit_2(tmp_path, capsys, argv, line):
     err = capsys.readouterr().err
     assert err.startswith(line) and err.count("\n") == 1, err
     assert not (tmp_path / "o").exists()
+
+
+def test_sweep_bad_input_names_the_option_not_the_spec_field(tmp_path, capsys):
+    assert main(["sweep", "--out", str(tmp_path / "o"), "--nb", "0,5"]) == 2
+    assert capsys.readouterr().err.splitlines() == ["minmpc sweep: --nb: every N_b must be an integer in 1..N=50, "
+                                                    "got 0"]
+    assert main(["sweep", "--out", str(tmp_path / "o"), "--safety-modes", "tube,tube"]) == 2
+    assert capsys.readouterr().err.splitlines() == ["minmpc sweep: --safety-modes has duplicates: ('tube', 'tube')"]

@@ -68,6 +68,8 @@ from pathlib import Path
 import numpy as np
 
 from minmpc.adversary import ADVERSARY_GRID, is_adversary_name
+from minmpc.cliconv import (EXIT_BAD_INPUT, EXIT_OK, EXIT_RUN_FAILED, add_common_options, configure_logging,
+                            exit_codes_epilog, in_option_terms, plain_text)
 from minmpc.model import ROTOR_FACTORS
 from minmpc.ocp import OcpSettings
 from minmpc.pilot import PILOT_PROFILES
@@ -1025,8 +1027,11 @@ def _float_list(text: str) -> tuple[float, ...]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="minmpc sweep", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="minmpc sweep", description=plain_text(__doc__), formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=exit_codes_epilog(EXIT_OK, EXIT_RUN_FAILED, EXIT_BAD_INPUT, say={
+            EXIT_OK: "every point ran (collisions and missed targets are in the table, not the code)",
+            EXIT_RUN_FAILED: "a point failed, the sweep failed, or Ctrl-C"}))
     p.add_argument("--scenario", type=_str_list, default=(DEFAULT_SCENARIO,),
                    help=f"base scenarios (the arena axis), comma-separated TOML files or built-in names "
                         f"(default {DEFAULT_SCENARIO}; e.g. helix-novice,eight-climb,helix-cw-shaft); "
@@ -1064,8 +1069,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="deadline ∞: no RTI step counts as an overrun, so runs are reproducible "
                         "(default: the scenario's deadline, else Δt = 15 ms)")
     add_rotor_factor_option(p)
-    p.add_argument("--quiet", action="store_true", help="no progress bar (it is also off when stderr is not a TTY)")
-    p.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)")
+    add_common_options(p)  # -q: also no progress bar (it is off anyway when stderr is not a TTY)
     p.add_argument("--out", required=True, metavar="DIR",
                    help="sweep directory: DIR/[<arena>/]<pilot>-nb<N_b>[-delay<ms>ms][-sitl]/ (the arena folder "
                         "with several arenas), sweep.csv, sweep.json, fig7_solve_times.png, "
@@ -1115,6 +1119,10 @@ def _print_table(result: SweepResult) -> None:
                   markup=False, highlight=False)
 
 
+SPEC_OPTIONS = {"arenas": "--scenario", "out_dir": "--out", "deadline": "--no-deadline"}
+"""SweepSpec's fields whose option is not the field's name with dashes (bad input is said in the option's name)."""
+
+
 def main(argv: list[str] | None = None) -> int:
     """``minmpc sweep``: 0 if every point ran, 1 if any failed or Ctrl-C, 2 on bad arguments."""
     parser = build_parser()
@@ -1122,10 +1130,9 @@ def main(argv: list[str] | None = None) -> int:
         args = parser.parse_args(argv)
     except SystemExit as exc:  # argparse exits 2 on bad arguments and 0 for --help
         return int(exc.code or 0)
-    from minmpc.logsetup import configure
     from minmpc.sim.scenario import resolve_scenario
 
-    configure(args.verbose)
+    configure_logging(args)
     try:
         if not args.scenario:
             raise ValueError("--scenario must name at least one scenario")
@@ -1136,8 +1143,8 @@ def main(argv: list[str] | None = None) -> int:
                          rotor_factor=args.rotor_factor, delays_ms=args.delays_ms, sitl_pilots=args.sitl_pilots,
                          safety_modes=args.safety_modes)
     except ValueError as exc:
-        print(f"minmpc sweep: {exc}", file=sys.stderr)
-        return 2
+        print(f"minmpc sweep: {in_option_terms(parser, str(exc), SPEC_OPTIONS)}", file=sys.stderr)
+        return EXIT_BAD_INPUT
     if spec.scheduler:
         try:
             _import_distributed()  # lazily: the cluster extra is optional
