@@ -66,6 +66,7 @@ Schema (``#`` marks optional keys; everything else is required)::
     activation_fraction = 0.6
     taper_start_fraction = 0.6
     radial_fraction = 0.8
+    slack_weight = 1e4               # the rows' L1 weight per metre; 0: hard rows, relaxed
 
 Unknown keys are errors (a typo must not be silently ignored).  Every error is a
 :class:`ScenarioError` whose message starts with the file name and names the
