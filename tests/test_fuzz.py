@@ -40,7 +40,7 @@ import pytest
 from minmpc.proto import mavlink_minmpc as mavlink
 from minmpc.service.runlog import read_steps
 from minmpc.sim.scenario import builtin_scenario
-from minmpc.sitl import SitlOptions, run_scenario_sitl
+from minmpc.sitl import SIM_LISTENING, SitlOptions, run_scenario_sitl
 
 STEPS = 1500  # 22.5 s of sim time: the fuzzing (from step ~67 over FUZZ_SIM_S) ends well before it
 SEED = 20261213
@@ -227,9 +227,11 @@ def test_fuzzer_is_seeded_and_sends_nothing_acceptable():
 # ---------------------------------------------------------------------- the runs
 
 
-def _sim_port(proc) -> int:
-    args = list(proc.args)
-    return int(args[args.index("--link") + 1].rsplit(":", 1)[1])
+def _sim_port(out_dir: Path) -> int:
+    """The port the run's simulator bound (it listens on an ephemeral one and logs it: sitl.SIM_LISTENING)."""
+    m = SIM_LISTENING.search((out_dir / "sim.log").read_text(errors="replace"))
+    assert m, "the simulator has not logged its port"
+    return int(m.group(1))
 
 
 class _FuzzThread(threading.Thread):
@@ -283,7 +285,7 @@ class _FuzzThread(threading.Thread):
     def run(self) -> None:
         try:
             ports = self._wait_running()
-            addr = {"gcs": ("127.0.0.1", ports["gcs"]), "sim": ("127.0.0.1", _sim_port(self.children["sim"])),
+            addr = {"gcs": ("127.0.0.1", ports["gcs"]), "sim": ("127.0.0.1", _sim_port(self.out_dir)),
                     "sim_local": ("127.0.0.1", ports["sim_local"])}
             sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
             sock.bind(("127.0.0.1", 0))

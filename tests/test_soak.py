@@ -46,16 +46,19 @@ def test_soak_memory_does_not_grow_per_step(tmp_path):
     assert r["recorder"] == {"steps_sent": r["steps"], "steps_dropped": 0, "lost": False}
     assert json.loads((tmp_path / "soak" / "soak.json").read_text()) == json.loads(json.dumps(r))
     step_bytes = len(json.dumps(next(iter(read_steps(tmp_path / "soak" / "log.mcap")))).encode())
-    bound_kib = step_bytes / 4 / 1024
+    # The leak this check is for: something kept per step (the service once kept every step for its
+    # summary, ~1.5 KB a step).  A step's record held in Python takes more than its JSON, so keeping one a
+    # step grows RSS by more than step_bytes a step.  Start-up and a recorder that lags on a loaded core (its
+    # backlog of steps in flight; measured 0.31 KiB/step pinned beside a hog, 0.03 idle) stay below.
+    bound_kib = step_bytes / 1024
     for who in ("rss_mib", "recorder_rss_mib"):
         m = r[who]
         print(f"{who}: {m['start']:.1f} -> {m['end']:.1f} MiB (peak {m['peak']:.1f}, {m['samples']} samples); "
               f"growth {m['growth_kib_per_step']:.4f} KiB/step over all, "
               f"{m['growth_kib_per_step_second_half']:.4f} ± {m['growth_stderr_kib_per_step_second_half']:.4f} "
-              f"KiB/step over the second half (bound {bound_kib:.3f}: a quarter of one step's log message, "
+              f"KiB/step over the second half (bound {bound_kib:.3f}: one step's log message, "
               f"{step_bytes} bytes)")
         assert m["samples"] >= 20, m  # enough for a slope (0.25 s apart over the run)
-        # a leak of a quarter of a step's record or more per step would show; the recorder's MCAP chunk
-        # index (~0.01 KiB a step in an hour's run, docs/performance.md) and its first chunks stay below
+        # (the recorder's MCAP chunk index is ~0.01 KiB a step in an hour's run, docs/performance.md)
         assert m["growth_kib_per_step_second_half"] < bound_kib, m
     assert r["rss_mib"]["peak"] < 300  # docs/performance.md: service peak RSS < 300 MB
