@@ -46,6 +46,8 @@ def random_plan(rng: np.random.Generator, scale_m: float) -> tuple[np.ndarray, n
     ("taper_start_fraction", 1.0, r"SafetySettings\.taper_start_fraction must lie in \[0, 1\)"),
     ("radial_fraction", 1.0, r"SafetySettings\.radial_fraction must lie in \(0, 1\)"),
     ("radial_fraction", True, r"SafetySettings\.radial_fraction"),
+    ("slack_weight", -1.0, r"SafetySettings\.slack_weight must be a finite number >= 0, got -1\.0"),
+    ("slack_weight", math.inf, r"SafetySettings\.slack_weight must be a finite number >= 0"),
 ])
 def test_bad_settings_are_refused_naming_the_field(field, value, match):
     with pytest.raises(ValueError, match=match):
