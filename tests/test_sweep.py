@@ -366,3 +366,15 @@ def test_a_killed_worker_costs_no_point(tmp_path, caplog):
         direct = run_scenario_inproc(scenario_variant(base, "experienced", p.nb), None,
                                      RunOptions(steps=200, deadline_s=math.inf, write_log=False))
         assert comparable_summary(p.summary) == comparable_summary(direct.summary), p.label
+
+
+def test_a_collision_outcome_counts_even_when_the_step_records_missed_it():
+    """Real-time SITL with a slowed solver: the simulator reported a collision at a state the service skipped,
+    so the service's summary says collided = false while the run's outcome is "collision" (measured in the
+    adversarial grid, docs/scenarios.md).  The sweep's row and targets go by either."""
+    summary = {"steps": 178, "max_deviation_m": 0.119, "fraction_outside_tube": 0.0, "lambda_mean": 0.33,
+               "min_obstacle_clearance_m": 0.265, "collided": False, "rti_ms": {}}
+    hit = PointResult("input-loss", 10, PointOutcome.COLLISION, summary, np.ones(3), 1.0, tube_radius_m=0.175)
+    assert hit.row()["collided"] is True and not hit.meets_targets()
+    ok = PointResult("input-loss", 10, PointOutcome.COMPLETED, summary, np.ones(3), 1.0, tube_radius_m=0.175)
+    assert ok.row()["collided"] is False and ok.meets_targets()

@@ -486,7 +486,10 @@ class PointResult:
             "pilot": self.pilot, "nb": self.nb, "outcome": self.outcome.value, "steps": s.get("steps"),
             "max_deviation_m": s.get("max_deviation_m"), "fraction_outside_tube": s.get("fraction_outside_tube"),
             "lambda_mean": s.get("lambda_mean"), "min_obstacle_clearance_m": s.get("min_obstacle_clearance_m"),
-            "collided": s.get("collided"), "overruns": s.get("overruns"), "solver_failures": s.get("solver_failures"),
+            # a SITL run's simulator may see a collision in a state the service skipped (its summary's collided is
+            # from the service's step records only, docs/scenarios.md): the run's outcome says so then
+            "collided": (s.get("collided") or self.outcome is PointOutcome.COLLISION) if s else None,
+            "overruns": s.get("overruns"), "solver_failures": s.get("solver_failures"),
             "rti_median_ms": rti.get("median"), "rti_p99_ms": rti.get("p99"),
             "rti_mean_ms": float(np.mean(t)) if t.size else None,
             "wall_s": self.wall_s, "error": self.error,
@@ -881,7 +884,7 @@ def fig_grid(results: SweepResult | Iterable[PointResult]):
             clr = [p.summary["min_obstacle_clearance_m"] for p in sel]
             top.plot(x, dev, "o", label=name, gid=f"{arena}|dev|{name}")
             bottom.plot(x, clr, "o", label=name, gid=f"{arena}|clr|{name}")
-        hit = [p for p in mine if p.summary.get("collided")]
+        hit = [p for p in mine if p.row()["collided"]]
         if hit:
             bottom.plot([xs[p.pilot] + offsets[_series_name(p)] for p in hit],
                         [p.summary["min_obstacle_clearance_m"] for p in hit], "x", color="red", markersize=10,
