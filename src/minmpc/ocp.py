@@ -165,31 +165,37 @@ class OcpSettings:
     safety: SafetySettings = SafetySettings()
 
     def __post_init__(self) -> None:
-        if isinstance(self.horizon_steps, bool) or not (isinstance(self.horizon_steps, int) and self.horizon_steps >= 1):
-            raise ValueError(f"OcpSettings.horizon_steps must be an integer >= 1, got {self.horizon_steps!r}")
+        self._check_numbers()
+        self._check_choices()
+
+    def _check_numbers(self) -> None:
+        def integer(name: str) -> bool:  # an int >= 1 (a bool is no count)
+            v = getattr(self, name)
+            return not isinstance(v, bool) and isinstance(v, int) and v >= 1
+
+        for name in ("horizon_steps", "qp_max_iter", "max_consecutive_failures"):
+            if not integer(name):
+                raise ValueError(f"OcpSettings.{name} must be an integer >= 1, got {getattr(self, name)!r}")
         if not (math.isfinite(self.dt_s) and self.dt_s > 0):
             raise ValueError(f"OcpSettings.dt_s must be positive, got {self.dt_s!r}")
-        if not (isinstance(self.qp_max_iter, int) and self.qp_max_iter >= 1):
-            raise ValueError(f"OcpSettings.qp_max_iter must be an integer >= 1, got {self.qp_max_iter!r}")
         if not (self.qp_tol > 0):
             raise ValueError(f"OcpSettings.qp_tol must be positive, got {self.qp_tol!r}")
+        if not (self.deadline_s > 0):
+            raise ValueError(f"OcpSettings.deadline_s must be positive (math.inf disables), got {self.deadline_s!r}")
+        if not (isinstance(self.inject_delay_s, (int, float)) and math.isfinite(self.inject_delay_s)
+                and 0.0 <= self.inject_delay_s <= 1.0):
+            raise ValueError(f"OcpSettings.inject_delay_s must be in [0, 1] s, got {self.inject_delay_s!r}")
+
+    def _check_choices(self) -> None:
         if self.qp_mode not in ("speed_abs", "speed", "balance", "robust"):
             raise ValueError(f"OcpSettings.qp_mode must be speed_abs, speed, balance or robust, got {self.qp_mode!r}")
         if self.qp_solver not in QP_SOLVERS:
             raise ValueError(f"OcpSettings.qp_solver must be one of {', '.join(QP_SOLVERS)}, got {self.qp_solver!r}")
-        if not isinstance(self.ipm, IpmSettings):
-            raise ValueError(f"OcpSettings.ipm must be an IpmSettings, got {self.ipm!r}")
+        for name, kind in (("ipm", IpmSettings), ("safety", SafetySettings)):
+            if not isinstance(getattr(self, name), kind):
+                raise ValueError(f"OcpSettings.{name} must be a {kind.__name__}, got {getattr(self, name)!r}")
         if self.qp_fast_path and not self.jit:
             raise ValueError("OcpSettings.qp_fast_path needs jit=True (the Riccati fast path is compiled C)")
-        if not (self.deadline_s > 0):
-            raise ValueError(f"OcpSettings.deadline_s must be positive (math.inf disables), got {self.deadline_s!r}")
-        if not (isinstance(self.max_consecutive_failures, int) and self.max_consecutive_failures >= 1):
-            raise ValueError("OcpSettings.max_consecutive_failures must be an integer >= 1")
-        if not (isinstance(self.inject_delay_s, (int, float)) and math.isfinite(self.inject_delay_s)
-                and 0.0 <= self.inject_delay_s <= 1.0):
-            raise ValueError(f"OcpSettings.inject_delay_s must be in [0, 1] s, got {self.inject_delay_s!r}")
-        if not isinstance(self.safety, SafetySettings):
-            raise ValueError(f"OcpSettings.safety must be a SafetySettings, got {self.safety!r}")
         if self.safety.mode.tube_rows and not (self.qp_fast_path and self.qp_solver == "ipm"):
             raise ValueError(f"OcpSettings.safety: mode {self.safety.mode.value!r} needs qp_fast_path=True and "
                              f"qp_solver='ipm' (the tube's rows go through the compiled interior point)")
@@ -280,6 +286,20 @@ class Controller(Protocol):
     def prepare(self) -> float: ...
 
     def feedback(self, xi: np.ndarray, *args: object, **kwargs: object) -> RtiResult: ...
+
+
+@dataclass
+class _QpStep:
+    """One feedback phase's QP: the fast path's status, the path that solved it, its status, iterations,
+    solver code and seconds, and whether the tube rows were relaxed."""
+
+    fast: RiccatiStatus | None = None
+    path: QpPath = QpPath.HPIPM
+    status: SolveStatus = SolveStatus.OK
+    iterations: int = 0
+    code: int = 0
+    seconds: float = 0.0
+    tube_relaxed: bool = False
 
 
 class RtiOcp:
@@ -672,9 +692,6 @@ class RtiOcp:
             prep_s += self.prepare()
         t0 = time.perf_counter() if t_start_s is None else t_start_s
         xi = np.asarray(xi, float)
-        status = SolveStatus.OK
-        qp_iter = 0
-        code = 0
         fallback_u = self._w[self._iu[0]].copy()  # the shifted guess' stage 0 = previous stage 1
         if not np.all(np.isfinite(xi)):
             raise ValueError("feedback(): the measured state contains NaN or Inf")
@@ -685,134 +702,26 @@ class RtiOcp:
         ubw[self._ix[0]] = x0
         if tau_box_nm is not None:
             self._tighten_inputs(lbw, ubw, tau_box_nm)
-        path = QpPath.HPIPM
-        fast = None
-        qp_s = 0.0
         tube = self._tube
-        tube_relaxed = False
+        qp = _QpStep()
         if self._fast is not None:
-            W = np.asarray(weights, float)
-            WN = np.asarray(weights_terminal, float)
-            q, r, qN = self._cost_gradients(yref, yref_terminal, W, WN)
-            t_qp = time.perf_counter()
-            if not self._factorized_for(W, WN):  # λ changed since the preparation (or it did not factorize)
-                self.late_factorizations += 1
-                fast = self._factorize(W, WN)
-            held = fast is None and self._fast.active_set_prepared > 0
-            if held:
-                # the factors hold the previous active set: the bounded solver goes first, no plain solve
-                fast = RiccatiStatus.BOUND_VIOLATED
-            elif fast is None:
-                fast = self._fast.solve_factored(q, r, qN, x0, lbw, ubw, self._w_fast)
-            if tube is not None:
-                tube_relaxed = self._tube_bounds(x0)
-                if fast is RiccatiStatus.SOLVED and self._tube_violated(self._tube_plan_deviation(self._w_fast)):
-                    fast = RiccatiStatus.BOUND_VIOLATED  # a row the unconstrained plan breaks: the rows solver
-            qp_s = time.perf_counter() - t_qp
-            if fast is not RiccatiStatus.SOLVED:
-                self.counters.fast_path_fallbacks += 1
-            if fast is RiccatiStatus.BOUND_VIOLATED and self.settings.qp_solver == "ipm":
-                t_qp = time.perf_counter()
-                ipm = self._solve_ipm(q, r, qN, x0, lbw, ubw, held)
-                qp_s += time.perf_counter() - t_qp
-                qp_iter = ipm.iterations
-                code = ipm.status.value
-                inexact = tube is not None and ipm.status is not IpmStatus.SOLVED and _tube_iterate_usable(ipm)
-                if inexact:
-                    self.counters.tube_inexact += 1
-                if ipm.status is IpmStatus.SOLVED or inexact:
-                    if ipm.method == "active-set":
-                        path = QpPath.ACTIVE_SET
-                        self.counters.active_set_solves += 1
-                    else:
-                        path = QpPath.IPM
-                        self.counters.ipm_solves += 1
-                else:
-                    log.warning("bounded QP solvers: %s after %d factorizations (residuals %.1e %.1e %.1e %.1e): "
-                                "HPIPM takes the step", ipm.status.name, ipm.iterations, ipm.stationarity, ipm.equality,
-                                ipm.inequality, ipm.complementarity)
-                    self.counters.ipm_failures += 1
-            if fast is not RiccatiStatus.SOLVED and path is QpPath.HPIPM and self._A is None:
-                self._A, self._lba = self._prep_fn(self._w)
-        if fast is RiccatiStatus.SOLVED:
-            path = QpPath.RICCATI
-            w_new = self._w_fast.copy()
-            lam_new = None  # no bound active: zero multipliers
-        elif path is QpPath.IPM or path is QpPath.ACTIVE_SET:
-            w_new = self._w_ipm.copy()
-            lam_new = (self._fast if tube is None else self._rows_solver).lam[: 2 * self._nw]
-            if tube is not None:
-                self._lam_rows[:] = self._rows_solver.lam[2 * self._nw:].reshape(self._lam_rows.shape)
-        else:
-            lam_new = None  # (HPIPM's multipliers are not kept: the next bounded step starts the IPM cold)
-            t_qp = time.perf_counter()
-            status, qp_iter_h, code, w_new = self._solve_hpipm(yref, yref_terminal, weights, weights_terminal,
-                                                               lbw, ubw)
-            qp_iter += qp_iter_h  # (after a failed interior point: both counts)
-            qp_s += time.perf_counter() - t_qp
+            self._compiled_qp(qp, x0, lbw, ubw, yref, yref_terminal, weights, weights_terminal)
+        w_new, lam_new = self._take_solution(qp, yref, yref_terminal, weights, weights_terminal, lbw, ubw)
         if self.settings.inject_delay_s > 0:
             time.sleep(self.settings.inject_delay_s)  # fault injection: a slower solver (OcpSettings docstring)
         fb_s = time.perf_counter() - t0
         n_active = 0
-        if path is not QpPath.RICCATI and status is SolveStatus.OK:
+        if qp.path is not QpPath.RICCATI and qp.status is SolveStatus.OK:
             v = w_new[NX:]
             n_active = int(np.count_nonzero((v - lbw[NX:] <= ACTIVE_BOUND_TOL) | (ubw[NX:] - v <= ACTIVE_BOUND_TOL)))
-        tube_active, tube_slack = 0, 0.0
-        if tube is not None and status is SolveStatus.OK:
-            c = self.counters
-            c.tube_steps += 1
-            c.tube_relaxed_steps += tube_relaxed
-            if path is QpPath.HPIPM:
-                c.tube_dropped += 1  # (the interior point failed: HPIPM's solution knows no rows)
-            dev = self._tube_plan_deviation(w_new)
-            st = tube.stages
-            tube_active = int(np.count_nonzero((dev >= self._tube_ub_m[st] - TUBE_ACTIVE_TOL_M)
-                                               | (dev <= self._tube_lb_m[st] + TUBE_ACTIVE_TOL_M)))
-            c.tube_active_steps += tube_active > 0
-            tube_slack = max(0.0, float((np.abs(dev) - tube.half_width_m).max()))
+        tube_active, tube_slack = self._tube_activity(qp, w_new)
+        status = qp.status
         if status is SolveStatus.OK and prep_s + fb_s > self.deadline_s:
             status = SolveStatus.OVERRUN
         self._last_late = status is SolveStatus.OVERRUN
         if status is SolveStatus.OK or status is SolveStatus.OVERRUN:
-            if lam_new is None:
-                self._lam[:] = 0.0
-                self._lam_rows[:] = 0.0
-            else:
-                # the warm start keeps the multipliers of the bounds the solution meets: the interior
-                # point's inactive rows carry λ ~ μ/s > 0, which would read as active to the active-set method
-                self._lam[:] = lam_new
-                nw = self._nw
-                self._lam[:nw][w_new - lbw > ACTIVE_BOUND_TOL] = 0.0
-                self._lam[nw:][ubw - w_new > ACTIVE_BOUND_TOL] = 0.0
-        if status is SolveStatus.OK:
-            self._w = w_new
-            self.counters.consecutive = 0
-            u_apply = self._w[self._iu[0]]
-        elif status is SolveStatus.OVERRUN:
-            # Late, but computed from the newest state: a better plan than the previous one, whose stage 1
-            # the old rule applied step after step (and re-initialized the guess every third step).  Apply
-            # what it plans for the instant this step actually ends, and keep it as the next guess.
-            self._record_failure(status)
-            self.counters.consecutive = 0  # an overrun is no failure of the solution
-            self._w = w_new
-            j = min(max(math.ceil((prep_s + fb_s) / self.settings.dt_s) - 1, 1), self.horizon_steps - 1)
-            self.counters.late_stage_max = max(self.counters.late_stage_max, j)
-            u_apply = self._w[self._iu[j]]
-            now = time.monotonic()
-            if now - self._overrun_warned_at >= 1.0:  # degrading, and saying so (once a second)
-                self._overrun_warned_at = now
-                log.warning("RTI step took %.1f ms against the %.1f ms deadline: its plan flies from stage %d "
-                            "(%d overruns so far)", 1e3 * (prep_s + fb_s), 1e3 * self.deadline_s, j,
-                            self.counters.overruns)
-        else:
-            self._record_failure(status)
-            u_apply = fallback_u
-            if self.counters.consecutive >= self.settings.max_consecutive_failures:
-                log.warning("%d consecutive RTI failures: re-initializing from the current state",
-                            self.counters.consecutive)
-                self.initialize(xi)
-                self.counters.reinitializations += 1
-                self.counters.consecutive = 0
+            self._keep_multipliers(lam_new, w_new, lbw, ubw)
+        u_apply = self._command_of(status, w_new, prep_s + fb_s, fallback_u, xi)
         tau = np.clip(u_apply * self.scaling.u, -self.model.params.tau_max_nm, self.model.params.tau_max_nm)
         if not np.all(np.isfinite(tau)):
             tau = np.full(NU, self.model.params.tau_hover_nm)
@@ -821,11 +730,144 @@ class RtiOcp:
         self._prepared = False
         factor_s, self._factor_s = self._factor_s, 0.0
         fb_s = time.perf_counter() - t0  # (the deadline above was judged at the QP's end)
-        return RtiResult(tau_nm=tau, status=status, qp_iter=qp_iter, prep_s=prep_s, feedback_s=fb_s,
-                         x_pred=x_pred, u_pred=u_pred, qp_status_code=code, qp_path=path, qp_s=qp_s,
+        return RtiResult(tau_nm=tau, status=status, qp_iter=qp.iterations, prep_s=prep_s, feedback_s=fb_s,
+                         x_pred=x_pred, u_pred=u_pred, qp_status_code=qp.code, qp_path=qp.path, qp_s=qp.seconds,
                          factor_s=factor_s, active_bounds=n_active,
                          tube_rows=0 if tube is None else int(tube.stages.size), tube_active=tube_active,
                          tube_slack_m=tube_slack)
+
+    def _compiled_qp(self, qp: "_QpStep", x0: np.ndarray, lbw: np.ndarray, ubw: np.ndarray, yref: np.ndarray,
+                     yref_terminal: np.ndarray, weights: np.ndarray, weights_terminal: np.ndarray) -> None:
+        """The compiled solvers on the step's QP: the Riccati fast path, then (a bound or a tube row broken)
+        the active-set method / interior point; the outcome into ``qp`` (HPIPM is :meth:`_take_solution`'s)."""
+        tube = self._tube
+        W = np.asarray(weights, float)
+        WN = np.asarray(weights_terminal, float)
+        q, r, qN = self._cost_gradients(yref, yref_terminal, W, WN)
+        t_qp = time.perf_counter()
+        fast = None
+        if not self._factorized_for(W, WN):  # λ changed since the preparation (or it did not factorize)
+            self.late_factorizations += 1
+            fast = self._factorize(W, WN)
+        held = fast is None and self._fast.active_set_prepared > 0
+        if held:
+            # the factors hold the previous active set: the bounded solver goes first, no plain solve
+            fast = RiccatiStatus.BOUND_VIOLATED
+        elif fast is None:
+            fast = self._fast.solve_factored(q, r, qN, x0, lbw, ubw, self._w_fast)
+        if tube is not None:
+            qp.tube_relaxed = self._tube_bounds(x0)
+            if fast is RiccatiStatus.SOLVED and self._tube_violated(self._tube_plan_deviation(self._w_fast)):
+                fast = RiccatiStatus.BOUND_VIOLATED  # a row the unconstrained plan breaks: the rows solver
+        qp.seconds = time.perf_counter() - t_qp
+        qp.fast = fast
+        if fast is not RiccatiStatus.SOLVED:
+            self.counters.fast_path_fallbacks += 1
+        if fast is RiccatiStatus.BOUND_VIOLATED and self.settings.qp_solver == "ipm":
+            t_qp = time.perf_counter()
+            ipm = self._solve_ipm(q, r, qN, x0, lbw, ubw, held)
+            qp.seconds += time.perf_counter() - t_qp
+            qp.iterations = ipm.iterations
+            qp.code = ipm.status.value
+            inexact = tube is not None and ipm.status is not IpmStatus.SOLVED and _tube_iterate_usable(ipm)
+            if inexact:
+                self.counters.tube_inexact += 1
+            if ipm.status is IpmStatus.SOLVED or inexact:
+                if ipm.method == "active-set":
+                    qp.path = QpPath.ACTIVE_SET
+                    self.counters.active_set_solves += 1
+                else:
+                    qp.path = QpPath.IPM
+                    self.counters.ipm_solves += 1
+            else:
+                log.warning("bounded QP solvers: %s after %d factorizations (residuals %.1e %.1e %.1e %.1e): "
+                            "HPIPM takes the step", ipm.status.name, ipm.iterations, ipm.stationarity, ipm.equality,
+                            ipm.inequality, ipm.complementarity)
+                self.counters.ipm_failures += 1
+        if fast is not RiccatiStatus.SOLVED and qp.path is QpPath.HPIPM and self._A is None:
+            self._A, self._lba = self._prep_fn(self._w)
+
+    def _take_solution(self, qp: "_QpStep", yref: np.ndarray, yref_terminal: np.ndarray, weights: np.ndarray,
+                       weights_terminal: np.ndarray, lbw: np.ndarray,
+                       ubw: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """The step's new iterate and the multipliers to keep (None: zero), from the compiled solvers, else
+        HPIPM (whose multipliers are not kept: the next bounded step starts the interior point cold)."""
+        if qp.fast is RiccatiStatus.SOLVED:
+            qp.path = QpPath.RICCATI
+            return self._w_fast.copy(), None  # no bound active: zero multipliers
+        if qp.path is QpPath.IPM or qp.path is QpPath.ACTIVE_SET:
+            if self._tube is not None:
+                self._lam_rows[:] = self._rows_solver.lam[2 * self._nw:].reshape(self._lam_rows.shape)
+            return self._w_ipm.copy(), (self._fast if self._tube is None else self._rows_solver).lam[: 2 * self._nw]
+        t_qp = time.perf_counter()
+        qp.status, qp_iter_h, qp.code, w_new = self._solve_hpipm(yref, yref_terminal, weights, weights_terminal,
+                                                                 lbw, ubw)
+        qp.iterations += qp_iter_h  # (after a failed interior point: both counts)
+        qp.seconds += time.perf_counter() - t_qp
+        return w_new, None
+
+    def _tube_activity(self, qp: "_QpStep", w_new: np.ndarray) -> tuple[int, float]:
+        """The tube rows' books of the step (counters) and (stages with a row active, the largest slack, m)."""
+        tube = self._tube
+        if tube is None or qp.status is not SolveStatus.OK:
+            return 0, 0.0
+        c = self.counters
+        c.tube_steps += 1
+        c.tube_relaxed_steps += qp.tube_relaxed
+        if qp.path is QpPath.HPIPM:
+            c.tube_dropped += 1  # (the interior point failed: HPIPM's solution knows no rows)
+        dev = self._tube_plan_deviation(w_new)
+        st = tube.stages
+        tube_active = int(np.count_nonzero((dev >= self._tube_ub_m[st] - TUBE_ACTIVE_TOL_M)
+                                           | (dev <= self._tube_lb_m[st] + TUBE_ACTIVE_TOL_M)))
+        c.tube_active_steps += tube_active > 0
+        return tube_active, max(0.0, float((np.abs(dev) - tube.half_width_m).max()))
+
+    def _keep_multipliers(self, lam_new: np.ndarray | None, w_new: np.ndarray, lbw: np.ndarray,
+                          ubw: np.ndarray) -> None:
+        """The warm start's multipliers: those of the bounds the solution meets (zero without any)."""
+        if lam_new is None:
+            self._lam[:] = 0.0
+            self._lam_rows[:] = 0.0
+            return
+        # the interior point's inactive rows carry λ ~ μ/s > 0, which would read as active to the active-set method
+        self._lam[:] = lam_new
+        nw = self._nw
+        self._lam[:nw][w_new - lbw > ACTIVE_BOUND_TOL] = 0.0
+        self._lam[nw:][ubw - w_new > ACTIVE_BOUND_TOL] = 0.0
+
+    def _command_of(self, status: SolveStatus, w_new: np.ndarray, step_s: float, fallback_u: np.ndarray,
+                    xi: np.ndarray) -> np.ndarray:
+        """The input to apply (scaled): the new plan's stage 0; late (``step_s`` over the deadline), the
+        stage it plans for the instant the step ends; failed, the previous plan's stage 1 (paper IV.D)."""
+        if status is SolveStatus.OK:
+            self._w = w_new
+            self.counters.consecutive = 0
+            return self._w[self._iu[0]]
+        if status is SolveStatus.OVERRUN:
+            # Late, but computed from the newest state: a better plan than the previous one, whose stage 1
+            # the old rule applied step after step (and re-initialized the guess every third step).  Apply
+            # what it plans for the instant this step actually ends, and keep it as the next guess.
+            self._record_failure(status)
+            self.counters.consecutive = 0  # an overrun is no failure of the solution
+            self._w = w_new
+            j = min(max(math.ceil(step_s / self.settings.dt_s) - 1, 1), self.horizon_steps - 1)
+            self.counters.late_stage_max = max(self.counters.late_stage_max, j)
+            now = time.monotonic()
+            if now - self._overrun_warned_at >= 1.0:  # degrading, and saying so (once a second)
+                self._overrun_warned_at = now
+                log.warning("RTI step took %.1f ms against the %.1f ms deadline: its plan flies from stage %d "
+                            "(%d overruns so far)", 1e3 * step_s, 1e3 * self.deadline_s, j,
+                            self.counters.overruns)
+            return self._w[self._iu[j]]
+        self._record_failure(status)
+        if self.counters.consecutive >= self.settings.max_consecutive_failures:
+            log.warning("%d consecutive RTI failures: re-initializing from the current state",
+                        self.counters.consecutive)
+            self.initialize(xi)
+            self.counters.reinitializations += 1
+            self.counters.consecutive = 0
+        return fallback_u
 
     def _solve_ipm(self, q: np.ndarray, r: np.ndarray, qN: np.ndarray, x0: np.ndarray, lbw: np.ndarray,
                    ubw: np.ndarray, held: bool):
