@@ -56,7 +56,8 @@ def fields(topic: str) -> dict:
                 "rejected": {"out_of_range": 4, "other_target": 1}, "rejected_inputs": 4,
                 "bad_frames": {"gcs": 6, "sim": 0}, "rejected_states": 0, "pilot_loss_events": 2,
                 "sim_link_loss_events": 1, "stale_states": 9, "controller_restarts": 1, "stale_commands": 0,
-                "skipped_states": 2, "pilot_timeouts": 0, "pilot_resends": 0, "takeovers": 1, "solver_failures": 2, "overruns": 3,
+                "skipped_states": 2, "pilot_timeouts": 0, "pilot_resends": 0, "takeovers": 1, "solver_failures": 2,
+                "overruns": 3,
                 "gcs_poll_max_ms": 0.4, "gcs_poll_cpu_max_ms": 0.3, "late_stage_max": 1}
     raise AssertionError(topic)
 

@@ -86,68 +86,116 @@ class FrameFuzzer:
         return self.rng.randint(0, STEPS + 5) * PERIOD_US
 
     def bad_message(self):
+        """One message a hostile or broken peer might send, of 16 kinds (one method each)."""
+        kind = self.rng.randrange(16)
+        return getattr(self, f"_bad_{kind}")()
+
+    def _bad_0(self):
+        m = self.mav
+        return m.heartbeat_encode(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
+                                  mavlink.MAV_STATE_ACTIVE)
+
+    def _bad_1(self):
+        """One axis out of range, the others in range."""
         r, m = self.rng, self.mav
-        kind = r.randrange(16)
-        if kind == 0:
-            return m.heartbeat_encode(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
-                                      mavlink.MAV_STATE_ACTIVE)
-        if kind == 1:  # one axis out of range, the others in range
-            axes = [r.randint(-1000, 1000), r.randint(-1000, 1000), r.randint(0, 1000), r.randint(-1000, 1000)]
-            i = r.randrange(4)
-            axes[i] = self._axis_out() if i != 2 else r.choice([r.randint(-32768, -1), r.randint(1001, 32766)])
-            return m.manual_control_encode(1, *axes, 0)
-        if kind == 2:  # thrust < 0 only
-            return m.manual_control_encode(1, r.randint(-1000, 1000), r.randint(-1000, 1000),
-                                           r.randint(-32768, -1), 0, 0)
-        if kind == 3:  # INT16_MAX on every stick axis: sets nothing
-            return m.manual_control_encode(1, INT16_MAX, INT16_MAX, INT16_MAX, r.randint(-1000, 1000), 0)
-        if kind == 4:  # in-range sticks for another system (or broadcast, which pilot input may not use)
-            return m.manual_control_encode(r.choice([0, *range(2, 256)]), r.randint(-1000, 1000),
-                                           r.randint(-1000, 1000), r.randint(0, 1000), 0, 0)
-        if kind == 5:  # RC override outside 1000..2000 µs
-            ch = [r.randint(1000, 2000) for _ in range(4)]
-            ch[r.randrange(4)] = r.choice([r.randint(1, 999), r.randint(2001, 65534)])
-            return m.rc_channels_override_encode(1, 0, *ch, 0, 0, 0, 0)
-        if kind == 6:  # arm / disarm with a non-finite or invalid param1
-            return m.command_long_encode(1, r.choice([0, 1]), mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0,
-                                         r.choice([self._bad_float(), 2.0, -1.0, 0.5]), 0, 0, 0, 0, 0, 0)
-        if kind == 7:  # a command for another system / component
-            ts, tc = r.choice([(r.randint(2, 255), r.randint(0, 255)), (1, r.randint(2, 255))])
-            return m.command_long_encode(ts, tc, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, float(r.randint(0, 1)),
-                                         0, 0, 0, 0, 0, 0)
-        if kind == 8:
-            return m.command_int_encode(1, 1, 0, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0, self._bad_float(),
-                                        0, 0, 0, 0, 0, 0)
-        if kind == 9:  # non-finite parameter values, and an unknown name
-            name = r.choice(PARAM_NAMES + ("NO_SUCH_PARAM",))
-            return m.param_set_encode(1, 1, name.encode(), self._bad_float(), mavlink.MAV_PARAM_TYPE_REAL32)
-        if kind == 10:  # rotor commands: NaN / Inf or |c| > 1, armed, lockstep, for a run time
-            c = [r.uniform(-1, 1) for _ in range(16)]
-            i = r.randrange(4)
-            c[i] = r.choice([self._bad_float(), r.uniform(1.001, 1e6), -r.uniform(1.001, 1e6)])
-            return m.hil_actuator_controls_encode(self._t_usec(), c, mavlink.MAV_MODE_FLAG_SAFETY_ARMED,
-                                                  mavlink.HIL_ACTUATOR_CONTROLS_FLAGS_LOCKSTEP)
-        if kind == 11:  # non-finite ODOMETRY
-            v = [r.uniform(-5, 5) for _ in range(10)]
-            v[r.randrange(10)] = self._bad_float()
-            return m.odometry_encode(self._t_usec(), mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_BODY_FRD,
-                                     v[0], v[1], v[2], [1.0, 0.0, 0.0, 0.0], v[3], v[4], v[5], v[6], v[7], v[8],
-                                     [math.nan] * 21, [math.nan] * 21)
-        if kind == 12:  # rotor speeds with NaN, or ODOMETRY in the wrong frames
-            if r.random() < 0.5:
-                om = [r.uniform(0, 5) for _ in range(4)]
-                om[r.randrange(4)] = self._bad_float()
-                return m.minmpc_rotor_speed_encode(self._t_usec(), om, [math.nan] * 4)
-            return m.odometry_encode(self._t_usec(), mavlink.MAV_FRAME_BODY_FRD, mavlink.MAV_FRAME_LOCAL_NED,
-                                     0, 0, 0, [1.0, 0.0, 0.0, 0.0], 0, 0, 0, 0, 0, 0, [math.nan] * 21,
-                                     [math.nan] * 21)
-        if kind == 13:  # spoofed simulator status / collision
-            if r.random() < 0.5:
-                return m.minmpc_sim_status_encode(self._t_usec(), r.randint(0, STEPS), r.randint(0, 255))
-            return m.minmpc_collision_encode(self._t_usec(), r.randint(-1, 5), -0.1, 0, 0, 0)
-        if kind == 14:  # TIMESYNC replies (ignored) and requests for another system
-            return m.param_request_list_encode(r.randint(2, 255), 1) if r.random() < 0.5 else \
-                m.timesync_encode(r.randint(1, 2**62), r.randint(0, 2**62))
+        axes = [r.randint(-1000, 1000), r.randint(-1000, 1000), r.randint(0, 1000), r.randint(-1000, 1000)]
+        i = r.randrange(4)
+        axes[i] = self._axis_out() if i != 2 else r.choice([r.randint(-32768, -1), r.randint(1001, 32766)])
+        return m.manual_control_encode(1, *axes, 0)
+
+    def _bad_2(self):
+        """Thrust < 0 only."""
+        r, m = self.rng, self.mav
+        return m.manual_control_encode(1, r.randint(-1000, 1000), r.randint(-1000, 1000),
+                                       r.randint(-32768, -1), 0, 0)
+
+    def _bad_3(self):
+        """INT16_MAX on every stick axis: sets nothing."""
+        r, m = self.rng, self.mav
+        return m.manual_control_encode(1, INT16_MAX, INT16_MAX, INT16_MAX, r.randint(-1000, 1000), 0)
+
+    def _bad_4(self):
+        """In-range sticks for another system (or broadcast, which pilot input may not use)."""
+        r, m = self.rng, self.mav
+        return m.manual_control_encode(r.choice([0, *range(2, 256)]), r.randint(-1000, 1000),
+                                       r.randint(-1000, 1000), r.randint(0, 1000), 0, 0)
+
+    def _bad_5(self):
+        """RC override outside 1000..2000 µs."""
+        r, m = self.rng, self.mav
+        ch = [r.randint(1000, 2000) for _ in range(4)]
+        ch[r.randrange(4)] = r.choice([r.randint(1, 999), r.randint(2001, 65534)])
+        return m.rc_channels_override_encode(1, 0, *ch, 0, 0, 0, 0)
+
+    def _bad_6(self):
+        """Arm / disarm with a non-finite or invalid param1."""
+        r, m = self.rng, self.mav
+        return m.command_long_encode(1, r.choice([0, 1]), mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0,
+                                     r.choice([self._bad_float(), 2.0, -1.0, 0.5]), 0, 0, 0, 0, 0, 0)
+
+    def _bad_7(self):
+        """A command for another system / component."""
+        r, m = self.rng, self.mav
+        ts, tc = r.choice([(r.randint(2, 255), r.randint(0, 255)), (1, r.randint(2, 255))])
+        return m.command_long_encode(ts, tc, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, float(r.randint(0, 1)),
+                                     0, 0, 0, 0, 0, 0)
+
+    def _bad_8(self):
+        m = self.mav
+        return m.command_int_encode(1, 1, 0, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0, self._bad_float(),
+                                    0, 0, 0, 0, 0, 0)
+
+    def _bad_9(self):
+        """Non-finite parameter values, and an unknown name."""
+        r, m = self.rng, self.mav
+        name = r.choice(PARAM_NAMES + ("NO_SUCH_PARAM",))
+        return m.param_set_encode(1, 1, name.encode(), self._bad_float(), mavlink.MAV_PARAM_TYPE_REAL32)
+
+    def _bad_10(self):
+        """Rotor commands: NaN / Inf or |c| > 1, armed, lockstep, for a run time."""
+        r, m = self.rng, self.mav
+        c = [r.uniform(-1, 1) for _ in range(16)]
+        i = r.randrange(4)
+        c[i] = r.choice([self._bad_float(), r.uniform(1.001, 1e6), -r.uniform(1.001, 1e6)])
+        return m.hil_actuator_controls_encode(self._t_usec(), c, mavlink.MAV_MODE_FLAG_SAFETY_ARMED,
+                                              mavlink.HIL_ACTUATOR_CONTROLS_FLAGS_LOCKSTEP)
+
+    def _bad_11(self):
+        """Non-finite ODOMETRY."""
+        r, m = self.rng, self.mav
+        v = [r.uniform(-5, 5) for _ in range(10)]
+        v[r.randrange(10)] = self._bad_float()
+        return m.odometry_encode(self._t_usec(), mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_BODY_FRD,
+                                 v[0], v[1], v[2], [1.0, 0.0, 0.0, 0.0], v[3], v[4], v[5], v[6], v[7], v[8],
+                                 [math.nan] * 21, [math.nan] * 21)
+
+    def _bad_12(self):
+        """Rotor speeds with NaN, or ODOMETRY in the wrong frames."""
+        r, m = self.rng, self.mav
+        if r.random() < 0.5:
+            om = [r.uniform(0, 5) for _ in range(4)]
+            om[r.randrange(4)] = self._bad_float()
+            return m.minmpc_rotor_speed_encode(self._t_usec(), om, [math.nan] * 4)
+        return m.odometry_encode(self._t_usec(), mavlink.MAV_FRAME_BODY_FRD, mavlink.MAV_FRAME_LOCAL_NED,
+                                 0, 0, 0, [1.0, 0.0, 0.0, 0.0], 0, 0, 0, 0, 0, 0, [math.nan] * 21,
+                                 [math.nan] * 21)
+
+    def _bad_13(self):
+        """Spoofed simulator status / collision."""
+        r, m = self.rng, self.mav
+        if r.random() < 0.5:
+            return m.minmpc_sim_status_encode(self._t_usec(), r.randint(0, STEPS), r.randint(0, 255))
+        return m.minmpc_collision_encode(self._t_usec(), r.randint(-1, 5), -0.1, 0, 0, 0)
+
+    def _bad_14(self):
+        """TIMESYNC replies (ignored) and requests for another system."""
+        r, m = self.rng, self.mav
+        return m.param_request_list_encode(r.randint(2, 255), 1) if r.random() < 0.5 else \
+            m.timesync_encode(r.randint(1, 2**62), r.randint(0, 2**62))
+
+    def _bad_15(self):
+        """An unsupported message with a non-finite field."""
+        m = self.mav
         return m.set_position_target_local_ned_encode(0, 1, 1, 1, 0, self._bad_float(), 0, 0, 0, 0, 0, 0, 0, 0,
                                                       0, 0)
 

@@ -419,7 +419,8 @@ def test_links_lost_and_recovered_in_real_time(tmp_path, machine):
     sim_lost_log = re.findall(r"simulator link lost: no current state for [0-9]+ ms .* after t=([0-9.]+) s", svc_log)
     assert sim_lost_log == [f"{ts[i_gap]:.3f}"], (sim_lost_log, ts[i_gap])  # the last step before the stop
     print(f"simulator stopped {stop_s:.3f} s: steps jump {jump:.3f} s of sim time, "
-          f"{len(after)} steps after, {missing} states not flown in all; max deviation after {dev[i_gap + 1:].max():.3f} m")
+          f"{len(after)} steps after, {missing} states not flown in all; max deviation after "
+          f"{dev[i_gap + 1:].max():.3f} m")
 
     # ------------------------------------------------------------ what the ground station saw
     # Each notice comes from the service, so it arrives after the event that caused it (the ground station

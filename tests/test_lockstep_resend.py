@@ -52,7 +52,8 @@ class DroppingRelay(threading.Thread):
             for s in ready:
                 if s is self.front:
                     data, self._pilot = self.front.recvfrom(65535)
-                    if len(data) >= 10 and data[0] == 0xFD and int.from_bytes(data[7:10], "little") == MANUAL_CONTROL_ID:
+                    msg_id = int.from_bytes(data[7:10], "little") if len(data) >= 10 else -1
+                    if data[0] == 0xFD and msg_id == MANUAL_CONTROL_ID:
                         self.manual_seen += 1
                         if self.manual_seen == self.drop_index:
                             self.dropped += 1

@@ -30,8 +30,7 @@ from minmpc.model import (
 
 # Table I (MikroKopter), typed in again (helpers/eq9.py) so that the tests do not trust the
 # defaults of QuadrotorParams.
-from helpers.eq9 import (ARM, C_D, C_T, D_ROT, G, J_DIAG, J_M, M, OMEGA_MAX, TAU_MAX, E_np, R_np, f_numpy,
-                         rot_x, rot_y, rot_z)
+from helpers.eq9 import (ARM, C_D, C_T, D_ROT, G, J_DIAG, J_M, M, OMEGA_MAX, TAU_MAX, R_np, f_numpy)
 
 I_POS, I_EUL, I_VEL, I_RATE, I_OM = (
     StateIndex.POS,

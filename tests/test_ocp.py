@@ -587,10 +587,11 @@ def test_qp_sizes_match_the_paper(ctrl):
 
 @pytest.mark.parametrize("slack_weight", [0.0, 1e4])
 def test_tube_rows_qp_matches_ipopt_on_the_same_qp(slack_weight):
-    """The QP with the tube's rows, hard (slack_weight 0) or with the solver's exact L1 penalty (1e4 per m) (OcpSettings.safety mode "tube", RtiOcp.set_tube_rows) against IPOPT on
-    the same QP, built here from the OCP's ingredients: the dynamics' linearization at the prepared iterate
-    (rti_prep), the cost's Hessian and gradient, the boxes with x̃0 fixed, and the rows as general
-    constraints with the bounds the feedback phase used.  A strong pilot tilt (0.35 rad, λ = 0.9) pulls the
+    """The QP with the tube's rows, hard (slack_weight 0) or with the solver's exact L1 penalty (1e4 per m)
+    (OcpSettings.safety mode "tube", RtiOcp.set_tube_rows) against IPOPT on the same QP, built here from the
+    OCP's ingredients: the dynamics' linearization at the prepared iterate (rti_prep), the cost's Hessian
+    and gradient, the boxes with x̃0 fixed, and the rows as general constraints with the bounds the feedback
+    phase used.  A strong pilot tilt (0.35 rad, λ = 0.9) pulls the
     plan 0.03 m sideways from a reference held at the start, against rows of r_c = 0.01 m, so they bind
     (and at the L1 weight 1e4 the pull is worth more than keeping them: the soft rows give way).  For the
     soft rows IPOPT gets explicit slacks σ ≥ 0 on both sides, priced at the same weight."""

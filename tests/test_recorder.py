@@ -43,7 +43,8 @@ def _extras(rng: np.random.Generator, href: bool = True) -> R.StepExtras:
                         stale=bool(rng.integers(2)), tube_radius_m=0.3, overhead_s=float(rng.uniform(1e-4, 1e-3)),
                         overhead_cpu_s=float(rng.uniform(1e-4, 1e-3)),
                         split_s=tuple(rng.uniform(0, 1e-4, len(R.SPLIT_PARTS)).tolist()),
-                        pred_pos_m=rng.normal(size=(N + 1, 3)), href_pos_m=rng.normal(size=(N + 1, 3)) if href else None)
+                        pred_pos_m=rng.normal(size=(N + 1, 3)),
+                        href_pos_m=rng.normal(size=(N + 1, 3)) if href else None)
 
 
 def _flying_record(k: int) -> StepRecord:

@@ -209,7 +209,8 @@ def test_seed_defaults_to_zero(tmp_path):
         ("ramp_s = 1.0", "ramp_s = -1.0", r"\[reference\]\.ramp_s must be >= 0"),
         ("seed = 3", "seed = -3", r"^case\.toml: seed must be >= 0"),
         ('profile = "novice"', 'profile = "expert"', r"\[pilot\]\.profile must be one of 'novice', 'experienced'"),
-        ('profile = "novice"', 'profile = "novice"\nmax_tilt_deg = 70', r"\[pilot\]\.max_tilt_deg must be in \(0, 60\)"),
+        ('profile = "novice"', 'profile = "novice"\nmax_tilt_deg = 70',
+         r"\[pilot\]\.max_tilt_deg must be in \(0, 60\)"),
         ("radius_m = 0.3\n\n[arena]", "radius_m = -0.3\n\n[arena]", r"\[vehicle\]\.radius_m must be >= 0"),
         ("max_m = [3.0, 3.0, 3.0]", "max_m = [3.0, -3.0, 3.0]", r"\[arena\]: Arena\.min_m must be < Arena\.max_m"),
         ("z_max_m = 3.0", "z_max_m = -1.0", r"\[obstacles\]\[0\]: Cylinder\.z_min_m must be < z_max_m"),
@@ -226,15 +227,19 @@ def test_seed_defaults_to_zero(tmp_path):
         ('type = "box"', 'type = "box"\ncolor = "red"', r"\[obstacles\]\[1\]\.color is not a known key"),
         ('type = "box"', 'type = "sphere"', r"\[obstacles\]\[1\]\.type must be one of 'cylinder', 'box'"),
         ('type = "helix"', 'type = "circle"', r"\[reference\]\.type must be one of 'helix'"),
-        ("[vehicle]\nradius_m = 0.3", "[vehicle]\nradius_m = 0.3\nstart = \"reference\"", r"\[vehicle\]\.start is not a known key"),
+        ("[vehicle]\nradius_m = 0.3", "[vehicle]\nradius_m = 0.3\nstart = \"reference\"",
+         r"\[vehicle\]\.start is not a known key"),
         # missing keys / sections
         ("radius_m = 1.0\n", "", r"\[reference\]\.radius_m is required"),
         ('type = "cylinder"\n', "", r"\[obstacles\]\[0\]\.type is required"),
-        ("[arena]\nmin_m = [-3.0, -3.0, 0.0]\nmax_m = [3.0, 3.0, 3.0]\n", "", r"^case\.toml: \[arena\] section is missing$"),
+        ("[arena]\nmin_m = [-3.0, -3.0, 0.0]\nmax_m = [3.0, 3.0, 3.0]\n", "",
+         r"^case\.toml: \[arena\] section is missing$"),
         # replay
         ('profile = "novice"', 'profile = "replay"', r'\[pilot\]\.replay_file is required when profile = "replay"'),
-        ('profile = "novice"', 'profile = "replay"\nreplay_file = "nope.csv"', r"\[pilot\]\.replay_file not found: .*nope\.csv"),
-        ('profile = "novice"', 'profile = "novice"\nreplay_file = "x.csv"', r"\[pilot\]\.replay_file is only allowed with profile"),
+        ('profile = "novice"', 'profile = "replay"\nreplay_file = "nope.csv"',
+         r"\[pilot\]\.replay_file not found: .*nope\.csv"),
+        ('profile = "novice"', 'profile = "novice"\nreplay_file = "x.csv"',
+         r"\[pilot\]\.replay_file is only allowed with profile"),
         # safety of the reference tube
         ("radius_m = 0.3\nz_min_m", "radius_m = 0.6\nz_min_m",
          r"^case\.toml: \[obstacles\]\[0\] \(cylinder\) is too close to the reference at t=0\.00 s"),
@@ -283,7 +288,8 @@ max_m = [0.2, 1.3, 3.0]
 def test_blender_override_tightens_tube(tmp_path):
     """Cylinder 0 is 0.7 m from the path: clearance 0.4 m passes r = 0.175 but fails r = 0.75."""
     text = BASE + "\n[blender]\nradius_m = 0.75\n"
-    with pytest.raises(ScenarioError, match=r"\[obstacles\]\[0\] \(cylinder\) .*: clearance 0\.400 m < tube radius r=0\.750 m"):
+    with pytest.raises(ScenarioError,
+                       match=r"\[obstacles\]\[0\] \(cylinder\) .*: clearance 0\.400 m < tube radius r=0\.750 m"):
         load_scenario(_write(tmp_path, text))
     with pytest.raises(ScenarioError, match=r"\[blender\]\.mu1 must be in \(0, 1\)"):
         load_scenario(_write(tmp_path, BASE + "\n[blender]\nmu1 = 1.0\n"))
@@ -324,7 +330,8 @@ def test_missing_file_and_bad_toml(tmp_path):
 def test_a_folder_named_like_a_builtin_does_not_shadow_it(tmp_path, monkeypatch):
     from minmpc.sim.scenario import builtin_scenario, resolve_scenario
 
-    (tmp_path / "helix-novice").mkdir()  # e.g. a run directory from `minmpc scenario run helix-novice --out helix-novice`
+    # e.g. a run directory from `minmpc scenario run helix-novice --out helix-novice`
+    (tmp_path / "helix-novice").mkdir()
     monkeypatch.chdir(tmp_path)
     assert resolve_scenario("helix-novice") == builtin_scenario("helix-novice")
 
@@ -355,7 +362,8 @@ def test_every_role_of_a_run_gets_the_scenario_model(tmp_path):
     lit = open_scenario(str(sc.path), "paper-literal")
     assert lit.rotor_factor is RotorFactor.PAPER_LITERAL and sc.rotor_factor is RotorFactor.JM
     assert open_scenario(str(sc.path)).rotor_factor is RotorFactor.JM  # no option: the file's
-    with pytest.raises(ValueError, match="model rotor factor 'jm' differs from the rotor factor 'paper-literal' of scenario 'test'"):
+    msg = "model rotor factor 'jm' differs from the rotor factor 'paper-literal' of scenario 'test'"
+    with pytest.raises(ValueError, match=msg):
         lit.model(QuadrotorModel(QuadrotorParams()))
     with pytest.raises(ValueError, match="rotor factor must be one of"):
         open_scenario(str(sc.path), "slow")

@@ -74,7 +74,8 @@ def sample_payload(topic: str, k: int) -> dict:
              "pilot_loss_events": k // 4, "sim_link_loss_events": k // 6, "stale_states": 3 * k,
              "controller_restarts": k // 6, "stale_commands": 1, "skipped_states": k // 5,
              "pilot_timeouts": 0, "pilot_resends": k // 7, "takeovers": k // 9, "solver_failures": k // 10,
-             "overruns": k // 20, "gcs_poll_max_ms": 0.05 * k, "gcs_poll_cpu_max_ms": 0.04 * k, "late_stage_max": k // 20}
+             "overruns": k // 20, "gcs_poll_max_ms": 0.05 * k, "gcs_poll_cpu_max_ms": 0.04 * k,
+             "late_stage_max": k // 20}
     else:  # pragma: no cover
         raise AssertionError(topic)
     return {"t_s": t, "step": k, **f}

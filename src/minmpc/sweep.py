@@ -224,11 +224,12 @@ class SweepSpec:
         object.__setattr__(self, "delays_ms", tuple(self.delays_ms))
         object.__setattr__(self, "sitl_pilots", tuple(self.sitl_pilots))
         object.__setattr__(self, "safety_modes", tuple(self.safety_modes))
-        for m in self.safety_modes:
-            if m not in SAFETY_MODES:
-                raise ValueError(f"SweepSpec.safety_modes: unknown mode {m!r} (known: {', '.join(SAFETY_MODES)})")
-        if len(set(self.safety_modes)) != len(self.safety_modes):
-            raise ValueError(f"SweepSpec.safety_modes has duplicates: {self.safety_modes}")
+        self._check_files()
+        self._check_modes_and_delays()
+        self._check_nb_and_pilots()
+        self._check_run()
+
+    def _check_files(self) -> None:
         if not self.scenario.is_file():
             raise ValueError(f"SweepSpec.scenario: file not found: {self.scenario}")
         for a in self.arenas:
@@ -237,6 +238,13 @@ class SweepSpec:
         names = [a.stem for a in self.all_arenas]
         if len(set(names)) != len(names):
             raise ValueError(f"SweepSpec.arenas: two arenas share a name: {', '.join(names)}")
+
+    def _check_modes_and_delays(self) -> None:
+        for m in self.safety_modes:
+            if m not in SAFETY_MODES:
+                raise ValueError(f"SweepSpec.safety_modes: unknown mode {m!r} (known: {', '.join(SAFETY_MODES)})")
+        if len(set(self.safety_modes)) != len(self.safety_modes):
+            raise ValueError(f"SweepSpec.safety_modes has duplicates: {self.safety_modes}")
         if not self.delays_ms or len(set(self.delays_ms)) != len(self.delays_ms) or not all(
                 not isinstance(d, bool) and isinstance(d, (int, float)) and 0 <= d <= MAX_INJECTED_DELAY_MS
                 for d in self.delays_ms):
@@ -249,6 +257,8 @@ class SweepSpec:
         for p in self.sitl_pilots:
             if p not in self.pilots:
                 raise ValueError(f"SweepSpec.sitl_pilots: {p!r} is not one of the pilots ({', '.join(self.pilots)})")
+
+    def _check_nb_and_pilots(self) -> None:
         if not self.nb:
             raise ValueError("SweepSpec.nb must list at least one virtual horizon N_b")
         for v in self.nb:
@@ -265,6 +275,8 @@ class SweepSpec:
                                  f"or an adversary <kind>[@<seed>] of minmpc.adversary)")
         if len(set(self.pilots)) != len(self.pilots):
             raise ValueError(f"SweepSpec.pilots has duplicates: {self.pilots}")
+
+    def _check_run(self) -> None:
         if self.rotor_factor is not None and self.rotor_factor not in ROTOR_FACTORS:
             raise ValueError(f"SweepSpec.rotor_factor must be one of {', '.join(ROTOR_FACTORS)} or None, "
                              f"got {self.rotor_factor!r}")

@@ -57,7 +57,8 @@ class GroundStation(threading.Thread):
                                                                   mav.MAV_STATE_ACTIVE))
                     next_hb = now + 1.0
                 if self.sending.is_set() and now >= next_mc:
-                    self.link.send(self.link.mav.manual_control_encode(1, 0, int(self.roll_stick * 1000), self.thrust_z, 0, 0))
+                    self.link.send(self.link.mav.manual_control_encode(1, 0, int(self.roll_stick * 1000),
+                                                                       self.thrust_z, 0, 0))
                     self.manual_sent += 1
                     self.last_manual_sent = now
                     next_mc = now + 0.04
