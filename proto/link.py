@@ -141,8 +141,8 @@ class LinkUrl:
         except ValueError:
             raise LinkError(f"link URL host must be an IP address, got {host!r} in {url!r}") from None
         if not addr.is_loopback and not allow_remote:
-            raise LinkError(f"{url!r} is not a loopback address; other hosts only with --allow-remote "
-                            "(allow_remote=True from Python)")
+            raise LinkError(f"{url!r} is not a loopback address: links are loopback only (127.0.0.1, localhost; "
+                            "from Python, allow_remote=True opens other hosts)")
         return cls(mode, host, port)
 
     def __str__(self) -> str:

@@ -99,7 +99,7 @@ Clock modes
   in sim time from t = 0, so a flight armed a minute after the simulator
   started still begins where the reference begins (no leap to a reference
   far ahead of the resting vehicle, no run that ends before arming), as
-  in lockstep.  If no valid command arrived for ``command_timeout_s`` (0.5 s;
+  in lockstep.  If no valid command arrived for ``command_timeout_s`` of sim time (0.5 s;
   PX4's COM_RC_LOSS_T is of this order; counted from the clock start, so
   never while at rest) the simulator enters **FAILSAFE** and flies what the
   vehicle's own autopilot would (``failsafe``, :mod:`minmpc.sim.failsafe`):
@@ -211,7 +211,8 @@ class SimSettings:
     * ``steps``: number of periods, overrides ``duration_s`` (None: round(duration / period));
     * ``resend_s``: lockstep: re-publish the state after this long without its command;
     * ``lockstep_timeout_s``: lockstep: give up (exit 4) after this long without its command;
-    * ``command_timeout_s``: real time: FAILSAFE after this long without a valid command, counted from
+    * ``command_timeout_s``: real time: FAILSAFE after this long of sim time without a valid command (the
+      vehicle's own clock: a simulator catching up late periods counts them), counted from
       the first armed command (until then the clock is held and the vehicle rests at its start);
     * ``failsafe``: what FAILSAFE flies (:class:`~minmpc.sim.failsafe.FailsafeMode`: level hold, or hover
       torque);
@@ -649,7 +650,7 @@ class Simulator:
         # the first armed command: a service that is not yet armed, or not yet started, must find the
         # vehicle where the scenario starts it, at t = 0 with the reference, not falling in FAILSAFE.
         clk = _RealtimeClock(t0=t0, rest_since=t0, next_rest_pub=t0 + s.period_s, held=self.tau_hover_nm.copy(),
-                             last_cmd=t0)
+                             last_cmd_us=0)
         pending = [first] if first is not None else []
         while True:
             got = self._realtime_receive(clk, pending)
@@ -666,7 +667,7 @@ class Simulator:
                 continue
             if now - tick > s.period_s:
                 self.counters.late_ticks += 1
-            self.step_once(self._realtime_torque(clk, now))
+            self.step_once(self._realtime_torque(clk))
             done = self._finish_if_done()
             if done is not None:
                 return done
@@ -709,21 +710,22 @@ class Simulator:
                          "ignored meanwhile): the clock starts, t = 0 is now", clk.t0 - clk.rest_since,
                          self.counters.commands_disarmed)
             clk.held = decision.tau_nm
-            clk.last_cmd = time.monotonic()
+            clk.last_cmd_us = self.time_usec  # (sim time: the vehicle's own clock decides its failsafe)
             self._had_command = True
 
-    def _realtime_torque(self, clk: "_RealtimeClock", now: float) -> np.ndarray:
+    def _realtime_torque(self, clk: "_RealtimeClock") -> np.ndarray:
         """The torque of this period: the last valid command (zero-order hold), or in FAILSAFE, once no valid
         command came for ``command_timeout_s``, the failsafe's (``SimSettings.failsafe``)."""
         s = self.settings
-        if now - clk.last_cmd > s.command_timeout_s:
+        quiet_s = (self.time_usec - clk.last_cmd_us) * 1e-6  # of sim time, as the states the service sees
+        if quiet_s > s.command_timeout_s:
             if not clk.failsafe:
                 clk.failsafe = True
                 self.counters.failsafe_entries += 1
                 what = ("level hold (attitude level, velocity damped)" if self._hold is not None
                         else f"holding hover torque {self.tau_hover_nm[0]:.4f} N·m")
                 log.warning("real time: no valid rotor command for %.3f s (--command-timeout-s %g) at t=%.3f s: "
-                            "FAILSAFE, %s", now - clk.last_cmd, s.command_timeout_s, self.time_usec * 1e-6, what)
+                            "FAILSAFE, %s", quiet_s, s.command_timeout_s, self.time_usec * 1e-6, what)
             self.sim_state = mavlink.MINMPC_SIM_STATE_FAILSAFE
             return self.tau_hover_nm if self._hold is None else self._hold.torque_nm(self.plant.state)
         if clk.failsafe:
@@ -736,13 +738,13 @@ class Simulator:
 @dataclass
 class _RealtimeClock:
     """The real-time loop's state: resting (clock held at t = 0) until the first armed command, the wall time
-    of sim time 0 (``t0``), the next rest publication, the held command and when it came, FAILSAFE."""
+    of sim time 0 (``t0``), the next rest publication, the held command and the sim time it came at, FAILSAFE."""
 
     t0: float
     rest_since: float
     next_rest_pub: float
     held: np.ndarray
-    last_cmd: float
+    last_cmd_us: int
     resting: bool = True
     failsafe: bool = False
 
