@@ -223,16 +223,19 @@ def test_real_time_drops_and_counts_steps_when_the_recorder_stalls(tmp_path, cap
     os.kill(proc.proc.pid, signal.SIGSTOP)  # a stalled recorder
     try:
         with caplog.at_level(logging.WARNING, logger="minmpc.service.recorder"):
-            t0 = time.monotonic()
+            longest = 0.0  # the longest single hand-off, s: a wait on the stalled recorder would last until SIGCONT
             for k in range(3000):  # 8.7 MB: more than the pipe and the pending buffer hold
+                t0 = time.monotonic()
                 proc.add(k, _flying_record(k), _extras(np.random.default_rng(0)))
-            took = time.monotonic() - t0
+                longest = max(longest, time.monotonic() - t0)
     finally:
         os.kill(proc.proc.pid, signal.SIGCONT)
     c = proc.counters()
     assert c["steps_dropped"] > 0 and c["steps_sent"] + c["steps_dropped"] == 3000
     assert "recorder pipe full: step dropped" in caplog.text
-    assert took < 20  # never waited on the stalled recorder (3000 packs; a generous bound, not a benchmark)
+    # never waited on the stalled recorder: a hand-off packs one step (microseconds; a loaded machine may
+    # deschedule the test for a few slices), a wait would hold until the SIGCONT above
+    assert longest < 1.0, longest
     assert proc.finish("completed", 1.0, True) == 0
     assert json.loads((tmp_path / "summary.json").read_text())["steps"] == c["steps_sent"]
 
