@@ -105,10 +105,13 @@ class ReceiveBudget:
                 raise ValueError(f"ReceiveBudget.{name} must be an integer >= 1, got {v!r}")
 
 
-GCS_RECEIVE_BUDGET = ReceiveBudget(max_datagram_bytes=2048, max_datagrams=64, max_bytes=16384, max_frames=128)
-"""The ground-station port's budget per control step: 64 datagrams or 16 kB or 128 frames, none larger than
+GCS_RECEIVE_BUDGET = ReceiveBudget(max_datagram_bytes=2048, max_datagrams=32, max_bytes=8192, max_frames=32)
+"""The ground-station port's budget per receive call: 32 datagrams or 8 kB or 32 frames, none larger than
 2 kB — a joystick at 50 Hz sends one 30-byte frame a step, a ground station's burst of requests a few dozen;
-80 datagrams of 64 kB packed with valid frames had stalled the loop for 1.5 s (docs/reliability.md)."""
+80 datagrams of 64 kB packed with valid frames had stalled the loop for 1.5 s (docs/reliability.md).  The
+loop's per-period time budget is checked between messages, so one call's parsing is its granularity:
+128 frames a call made a poll overrun its 2 ms by 2.5 ms of parsing under a flood (5.1 ms of CPU); 32 frames
+parse in about 0.6 ms."""
 
 
 class LinkError(ValueError):
@@ -218,6 +221,11 @@ class MavlinkUdp:
         self._queue: collections.deque = collections.deque()
         self._batch: bytearray | None = None  # inside batch(): the frames not sent yet
         self.closed = False
+
+    @property
+    def queued(self) -> int:
+        """Messages read and parsed, not yet returned by :meth:`recv` (0: the next call reads the socket)."""
+        return len(self._queue)
 
     @property
     def local_port(self) -> int:

@@ -102,6 +102,9 @@ STATUSTEXT_LEN = 50
 INT32_BYTEWISE_LIMIT = 1 << 23
 WARN_INTERVAL_S = 1.0
 POLL_BUDGET_S = 0.002
+READ_RESERVE_S = 0.0006
+"""What one read of a full batch of the ground-station port costs to parse (32 frames, measured about 0.6 ms):
+a poll does not start one in the last this much of its budget."""
 """Wall time the ground-station port may take per control step (2 ms of the 15 ms step; the control loop
 shares it among its polls of one step, :meth:`GroundStationLink.poll` ``budget_s``): the rest stays
 queued for the next step.  With :data:`~minmpc.proto.link.GCS_RECEIVE_BUDGET` on what is read
@@ -299,15 +302,21 @@ class GroundStationLink(ParamProtocol, CommandProtocol, TelemetryStreams):
         handling in all (what is left waits for the next poll; the control loop passes what is
         left of its per-step budget, :data:`POLL_BUDGET_S`)."""
         events: list[GcsEvent] = []
+        t0 = time.perf_counter()
         msg = self.link.recv(timeout_s)
-        t_end = time.perf_counter() + budget_s  # from the first message on: waiting for it is no work
+        # the budget runs from the first message on (waiting for it is no work), but the first read's parsing
+        # is work: with no wait (the control loop's polls) it counts from the call
+        t_end = (t0 if timeout_s <= 0.0 else time.perf_counter()) + budget_s
         n = 0
         while msg is not None:
             self._handle(msg, events)
             n += 1
             if n >= self.max_messages_per_poll:
                 break
-            if time.perf_counter() >= t_end:
+            now = time.perf_counter()
+            # (reading the socket again parses a whole batch, GCS_RECEIVE_BUDGET: not started in the last
+            # READ_RESERVE_S of the budget, so that the poll ends near it rather than a batch past it)
+            if now >= t_end or (not self.link.queued and now >= t_end - READ_RESERVE_S):
                 self._budget_exhausted += 1  # not a rejection: the rest waits for the next poll
                 break
             msg = self.link.recv(0.0)

@@ -176,8 +176,8 @@ def test_the_service_flies_through_hostile_ground_station_traffic(tmp_path):
     assert gc["link"]["rejected"].get("oversize", 0) >= 1
     assert gc["rejected"].get("param_locked", 0) > 0  # the safety parameters held in flight
     assert gc["rejected"].get("param_list_coalesced", 0) > 0
-    # the control loop: its ground-station work is budgeted (2 ms of handling a period, 16 kB / 128 frames
-    # read a call).  Its CPU time is the work; the wall time adds the waits for a core, which on the pinned
+    # the control loop: its ground-station work is budgeted (2 ms of handling a period, 8 kB / 32 frames a read
+    # call).  Its CPU time is the work; the wall time adds the waits for a core, which on the pinned
     # machine are the hog's and the attacker's slices, not the port's (measured: 14.7 ms wall idle)
     assert health["gcs_poll_cpu_max_ms"] < DT_MS / 3
     # and no command left later than a period after its state, not one step skipped for the port's work
