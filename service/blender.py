@@ -47,6 +47,8 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 from numpy.typing import ArrayLike
 
+from minmpc.layout import TUBE_RADIUS_DEFAULT_M, TUBE_RADIUS_MAX_M
+
 __all__ = [
     "BlendResult",
     "Blender",
@@ -125,7 +127,7 @@ class BlenderSettings:
             strictly interior value, so 0 < floor <= initial <= ceil < 1.
     """
 
-    radius_m: float = 0.175
+    radius_m: float = TUBE_RADIUS_DEFAULT_M
     virtual_horizon: int = 10
     mu1: float = 0.99
     mu2: float = 0.3
@@ -151,7 +153,8 @@ class BlenderSettings:
             value = getattr(self, name)
             return isinstance(value, (int, np.integer)) and not isinstance(value, bool) and value >= least
 
-        check("radius_m", finite("radius_m") and self.radius_m > 0, "be a finite number > 0")
+        check("radius_m", finite("radius_m") and 0 < self.radius_m <= TUBE_RADIUS_MAX_M,
+              f"be a finite number in (0, {TUBE_RADIUS_MAX_M:g}] m")
         check("virtual_horizon", integer("virtual_horizon", 0), "be an integer >= 0")
         check("mu1", finite("mu1") and 0.0 < self.mu1 < 1.0, "lie strictly inside (0, 1)")
         check("mu2", finite("mu2") and self.mu2 > 0, "be a finite number > 0")

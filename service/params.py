@@ -72,6 +72,7 @@ import numbers
 from dataclasses import dataclass
 from typing import Iterator, Mapping
 
+from minmpc.layout import TUBE_RADIUS_DEFAULT_M, TUBE_RADIUS_MAX_M
 from minmpc.service.blender import BlenderSettings
 
 __all__ = ["PARAMS", "ParamSetResult", "ParamSpec", "ParamStatus", "ParamTable", "PARAM_NAME_MAX"]
@@ -135,7 +136,7 @@ PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("MI_NB", 10, 0, 50, "int", "",
               "N_b, virtual horizon of the PH blender: eq 5 compares the predicted and reference "
               "positions at stages 0..N_b. Must not exceed the controller horizon N.", safety=True),
-    ParamSpec("MI_R", 0.175, 0.0, 2.0, "real", "m",
+    ParamSpec("MI_R", TUBE_RADIUS_DEFAULT_M, 0.0, TUBE_RADIUS_MAX_M, "real", "m",
               "r, radius of the working-condition ball around the reference position (eqs 6-8). Safety "
               "parameter: MI_R, MI_NB, MI_MU1, MI_MU2, MI_THETA2, MI_ZETA, MI_NO_BLEND, MI_NOBLEND_LAM, "
               "MI_MAX_TILT, COM_RC_LOSS_T and MI_DEADLINE_MS shape the assistance, what the sticks mean and "

@@ -92,6 +92,7 @@ from typing import Any, Callable
 import numpy as np
 
 from minmpc.adversary import AdversarySpec
+from minmpc.layout import TUBE_RADIUS_DEFAULT_M, TUBE_RADIUS_MAX_M
 from minmpc.model import QuadrotorModel, QuadrotorParams, RotorFactor, ROTOR_FACTORS
 from minmpc.safety import SAFETY_MODES, SafetySettings
 
@@ -107,7 +108,7 @@ __all__ = [
 
 logger = logging.getLogger(__name__)
 
-DEFAULT_TUBE_RADIUS_M = 0.175
+DEFAULT_TUBE_RADIUS_M = TUBE_RADIUS_DEFAULT_M  # (the one definition, minmpc.layout)
 """Tube radius r of eq (3) (Table II) when ``[blender].radius_m`` is not given, m."""
 DEFAULT_VEHICLE_RADIUS_M = 0.3
 DEFAULT_MAX_TILT_DEG = 25.0
@@ -430,7 +431,7 @@ def _parse_blender(t: _Table | None) -> tuple[tuple[str, float], ...]:
         return ()
     values: dict[str, float] = {}
     checks: dict[str, Callable[[str], Any]] = {
-        "radius_m": lambda k: t.number(k, None, gt=0),
+        "radius_m": lambda k: t.number(k, None, gt=0, le=TUBE_RADIUS_MAX_M),
         "virtual_horizon": lambda k: t.integer(k, None, ge=0),
         "mu1": lambda k: t.number(k, None, gt=0, lt=1),
         "mu2": lambda k: t.number(k, None, gt=0),

@@ -381,3 +381,21 @@ def test_simulator_and_controller_build_the_scenario_model():
     loop = ClosedLoop(lit, RunOptions(steps=1, write_log=False))
     assert loop.model.params.rotor_factor is RotorFactor.PAPER_LITERAL
     assert loop.controller.model is loop.model and loop.pilot.model is loop.model
+
+
+def test_the_tube_radius_has_one_range_everywhere(tmp_path):
+    """r's default and range are minmpc.layout's in the scenario, the blender and the service's MI_R: a scenario
+    with r = 2.5 m was accepted in process and refused by the service."""
+    from minmpc.layout import TUBE_RADIUS_DEFAULT_M, TUBE_RADIUS_MAX_M
+    from minmpc.service.blender import BlenderSettings
+    from minmpc.service.params import ParamTable
+
+    assert BlenderSettings().radius_m == TUBE_RADIUS_DEFAULT_M == load_scenario(_write(tmp_path, BASE)).tube_radius_m
+    spec = ParamTable(50).spec("MI_R")
+    assert (spec.default, spec.max) == (TUBE_RADIUS_DEFAULT_M, TUBE_RADIUS_MAX_M)
+    too_big = BASE + f"\n[blender]\nradius_m = {TUBE_RADIUS_MAX_M + 0.5}\n"
+    with pytest.raises(ScenarioError, match=r"\[blender\]\.radius_m must be in \(0, 2\], got 2\.5"):
+        load_scenario(_write(tmp_path, too_big, "big.toml"))
+    with pytest.raises(ValueError, match=r"BlenderSettings\.radius_m must be a finite number in \(0, 2\] m"):
+        BlenderSettings(radius_m=2.5)
+    assert not ParamTable(50).set("MI_R", 2.5).accepted

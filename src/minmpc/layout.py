@@ -18,7 +18,8 @@ from __future__ import annotations
 import enum
 from dataclasses import dataclass
 
-__all__ = ["KHZ_TO_RAD_PER_S", "NU", "NX", "ROTOR_FACTORS", "RotorFactor", "StateIndex", "StickInput"]
+__all__ = ["KHZ_TO_RAD_PER_S", "NU", "NX", "ROTOR_FACTORS", "RotorFactor", "StateIndex", "StickInput",
+           "TUBE_RADIUS_DEFAULT_M", "TUBE_RADIUS_MAX_M"]
 
 NX = 16
 NU = 4
@@ -67,6 +68,14 @@ class RotorFactor(enum.Enum):
 
 ROTOR_FACTORS = tuple(m.value for m in RotorFactor)
 """The spellings :meth:`RotorFactor.parse` accepts (command lines, scenario files)."""
+
+
+TUBE_RADIUS_DEFAULT_M = 0.175
+"""r, the radius of the working-condition ball B around the reference (eq 3, Table II), m."""
+TUBE_RADIUS_MAX_M = 2.0
+"""The largest r accepted anywhere (0 < r ≤ this): a scenario's ``[blender].radius_m``, the blender's
+``BlenderSettings.radius_m`` and the service's MI_R share this one range, so that a scenario that runs in
+process also runs as a service, m."""
 
 
 @dataclass(frozen=True)
