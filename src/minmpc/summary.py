@@ -460,14 +460,19 @@ def blend_fields(r: StepRecord) -> dict:
             "d_sat_m": float(r.d_sat_m)}
 
 
+def _solver_counts(r: StepRecord) -> dict:
+    """The QP's status and iterations and the failure counters of a step (the log's and the topic's alike)."""
+    return {"qp_status": r.qp_status, "qp_iter": int(r.qp_iter), "failures": int(r.failures),
+            "overruns": int(r.overruns)}
+
+
 def solver_payload(r: StepRecord | None) -> dict:
     """The ``solver`` topic's figures of a step (and MINMPC_SOLVER's): µs, status, iterations, counters."""
     if r is None:
         return {"prep_us": 0, "feedback_us": 0, "total_us": 0, "qp_status": "ok", "qp_iter": 0,
                 "failures": 0, "overruns": 0}
     return {"prep_us": int(r.prep_s * 1e6), "feedback_us": int(r.feedback_s * 1e6),
-            "total_us": int((r.prep_s + r.feedback_s) * 1e6), "qp_status": r.qp_status,
-            "qp_iter": int(r.qp_iter), "failures": int(r.failures), "overruns": int(r.overruns)}
+            "total_us": int((r.prep_s + r.feedback_s) * 1e6), **_solver_counts(r)}
 
 
 def step_message(k: int, r: StepRecord) -> dict:
@@ -487,8 +492,7 @@ def step_message(k: int, r: StepRecord) -> dict:
                "omega_khz": np.asarray(r.mi_stage1[2:6]).tolist()},
         "blend": {**blend_fields(r), "lambda_held": bool(r.lam_held)},
         "solver": {"prep_ms": r.prep_s * 1e3, "feedback_ms": r.feedback_s * 1e3,
-                   "total_ms": (r.prep_s + r.feedback_s) * 1e3, "qp_status": r.qp_status,
-                   "qp_iter": int(r.qp_iter), "failures": int(r.failures), "overruns": int(r.overruns)},
+                   "total_ms": (r.prep_s + r.feedback_s) * 1e3, **_solver_counts(r)},
         "clearance_m": float(min(r.clearance_m, NO_OBSTACLES_CLEARANCE_M)),
         "collided": bool(r.collided),
         "safety": {"mode": r.safety_mode, "tube_rows": int(r.tube_rows), "tube_active": int(r.tube_active),

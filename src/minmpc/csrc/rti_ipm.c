@@ -191,6 +191,19 @@ static double max_step(int m, const double *v, const double *dv, double alpha) {
     return alpha;
 }
 
+/* Both solvers' stats: [factorizations or iterations, the four KKT residuals, their own figure (μ / vector
+ * solves), the largest soft-row slack ξ]. */
+static void put_stats(double *stats, int count, double st, double eq, double in, double cp, double own,
+                      double xi_max) {
+    stats[0] = count;
+    stats[1] = st;
+    stats[2] = eq;
+    stats[3] = in;
+    stats[4] = cp;
+    stats[5] = own;
+    stats[6] = xi_max;
+}
+
 /* One step length for every variable: the largest α ≤ 1 keeping s, λ (and ξ, ν of the soft sides, which
  * are 0 with zero steps on the hard ones) strictly positive, by the fraction to the boundary. */
 static double step_length(int m, int nsoft, const double *s, const double *ds, const double *l, const double *dl,
@@ -369,13 +382,7 @@ int mpc_ipm(int N, const double *A, const double *B, const double *c, const doub
         if (wt[k] > 0.0) xi_max = fmax(xi_max, xi[k]);
     memset(lam, 0, (2 * nw + 2 * ngt) * sizeof(double));
     for (int k = 0; k < m; ++k) lam[row_lam(idx, k, sg[k], nw, ngt)] = l[k];
-    stats[0] = it;
-    stats[1] = res_st;
-    stats[2] = res_eq;
-    stats[3] = res_in;
-    stats[4] = res_cp;
-    stats[5] = mu;
-    stats[6] = xi_max;
+    put_stats(stats, it, res_st, res_eq, res_in, res_cp, mu, xi_max);
     return code;
 }
 
@@ -533,6 +540,11 @@ static inline void grow_axpy(int r, int N, int ng, const double *Cg, const doubl
     row_axpy(&id, 0, N, ng, Cg, Dg, coef, v);
 }
 
+static inline int grow_lam(int r, double sg, int nw, int ngt) { /* where row r's side sg keeps its multiplier */
+    const int id = -1 - r;
+    return row_lam(&id, 0, sg, nw, ngt);
+}
+
 int mpc_pdas(int N, const double *A, const double *B, const double *c, const double *Q, const double *S,
              const double *R, const double *QN, const double *q, const double *r, const double *qN,
              const double *x0, const double *lbw, const double *ubw, int ng, const double *Cg, const double *Dg,
@@ -565,7 +577,7 @@ int mpc_pdas(int N, const double *A, const double *B, const double *c, const dou
             /* W's general rows: the previous solution's (priced if at their weight), and the violated ones */
             actg[g] = 0;
             mug[g] = 0.0;
-            const double ll = lam[2 * nw + g], lu = lam[2 * nw + ngt + g];
+            const double ll = lam[grow_lam(g, 1.0, nw, ngt)], lu = lam[grow_lam(g, -1.0, nw, ngt)];
             const double v = (isfinite(lg[g]) || isfinite(ug[g])) ? grow_dot(g, N, ng, Cg, Dg, w) : 0.0;
             int a = 0;
             double m0 = 0.0;
@@ -713,17 +725,11 @@ int mpc_pdas(int N, const double *A, const double *B, const double *c, const dou
         for (int j = NX; j < nw; ++j)
             if (act[j]) lam[(act[j] > 0 ? 0 : nw) + j] = fmax(mu[j], 0.0);
         for (int g = 0; g < ngt; ++g)
-            if (actg[g]) lam[2 * nw + (actg[g] > 0 ? 0 : ngt) + g] = fmax(mug[g], 0.0);
+            if (actg[g]) lam[grow_lam(g, GSIGN(actg[g]), nw, ngt)] = fmax(mug[g], 0.0);
     }
 #undef GSIDE_B
 #undef GSIDE_W
 #undef GSIGN
-    stats[0] = nfact;
-    stats[1] = res_st;
-    stats[2] = res_eq;
-    stats[3] = res_in;
-    stats[4] = res_cp;
-    stats[5] = nsolve;
-    stats[6] = xi_max;
+    put_stats(stats, nfact, res_st, res_eq, res_in, res_cp, nsolve, xi_max);
     return code;
 }
