@@ -188,7 +188,7 @@ class MixedInitiativeController:
     def feedback(self, xi: np.ndarray, lam: float, eta_ref_m: np.ndarray, nu_ref: np.ndarray,
                  prep_s: float = 0.0, one_minus_lam: float | None = None,
                  tau_box_nm: tuple[np.ndarray, np.ndarray] | None = None,
-                 t_start_s: float | None = None) -> RtiResult:
+                 t_start_s: float | None = None, latency_compensated_s: float = 0.0) -> RtiResult:
         """Feedback phase with the newest state ``xi`` (16,), λ ∈ (0, 1) and references.
 
         ``eta_ref_m`` (N+1, 3) reference positions at t_k .. t_k+N (m, z-up);
@@ -205,7 +205,7 @@ class MixedInitiativeController:
         yref, yterm = self.references(eta_ref_m, nu_ref)
         ws, wt = self.weights(lam, one_minus_lam)
         return self.ocp.feedback(xi, yref, yterm, ws, wt, prep_s=prep_s, tau_box_nm=tau_box_nm,
-                                 t_start_s=t_start_s)
+                                 t_start_s=t_start_s, latency_compensated_s=latency_compensated_s)
 
     def with_settings(self, **changes: object) -> MiSettings:
         return dataclasses.replace(self.settings, **changes)

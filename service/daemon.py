@@ -78,6 +78,7 @@ import select
 import signal
 import sys
 import time
+from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -100,6 +101,7 @@ from minmpc.service.blender import PhBlender
 from minmpc.service.controller import MiSettings, MixedInitiativeController
 from minmpc.service.gcs import (POLL_BUDGET_S, PILOT_STATE_STREAMS, ArmEvent, GroundStationLink, ManualInputEvent,
                                 ParamChangedEvent)
+from minmpc.service.latency import TorqueSegment, held_torques
 from minmpc.service.linkloss import SIM_STALE_S, PilotAuthority, SimLinkWatch
 from minmpc.service.mistep import BlendMode, MiStep
 from minmpc.service.params import ParamTable
@@ -107,7 +109,8 @@ from minmpc.service.recorder import (OVERHEAD_PARTS, READY_TIMEOUT_S, Recorder, 
                                      RecorderSettings, StepExtras, open_recorder)
 from minmpc.service.signing import load_signing_key
 from minmpc.service.takeover import TakeoverSettings, TorqueTakeover
-from minmpc.sim.scenario import Scenario, ScenarioError, add_rotor_factor_option, open_scenario
+from minmpc.sim.scenario import (Scenario, ScenarioError, add_rotor_factor_option, add_safety_mode_option,
+                                 open_scenario)
 from minmpc.summary import StepRecord, blend_fields, solver_payload
 
 log = logging.getLogger("minmpc.service")
@@ -259,6 +262,7 @@ class ControlService:
         self.stale_commands = 0
         self.skipped_states = 0  # real time: complete states passed over for a newer one already waiting
         self._pending_state: tuple[int, np.ndarray] | None = None  # real time: the newest state, not yet flown
+        self._sent: deque[tuple[float, np.ndarray]] = deque(maxlen=8)  # the last commands: (monotonic s, τ N·m)
         self._skip_warned_at = -math.inf
         self._restart_log: str | None = None  # the simulator link's restore, logged at the restart it causes
         self._prepared_for_s = 0.0  # the sample time the controller's last preparation was for, s
@@ -440,6 +444,7 @@ class ControlService:
         fields = (t_us, controls, mode, flags)
         self._last_cmd = (t_us, fields)
         _COMMAND.send(self.sim.mav, *fields)
+        self._sent.append((time.monotonic(), np.array(tau_nm, float)))  # (latency compensation's history)
 
     def _on_state(self, t_us: int, xi: np.ndarray) -> None:
         self._t_last_s = t_us * 1e-6
@@ -468,7 +473,8 @@ class ControlService:
         sticks = neutral_sticks(self.gcs.hover_thrust) if self.authority.input_lost else self.gcs.sticks()
         nu = self.mapping.to_command(sticks).nu_ref()
         c0 = time.thread_time()
-        res = self.stepper.command(xi, nu, lam_cap=cap, tau_box_nm=self.takeover.box())
+        latency = None if lockstep else self._held_until_command(t_s)
+        res = self.stepper.command(xi, nu, lam_cap=cap, tau_box_nm=self.takeover.box(), latency=latency)
         cpu_rti += time.thread_time() - c0
         tau = res.tau_nm
         event = None
@@ -489,6 +495,18 @@ class ControlService:
                         1e3 * (time.monotonic() - arrived))
         self._book_step(t_s, xi, nu, sticks, res, tau, stale,
                         _StepTimes(t_busy=t_busy, cpu_busy=cpu_busy, cpu_rti=cpu_rti, wait_s=wait_s, prep_s=prep_s))
+
+    def _held_until_command(self, t_s: float) -> list[TorqueSegment]:
+        """Real time: the torques the vehicle flies from the state of ``t_s`` until this step's command takes
+        effect (:func:`minmpc.service.latency.held_torques`): the state's age now, read off the simulator
+        clock's offset, plus the expected feedback time."""
+        applied = self._assembler.applied_tau_nm
+        if applied is None:
+            return []
+        now = time.monotonic()
+        age = max(self.sim_watch.lateness_s(t_s, now), 0.0)
+        latency = age + self.stepper.latency.estimate.expected_s
+        return held_torques(list(self._sent), now - age, applied, latency, self.stepper.dt_s)
 
     def _on_state_disarmed(self, t_us: int, xi: np.ndarray) -> None:
         """Disarmed: no rotor commands at all, the state published.  In real time the simulator then flies its
@@ -670,6 +688,7 @@ class ControlService:
                 "controller_restarts": int(self.controller_restarts),
                 "stale_commands": int(self.stale_commands),
                 "skipped_states": int(self.skipped_states),
+                "latency_compensated": int(self.stepper.latency.predictions),
                 "pilot_timeouts": int(self.pilot_timeouts),
                 "pilot_resends": int(self.pilot_resends),
                 "takeovers": int(self.takeover.takeovers),
@@ -957,6 +976,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "slower, ms (default 0). Steps then overrun the deadline (MI_DEADLINE_MS) and the "
                         "overrun rule flies the late plans (docs/controller.md)")
     add_rotor_factor_option(p)
+    add_safety_mode_option(p)
     from minmpc.service.telemetry import add_zenoh_arguments
 
     add_zenoh_arguments(p)
@@ -970,7 +990,7 @@ def main(argv: list[str] | None = None) -> int:
     scenario_argument(parser, args)
     configure_logging(args)
     try:
-        scenario = open_scenario(args.scenario, args.rotor_factor)
+        scenario = open_scenario(args.scenario, args.rotor_factor, args.safety_mode)
         settings = ServiceSettings(gcs_url=args.gcs, sim_url=args.sim, vehicle=args.vehicle, sysid=args.sysid,
                                    lockstep_pilot=args.lockstep_pilot, pilot_timeout_s=args.pilot_timeout_s,
                                    pilot_resend_s=args.pilot_resend_s,

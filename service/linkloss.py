@@ -244,6 +244,7 @@ class SimLinkWatch:
         self._last_fresh: float | None = None
         self._late_since: float | None = None  # sim time of the first state of the current late run
         self._late_ref: float | None = None  # that state's lateness: a re-based clock keeps it constant
+        self._was_held = False  # the last state was a resting simulator's (its clock held)
 
     def reset_clock(self) -> None:
         """Forget the sim-clock offset (a new simulator run)."""
@@ -251,6 +252,7 @@ class SimLinkWatch:
         self._last_t = None
         self._late_since = None
         self._late_ref = None
+        self._was_held = False
 
     def lateness_s(self, t_sim_s: float, now: float) -> float:
         """How much later than the earliest-seen offset a state of time ``t_sim_s`` arrives at ``now``."""
@@ -266,12 +268,20 @@ class SimLinkWatch:
             log.info("simulator time went back (%.3f -> %.3f s): sim clock offset reset", self._last_t, t_sim_s)
             self.reset_clock()
         held = self._last_t is not None and t_sim_s == self._last_t
+        started = self._was_held and not held
+        self._was_held = held
         self._last_t = t_sim_s
         x = now - t_sim_s
         if held:
             # A simulator at rest re-publishes its start state with its clock held (sim/simproc.py): that
             # instant is current whenever it arrives, and the clock it will start is based on now.
             self.held_states += 1
+            self._offset = x
+        if started:
+            # ... and the first state of the started clock bases it: the rest state's offset dates from
+            # before the first command started that clock (by the whole first step, 45 ms measured with a
+            # slow solver), and the minimum below never raises it, so every state would have looked that
+            # much older than it is (stale early, and mispredicted by the latency compensation)
             self._offset = x
         if self._offset is None or x < self._offset:
             self._offset = x

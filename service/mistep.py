@@ -30,10 +30,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from minmpc.model import StateIndex
-from minmpc.ocp import RtiResult, SolveStatus
+from minmpc.ocp import RtiResult
 from minmpc.safety import tube_halfspaces
 from minmpc.service.blender import BlenderSettings, BlendResult, PhBlender, edge_taper
 from minmpc.service.controller import MixedInitiativeController
+from minmpc.service.latency import LatencyCompensator, LatencySettings, TorqueSegment
 from minmpc.sim.reference import Reference
 from minmpc.sim.world import World
 from minmpc.summary import StepRecord
@@ -58,8 +59,10 @@ class MiStep:
     """Controller + blender + reference + world, stepped at Δt."""
 
     def __init__(self, controller: MixedInitiativeController, blender: PhBlender, reference: Reference,
-                 world: World, mode: BlendMode = BlendMode()) -> None:
+                 world: World, mode: BlendMode = BlendMode(),
+                 latency: LatencySettings = LatencySettings()) -> None:
         self.controller = controller
+        self.latency = LatencyCompensator(controller.model, controller.settings.ocp.dt_s, latency)
         self.blender = blender
         self.reference = reference
         self.world = world
@@ -151,14 +154,20 @@ class MiStep:
 
     def feedback(self, t_s: float, xi: np.ndarray, nu_ref: np.ndarray,
                  lam_cap: float | None = None,
-                 tau_box_nm: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[RtiResult, StepRecord]:
+                 tau_box_nm: tuple[np.ndarray, np.ndarray] | None = None,
+                 latency: list[TorqueSegment] | None = None) -> tuple[RtiResult, StepRecord]:
         """:meth:`command` then :meth:`record`: the feedback phase and the step's record."""
-        res = self.command(xi, nu_ref, lam_cap=lam_cap, tau_box_nm=tau_box_nm)
+        res = self.command(xi, nu_ref, lam_cap=lam_cap, tau_box_nm=tau_box_nm, latency=latency)
         return res, self.record(t_s, xi, nu_ref, res)
 
     def command(self, xi: np.ndarray, nu_ref: np.ndarray, lam_cap: float | None = None,
-                tau_box_nm: tuple[np.ndarray, np.ndarray] | None = None) -> RtiResult:
+                tau_box_nm: tuple[np.ndarray, np.ndarray] | None = None,
+                latency: list[TorqueSegment] | None = None) -> RtiResult:
         """Feedback phase with the newest state ``xi`` (16,) and pilot νʳ (6,): the command, nothing else.
+
+        ``latency`` the torques the vehicle holds from the instant ``xi`` was taken until the command
+        reaches it (:mod:`minmpc.service.latency`; None or empty: no latency, the lockstep case): the
+        QP then starts from the predicted state (``LatencySettings.compensate``), the record keeps ``xi``.
 
         ``lam_cap`` (in (0, 1), or None for no limit) caps the pilot's weight:
         λ = min(λ, lam_cap) after the blend mode has chosen λ (the service's
@@ -179,9 +188,14 @@ class MiStep:
         self._lam_used = lam
         # held: the λ the QP uses is the hold's (not the no-blend λ, not lowered by the cap)
         self._lam_held = self._hold and self.mode.blend and lam == self._blend.lam
-        res = self.controller.feedback(xi, lam, self._ref_h, nu_ref, prep_s=self._prep_s, one_minus_lam=oml,
-                                       tau_box_nm=tau_box_nm, t_start_s=t_start)
-        self._late = res.status is SolveStatus.OVERRUN
+        xi_fb, compensated_s = np.asarray(xi, float), 0.0
+        if latency and self.latency.settings.compensate:
+            xi_fb, compensated_s = self.latency.predict(xi_fb, latency)
+        res = self.controller.feedback(xi_fb, lam, self._ref_h, nu_ref, prep_s=self._prep_s, one_minus_lam=oml,
+                                       tau_box_nm=tau_box_nm, t_start_s=t_start,
+                                       latency_compensated_s=compensated_s)
+        self.latency.estimate.observe(res.feedback_s)
+        self._late = res.plan_stage > 0  # (a late step whose latency was compensated flies its stage 0)
         return res
 
     def record(self, t_s: float, xi: np.ndarray, nu_ref: np.ndarray, res: RtiResult, *,

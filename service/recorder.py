@@ -335,9 +335,10 @@ def open_recorder(settings: RecorderSettings, scenario, config_provider: Callabl
     return holder[0]
 
 
-HEALTH_IN_SUMMARY = ("late_stage_max", "skipped_states")
+HEALTH_IN_SUMMARY = ("late_stage_max", "skipped_states", "latency_compensated")
 """The service's deadline counts that the step records do not carry (``overruns`` they do): the latest stage
-of a late plan flown, and the states passed over for a newer one (proto/schemas/telemetry.schema.json)."""
+of a late plan flown, the states passed over for a newer one, and the steps solved from a predicted state
+(proto/schemas/telemetry.schema.json)."""
 
 
 class Recorder:

@@ -95,3 +95,76 @@ class QuadrotorPlant:
         self._xi = xi
         self.t_s += n * self.plant_dt_s
         return xi.copy()
+
+
+@dataclass(frozen=True)
+class TorqueSegment:
+    """The vehicle holds ``tau_nm`` (4,) N·m for ``duration_s`` (s, ≥ 0)."""
+
+    duration_s: float
+    tau_nm: np.ndarray
+
+
+class TransportDelay:
+    """A plant whose commands arrive ``delay_s`` after the state they answer (in process, simulated time).
+
+    The in-process loop's model of a controller slower than its period
+    (``RunOptions.inject_solver_delay_s``): the controller still steps every
+    period on the state of its instant, but the command it computes reaches the
+    vehicle ``delay_s`` later (rounded to the plant's step), so the vehicle holds
+    the earlier commands meanwhile, as a real-time service's vehicle does while
+    the feedback phase runs.  :meth:`pending` says which torques the vehicle holds
+    from now until a command sent now arrives (what latency compensation predicts
+    over, :mod:`minmpc.service.latency`).
+    """
+
+    def __init__(self, plant: QuadrotorPlant, delay_s: float, tau0_nm: np.ndarray | None = None) -> None:
+        n = delay_s / plant.plant_dt_s
+        if not (n >= 0 and abs(n - round(n)) < 1e-6):
+            raise ValueError(f"TransportDelay: delay_s={delay_s!r} must be a non-negative multiple of the plant "
+                             f"step {plant.plant_dt_s!r} s")
+        self.plant = plant
+        self.delay_steps = int(round(n))
+        self._tick = 0  # plant steps flown
+        hover = np.full(NU, plant.model.params.tau_hover_nm) if tau0_nm is None else np.asarray(tau0_nm, float)
+        self._held = hover.copy()  # the torque the vehicle holds now
+        self._queue: list[tuple[int, np.ndarray]] = []  # (plant step it arrives at, torque), in order
+
+    @property
+    def delay_s(self) -> float:
+        return self.delay_steps * self.plant.plant_dt_s
+
+    @property
+    def state(self) -> np.ndarray:
+        return self.plant.state
+
+    def send(self, tau_nm: np.ndarray) -> None:
+        """A command computed now: it reaches the vehicle ``delay_s`` from now."""
+        self._queue.append((self._tick + self.delay_steps, np.array(tau_nm, float)))
+
+    def pending(self) -> list[TorqueSegment]:
+        """The torques held from now until a command sent now arrives, in order (empty without delay)."""
+        out: list[TorqueSegment] = []
+        h = self.plant.plant_dt_s
+        t, tau = self._tick, self._held
+        for at, nxt in self._queue:
+            if at > t:
+                out.append(TorqueSegment((at - t) * h, tau))
+            t, tau = max(at, t), nxt
+        end = self._tick + self.delay_steps
+        if end > t:
+            out.append(TorqueSegment((end - t) * h, tau))
+        return out
+
+    def advance(self, duration_s: float) -> np.ndarray:
+        """Fly ``duration_s`` (a multiple of the plant step), each command from its arrival on."""
+        n = int(round(duration_s / self.plant.plant_dt_s))
+        end = self._tick + n
+        while self._tick < end:
+            while self._queue and self._queue[0][0] <= self._tick:
+                self._held = self._queue.pop(0)[1]
+            nxt = self._queue[0][0] if self._queue else end
+            m = min(nxt, end) - self._tick
+            self.plant.advance(self._held, m * self.plant.plant_dt_s)
+            self._tick += m
+        return self.plant.state

@@ -94,7 +94,7 @@ import numpy as np
 from minmpc.adversary import AdversarySpec
 from minmpc.layout import TUBE_RADIUS_DEFAULT_M, TUBE_RADIUS_MAX_M
 from minmpc.model import QuadrotorModel, QuadrotorParams, RotorFactor, ROTOR_FACTORS
-from minmpc.safety import SAFETY_MODES, SafetySettings
+from minmpc.safety import SAFETY_MODES, SafetyMode, SafetySettings
 
 from .reference import FigureEightReference, HelixReference, Reference
 from .world import Arena, Box, Cylinder, Obstacle, World
@@ -232,6 +232,14 @@ class Scenario:
         if rotor_factor is None or rotor_factor is self.rotor_factor:
             return self
         return dataclasses.replace(self, rotor_factor=rotor_factor)
+
+    def with_safety_mode(self, mode: str | None) -> "Scenario":
+        """This scenario with another safety mode (None: unchanged), e.g. a ``--safety-mode`` option: the
+        ``[safety]`` section's other settings kept (defaults when it has none)."""
+        if mode is None:
+            return self
+        base = self.safety if self.safety is not None else SafetySettings()
+        return dataclasses.replace(self, safety=dataclasses.replace(base, mode=SafetyMode(mode)))
 
     def blender_overrides(self) -> dict[str, float]:
         """The ``[blender]`` overrides as a fresh dict (empty if none were given)."""
@@ -612,8 +620,19 @@ def add_rotor_factor_option(parser: Any) -> None:
              "itself 'jm' by default). Simulator, service and pilot of one run must agree")
 
 
-def open_scenario(arg: str, rotor_factor: str | None = None) -> Scenario:
+def add_safety_mode_option(parser: Any) -> None:
+    """``--safety-mode {blend-only,tube,taper}`` on an argparse parser: the same option on every command that
+    builds a controller from a scenario (service, scenario run, bench)."""
+    parser.add_argument(
+        "--safety-mode", choices=SAFETY_MODES, default=None,
+        help="the safety layer beyond the paper (docs/controller.md): 'blend-only' = the paper's blending "
+             "alone; 'tube' = the tube as softened constraints in the NMPC plus the lambda taper; 'taper' = "
+             "the lambda taper alone (default: the scenario's [safety].mode, itself 'blend-only' by default)")
+
+
+def open_scenario(arg: str, rotor_factor: str | None = None, safety_mode: str | None = None) -> Scenario:
     """A command line's scenario: :func:`resolve_scenario` then :func:`load_scenario`, with the
-    ``--rotor-factor`` override (None: the file's)."""
+    ``--rotor-factor`` and ``--safety-mode`` overrides (None: the file's)."""
     sc = load_scenario(resolve_scenario(arg))
-    return sc.with_rotor_factor(None if rotor_factor is None else RotorFactor.parse(rotor_factor))
+    sc = sc.with_rotor_factor(None if rotor_factor is None else RotorFactor.parse(rotor_factor))
+    return sc.with_safety_mode(safety_mode)

@@ -227,3 +227,24 @@ def test_the_service_recorder_carries_the_safety_fields():
     v[wire.layout["safety_mode"].start] = 9
     with pytest.raises(ValueError, match="step frame with safety mode code 9"):
         wire.unpack(v.tobytes())
+
+
+def test_the_safety_mode_option_overrides_the_scenario_and_reaches_only_the_service(tmp_path):
+    """``--safety-mode`` (scenario run, service, bench): the scenario's [safety] mode replaced, its other
+    settings kept; in SITL only the service gets it (the simulator and the pilot build no such controller)."""
+    from minmpc.sim.scenario import open_scenario
+    from minmpc.sitl import SitlOptions, _child_args
+
+    sc = open_scenario("helix-novice", safety_mode="tube")
+    assert sc.safety is not None and sc.safety.mode is SafetyMode.TUBE
+    assert open_scenario("helix-novice").safety is None  # (none given: the default, blend-only)
+    toml = tmp_path / "s.toml"
+    text = builtin_scenario("helix-novice").read_text() + "\n[safety]\nmode = \"taper\"\nslack_weight = 2e3\n"
+    toml.write_text(text)
+    s2 = open_scenario(str(toml), safety_mode="tube").safety
+    assert s2.mode is SafetyMode.TUBE and s2.slack_weight == 2e3
+    sim, svc, pilot = _child_args(toml, tmp_path, SitlOptions(safety_mode="tube", zenoh=False))
+    assert svc[svc.index("--safety-mode") + 1] == "tube"
+    assert "--safety-mode" not in sim and "--safety-mode" not in pilot
+    with pytest.raises(ValueError, match="SitlOptions.safety_mode must be one of blend-only, tube, taper"):
+        SitlOptions(safety_mode="hard")

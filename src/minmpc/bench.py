@@ -109,7 +109,7 @@ ACADOS_PAST_MEASUREMENT = {
 
 
 def run_bench(steps: int = 1333, scenario: Path | None = None, compare: bool = True,
-              rotor_factor: str | None = None) -> dict:
+              rotor_factor: str | None = None, safety_mode: str | None = None) -> dict:
     """Fly ``steps`` RTI steps (>= 1) and return the figures ``minmpc bench --json`` prints.
 
     The MI controller's steps are timed as Python sees them (``prep`` = all of the preparation: the
@@ -125,7 +125,7 @@ def run_bench(steps: int = 1333, scenario: Path | None = None, compare: bool = T
     from minmpc.ocp import OcpSettings, QpPath
 
     dt_ms = OcpSettings().dt_s * 1e3
-    sc = open_scenario(str(scenario or builtin_scenario("helix-novice")), rotor_factor)
+    sc = open_scenario(str(scenario or builtin_scenario("helix-novice")), rotor_factor, safety_mode)
     info, res = _fly(sc, steps, fast=True)
     prep = np.array([r.prep_s for r in res]) * 1e3
     fb = np.array([r.feedback_s for r in res]) * 1e3

@@ -46,7 +46,7 @@ def _cmd_scenario_run(args: argparse.Namespace) -> int:
     from minmpc.sim.scenario import ScenarioError, open_scenario
 
     try:
-        sc = open_scenario(args.scenario, args.rotor_factor)
+        sc = open_scenario(args.scenario, args.rotor_factor, args.safety_mode)
     except (ScenarioError, ValueError) as exc:
         print(f"minmpc: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -55,7 +55,7 @@ def _cmd_scenario_run(args: argparse.Namespace) -> int:
 
         try:
             opts_sitl = SitlOptions(realtime=args.realtime, blend=not args.no_blend, steps=args.steps,
-                                    rotor_factor=args.rotor_factor,
+                                    rotor_factor=args.rotor_factor, safety_mode=args.safety_mode,
                                     inject_solver_delay_s=args.inject_solver_delay_ms / 1000.0)
         except ValueError as exc:
             print(f"minmpc: {in_option_terms(args.parser, str(exc), RUN_OPTIONS)}", file=sys.stderr)
@@ -130,7 +130,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         return EXIT_OK
 
     result = run_bench(steps=args.steps, scenario=_resolve_scenario(args.scenario), compare=not args.no_compare,
-                       rotor_factor=args.rotor_factor)
+                       rotor_factor=args.rotor_factor, safety_mode=args.safety_mode)
     from minmpc.bench import format_report as format_bench
 
     print(json.dumps(result, indent=2) if args.json else format_bench(result))
@@ -189,7 +189,7 @@ RUN_EXITS = exit_codes_epilog(EXIT_OK, EXIT_RUN_FAILED, EXIT_BAD_INPUT, EXIT_COL
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from minmpc.sim.scenario import add_rotor_factor_option
+    from minmpc.sim.scenario import add_rotor_factor_option, add_safety_mode_option
 
     parser = argparse.ArgumentParser(
         prog="minmpc",
@@ -245,6 +245,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--no-report", action="store_true",
                      help="do not draw the figures and report at the end (default: as 'minmpc report DIR')")
     add_rotor_factor_option(run)
+    add_safety_mode_option(run)
     run.add_argument("--inject-solver-delay-ms", type=delay_ms, default=0.0, metavar="MS",
                      help="fault injection: make every RTI feedback phase this much slower, ms (default 0); "
                           "steps over the deadline then fly their late plans (docs/controller.md). In process, "
@@ -265,6 +266,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_scenario_arguments(bench, default="helix-novice")
     bench.add_argument("--json", action="store_true", help="print the figures as JSON")
     add_rotor_factor_option(bench)
+    add_safety_mode_option(bench)
     bench.add_argument("--service", action="store_true",
                        help="instead: start a lockstep-pilot service process and time MANUAL_CONTROL arrival -> "
                             "rotor command out from a loopback probe playing simulator and pilot, plus the "

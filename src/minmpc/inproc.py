@@ -38,7 +38,8 @@ from minmpc.service.blender import BlenderSettings, PhBlender
 from minmpc.service.controller import MiSettings, MixedInitiativeController
 from minmpc.service.mistep import BlendMode, MiStep
 from minmpc.service.runlog import RunLogWriter
-from minmpc.sim.plant import QuadrotorPlant
+from minmpc.sim.plant import QuadrotorPlant, TransportDelay
+from minmpc.service.latency import LatencySettings, effective_latency_s
 from minmpc.sim.scenario import Scenario
 from minmpc.summary import StepRecord, step_message, summarize
 
@@ -65,7 +66,11 @@ class RunOptions:
     encoding (1/1000 of full stick), as a SITL run does, so the two can be
     compared to the precision of the rest of the wire (float32);
     ``inject_solver_delay_s``: fault injection, every RTI feedback phase this
-    much slower (:class:`minmpc.ocp.OcpSettings` ``inject_delay_s``; default 0).
+    much slower (:class:`minmpc.ocp.OcpSettings` ``inject_delay_s``; default 0);
+    its commands then take effect late in simulated time, as the real-time
+    simulator would apply them (floor(delay/Δt) periods after their state,
+    :class:`minmpc.sim.plant.TransportDelay`), and the feedback phase predicts
+    the state over that latency (``latency``, :mod:`minmpc.service.latency`).
     """
 
     blend: bool = True
@@ -78,8 +83,11 @@ class RunOptions:
     validate_log: bool = False
     wire_sticks: bool = False
     inject_solver_delay_s: float = 0.0
+    latency: LatencySettings = LatencySettings()
 
     def __post_init__(self) -> None:
+        if not isinstance(self.latency, LatencySettings):
+            raise ValueError(f"RunOptions.latency must be a LatencySettings, got {self.latency!r}")
         if not (0.0 < self.no_blend_lambda < 1.0):
             raise ValueError("RunOptions.no_blend_lambda must lie strictly inside (0, 1)")
         if self.steps is not None and not (isinstance(self.steps, int) and self.steps >= 1):
@@ -135,7 +143,7 @@ class ClosedLoop:
         self.sticks = StickMapping(self.model.params, math.radians(scenario.pilot.max_tilt_deg))
         self.blender = PhBlender(self.blender_settings)
         self.stepper = MiStep(self.controller, self.blender, scenario.reference, scenario.world,
-                              BlendMode(options.blend, options.no_blend_lambda))
+                              BlendMode(options.blend, options.no_blend_lambda), options.latency)
 
     @property
     def dt_s(self) -> float:
@@ -153,6 +161,10 @@ class ClosedLoop:
         steps = opt.steps or int(round(sc.duration_s / dt))
         xi0 = hover_state(self.model.params, np.array(sc.start_pos_m))
         plant = QuadrotorPlant(self.model, xi0, dt, opt.plant_dt_s)
+        # A slowed solver is a late command: it takes effect where the real-time simulator would apply one
+        # sent the injected delay after its state (minmpc.service.latency.effective_latency_s), in simulated
+        # time, so the run does not depend on the machine (sim.plant.TransportDelay)
+        vehicle = TransportDelay(plant, effective_latency_s(opt.inject_solver_delay_s, dt))
         self.stepper.reset(xi0)
         self.pilot.reset(0.0, xi0)
         writer = None
@@ -177,7 +189,7 @@ class ClosedLoop:
                 if opt.wire_sticks:
                     cmd = self._through_wire(cmd)
                 nu = cmd.nu_ref()
-                res, rec = self.stepper.feedback(t, xi, nu)
+                res, rec = self.stepper.feedback(t, xi, nu, latency=vehicle.pending())
                 records.append(rec)
                 if writer is not None:
                     writer.write_step(step_message(k, rec))
@@ -186,7 +198,8 @@ class ClosedLoop:
                     if opt.stop_on_collision:
                         outcome = RunOutcome.COLLISION
                         break
-                plant.advance(res.tau_nm)
+                vehicle.send(res.tau_nm)
+                vehicle.advance(dt)
                 self.stepper.advance()
         except KeyboardInterrupt:
             outcome = RunOutcome.INTERRUPTED

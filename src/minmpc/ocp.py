@@ -250,6 +250,7 @@ class RtiResult:
     tube_rows: int = 0  # tube half-spaces posed this step (OcpSettings.safety, RtiOcp.set_tube_rows)
     tube_active: int = 0  # of those, met by the solution (within TUBE_ACTIVE_TOL_M)
     tube_slack_m: float = 0.0  # the most the solution's plan exceeds r_c on a row stage (the softening used), m
+    plan_stage: int = 0  # the stage of the plan applied: 0 on time, j ≥ 1 a late plan flown from stage j
 
     @property
     def total_s(self) -> float:
@@ -672,7 +673,7 @@ class RtiOcp:
     def feedback(self, xi: np.ndarray, yref: np.ndarray, yref_terminal: np.ndarray,
                  weights: np.ndarray, weights_terminal: np.ndarray, prep_s: float = 0.0,
                  tau_box_nm: tuple[np.ndarray, np.ndarray] | None = None,
-                 t_start_s: float | None = None) -> RtiResult:
+                 t_start_s: float | None = None, latency_compensated_s: float = 0.0) -> RtiResult:
         """Feedback phase: embed the measured state ``xi`` (16,), solve the QP.
 
         ``yref`` (N, ny) and ``yref_terminal`` (nyN,) are references in scaled
@@ -680,7 +681,10 @@ class RtiOcp:
         weights, the same at every stage.  ``tau_box_nm`` = (lo, hi), each (M, 4)
         N·m with M ≤ N, tightens the torque bounds of stages 0..M−1 for this
         step only (intersected with ±τ_max; lo ≤ hi is required): the
-        service's takeover slew limit.  Returns the command to apply (the
+        service's takeover slew limit.  ``latency_compensated_s`` (s, ≥ 0): ``xi`` is
+        already the state predicted that far after the measurement
+        (:mod:`minmpc.service.latency`), so a late step picks its stage from the
+        time beyond it (``RtiResult.plan_stage``).  Returns the command to apply (the
         previous solution's stage-1 input on any failure, paper IV.D).
 
         ``feedback_s`` of the result runs from ``t_start_s`` (``time.perf_counter``;
@@ -718,10 +722,10 @@ class RtiOcp:
         status = qp.status
         if status is SolveStatus.OK and prep_s + fb_s > self.deadline_s:
             status = SolveStatus.OVERRUN
-        self._last_late = status is SolveStatus.OVERRUN
         if status is SolveStatus.OK or status is SolveStatus.OVERRUN:
             self._keep_multipliers(lam_new, w_new, lbw, ubw)
-        u_apply = self._command_of(status, w_new, prep_s + fb_s, fallback_u, xi)
+        u_apply, stage = self._command_of(status, w_new, prep_s + fb_s, fallback_u, xi,
+                                          compensated_s=latency_compensated_s)
         tau = np.clip(u_apply * self.scaling.u, -self.model.params.tau_max_nm, self.model.params.tau_max_nm)
         if not np.all(np.isfinite(tau)):
             tau = np.full(NU, self.model.params.tau_hover_nm)
@@ -734,7 +738,7 @@ class RtiOcp:
                          x_pred=x_pred, u_pred=u_pred, qp_status_code=qp.code, qp_path=qp.path, qp_s=qp.seconds,
                          factor_s=factor_s, active_bounds=n_active,
                          tube_rows=0 if tube is None else int(tube.stages.size), tube_active=tube_active,
-                         tube_slack_m=tube_slack)
+                         tube_slack_m=tube_slack, plan_stage=stage)
 
     def _compiled_qp(self, qp: "_QpStep", x0: np.ndarray, lbw: np.ndarray, ubw: np.ndarray, yref: np.ndarray,
                      yref_terminal: np.ndarray, weights: np.ndarray, weights_terminal: np.ndarray) -> None:
@@ -837,13 +841,16 @@ class RtiOcp:
         self._lam[nw:][ubw - w_new > ACTIVE_BOUND_TOL] = 0.0
 
     def _command_of(self, status: SolveStatus, w_new: np.ndarray, step_s: float, fallback_u: np.ndarray,
-                    xi: np.ndarray) -> np.ndarray:
-        """The input to apply (scaled): the new plan's stage 0; late (``step_s`` over the deadline), the
-        stage it plans for the instant the step ends; failed, the previous plan's stage 1 (paper IV.D)."""
+                    xi: np.ndarray, compensated_s: float = 0.0) -> tuple[np.ndarray, int]:
+        """The input to apply (scaled) and its stage: the new plan's stage 0; late (the step over the
+        deadline), the stage it plans for the instant the step ends, ``step_s`` after the state (with
+        latency compensation ``step_s − compensated_s`` after the predicted state its plan starts from,
+        :mod:`minmpc.service.latency`); failed, the previous plan's stage 1 (paper IV.D)."""
+        self._last_late = False
         if status is SolveStatus.OK:
             self._w = w_new
             self.counters.consecutive = 0
-            return self._w[self._iu[0]]
+            return self._w[self._iu[0]], 0
         if status is SolveStatus.OVERRUN:
             # Late, but computed from the newest state: a better plan than the previous one, whose stage 1
             # the old rule applied step after step (and re-initialized the guess every third step).  Apply
@@ -851,7 +858,11 @@ class RtiOcp:
             self._record_failure(status)
             self.counters.consecutive = 0  # an overrun is no failure of the solution
             self._w = w_new
-            j = min(max(math.ceil(step_s / self.settings.dt_s) - 1, 1), self.horizon_steps - 1)
+            if compensated_s > 0.0:  # the plan starts where the command was expected to arrive: stage 0 if it did
+                j = min(int(max(step_s - compensated_s, 0.0) // self.settings.dt_s), self.horizon_steps - 1)
+            else:
+                j = min(max(math.ceil(step_s / self.settings.dt_s) - 1, 1), self.horizon_steps - 1)
+            self._last_late = j > 0
             self.counters.late_stage_max = max(self.counters.late_stage_max, j)
             now = time.monotonic()
             if now - self._overrun_warned_at >= 1.0:  # degrading, and saying so (once a second)
@@ -859,7 +870,7 @@ class RtiOcp:
                 log.warning("RTI step took %.1f ms against the %.1f ms deadline: its plan flies from stage %d "
                             "(%d overruns so far)", 1e3 * step_s, 1e3 * self.deadline_s, j,
                             self.counters.overruns)
-            return self._w[self._iu[j]]
+            return self._w[self._iu[j]], j
         self._record_failure(status)
         if self.counters.consecutive >= self.settings.max_consecutive_failures:
             log.warning("%d consecutive RTI failures: re-initializing from the current state",
@@ -867,7 +878,7 @@ class RtiOcp:
             self.initialize(xi)
             self.counters.reinitializations += 1
             self.counters.consecutive = 0
-        return fallback_u
+        return fallback_u, 1
 
     def _solve_ipm(self, q: np.ndarray, r: np.ndarray, qN: np.ndarray, x0: np.ndarray, lbw: np.ndarray,
                    ubw: np.ndarray, held: bool):

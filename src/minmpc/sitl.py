@@ -59,6 +59,7 @@ class SitlOptions:
     three are started (tests use it to inject faults); ``pilot_port``: called with the service's ground-station
     port before the pilot starts, returns the port the pilot sends to (a relay in between, for loss tests);
     ``rotor_factor``: ``--rotor-factor`` for all three processes ("jm" | "paper-literal"; None: the scenario's);
+    ``safety_mode``: ``--safety-mode`` of the service (None: the scenario's ``[safety]``);
     ``inject_solver_delay_s``: fault injection, the service's every RTI feedback this much slower (s, in
     [0, 1]; ``--inject-solver-delay-ms`` of ``minmpc service``); real time only, since a lockstep service has
     no deadline and a slower solver would change nothing but the wall time."""
@@ -75,6 +76,7 @@ class SitlOptions:
     pilot_port: Callable[[int], int] | None = None
     rotor_factor: str | None = None
     inject_solver_delay_s: float = 0.0
+    safety_mode: str | None = None
 
     def __post_init__(self) -> None:
         from minmpc.ocp import OcpSettings
@@ -83,6 +85,11 @@ class SitlOptions:
             OcpSettings(inject_delay_s=self.inject_solver_delay_s)
         except ValueError as exc:
             raise ValueError(f"SitlOptions.inject_solver_delay_s: {exc}") from None
+        from minmpc.safety import SAFETY_MODES
+
+        if self.safety_mode is not None and self.safety_mode not in SAFETY_MODES:
+            raise ValueError(f"SitlOptions.safety_mode must be one of {', '.join(SAFETY_MODES)} or None, "
+                             f"got {self.safety_mode!r}")
         if self.inject_solver_delay_s > 0 and not self.realtime:
             raise ValueError("SitlOptions.inject_solver_delay_s needs realtime (--realtime): a lockstep service has no "
                              "deadline, so a slower solver would only slow the run")
@@ -184,6 +191,8 @@ def _child_args(scenario: Path, out_dir: Path, options: SitlOptions) -> tuple[li
     if options.rotor_factor is not None:  # one model for all three: each builds it from the scenario and this
         for args in (sim_args, svc_args, pilot_args):
             args += ["--rotor-factor", options.rotor_factor]
+    if options.safety_mode is not None:  # the controller's alone: simulator and pilot build no controller of it
+        svc_args += ["--safety-mode", options.safety_mode]
     return sim_args, svc_args, pilot_args
 
 
