@@ -24,6 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from minmpc.layout import TUBE_RADIUS_DEFAULT_M
 from minmpc.model import NU, NX, QuadrotorModel, Scaling, StateIndex
 from minmpc.ocp import INPUT_NAMES, STATE_NAMES, LsqCost, OcpSettings, RtiOcp, RtiResult, selection
 
@@ -64,7 +65,10 @@ class MiSettings:
 
     The cost is evaluated on normalized outputs (paper IV.A.1: weights should
     express priorities, not signal scales): positions errors are divided by
-    ``eta_scale_m`` (default r = 0.175 m: a unit error is the tube boundary),
+    ``eta_scale_m`` (m; default None = the tube radius r the controller flies
+    with, so that a unit error is the tube boundary whatever r is: Table II's
+    0.175 m unless a scenario or MI_R says otherwise,
+    :meth:`MixedInitiativeController.set_tube_radius`),
     the human attitude errors by ``attitude_scale_rad`` (default 25°, the full
     stick tilt), rotor speeds by Ω̄ and torques by τ̄ (the decision-variable
     scaling), h = (ψ, v_b, ω) by ``h_scale`` (rad, m/s, rad/s).
@@ -73,7 +77,7 @@ class MiSettings:
     ocp: OcpSettings = OcpSettings()
     weights: MiWeights = MiWeights()
     input_reference: str = "hover"
-    eta_scale_m: float = 0.175
+    eta_scale_m: float | None = None
     attitude_scale_rad: float = math.radians(25.0)
     h_scale: tuple[float, ...] = (1.0,) * 7
 
@@ -82,7 +86,9 @@ class MiSettings:
             raise ValueError(f"MiSettings.input_reference must be 'hover' or 'zero', got {self.input_reference!r}")
         for name in ("eta_scale_m", "attitude_scale_rad"):
             v = getattr(self, name)
-            if not (math.isfinite(v) and v > 0):
+            if v is None and name == "eta_scale_m":
+                continue
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0):
                 raise ValueError(f"MiSettings.{name} must be positive, got {v!r}")
         if len(self.h_scale) != N_H or any(not (math.isfinite(v) and v > 0) for v in self.h_scale):
             raise ValueError(f"MiSettings.h_scale must be {N_H} positive numbers, got {self.h_scale!r}")
@@ -103,22 +109,38 @@ class MixedInitiativeController:
     The controller sees the pilot only as νʳ = (φ_h, θ_h, Ω_h[4]) (rad, kHz).
     """
 
-    def __init__(self, model: QuadrotorModel, settings: MiSettings = MiSettings()) -> None:
+    def __init__(self, model: QuadrotorModel, settings: MiSettings = MiSettings(),
+                 tube_radius_m: float = TUBE_RADIUS_DEFAULT_M) -> None:
         self.model = model
         self.settings = settings
         self.ocp = RtiOcp(model, mi_cost(), settings.ocp)
         self.scaling = Scaling.for_params(model.params)
-        w = settings.weights
-        inv2 = lambda a: 1.0 / np.asarray(a, float) ** 2  # noqa: E731
-        se = inv2([settings.eta_scale_m] * 3)
-        sn = inv2([settings.attitude_scale_rad] * 2 + [1.0] * 4)
-        sh = inv2(settings.h_scale)
-        self._w_blend_stage = (np.array(w.q_eta) * se, np.array(w.q_nu) * sn, np.array(w.q_e) * sh, np.array(w.r))
-        self._w_blend_term = (np.array(w.q_eta_terminal) * se, np.array(w.q_nu_terminal) * sn,
-                              np.array(w.q_e_terminal) * sh)
+        self.set_tube_radius(tube_radius_m)
         p = model.params
         u_ref = p.tau_hover_nm / p.tau_max_nm if settings.input_reference == "hover" else 0.0
         self._u_ref = np.full(NU, u_ref)
+
+    @property
+    def eta_scale_m(self) -> float:
+        """The position errors' scale of the cost, m (``MiSettings.eta_scale_m``, else the tube radius)."""
+        return self._eta_scale_m
+
+    def set_tube_radius(self, radius_m: float) -> None:
+        """The tube radius r the controller flies with (m, > 0): the position errors' scale of the cost when
+        ``MiSettings.eta_scale_m`` is None (from the next :meth:`weights` on; a live MI_R reaches it through
+        :meth:`minmpc.service.mistep.MiStep.set_blender`)."""
+        if isinstance(radius_m, bool) or not (isinstance(radius_m, (int, float)) and math.isfinite(radius_m)
+                                              and radius_m > 0):
+            raise ValueError(f"tube radius must be a positive number of metres, got {radius_m!r}")
+        s, w = self.settings, self.settings.weights
+        self._eta_scale_m = float(radius_m if s.eta_scale_m is None else s.eta_scale_m)
+        inv2 = lambda a: 1.0 / np.asarray(a, float) ** 2  # noqa: E731
+        se = inv2([self._eta_scale_m] * 3)
+        sn = inv2([s.attitude_scale_rad] * 2 + [1.0] * 4)
+        sh = inv2(s.h_scale)
+        self._w_blend_stage = (np.array(w.q_eta) * se, np.array(w.q_nu) * sn, np.array(w.q_e) * sh, np.array(w.r))
+        self._w_blend_term = (np.array(w.q_eta_terminal) * se, np.array(w.q_nu_terminal) * sn,
+                              np.array(w.q_e_terminal) * sh)
 
     def build(self) -> "MixedInitiativeController":
         self.ocp.build()

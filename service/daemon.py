@@ -104,7 +104,7 @@ from minmpc.service.gcs import (POLL_BUDGET_S, PILOT_STATE_STREAMS, ArmEvent, Gr
 from minmpc.service.latency import TorqueSegment, held_torques
 from minmpc.service.linkloss import SIM_STALE_S, PilotAuthority, SimLinkWatch
 from minmpc.service.mistep import BlendMode, MiStep
-from minmpc.service.params import ParamTable
+from minmpc.service.params import BLENDER_PARAMS, ParamTable
 from minmpc.service.recorder import (OVERHEAD_PARTS, READY_TIMEOUT_S, Recorder, RecorderError, RecorderProcess,
                                      RecorderSettings, StepExtras, open_recorder)
 from minmpc.service.signing import load_signing_key
@@ -302,10 +302,7 @@ class ControlService:
 
     # ------------------------------------------------------------ settings
     def _apply_scenario_overrides(self) -> None:
-        names = {"radius_m": "MI_R", "virtual_horizon": "MI_NB", "mu1": "MI_MU1", "mu2": "MI_MU2",
-                 "theta2": "MI_THETA2", "zeta": "MI_ZETA", "lambda_initial": "MI_LAMBDA0",
-                 "lambda_initial_hold_steps": "MI_LAMBDA0_STEPS"}
-        wanted = {names[k]: v for k, v in self.scenario.blender_overrides().items()}
+        wanted = {BLENDER_PARAMS[k]: v for k, v in self.scenario.blender_overrides().items()}
         wanted["MI_MAX_TILT"] = self.scenario.pilot.max_tilt_deg
         for name, value in wanted.items():
             res = self.params.set(name, value)

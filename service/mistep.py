@@ -63,6 +63,7 @@ class MiStep:
                  latency: LatencySettings = LatencySettings()) -> None:
         self.controller = controller
         self.latency = LatencyCompensator(controller.model, controller.settings.ocp.dt_s, latency)
+        controller.set_tube_radius(blender.settings.radius_m)  # (one r: the blender's is the cost's scale)
         self.blender = blender
         self.reference = reference
         self.world = world
@@ -98,8 +99,11 @@ class MiStep:
         self._late = False
 
     def set_blender(self, settings: BlenderSettings) -> None:
+        """New blender settings from the next :meth:`prepare` on; the controller's cost follows their r
+        (:meth:`MixedInitiativeController.set_tube_radius`)."""
         settings.validate_horizon(self.horizon_steps)
         self.blender.settings = settings
+        self.controller.set_tube_radius(settings.radius_m)
 
     def prepare(self, t_s: float) -> None:
         """Preparation phase for the sample at ``t_s``.  Its time (``RtiResult.prep_s``) is all of it: the

@@ -219,6 +219,13 @@ def _is_number(v: object) -> bool:
     return isinstance(v, numbers.Real) and not isinstance(v, bool)
 
 
+BLENDER_PARAMS: dict[str, str] = {
+    "radius_m": "MI_R", "virtual_horizon": "MI_NB", "mu1": "MI_MU1", "mu2": "MI_MU2", "theta2": "MI_THETA2",
+    "zeta": "MI_ZETA", "lambda_initial": "MI_LAMBDA0", "lambda_initial_hold_steps": "MI_LAMBDA0_STEPS"}
+"""The :class:`BlenderSettings` field ↔ parameter names, the one table both ways: a scenario's
+``[blender]`` overrides become parameters by it, and the parameters become the blender's settings."""
+
+
 class ParamTable:
     """Current values of :data:`PARAMS`, validated; iteration and indices follow :data:`PARAMS`.
 
@@ -387,16 +394,9 @@ class ParamTable:
     @staticmethod
     def _blender_settings_from(v: Mapping[str, float | int]) -> BlenderSettings:
         d = BlenderSettings()
-        return BlenderSettings(
-            radius_m=float(v.get("MI_R", d.radius_m)),
-            virtual_horizon=int(v.get("MI_NB", d.virtual_horizon)),
-            mu1=float(v.get("MI_MU1", d.mu1)),
-            mu2=float(v.get("MI_MU2", d.mu2)),
-            theta2=float(v.get("MI_THETA2", d.theta2)),
-            zeta=float(v.get("MI_ZETA", d.zeta)),
-            lambda_initial=float(v.get("MI_LAMBDA0", d.lambda_initial)),
-            lambda_initial_hold_steps=int(v.get("MI_LAMBDA0_STEPS", d.lambda_initial_hold_steps)),
-        )
+        # each field's type is its default's (int for N_b and the hold's steps)
+        return BlenderSettings(**{field: type(getattr(d, field))(v.get(name, getattr(d, field)))
+                                  for field, name in BLENDER_PARAMS.items()})
 
     def blender_settings(self) -> BlenderSettings:
         """:class:`BlenderSettings` from MI_R, MI_NB, MI_MU1, MI_MU2, MI_THETA2, MI_ZETA, MI_LAMBDA0,

@@ -254,7 +254,7 @@ def test_defaults_are_table_ii():
     assert w.q_e == (10.0, 3.0, 3.0, 3.0, 3.0, 3.0, 10.0) == w.q_e_terminal
     assert w.r == (70.0,) * 4
     s = MiSettings()
-    assert s.eta_scale_m == 0.175 and s.attitude_scale_rad == ATT_SCALE and s.input_reference == "hover"
+    assert s.eta_scale_m is None and s.attitude_scale_rad == ATT_SCALE and s.input_reference == "hover"
     assert s.ocp == OcpSettings() and s.ocp.horizon_steps == 50
 
 
@@ -264,7 +264,8 @@ def test_controller_exposes_the_ocp(ctrl):
     xi = hover_state(P, pos_m=np.array([1.0, 2.0, 3.0]))
     ctrl.initialize(xi)
     np.testing.assert_array_equal(ctrl.predicted_positions(), np.tile([1.0, 2.0, 3.0], (N + 1, 1)))
-    assert ctrl.with_settings(eta_scale_m=0.3).eta_scale_m == 0.3 and ctrl.settings.eta_scale_m == 0.175
+    assert ctrl.with_settings(eta_scale_m=0.3).eta_scale_m == 0.3 and ctrl.settings.eta_scale_m is None
+    assert ctrl.eta_scale_m == 0.175  # Table II's r
 
 
 def test_feedback_phase_is_timed_from_the_state_in_including_references_and_weights(ctrl, monkeypatch):
@@ -287,3 +288,30 @@ def test_feedback_phase_is_timed_from_the_state_in_including_references_and_weig
     time.sleep(0.01)  # a caller that started the phase earlier passes its start
     r = ctrl.feedback(xi, 0.5, np.tile(pos, (N + 1, 1)), nu, t_start_s=t0)
     assert r.feedback_s >= 0.03
+
+
+def test_the_position_scale_is_the_tube_radius_whatever_r_is():
+    """A unit position error is the tube boundary (paper IV.A.1's normalization): the position weights go as
+    1/r², with r the blender's (the scenario's [blender].radius_m, or MI_R live through MiStep.set_blender);
+    an explicit eta_scale_m stays fixed whatever r is."""
+    from minmpc.service.blender import BlenderSettings, PhBlender
+    from minmpc.service.mistep import MiStep
+    from minmpc.sim.scenario import builtin_scenario, load_scenario
+
+    def w_eta(c):
+        return c.weights(0.5)[0][:3]
+
+    base = MixedInitiativeController(MODEL, MiSettings(ocp=OcpSettings(deadline_s=math.inf)))
+    wide = MixedInitiativeController(MODEL, MiSettings(ocp=OcpSettings(deadline_s=math.inf)), tube_radius_m=0.35)
+    np.testing.assert_allclose(w_eta(wide), w_eta(base) / 4.0, rtol=1e-15)  # (0.175 / 0.35)²
+    sc = load_scenario(builtin_scenario("helix-novice"))
+    step = MiStep(wide, PhBlender(BlenderSettings(radius_m=0.175)), sc.reference, sc.world)
+    assert wide.eta_scale_m == 0.175  # the blender's r, not the constructor's
+    step.set_blender(BlenderSettings(radius_m=0.5))
+    assert wide.eta_scale_m == 0.5
+    np.testing.assert_allclose(w_eta(wide), w_eta(base) * (0.175 / 0.5) ** 2, rtol=1e-15)
+    fixed = MixedInitiativeController(MODEL, MiSettings(eta_scale_m=0.2))
+    fixed.set_tube_radius(0.9)
+    assert fixed.eta_scale_m == 0.2
+    with pytest.raises(ValueError, match="tube radius must be a positive number of metres"):
+        fixed.set_tube_radius(0.0)

@@ -188,3 +188,20 @@ def test_spec_validation():
     with pytest.raises(ValueError):
         ParamSpec("X", 2, 0, 1, "int", "", "default out of range")
     assert ParamSpec("X", 0.5, 0, 1, "real", "", "", min_exclusive=True).range_text() == "(0, 1]"
+
+
+def test_one_field_parameter_table_both_ways():
+    """BLENDER_PARAMS is the one field <-> MI_* table: it covers every key a scenario's [blender] may set, each
+    name is a parameter, and a table's values come back as the same BlenderSettings fields."""
+    from minmpc.service.params import BLENDER_PARAMS
+    from minmpc.sim.scenario import BLENDER_KEYS
+
+    assert tuple(BLENDER_PARAMS) == BLENDER_KEYS
+    assert set(BLENDER_PARAMS.values()) <= {p.name for p in PARAMS}
+    t = ParamTable(horizon_steps=50)
+    wanted = {"radius_m": 0.3, "virtual_horizon": 7, "mu1": 0.95, "lambda_initial_hold_steps": 4}
+    for field, value in wanted.items():
+        assert t.set(BLENDER_PARAMS[field], value).accepted
+    b = t.blender_settings()
+    assert {f: getattr(b, f) for f in wanted} == wanted
+    assert isinstance(b.virtual_horizon, int) and isinstance(b.lambda_initial_hold_steps, int)
