@@ -31,7 +31,6 @@ from __future__ import annotations
 import json
 import math
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -48,10 +47,11 @@ from minmpc.proto.manual import encode_manual_control
 from minmpc.sim.plant import QuadrotorPlant
 from minmpc.sim.scenario import builtin_scenario, open_scenario
 from minmpc.sim.simproc import encode_state_messages
-from minmpc.sitl import free_port
 
 STEP_TIMEOUT_S = 5.0
 """Each wait of the probe is bounded: a service that stops answering fails the benchmark, it never hangs it."""
+START_TIMEOUT_S = 120.0
+"""The service's start-up (its controller built, its recorder started: the ports are written then), s."""
 
 
 class ServiceBenchError(RuntimeError):
@@ -68,20 +68,23 @@ def run_service_bench(steps: int = 1333, scenario: Path | None = None, zenoh: bo
     sc = open_scenario(str(scenario or builtin_scenario("helix-novice")), rotor_factor)
     model = sc.model()
     p = model.params
-    sim_port, gcs_port, z_port = free_port(), free_port(), free_port(socket.SOCK_STREAM)
     with tempfile.TemporaryDirectory(prefix="minmpc-servicebench-") as tmp:
         out = Path(tmp) / "service"
         log_path = Path(tmp) / "service.log"
-        sim = MavlinkUdp(f"udpin:127.0.0.1:{sim_port}", source_system=1, source_component=200)
-        gcs = MavlinkUdp(f"udpout:127.0.0.1:{gcs_port}", source_system=255, source_component=190)
+        # every port bound where it is used, 0 = the kernel's choice (no free-port race): the probe's simulator
+        # end here, the service's ground-station and Zenoh ends by the service, read from service-ports.json
+        sim = MavlinkUdp("udpin:127.0.0.1:0", source_system=1, source_component=200)
+        gcs: MavlinkUdp | None = None
         with log_path.open("w") as logf:
             proc = subprocess.Popen(
                 [sys.executable, "-m", "minmpc", "service", "--scenario", str(sc.path), "--gcs",
-                 f"udpin:127.0.0.1:{gcs_port}", "--sim", f"udpout:127.0.0.1:{sim_port}", "--lockstep-pilot",
+                 "udpin:127.0.0.1:0", "--sim", f"udpout:127.0.0.1:{sim.local_port}", "--lockstep-pilot",
                  "--arm", "--out", str(out), "--rotor-factor", sc.rotor_factor.value,
-                 *(["--zenoh-listen", f"tcp/127.0.0.1:{z_port}"] if zenoh else ["--no-zenoh"])],
+                 *(["--zenoh-listen", "tcp/127.0.0.1:0"] if zenoh else ["--no-zenoh"])],
                 stdout=logf, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
         try:
+            gcs_port = _service_gcs_port(out / "service-ports.json", proc, log_path)
+            gcs = MavlinkUdp(f"udpout:127.0.0.1:{gcs_port}", source_system=255, source_component=190)
             latency = _probe(sim, gcs, model, sc, steps, proc, log_path)
         finally:
             if proc.poll() is None:
@@ -92,7 +95,8 @@ def run_service_bench(steps: int = 1333, scenario: Path | None = None, zenoh: bo
                 proc.kill()
                 proc.wait(5)
             sim.close()
-            gcs.close()
+            if gcs is not None:
+                gcs.close()
         summary_path = out / "summary.json"
         if not summary_path.exists():
             raise ServiceBenchError(f"the service wrote no summary; last lines of its log:\n"
@@ -109,6 +113,21 @@ def run_service_bench(steps: int = 1333, scenario: Path | None = None, zenoh: bo
             "service_qp_iter": summary["qp_iter"],
             "service_torque_abs_max_nm": summary["torque_abs_max_nm"],
             "tau_hover_nm": p.tau_hover_nm}
+
+
+def _service_gcs_port(ports_file: Path, proc: subprocess.Popen, log_path: Path) -> int:
+    """The ground-station port the service bound (its ``service-ports.json``), within START_TIMEOUT_S."""
+    deadline = time.monotonic() + START_TIMEOUT_S
+    while time.monotonic() < deadline:
+        try:
+            return int(json.loads(ports_file.read_text())["gcs"])
+        except (OSError, ValueError, KeyError):  # not yet written, or half-written
+            pass
+        if proc.poll() is not None:
+            raise ServiceBenchError(f"the service exited with status {proc.returncode} before binding its "
+                                    f"ground-station port; last lines of its log:\n{log_path.read_text()[-2000:]}")
+        time.sleep(0.02)
+    raise ServiceBenchError(f"the service reported no ground-station port within {START_TIMEOUT_S:g} s")
 
 
 def _wait(link: MavlinkUdp, pred, what: str, proc: subprocess.Popen, log_path: Path):
