@@ -32,13 +32,17 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Any, Protocol, TypeVar
 
 import casadi as ca
 import numpy as np
 
 # the layout and the rotor factor are defined CasADi-free in minmpc.layout (the wire layer uses them)
 from minmpc.layout import KHZ_TO_RAD_PER_S, NU, NX, ROTOR_FACTORS, RotorFactor, StateIndex  # noqa: F401
+
+# One CasADi symbolic type, SX or MX, throughout a function: the stubs type the arithmetic within one type
+# (SX * SX -> SX), not across a union's members (SX * MX has no overload)
+_Sym = TypeVar("_Sym", ca.SX, ca.MX)
 
 
 @dataclass(frozen=True)
@@ -104,7 +108,8 @@ class QuadrotorParams:
         w = self.omega_hover_khz
         return self.c_d * w * w + self.d_rotor * w
 
-    def replace(self, **changes: object) -> "QuadrotorParams":
+    # Any: the fields' types differ, and __post_init__ checks the new values at run time
+    def replace(self, **changes: Any) -> "QuadrotorParams":
         return dataclasses.replace(self, **changes)
 
 
@@ -129,7 +134,7 @@ def hover_state(params: QuadrotorParams, pos_m: np.ndarray | None = None, yaw_ra
     return xi
 
 
-def rotation_body_to_inertial(euler: ca.SX | ca.MX) -> ca.SX | ca.MX:
+def rotation_body_to_inertial(euler: _Sym) -> _Sym:
     """R = Rz(ψ) Ry(θ) Rx(φ) (ZYX), body -> inertial; the paper's S is Rᵀ."""
     phi, theta, psi = euler[0], euler[1], euler[2]
     cph, sph = ca.cos(phi), ca.sin(phi)
@@ -142,7 +147,7 @@ def rotation_body_to_inertial(euler: ca.SX | ca.MX) -> ca.SX | ca.MX:
     )
 
 
-def euler_rate_matrix(euler: ca.SX | ca.MX) -> ca.SX | ca.MX:
+def euler_rate_matrix(euler: _Sym) -> _Sym:
     """E(γ) with γ̇ = E ω for ZYX angles and body rates ω."""
     phi, theta = euler[0], euler[1]
     cph, sph = ca.cos(phi), ca.sin(phi)

@@ -35,15 +35,15 @@ import logging
 import math
 import time
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Any, Protocol, cast
 
 import casadi as ca
 import numpy as np
 
 from .jitcache import compiled
-from .riccati import IpmSettings, IpmStatus, RiccatiSolver, RiccatiStatus
+from .riccati import BoundedQpResult, IpmSettings, IpmStatus, RiccatiSolver, RiccatiStatus
 from .model import NU, NX, QuadrotorModel, Scaling, StateIndex
-from .safety import TUBE_ROWS_PER_STAGE, SafetySettings, TubeRows
+from .safety import TUBE_ROWS_PER_STAGE, SafetyMode, SafetySettings, TubeRows
 
 log = logging.getLogger(__name__)
 
@@ -93,8 +93,21 @@ TUBE_USABLE_FEASIBILITY = 1e-8
 TUBE_USABLE_STATIONARITY = 1e-2
 TUBE_USABLE_COMPLEMENTARITY = 1e-4
 
+CostHessian = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+"""The LLS cost's Hessian blocks Q (nx, nx), S (nx, nu), R (nu, nu), QN (nx, nx), scaled
+(:meth:`RtiOcp._cost_hessian`; the arguments :meth:`minmpc.riccati.RiccatiSolver.factorize` takes)."""
 
-def _tube_iterate_usable(ipm) -> bool:
+
+def _safety_mode(safety: SafetySettings) -> SafetyMode:
+    """``safety.mode`` as a :class:`SafetyMode`: the field also admits the mode's name, which
+    ``SafetySettings.__post_init__`` converts, so past construction it is always the enum."""
+    mode = safety.mode
+    if not isinstance(mode, SafetyMode):
+        raise RuntimeError(f"SafetySettings.mode {mode!r} was not converted to a SafetyMode")
+    return mode
+
+
+def _tube_iterate_usable(ipm: BoundedQpResult) -> bool:
     """An interior point with the tube's rows that stopped short of its tolerance (a
     :class:`minmpc.riccati.BoundedQpResult`) left an iterate worth flying: the dynamics, the
     boxes and the rows met to ``TUBE_USABLE_FEASIBILITY`` (scaled), stationarity within
@@ -196,8 +209,9 @@ class OcpSettings:
                 raise ValueError(f"OcpSettings.{name} must be a {kind.__name__}, got {getattr(self, name)!r}")
         if self.qp_fast_path and not self.jit:
             raise ValueError("OcpSettings.qp_fast_path needs jit=True (the Riccati fast path is compiled C)")
-        if self.safety.mode.tube_rows and not (self.qp_fast_path and self.qp_solver == "ipm"):
-            raise ValueError(f"OcpSettings.safety: mode {self.safety.mode.value!r} needs qp_fast_path=True and "
+        mode = _safety_mode(self.safety)
+        if mode.tube_rows and not (self.qp_fast_path and self.qp_solver == "ipm"):
+            raise ValueError(f"OcpSettings.safety: mode {mode.value!r} needs qp_fast_path=True and "
                              f"qp_solver='ipm' (the tube's rows go through the compiled interior point)")
 
 
@@ -359,7 +373,7 @@ class RtiOcp:
         # the tube's half-spaces: one general row per stage, in a solver of their own (the box-only one keeps
         # the active-set method and its prepared factors for the steps without a row posed)
         ng = TUBE_ROWS_PER_STAGE
-        self._rows_solver = (RiccatiSolver(lin_sx, N, nx, nu, general_rows=ng) if s.safety.mode.tube_rows
+        self._rows_solver = (RiccatiSolver(lin_sx, N, nx, nu, general_rows=ng) if _safety_mode(s.safety).tube_rows
                              else None)
         self._tube: TubeRows | None = None
         self._Cg = np.zeros((N + 1, ng, nx))
@@ -424,10 +438,12 @@ class RtiOcp:
                                   ["h", "g"])
         self._H_sp = H.sparsity()
 
-        hpipm_opts = {"iter_max": s.qp_max_iter, "res_g_max": s.qp_tol, "res_b_max": s.qp_tol,
-                      "res_d_max": s.qp_tol, "res_m_max": s.qp_tol, "mode": s.qp_mode, "warm_start": 1}
-        qp_opts = {"N": N, "nx": [nx] * (N + 1), "nu": [nu] * N + [0], "ng": [0] * (N + 1),
-                   "hpipm": hpipm_opts, "error_on_fail": False, "print_problem": False}
+        # dict[str, Any]: the options' values are of several types, which the stubs' Mapping[str, _GenericType] takes
+        hpipm_opts: dict[str, Any] = {"iter_max": s.qp_max_iter, "res_g_max": s.qp_tol, "res_b_max": s.qp_tol,
+                                      "res_d_max": s.qp_tol, "res_m_max": s.qp_tol, "mode": s.qp_mode,
+                                      "warm_start": 1}
+        qp_opts: dict[str, Any] = {"N": N, "nx": [nx] * (N + 1), "nu": [nu] * N + [0], "ng": [0] * (N + 1),
+                                   "hpipm": hpipm_opts, "error_on_fail": False, "print_problem": False}
         self._qp = ca.conic("mi_qp", "hpipm", {"h": self._H_sp, "a": self._A_sp}, qp_opts)
 
         # bounds (scaled): Ω̃ in [Ω_min/Ω̄, 1] at stages 1..N, ũ in [−1, 1]
@@ -450,7 +466,7 @@ class RtiOcp:
         self._lam = np.zeros(2 * self._nw)
         self._lam_rows_in = np.zeros(2 * self._nw + 2 * (N + 1) * ng)  # the rows solver's warm start
         self._lam_rows = np.zeros((2, N + 1, ng))  # the last tube solve's row multipliers, shifted with the iterate
-        self._hess: tuple[np.ndarray, ...] | None = None  # Q, S, R, QN of the current factorization
+        self._hess: CostHessian | None = None  # Q, S, R, QN of the current factorization
         self._fact_w: tuple[np.ndarray, np.ndarray] | None = None  # weights of the current factorization
         self.late_factorizations = 0  # feedback phases that had to factorize (weights unknown at preparation)
         self._overrun_warned_at = -math.inf  # overruns are logged once a second
@@ -458,7 +474,7 @@ class RtiOcp:
         self._factor_s = 0.0  # the last prepare_weights' time
         self._C = np.hstack([self._cx, self._cu])
         self._A: ca.DM | None = None
-        self._lba: np.ndarray | None = None
+        self._lba: ca.DM | None = None
         self._prepared = False
         self._have_guess = False
         self._built = True
@@ -493,6 +509,27 @@ class RtiOcp:
         if not self._built:
             raise RuntimeError("call build() before using the OCP")
 
+    def _fast_solver(self) -> RiccatiSolver:
+        """The fast path's solver; only the compiled QP path (built with ``qp_fast_path``) asks for it."""
+        fs = self._fast
+        if fs is None:
+            raise RuntimeError("RtiOcp: the compiled QP path used on an OCP built without qp_fast_path")
+        return fs
+
+    def _tube_solver(self) -> RiccatiSolver:
+        """The rows solver; only a step with tube rows posed (built with ``safety.mode = "tube"``) asks for it."""
+        rs = self._rows_solver
+        if rs is None:
+            raise RuntimeError("RtiOcp: the tube rows' solver used on an OCP built without tube rows")
+        return rs
+
+    def _posed_tube(self) -> TubeRows:
+        """This step's tube rows (:meth:`set_tube_rows`); only a step that has them asks for them."""
+        tube = self._tube
+        if tube is None:
+            raise RuntimeError("RtiOcp: the tube rows used on a step without tube rows posed (set_tube_rows)")
+        return tube
+
     @property
     def prepared(self) -> bool:
         """True between :meth:`prepare` and the next :meth:`feedback` (or shift / initialize)."""
@@ -513,13 +550,13 @@ class RtiOcp:
         The latest :meth:`iterate` copy brings its multipliers back; any other iterate starts the
         bounded solvers without a previous active set (multipliers zero)."""
         snap = getattr(self, "_snapshot", None)
-        same = snap is not None and w is snap[0]
+        kept = snap[1] if snap is not None and w is snap[0] else None  # the multipliers of this very copy
         w = np.asarray(w, float)
         if w.shape != self._w.shape:
             raise ValueError(f"restore_iterate: expected shape {self._w.shape}, got {w.shape}")
         self._w[:] = w
-        if same:
-            self._lam[:] = snap[1]
+        if kept is not None:
+            self._lam[:] = kept
         else:
             self._lam[:] = 0.0
             self._lam_rows[:] = 0.0
@@ -559,7 +596,8 @@ class RtiOcp:
             self._fast.linearize(self._w)
             self._A = None  # CasADi's QP data are built only when the fast path hands over to HPIPM
         else:
-            self._A, self._lba = self._prep_fn(self._w)
+            # cast: a Function of two outputs called positionally returns a tuple, the stubs say one DM
+            self._A, self._lba = cast("tuple[ca.DM, ca.DM]", self._prep_fn(self._w))
         self._prepared = True
         return time.perf_counter() - t0
 
@@ -613,7 +651,7 @@ class RtiOcp:
         relaxed to it (the vehicle already outside, or heading out faster than the rotors can turn it
         within 0.6 s), after them by no more than the stage before.  Not a guarantee of feasibility: a QP that
         has none goes to HPIPM without the rows (``FailureCounters.tube_dropped``)."""
-        tube, rs = self._tube, self._rows_solver
+        tube, rs = self._posed_tube(), self._tube_solver()
         st = tube.stages
         hw = tube.half_width_m
         ref_c = np.einsum("ijk,ik->ij", tube.frame[st], tube.ref_pos_m[st])  # e_ij'pr_i
@@ -661,14 +699,14 @@ class RtiOcp:
 
     def _tube_violated(self, dev: np.ndarray) -> bool:
         """A row broken by the plan deviations ``dev`` (M, 3) m (beyond TUBE_ACTIVE_TOL_M)."""
-        st = self._tube.stages
+        st = self._posed_tube().stages
         return bool(np.any(dev > self._tube_ub_m[st] + TUBE_ACTIVE_TOL_M)
                     or np.any(dev < self._tube_lb_m[st] - TUBE_ACTIVE_TOL_M))
 
     def _tube_plan_deviation(self, w: np.ndarray) -> np.ndarray:
         """e_ij'(p_i − pʳ_i) of iterate ``w`` on the row stages, (M, 3) m."""
         pos = w[self._ix][:, StateIndex.POS] * self.scaling.x[StateIndex.POS]
-        return self._tube.deviation_m(pos)
+        return self._posed_tube().deviation_m(pos)
 
     def feedback(self, xi: np.ndarray, yref: np.ndarray, yref_terminal: np.ndarray,
                  weights: np.ndarray, weights_terminal: np.ndarray, prep_s: float = 0.0,
@@ -745,6 +783,7 @@ class RtiOcp:
         """The compiled solvers on the step's QP: the Riccati fast path, then (a bound or a tube row broken)
         the active-set method / interior point; the outcome into ``qp`` (HPIPM is :meth:`_take_solution`'s)."""
         tube = self._tube
+        fs = self._fast_solver()
         W = np.asarray(weights, float)
         WN = np.asarray(weights_terminal, float)
         q, r, qN = self._cost_gradients(yref, yref_terminal, W, WN)
@@ -753,12 +792,12 @@ class RtiOcp:
         if not self._factorized_for(W, WN):  # λ changed since the preparation (or it did not factorize)
             self.late_factorizations += 1
             fast = self._factorize(W, WN)
-        held = fast is None and self._fast.active_set_prepared > 0
+        held = fast is None and fs.active_set_prepared > 0
         if held:
             # the factors hold the previous active set: the bounded solver goes first, no plain solve
             fast = RiccatiStatus.BOUND_VIOLATED
         elif fast is None:
-            fast = self._fast.solve_factored(q, r, qN, x0, lbw, ubw, self._w_fast)
+            fast = fs.solve_factored(q, r, qN, x0, lbw, ubw, self._w_fast)
         if tube is not None:
             qp.tube_relaxed = self._tube_bounds(x0)
             if fast is RiccatiStatus.SOLVED and self._tube_violated(self._tube_plan_deviation(self._w_fast)):
@@ -789,7 +828,8 @@ class RtiOcp:
                             ipm.inequality, ipm.complementarity)
                 self.counters.ipm_failures += 1
         if fast is not RiccatiStatus.SOLVED and qp.path is QpPath.HPIPM and self._A is None:
-            self._A, self._lba = self._prep_fn(self._w)
+            # cast: a Function of two outputs called positionally returns a tuple, the stubs say one DM
+            self._A, self._lba = cast("tuple[ca.DM, ca.DM]", self._prep_fn(self._w))
 
     def _take_solution(self, qp: "_QpStep", yref: np.ndarray, yref_terminal: np.ndarray, weights: np.ndarray,
                        weights_terminal: np.ndarray, lbw: np.ndarray,
@@ -801,8 +841,9 @@ class RtiOcp:
             return self._w_fast.copy(), None  # no bound active: zero multipliers
         if qp.path is QpPath.IPM or qp.path is QpPath.ACTIVE_SET:
             if self._tube is not None:
-                self._lam_rows[:] = self._rows_solver.lam[2 * self._nw:].reshape(self._lam_rows.shape)
-            return self._w_ipm.copy(), (self._fast if self._tube is None else self._rows_solver).lam[: 2 * self._nw]
+                self._lam_rows[:] = self._tube_solver().lam[2 * self._nw:].reshape(self._lam_rows.shape)
+            solver = self._fast_solver() if self._tube is None else self._tube_solver()
+            return self._w_ipm.copy(), solver.lam[: 2 * self._nw]
         t_qp = time.perf_counter()
         qp.status, qp_iter_h, qp.code, w_new = self._solve_hpipm(yref, yref_terminal, weights, weights_terminal,
                                                                  lbw, ubw)
@@ -881,7 +922,7 @@ class RtiOcp:
         return fallback_u, 1
 
     def _solve_ipm(self, q: np.ndarray, r: np.ndarray, qN: np.ndarray, x0: np.ndarray, lbw: np.ndarray,
-                   ubw: np.ndarray, held: bool):
+                   ubw: np.ndarray, held: bool) -> BoundedQpResult:
         """The QP with its bounds by the compiled active-set method / interior point, into ``self._w_ipm``
         (a :class:`minmpc.riccati.BoundedQpResult`).
 
@@ -890,6 +931,9 @@ class RtiOcp:
         the active-set method's last iterate (or the shifted previous solution, the guess) and
         the shifted multipliers (``settings.ipm.warm_dual``).
         """
+        hess = self._hess
+        if hess is None:
+            raise RuntimeError("RtiOcp: the bounded QP solved before the cost's Hessian was factorized")
         self._w_ipm[:] = self._w
         if self._tube is not None:
             # the tube's rows: the interior point of the rows solver (its active-set method takes boxes only),
@@ -897,23 +941,26 @@ class RtiOcp:
             lam = self._lam_rows_in
             lam[: 2 * self._nw] = self._lam
             lam[2 * self._nw:] = self._lam_rows.ravel()
-            rows = (self._Cg, self._Dg, self._lg, self._ug)
+            rows: tuple[np.ndarray, ...] = (self._Cg, self._Dg, self._lg, self._ug)
             if self.settings.safety.slack_weight > 0.0:
                 rows = (*rows, self._zl, self._zl)
-            return self._rows_solver.solve_bounded(*self._hess, q, r, qN, x0, lbw, ubw, self._w_ipm,
-                                                   self.settings.ipm, lam_in=lam, rows=rows)
-        return self._fast.solve_bounded(*self._hess, q, r, qN, x0, lbw, ubw, self._w_ipm,
-                                        self.settings.ipm, lam_in=self._lam,
-                                        w_free=None if held else self._w_fast, prepared=held)
+            return self._tube_solver().solve_bounded(*hess, q, r, qN, x0, lbw, ubw, self._w_ipm,
+                                                     self.settings.ipm, lam_in=lam, rows=rows)
+        return self._fast_solver().solve_bounded(*hess, q, r, qN, x0, lbw, ubw, self._w_ipm,
+                                                 self.settings.ipm, lam_in=self._lam,
+                                                 w_free=None if held else self._w_fast, prepared=held)
 
     def _solve_hpipm(self, yref: np.ndarray, yref_terminal: np.ndarray, weights: np.ndarray,
                      weights_terminal: np.ndarray, lbw: np.ndarray,
                      ubw: np.ndarray) -> tuple[SolveStatus, int, int, np.ndarray]:
         """The inequality-constrained QP by HPIPM: (status, iterations, HPIPM status code, new iterate)."""
+        A, lba = self._A, self._lba
+        if A is None or lba is None:
+            raise RuntimeError("RtiOcp: HPIPM called before its QP data were built (prepare, _compiled_qp)")
         H, g = self._hessian_gradient(yref, yref_terminal, weights, weights_terminal)
         status, qp_iter, code = SolveStatus.OK, 0, 0
         try:
-            sol = self._qp(h=H, g=g, a=self._A, lba=self._lba, uba=self._lba,
+            sol = self._qp(h=H, g=g, a=A, lba=lba, uba=lba,
                            lbx=lbw, ubx=ubw, x0=self._w)
             stats = self._qp.stats()
             qp_iter = int(stats.get("iter_count", 0))
@@ -929,7 +976,7 @@ class RtiOcp:
             w_new = self._w
         return status, qp_iter, code, w_new
 
-    def _cost_hessian(self, W: np.ndarray, WN: np.ndarray) -> tuple[np.ndarray, ...]:
+    def _cost_hessian(self, W: np.ndarray, WN: np.ndarray) -> CostHessian:
         """Hessian blocks Q (nx, nx), S (nx, nu), R (nu, nu), QN (nx, nx) of the LLS cost (scaled)."""
         H = self._C.T @ (W[:, None] * self._C)
         QN = self._cxN.T @ (WN[:, None] * self._cxN)
@@ -944,14 +991,15 @@ class RtiOcp:
 
     def _factorize(self, W: np.ndarray, WN: np.ndarray) -> RiccatiStatus | None:
         """Factorize for weights W, WN; None on success, else the failed status (the step goes to HPIPM)."""
-        self._hess = self._cost_hessian(W, WN)
+        fs = self._fast_solver()
+        hess = self._hess = self._cost_hessian(W, WN)
         if self.settings.qp_solver == "ipm" and self._lam.any():
             # the previous sample had a bound active: factorize for its active set, shifted, so that a
             # sample whose active set stays needs only vector solves in the feedback phase
-            if self._fast.prepare_active_set(*self._hess, self._lbw, self._ubw, self._lam, self.settings.ipm):
+            if fs.prepare_active_set(*hess, self._lbw, self._ubw, self._lam, self.settings.ipm):
                 self._fact_w = (W.copy(), WN.copy())
                 return None
-        status = self._fast.factorize(*self._hess)
+        status = fs.factorize(*hess)
         if status is RiccatiStatus.SOLVED:
             self._fact_w = (W.copy(), WN.copy())
             return None
@@ -959,8 +1007,8 @@ class RtiOcp:
         return status
 
     def _factorized_for(self, W: np.ndarray, WN: np.ndarray) -> bool:
-        f = self._fact_w
-        return ((self._fast.factorized or self._fast.active_set_prepared > 0) and f is not None
+        f, fs = self._fact_w, self._fast_solver()
+        return ((fs.factorized or fs.active_set_prepared > 0) and f is not None
                 and np.array_equal(f[0], W)
                 and np.array_equal(f[1], WN))
 
@@ -1031,8 +1079,9 @@ class RtiOcp:
         RN = self._cxN @ X[N] - np.asarray(yref_terminal)
         return 0.5 * float(np.sum(Wst * R * R) + np.sum(np.asarray(weights_terminal) * RN * RN))
 
-    def replace_settings(self, **changes: object) -> OcpSettings:
-        """The settings a rebuilt OCP would use; this OCP stays as built."""
+    def replace_settings(self, **changes: Any) -> OcpSettings:
+        """The settings a rebuilt OCP would use; this OCP stays as built.  (``Any``: the fields' types
+        differ, and ``OcpSettings.__post_init__`` checks the new values at run time.)"""
         return dataclasses.replace(self.settings, **changes)
 
 
