@@ -8,7 +8,7 @@ them (docs/scenarios.md, "Adversarial grid"): with jm, blending alone meets them
 misses (the paper-literal rotor factor) are listed in the docs, not asserted here.
 
 Also: the solver slowed by fault injection (+20 ms per feedback, over the 15 ms deadline: every step
-overruns and flies its late plan), and one point as real-time SITL (its input loss goes through the
+overruns and its command takes effect a period late), and one point as real-time SITL (its input loss goes through the
 service's own link-loss rule) on the ``machine`` fixture's idle and one-core-hog machines.
 """
 
@@ -114,8 +114,10 @@ def test_variant_file_reads_back_as_the_variant(tmp_path, safety_mode):
 
 
 def test_a_slowed_solver_overruns_every_step_and_blending_still_holds(tmp_path):
-    """Every RTI feedback 20 ms slower than it is, against the 15 ms deadline: each step flies its late
-    plan (paper IV.D as implemented, docs/controller.md).  400 steps (6 s) to keep the wall time down."""
+    """Every RTI feedback 20 ms slower than it is, against the 15 ms deadline: each step overruns, its command
+    takes effect a period after its state (in simulated time, sim.plant.TransportDelay) and it is solved from
+    the state predicted for that instant (docs/controller.md, "Latency compensation").  400 steps (6 s) to keep
+    the wall time down."""
     spec = SweepSpec(scenario=builtin_scenario("helix-cw-shaft"), out_dir=tmp_path, nb=(10,),
                      pilots=("bang-bang@0", "frozen@1"), steps=400, deadline=True, delays_ms=(20.0,), workers=2,
                      rotor_factor="jm")
