@@ -313,7 +313,7 @@ class ControlService:
         s = self.settings
         return RecorderSettings(
             scenario=self.scenario.path, horizon_steps=self.mi_settings.ocp.horizon_steps,
-            tube_radius_m=self.stepper.blender.settings.radius_m, omega_min_khz=self.model.params.omega_min_khz,
+            omega_min_khz=self.model.params.omega_min_khz,
             omega_max_khz=self.model.params.omega_max_khz, tau_max_nm=self.model.params.tau_max_nm,
             out_dir=s.out_dir, vehicle=s.vehicle,
             zenoh=s.zenoh, blend=self.stepper.mode.blend, metadata=tuple(sorted({

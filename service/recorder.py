@@ -60,6 +60,7 @@ from typing import Callable
 import numpy as np
 
 from minmpc import __version__
+from minmpc.layout import TUBE_RADIUS_DEFAULT_M
 from minmpc.model import StateIndex
 from minmpc.ocp import SolveStatus
 from minmpc.safety import SAFETY_MODES
@@ -236,8 +237,8 @@ class RecorderSettings:
     """What a :class:`Recorder` writes, and for which run.
 
     The recorder process's command line is these settings (:meth:`to_args`,
-    :meth:`from_args`: one format, both ends here).  ``tube_radius_m`` MI_R at
-    start (each step then brings its own); ``omega_min_khz``, ``omega_max_khz``,
+    :meth:`from_args`: one format, both ends here).  The tube radius is not one of them: each
+    step brings the MI_R of its time (:class:`StepExtras`), the one path r takes; ``omega_min_khz``, ``omega_max_khz``,
     ``tau_max_nm`` the flying model's rotor-speed and torque bounds (kHz, N·m;
     its :class:`~minmpc.model.QuadrotorParams`) for the summary's ``bounds``; the ``zenoh_*`` fields as for
     :func:`minmpc.service.telemetry.load_zenoh_config`; ``verbose`` the log level
@@ -246,7 +247,6 @@ class RecorderSettings:
 
     scenario: Path
     horizon_steps: int
-    tube_radius_m: float
     omega_min_khz: float
     omega_max_khz: float
     tau_max_nm: float
@@ -265,8 +265,6 @@ class RecorderSettings:
     def __post_init__(self) -> None:
         if self.horizon_steps < 1:
             raise ValueError(f"RecorderSettings.horizon_steps must be >= 1, got {self.horizon_steps}")
-        if not (math.isfinite(self.tube_radius_m) and self.tube_radius_m > 0):
-            raise ValueError(f"RecorderSettings.tube_radius_m must be positive, got {self.tube_radius_m}")
         for name in ("omega_max_khz", "tau_max_nm"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
@@ -277,7 +275,7 @@ class RecorderSettings:
     def to_args(self) -> list[str]:
         """The recorder process's command line after ``--fd`` (:func:`build_parser`)."""
         args = ["--scenario", str(self.scenario), "--horizon-steps", str(self.horizon_steps),
-                "--tube-radius-m", repr(self.tube_radius_m), "--omega-min-khz", repr(self.omega_min_khz),
+                "--omega-min-khz", repr(self.omega_min_khz),
                 "--omega-max-khz", repr(self.omega_max_khz), "--tau-max-nm", repr(self.tau_max_nm),
                 "--metadata", json.dumps(dict(self.metadata)),
                 "--vehicle", self.vehicle, *["-v"] * self.verbose]
@@ -303,7 +301,7 @@ class RecorderSettings:
 
     @classmethod
     def from_args(cls, a: argparse.Namespace) -> "RecorderSettings":
-        return cls(scenario=Path(a.scenario), horizon_steps=a.horizon_steps, tube_radius_m=a.tube_radius_m,
+        return cls(scenario=Path(a.scenario), horizon_steps=a.horizon_steps,
                    omega_min_khz=a.omega_min_khz, omega_max_khz=a.omega_max_khz, tau_max_nm=a.tau_max_nm,
                    out_dir=Path(a.out) if a.out else None, vehicle=a.vehicle, zenoh=not a.no_zenoh,
                    metadata=tuple(sorted(json.loads(a.metadata).items())), blend=not a.no_blend,
@@ -359,7 +357,8 @@ class Recorder:
         self._pilot = pilot
         self._scenario_name = scenario_name
         self.telemetry = telemetry
-        self.summary = SummaryAccumulator(tube_radius_m=settings.tube_radius_m, omega_min_khz=settings.omega_min_khz,
+        # (r: a placeholder until the first step, which brings MI_R, as every step does, before it is judged)
+        self.summary = SummaryAccumulator(tube_radius_m=TUBE_RADIUS_DEFAULT_M, omega_min_khz=settings.omega_min_khz,
                                           omega_max_khz=settings.omega_max_khz, tau_max_nm=settings.tau_max_nm)
         self.overhead = TimingStats()
         self.overhead_cpu = TimingStats()
@@ -702,7 +701,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fd", type=int, required=True, help="the read end of the service's pipe (an inherited fd)")
     p.add_argument("--scenario", required=True, help="scenario file (its world for the collision check)")
     p.add_argument("--horizon-steps", type=int, required=True, help="the controller's N (the step frame's size)")
-    p.add_argument("--tube-radius-m", type=float, required=True, help="MI_R at start, m")
     p.add_argument("--omega-min-khz", type=float, required=True, help="the model's lower rotor-speed bound, kHz")
     p.add_argument("--omega-max-khz", type=float, required=True, help="the model's upper rotor-speed bound, kHz")
     p.add_argument("--tau-max-nm", type=float, required=True, help="the model's rotor-torque bound, N·m")

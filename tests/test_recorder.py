@@ -117,7 +117,7 @@ def test_reader_reassembles_frames_split_across_reads():
 
 
 def _recorder(tmp_path, **kw) -> R.Recorder:
-    settings = R.RecorderSettings(scenario=SCENARIO, horizon_steps=N, tube_radius_m=0.3, out_dir=tmp_path, **BOUNDS,
+    settings = R.RecorderSettings(scenario=SCENARIO, horizon_steps=N, out_dir=tmp_path, **BOUNDS,
                                   **kw)
     return R.open_recorder(settings, load_scenario(SCENARIO))
 
@@ -169,7 +169,7 @@ def test_a_pipe_closed_without_an_outcome_is_recorded_as_interrupted_and_bad_fra
 
 
 def _process(tmp_path, block: bool = True) -> R.RecorderProcess:
-    proc = R.RecorderProcess(R.RecorderSettings(scenario=SCENARIO, horizon_steps=N, tube_radius_m=0.3,
+    proc = R.RecorderProcess(R.RecorderSettings(scenario=SCENARIO, horizon_steps=N,
                                                 out_dir=tmp_path, **BOUNDS), block_when_full=block)
     proc.wait_ready(60)
     return proc
@@ -241,7 +241,7 @@ def test_real_time_drops_and_counts_steps_when_the_recorder_stalls(tmp_path, cap
 
 
 def test_a_recorder_that_cannot_start_says_why(tmp_path):
-    proc = R.RecorderProcess(R.RecorderSettings(scenario=tmp_path / "nope.toml", horizon_steps=N, tube_radius_m=0.3,
+    proc = R.RecorderProcess(R.RecorderSettings(scenario=tmp_path / "nope.toml", horizon_steps=N,
                                                 **BOUNDS),
                              block_when_full=True)
     with pytest.raises(R.RecorderError, match=r"the recorder failed to start: .*nope\.toml"):
@@ -250,24 +250,22 @@ def test_a_recorder_that_cannot_start_says_why(tmp_path):
 
 def test_settings_name_the_field():
     with pytest.raises(ValueError, match=r"RecorderSettings\.horizon_steps must be >= 1, got 0"):
-        R.RecorderSettings(scenario=SCENARIO, horizon_steps=0, tube_radius_m=0.3, **BOUNDS)
-    with pytest.raises(ValueError, match=r"RecorderSettings\.tube_radius_m must be positive, got nan"):
-        R.RecorderSettings(scenario=SCENARIO, horizon_steps=N, tube_radius_m=math.nan, **BOUNDS)
+        R.RecorderSettings(scenario=SCENARIO, horizon_steps=0, **BOUNDS)
     with pytest.raises(ValueError, match=r"RecorderSettings\.tau_max_nm must be positive, got 0.0"):
-        R.RecorderSettings(scenario=SCENARIO, horizon_steps=N, tube_radius_m=0.3, **{**BOUNDS, "tau_max_nm": 0.0})
+        R.RecorderSettings(scenario=SCENARIO, horizon_steps=N, **{**BOUNDS, "tau_max_nm": 0.0})
     with pytest.raises(ValueError, match=r"RecorderSettings\.omega_min_khz must lie in \[0, omega_max_khz\), got 0.09"):
-        R.RecorderSettings(scenario=SCENARIO, horizon_steps=N, tube_radius_m=0.3, **{**BOUNDS, "omega_min_khz": 0.09})
+        R.RecorderSettings(scenario=SCENARIO, horizon_steps=N, **{**BOUNDS, "omega_min_khz": 0.09})
 
 
 @pytest.mark.parametrize("settings", [
-    R.RecorderSettings(scenario=SCENARIO, horizon_steps=N, tube_radius_m=0.175, **BOUNDS),
-    R.RecorderSettings(scenario=SCENARIO, horizon_steps=40, tube_radius_m=0.1 + 0.2, omega_min_khz=0.1 * 0.1,
+    R.RecorderSettings(scenario=SCENARIO, horizon_steps=N, **BOUNDS),
+    R.RecorderSettings(scenario=SCENARIO, horizon_steps=40, omega_min_khz=0.1 * 0.1,
                        omega_max_khz=0.3 - 0.21, tau_max_nm=1 / 7.7821, out_dir=Path("/tmp/x y"),
                        vehicle="v2", zenoh=True, metadata=(("gcs", "udpin:127.0.0.1:1"), ("mode", "sitl")),
                        blend=False, zenoh_config=Path("/etc/z.json5"), zenoh_listen="tcp/127.0.0.1:7448",
                        zenoh_connect=("tcp/127.0.0.1:1", "tcp/127.0.0.1:2"), zenoh_allow_remote=True,
                        zenoh_allow_multicast=True, verbose=2),
-    R.RecorderSettings(scenario=SCENARIO, horizon_steps=N, tube_radius_m=0.3, zenoh=True, zenoh_connect=(), **BOUNDS),
+    R.RecorderSettings(scenario=SCENARIO, horizon_steps=N, zenoh=True, zenoh_connect=(), **BOUNDS),
 ])
 def test_the_command_line_is_the_settings_both_ways(settings):
     """What the service passes is what the recorder process reads: every field, floats to the last bit."""
