@@ -27,8 +27,9 @@ ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = {"minmpc": ROOT / "src" / "minmpc", "minmpc.proto": ROOT / "proto", "minmpc.sim": ROOT / "sim",
             "minmpc.service": ROOT / "service"}
 APPS = frozenset({
-    "cli", "inproc", "sitl", "sweep", "soak", "bench", "servicebench", "pilotproc", "gcsclient", "__main__",
-    "report", "rundata", "figures", "rerunrec", "rerunscene", "rerunlog", "rerunlive", "dashboard", "joystick", "watch",
+    "cli", "inproc", "sitl", "sweep", "sweepout", "sweepcli", "soak", "bench", "servicebench", "pilotproc",
+    "gcsclient", "__main__", "report", "rundata", "figures", "rerunrec", "rerunscene", "rerunlog", "rerunlive",
+    "dashboard", "joystick", "watch",
 })
 """The modules of src/minmpc that are applications: command lines and the runs they drive."""
 FLOORS = ("layout", "wire", "core", "world", "service", "apps")

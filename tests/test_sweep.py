@@ -26,7 +26,9 @@ from minmpc.service.blender import BlenderSettings
 from minmpc.service.runlog import read_steps
 from minmpc.sim.scenario import builtin_scenario, load_scenario
 from minmpc.sweep import (CSV_COLUMNS, TIMING_KEYS, PointOutcome, PointResult, SweepResult, SweepSpec,
-                          comparable_summary, fig_solve_times, main, run_sweep, scenario_variant)
+                          comparable_summary, run_sweep, scenario_variant)
+from minmpc.sweepcli import main
+from minmpc.sweepout import fig_solve_times
 
 SCENARIO = builtin_scenario("helix-novice")
 NB = (1, 10)
@@ -288,7 +290,7 @@ def test_cli_tiny_sweep(tmp_path, capsys):
 
 def test_cli_adversaries_expand_to_the_issue_set(tmp_path, capsys):
     from minmpc.adversary import ADVERSARY_GRID
-    from minmpc.sweep import build_parser
+    from minmpc.sweepcli import build_parser
 
     args = build_parser().parse_args(["--pilots", "novice,adversaries,frozen@0", "--out", str(tmp_path)])
     assert args.pilots == ("novice", *ADVERSARY_GRID)  # frozen@0 is in the set once

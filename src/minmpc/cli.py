@@ -304,7 +304,7 @@ PROCESS_COMMANDS = {
     "watch": "minmpc.watch",
     "soak": "minmpc.soak",
     "report": "minmpc.report",
-    "sweep": "minmpc.sweep",
+    "sweep": "minmpc.sweepcli",
     "telemetry": "minmpc.dashboard",
     "joystick": "minmpc.joystick",
     "rerun": "minmpc.rerunrec",

@@ -1,55 +1,19 @@
-"""``minmpc sweep`` — a grid of runs over arenas, pilots, N_b and solver delays, with Fig. 7 and the grid figure.
+"""The engine of ``minmpc sweep``: a grid of runs over arenas, pilots, N_b, safety modes and solver delays.
 
-The grid is arenas × pilots × N_b × injected solver delays (default: the
-``helix-novice`` arena, pilots novice and experienced, N_b ∈ {1, 5, 10, 20,
-30, 40, 50}, no delay).  A pilot is an emulated profile (novice, experienced)
-or an adversarial pilot of :mod:`minmpc.adversary` by name (``bang-bang@3``:
-kind and seed; ``input-loss``).  Each grid point is its arena's scenario with
-``[blender].virtual_horizon = N_b`` and that pilot (everything else
-unchanged), flown by :func:`minmpc.inproc.run_scenario_inproc` with
-``inject_solver_delay_s`` = the delay (fault injection: every RTI feedback
-that much slower) into ``DIR/[<arena>/]<pilot>-nb<N_b>[-delay<ms>ms]/``
-(the arena folder only with several arenas; ``summary.json``, ``log.mcap``, and
-``solve_times_ms.npy``: the per-step RTI solution time prep + feedback, ms,
-shape (steps,)).
-
-``--safety-modes M,...`` adds the safety layer as an axis (:mod:`minmpc.safety`:
-``blend-only`` = the paper, ``tube``, ``taper``; folder suffix ``-<mode>``).
-
-``--sitl-pilots P,...``: those pilots' points on every arena (every delay) also run
-as real-time SITL (``minmpc.sitl``: simulator, service and pilot processes,
-wall clock, the service's 15 ms deadline whatever ``--no-deadline`` says) into
-``...-sitl/``, one at a time after the in-process points (each needs the
-machine's cores to itself).  The SITL pilot process reads the variant's
-scenario file, written beside the run as ``scenario.toml``.
-
-The points run in parallel on a local process pool (default: one worker per
-CPU) or, with ``--scheduler ADDRESS``, on a running Dask cluster.  At the end
-``DIR/sweep.csv`` and ``DIR/sweep.json`` hold one row per point,
-``DIR/fig7_solve_times.png`` is the paper's Fig. 7 (violin plots of the
-solution times per N_b, one panel per pilot, central bars at the means) and
-``DIR/grid_deviation_clearance.png`` shows max deviation / r and minimum
-obstacle clearance per pilot, one column per arena, against the targets
-(deviation ≤ 1.1 r, clearance > 0).
-
-Reproducibility: with ``--no-deadline`` (deadline ∞) a run does not depend on
-the machine's speed, so the local pool, a Dask cluster and a direct
-``minmpc scenario run`` give the same summary numbers except the wall-clock
-timings (:data:`TIMING_KEYS`).  With the default deadline (the scenario's,
-else Δt = 15 ms) a slow step applies the previous stage-1 input (paper IV.D),
-so results then depend on how loaded the machine is — note that parallel
-points compete for the same cores and their solution times include that.
-
-Exit codes: 0 when every point ran (collisions and missed targets are
-results, shown in the table and listed under it), 1 if any point failed or
-the sweep was interrupted, 2 on bad arguments.
+:class:`SweepSpec` is the grid and where it runs, :func:`scenario_variant` /
+:func:`variant_toml` one point's scenario, :func:`run_point` flies one point
+(in process or as real-time SITL) and :func:`run_sweep` runs them all on a
+local process pool or a Dask cluster, then writes the outputs.  The outputs
+(``sweep.csv``, ``sweep.json``, Fig. 7, the grid figure, their columns and
+the targets) live in :mod:`minmpc.sweepout`, re-exported here; the command
+line, whose help (:data:`minmpc.sweepcli.DESCRIPTION`) documents the grid
+for the user (point folders, back ends, reproducibility, exit codes), in
+:mod:`minmpc.sweepcli`.
 """
 
 from __future__ import annotations
 
-import argparse
 import concurrent.futures as cf
-import csv
 import dataclasses
 import enum
 import ipaddress
@@ -58,23 +22,23 @@ import logging
 import math
 import multiprocessing
 import os
-import sys
 import time
 import uuid
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from minmpc.adversary import ADVERSARY_GRID, is_adversary_name
-from minmpc.cliconv import (EXIT_BAD_INPUT, EXIT_OK, EXIT_RUN_FAILED, add_common_options, configure_logging,
-                            exit_codes_epilog, in_option_terms, plain_text)
+from minmpc.adversary import is_adversary_name
 from minmpc.model import ROTOR_FACTORS
 from minmpc.ocp import OcpSettings
 from minmpc.pilot import PILOT_PROFILES
 from minmpc.safety import SAFETY_MODES
-from minmpc.sim.scenario import add_rotor_factor_option
+# The outputs, written by run_sweep and re-exported under their old names (tests/test_grid.py imports
+# fig_grid from here).  sweepout imports nothing of this module, so this is no import cycle.
+from minmpc.sweepout import (CSV_COLUMNS, TARGET_DEVIATION_OVER_R, TARGET_FRACTION_OUTSIDE, fig_grid,
+                             fig_solve_times, write_outputs)
 
 log = logging.getLogger(__name__)
 
@@ -82,7 +46,7 @@ __all__ = [
     "DEFAULT_NB", "DEFAULT_PILOTS", "DEFAULT_SCENARIO", "HORIZON_N", "TIMING_KEYS", "CSV_COLUMNS",
     "PointOutcome", "PointResult", "PointTask", "SweepError", "SweepResult", "SweepSpec",
     "POINT_MODES", "TARGET_DEVIATION_OVER_R", "TARGET_FRACTION_OUTSIDE",
-    "comparable_summary", "fig_grid", "fig_solve_times", "main", "point_dir_name", "run_point", "run_sweep",
+    "comparable_summary", "fig_grid", "fig_solve_times", "point_dir_name", "run_point", "run_sweep",
     "scenario_variant", "variant_toml", "write_outputs",
 ]
 
@@ -100,14 +64,6 @@ SCHEDULER_SCHEMES = ("tcp", "tls")
 DASK_CONNECT_TIMEOUT_S = 10.0
 """How long to wait for the Dask scheduler before reporting it unreachable, s."""
 
-CSV_COLUMNS: tuple[str, ...] = (
-    "pilot", "nb", "outcome", "steps", "max_deviation_m", "fraction_outside_tube", "lambda_mean",
-    "min_obstacle_clearance_m", "collided", "overruns", "solver_failures",
-    "rti_median_ms", "rti_p99_ms", "rti_mean_ms", "wall_s", "error",
-    "arena", "delay_ms", "mode", "rotor_factor", "deadline", "max_deviation_over_r", "tube_radius_m",
-    "safety_mode", "tube_steps", "tube_slack_max_m")
-"""Columns of ``sweep.csv`` (and keys of each row of ``sweep.json``); empty/null when a point failed."""
-
 
 class SweepError(RuntimeError):
     """A sweep (or one of its points) could not run; the message names the point or the cluster."""
@@ -122,9 +78,6 @@ class PointOutcome(enum.Enum):
     FAILED = "failed"
 
 
-TARGET_DEVIATION_OVER_R = 1.1
-"""Issue 15's target over the whole grid: max deviation ≤ 1.1 r (and no collision, ≤ 1 % of steps outside B)."""
-TARGET_FRACTION_OUTSIDE = 0.01
 MAX_INJECTED_DELAY_MS = 1000.0
 
 POINT_MODES = ("inproc", "sitl-realtime")
@@ -795,385 +748,3 @@ def run_sweep(spec: SweepSpec, *, progress: bool = False) -> SweepResult:
     result = SweepResult(spec=spec, points=points, wall_s=wall, interrupted=interrupted)
     write_outputs(result)
     return result
-
-
-def _csv_value(v: object) -> object:
-    if v is None:
-        return ""
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, float):
-        return repr(v)  # full precision: the CSV is compared against summary.json
-    return v
-
-
-def _json_value(v: object) -> object:
-    return None if isinstance(v, float) and not math.isfinite(v) else v
-
-
-def write_outputs(result: SweepResult) -> tuple[Path, Path, Path, Path]:
-    """Write ``sweep.csv``, ``sweep.json``, ``fig7_solve_times.png`` (the first arena's undelayed
-    in-process points of the first safety mode: Fig. 7 is one arena's solution times) and
-    ``grid_deviation_clearance.png``."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-
-    out = result.spec.out_dir
-    rows = [p.row() for p in result.points]
-    csv_path = out / "sweep.csv"
-    with csv_path.open("w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=CSV_COLUMNS)
-        w.writeheader()
-        for r in rows:
-            w.writerow({k: _csv_value(r[k]) for k in CSV_COLUMNS})
-    s = result.spec
-    json_path = out / "sweep.json"
-    json_path.write_text(json.dumps({
-        "scenario": str(s.scenario), "nb": list(s.nb), "pilots": list(s.pilots), "steps": s.steps,
-        "deadline": s.deadline, "backend": s.scheduler or "local", "wall_s": result.wall_s,
-        "interrupted": result.interrupted, "arenas": [str(a) for a in s.all_arenas],
-        "delays_ms": list(s.delays_ms), "sitl_pilots": list(s.sitl_pilots), "rotor_factor": s.rotor_factor,
-        "safety_modes": list(s.safety_modes),
-        "targets": {"max_deviation_over_r": TARGET_DEVIATION_OVER_R, "fraction_outside_tube": TARGET_FRACTION_OUTSIDE,
-                    "collisions": 0},
-        "misses": [p.label for p in result.misses],
-        "points": [{k: _json_value(v) for k, v in r.items()} for r in rows],
-    }, indent=2) + "\n")
-    first = s.all_arenas[0].stem
-    first_mode = s.safety_modes[0] if s.safety_modes else None
-    fig = fig_solve_times([p for p in result.points if (p.arena or first) == first and p.delay_ms == 0
-                           and p.mode == "inproc" and p.safety_mode == first_mode])
-    FigureCanvasAgg(fig)
-    fig_path = out / "fig7_solve_times.png"
-    fig.savefig(fig_path, dpi=150)
-    grid = fig_grid(result.points)
-    FigureCanvasAgg(grid)
-    grid_path = out / "grid_deviation_clearance.png"
-    grid.savefig(grid_path, dpi=150)
-    return csv_path, json_path, fig_path, grid_path
-
-
-def _series_name(p: PointResult) -> str:
-    """One marker series of the grid figure per N_b, safety mode, delay and mode."""
-    name = f"N_b {p.nb}"
-    if p.safety_mode:
-        name += f", {p.safety_mode}"
-    if p.delay_ms:
-        name += f", +{p.delay_ms:g} ms solver"
-    if p.mode != "inproc":
-        name += ", real-time SITL"
-    return name
-
-
-def fig_grid(results: SweepResult | Iterable[PointResult]):
-    """Max deviation / r (top row) and minimum obstacle clearance, m (bottom row) per pilot, one column
-    per arena, one marker series per (N_b, delay, mode) with the targets drawn (1.1 r; clearance 0).
-
-    Each series is a Line2D with gid ``"<arena>|dev|<series>"`` / ``"<arena>|clr|<series>"`` whose
-    x are the pilots' indices (the axis' tick labels) and y the values; a point that collided is also
-    marked by a red cross (gid ``"<arena>|collided"``).  Points without a summary are left out.
-    Returns a :class:`matplotlib.figure.Figure` (no pyplot state).
-    """
-    from matplotlib.figure import Figure
-
-    pts = [p for p in (results.points if isinstance(results, SweepResult) else results) if p.summary]
-    arenas = list(dict.fromkeys(p.arena for p in pts)) or [""]
-    pilots = list(dict.fromkeys(p.pilot for p in pts))
-    series = list(dict.fromkeys(_series_name(p) for p in pts))
-    xs = {pl: i for i, pl in enumerate(pilots)}
-    fig = Figure(figsize=(max(4.0, 0.45 * len(pilots) + 1.5) * len(arenas), 6.5), layout="constrained")
-    axes = fig.subplots(2, len(arenas), sharex="col", squeeze=False)
-    offsets = {name: (i - (len(series) - 1) / 2) * min(0.6 / max(len(series), 1), 0.15)
-               for i, name in enumerate(series)}
-    for j, arena in enumerate(arenas):
-        top, bottom = axes[0][j], axes[1][j]
-        mine = [p for p in pts if p.arena == arena]
-        for name in series:
-            sel = [p for p in mine if _series_name(p) == name]
-            if not sel:
-                continue
-            x = [xs[p.pilot] + offsets[name] for p in sel]
-            dev = [p.row()["max_deviation_over_r"] for p in sel]
-            clr = [p.summary["min_obstacle_clearance_m"] for p in sel]
-            top.plot(x, dev, "o", label=name, gid=f"{arena}|dev|{name}")
-            bottom.plot(x, clr, "o", label=name, gid=f"{arena}|clr|{name}")
-        hit = [p for p in mine if p.row()["collided"]]
-        if hit:
-            bottom.plot([xs[p.pilot] + offsets[_series_name(p)] for p in hit],
-                        [p.summary["min_obstacle_clearance_m"] for p in hit], "x", color="red", markersize=10,
-                        gid=f"{arena}|collided")
-        top.axhline(TARGET_DEVIATION_OVER_R, color="red", linestyle="--", linewidth=1)
-        top.axhline(1.0, color="grey", linestyle=":", linewidth=1)
-        bottom.axhline(0.0, color="red", linestyle="--", linewidth=1)
-        top.set_title(arena or "arena")
-        top.set_ylabel("max deviation / r")
-        bottom.set_ylabel("min obstacle clearance [m]")
-        bottom.set_xticks(range(len(pilots)), pilots, rotation=60, ha="right", fontsize="small")
-        for ax in (top, bottom):
-            ax.grid(True, axis="y", alpha=0.3)
-            ax.set_xlim(-0.6, len(pilots) - 0.4)
-    if series:
-        axes[0][0].legend(fontsize="x-small", loc="best")
-    fig.suptitle("adversarial grid: max deviation / r (target <= 1.1) and min clearance (target > 0)",
-                 fontsize=10)
-    return fig
-
-
-# ----------------------------------------------------------------------------- Fig. 7
-
-
-def fig_solve_times(results: SweepResult | Iterable[PointResult]):
-    """Fig. 7: violin plots of the RTI solution times (ms) per N_b, one panel per pilot.
-
-    One violin body per (pilot, N_b) point with solution times, gid
-    ``"<pilot>-nb<N_b>"``, at x position = index of N_b in ascending order;
-    the bars mark each point's mean (the paper's central bars; their
-    LineCollection has gid ``"<pilot>-means"``) and extremes.
-    Failed points are left out; a point with fewer than two distinct times
-    (a KDE needs a spread) is drawn as a marker with the same gid.  Returns a
-    :class:`matplotlib.figure.Figure` (no pyplot state; attach a canvas to save).
-    """
-    from matplotlib.figure import Figure
-
-    pts = list(results.points if isinstance(results, SweepResult) else results)
-    pilots = list(dict.fromkeys(p.pilot for p in pts))
-    nbs = sorted({p.nb for p in pts})
-    pos = {nb: i for i, nb in enumerate(nbs)}
-    fig = Figure(figsize=(max(4.0, 0.6 * len(nbs) + 2.0) * max(1, len(pilots)), 4.0), layout="constrained")
-    axes = fig.subplots(1, max(1, len(pilots)), sharey=True, squeeze=False)[0]
-    for ax, pilot in zip(axes, pilots or ["(no points)"]):
-        mine = [p for p in pts if p.pilot == pilot and p.solve_times_ms.size]
-        violins = [p for p in mine if p.solve_times_ms.size >= 2 and np.ptp(p.solve_times_ms) > 0]
-        if violins:
-            parts = ax.violinplot([p.solve_times_ms for p in violins], positions=[pos[p.nb] for p in violins],
-                                  widths=0.8, showmeans=True, showextrema=True)
-            for body, p in zip(parts["bodies"], violins):
-                body.set_gid(p.label)
-            parts["cmeans"].set_gid(f"{pilot}-means")  # segments in the order of the bodies
-        for p in mine:
-            if p not in violins:
-                ax.plot([pos[p.nb]], [float(np.mean(p.solve_times_ms))], "_", markersize=20, gid=p.label)
-        if not mine:
-            ax.text(0.5, 0.5, "no data", transform=ax.transAxes, ha="center", va="center")
-        ax.set_xticks(range(len(nbs)), [str(nb) for nb in nbs])
-        ax.set_xlim(-0.6, len(nbs) - 0.4)
-        ax.set_xlabel("virtual horizon $N_b$")
-        ax.set_title(f"{pilot} pilot")
-        ax.grid(True, axis="y", alpha=0.3)
-    axes[0].set_ylabel("solution time [ms]")
-    # A few slow steps (a shared machine) would squash every violin to a line: the axis ends above the
-    # 99.5th percentiles, and a maximum beyond it is written at the top of its column instead.
-    timed = [p for p in pts if p.solve_times_ms.size]
-    if timed:
-        top = 1.25 * max(float(np.percentile(p.solve_times_ms, 99.5)) for p in timed)
-        if any(float(p.solve_times_ms.max()) > top for p in timed):
-            for ax, pilot in zip(axes, pilots):
-                ax.set_ylim(0.0, top)
-                for p in timed:
-                    if p.pilot == pilot and float(p.solve_times_ms.max()) > top:
-                        ax.text(pos[p.nb], 0.98 * top, f"max {float(p.solve_times_ms.max()):.1f}", ha="center",
-                                va="top", fontsize="x-small", gid=f"{p.label}-max")
-    # A one-pilot figure is as narrow as 4 in, narrower than the title: wrap it to the width (constrained
-    # layout then makes room for every line) instead of letting it run off both edges.
-    title_pt = 10.0
-    fig.suptitle(_wrap_to_width(("RTI solution time (preparation + feedback) per virtual horizon",
-                                 "bars: mean, min, max"), 0.92 * fig.get_figwidth() * 72.0, title_pt),
-                 fontsize=title_pt)
-    return fig
-
-
-def _wrap_to_width(parts: Sequence[str], width_pt: float, fontsize_pt: float) -> str:
-    """``parts`` joined with ``"; "`` on one line if that is at most ``width_pt`` (points) wide, else one
-    part per line, each broken between words where it is still wider.
-
-    Breaking between the parts first keeps a phrase together ("bars: mean, min,
-    max" rather than an orphaned "max").  Widths are measured with matplotlib's own
-    font metrics at ``fontsize_pt`` (the default font), so the result holds at any
-    dpi; a single word wider than the width stays whole on its line.
-    """
-    from matplotlib.font_manager import FontProperties
-    from matplotlib.textpath import text_to_path
-
-    prop = FontProperties(size=fontsize_pt)
-
-    def width(s: str) -> float:
-        return text_to_path.get_text_width_height_descent(s, prop, ismath=False)[0]
-
-    one = "; ".join(parts)
-    if width(one) <= width_pt:
-        return one
-    lines: list[str] = []
-    for part in parts:
-        start = len(lines)
-        for word in part.split():
-            if len(lines) > start and width(f"{lines[-1]} {word}") <= width_pt:
-                lines[-1] = f"{lines[-1]} {word}"
-            else:
-                lines.append(word)
-    return "\n".join(lines)
-
-
-# ----------------------------------------------------------------------------- CLI
-
-
-def _int_list(text: str) -> tuple[int, ...]:
-    try:
-        return tuple(int(v) for v in text.split(",") if v.strip())
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
-
-
-def _str_list(text: str) -> tuple[str, ...]:
-    return tuple(v.strip() for v in text.split(",") if v.strip())
-
-
-def _pilot_list(text: str) -> tuple[str, ...]:
-    """``--pilots``: names, the word ``adversaries`` standing for :data:`minmpc.adversary.ADVERSARY_GRID`."""
-    out: list[str] = []
-    for v in _str_list(text):
-        out += ADVERSARY_GRID if v == "adversaries" else [v]
-    return tuple(dict.fromkeys(out))
-
-
-def _float_list(text: str) -> tuple[float, ...]:
-    try:
-        return tuple(float(v) for v in text.split(",") if v.strip())
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
-
-
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="minmpc sweep", description=plain_text(__doc__), formatter_class=argparse.RawDescriptionHelpFormatter,
-        epilog=exit_codes_epilog(EXIT_OK, EXIT_RUN_FAILED, EXIT_BAD_INPUT, say={
-            EXIT_OK: "every point ran (collisions and missed targets are in the table, not the code)",
-            EXIT_RUN_FAILED: "a point failed, the sweep failed, or Ctrl-C"}))
-    p.add_argument("--scenario", type=_str_list, default=(DEFAULT_SCENARIO,),
-                   help=f"base scenarios (the arena axis), comma-separated TOML files or built-in names "
-                        f"(default {DEFAULT_SCENARIO}; e.g. helix-novice,eight-climb,helix-cw-shaft); "
-                        "their pilot and [blender].virtual_horizon are replaced per point")
-    p.add_argument("--nb", type=_int_list, default=DEFAULT_NB,
-                   help=f"virtual horizons N_b, comma-separated intervals of Δt = 15 ms, each in 1..N={HORIZON_N} "
-                        f"(default {','.join(map(str, DEFAULT_NB))})")
-    p.add_argument("--pilots", type=_pilot_list, default=DEFAULT_PILOTS,
-                   help=f"pilots, comma-separated: emulated ({','.join(PILOT_PROFILES)}) or adversarial "
-                        f"(<kind>[@<seed>], kinds toward-obstacles, bang-bang, random, thrust-swing, thrust-cut, "
-                        f"frozen; or input-loss); 'adversaries' = the issue-15 set {','.join(ADVERSARY_GRID)} "
-                        f"(default {','.join(DEFAULT_PILOTS)})")
-    p.add_argument("--delays-ms", type=_float_list, default=(0.0,),
-                   help="solver fault injection: every RTI feedback this many ms slower, comma-separated, "
-                        f"each in [0, {MAX_INJECTED_DELAY_MS:g}] (default 0 = none)")
-    p.add_argument("--sitl-pilots", type=_pilot_list, default=(),
-                   help="pilots (from --pilots) whose points also run as real-time SITL, one at a "
-                        "time after the in-process points (default none)")
-    p.add_argument("--safety-modes", type=_str_list, default=(),
-                   help=f"safety layers to fly every point with, comma-separated, from {','.join(SAFETY_MODES)} "
-                        "(blend-only = the paper's blending alone; default: each scenario's [safety], itself "
-                        "blend-only by default)")
-    p.add_argument("--steps", type=int, default=None,
-                   help="15 ms controller steps per run (default: the scenario's duration, 1333 = 20 s)")
-    p.add_argument("--workers", type=int, default=os.cpu_count() or 1,
-                   help=f"local process-pool size (default os.cpu_count() = {os.cpu_count()}; "
-                        "ignored with --scheduler)")
-    p.add_argument("--scheduler", default=None, metavar="ADDRESS",
-                   help="run on a Dask cluster, e.g. tcp://127.0.0.1:8786 (needs minmpc[cluster]; default: "
-                        "local pool); only 127.0.0.1/localhost unless --allow-remote")
-    p.add_argument("--allow-remote", action="store_true",
-                   help="accept a non-loopback scheduler (its workers must see --out and the scenario "
-                        "at the same paths)")
-    p.add_argument("--no-deadline", action="store_true",
-                   help="deadline ∞: no RTI step counts as an overrun, so runs are reproducible "
-                        "(default: the scenario's deadline, else Δt = 15 ms)")
-    add_rotor_factor_option(p)
-    add_common_options(p)  # -q: also no progress bar (it is off anyway when stderr is not a TTY)
-    p.add_argument("--out", required=True, metavar="DIR",
-                   help="sweep directory: DIR/[<arena>/]<pilot>-nb<N_b>[-delay<ms>ms][-sitl]/ (the arena folder "
-                        "with several arenas), sweep.csv, sweep.json, fig7_solve_times.png, "
-                        "grid_deviation_clearance.png")
-    return p
-
-
-def _fmt(v: object, spec: str) -> str:
-    return "-" if v is None or (isinstance(v, float) and not math.isfinite(v)) else format(v, spec)
-
-
-def _print_table(result: SweepResult) -> None:
-    from rich.console import Console
-    from rich.markup import escape
-    from rich.table import Table
-
-    arenas = ", ".join(a.stem for a in result.spec.all_arenas)
-    table = Table(title=f"minmpc sweep: {arenas}, {len(result.points)} points, {result.wall_s:.1f} s wall")
-    for name in ("arena", "pilot", "N_b", "safety", "delay [ms]", "mode", "outcome", "max dev [m]", "dev / r",
-                 "outside tube [%]", "min clearance [m]", "λ mean", "RTI median [ms]", "RTI p99 [ms]", "collided",
-                 "wall [s]"):
-        # escape: rich would read "[m]" or "[ms]" as markup tags and drop the units
-        text = name in ("arena", "pilot", "outcome", "mode", "safety")
-        # names and outcomes stay whole on a narrow terminal; the numeric headers may wrap instead
-        table.add_column(escape(name), justify="left" if text else "right", no_wrap=text,
-                         min_width=11 if text else None)
-    for p in result.points:
-        r = p.row()
-        frac = r["fraction_outside_tube"]
-        table.add_row(p.arena, p.pilot, str(p.nb), r["safety_mode"] or "-", f"{p.delay_ms:g}", p.mode, p.outcome.value,
-                      _fmt(r["max_deviation_m"], ".3f"), _fmt(r["max_deviation_over_r"], ".2f"),
-                      _fmt(None if frac is None else 100 * frac, ".1f"), _fmt(r["min_obstacle_clearance_m"], ".3f"),
-                      _fmt(r["lambda_mean"], ".3f"),
-                      _fmt(r["rti_median_ms"], ".2f"), _fmt(r["rti_p99_ms"], ".2f"),
-                      "-" if r["collided"] is None else ("yes" if r["collided"] else "no"), _fmt(p.wall_s, ".1f"))
-    console = Console()
-    if not console.is_terminal:
-        console = Console(width=210)  # a pipe gets 80 columns by default, too narrow for sixteen columns
-    console.print(table)
-    for p in result.failed:
-        console.print(f"failed: pilot={p.pilot} N_b={p.nb}: {p.error}", markup=False, highlight=False)
-    misses = result.misses
-    console.print(f"targets (0 collisions, max deviation <= {TARGET_DEVIATION_OVER_R} r, <= "
-                  f"{100 * TARGET_FRACTION_OUTSIDE:g} % outside B): "
-                  + ("met by every point" if not misses else f"missed by {len(misses)} of "
-                     f"{sum(1 for p in result.points if p.summary)}: " + ", ".join(p.label for p in misses)),
-                  markup=False, highlight=False)
-
-
-SPEC_OPTIONS = {"arenas": "--scenario", "out_dir": "--out", "deadline": "--no-deadline"}
-"""SweepSpec's fields whose option is not the field's name with dashes (bad input is said in the option's name)."""
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``minmpc sweep``: 0 if every point ran, 1 if any failed or Ctrl-C, 2 on bad arguments."""
-    parser = build_parser()
-    try:
-        args = parser.parse_args(argv)
-    except SystemExit as exc:  # argparse exits 2 on bad arguments and 0 for --help
-        return int(exc.code or 0)
-    from minmpc.sim.scenario import resolve_scenario
-
-    configure_logging(args)
-    try:
-        if not args.scenario:
-            raise ValueError("--scenario must name at least one scenario")
-        arenas = [resolve_scenario(a) for a in args.scenario]
-        spec = SweepSpec(scenario=arenas[0], arenas=tuple(arenas[1:]), out_dir=Path(args.out), nb=args.nb,
-                         pilots=args.pilots, steps=args.steps, deadline=not args.no_deadline,
-                         workers=args.workers, scheduler=args.scheduler, allow_remote=args.allow_remote,
-                         rotor_factor=args.rotor_factor, delays_ms=args.delays_ms, sitl_pilots=args.sitl_pilots,
-                         safety_modes=args.safety_modes)
-    except ValueError as exc:
-        print(f"minmpc sweep: {in_option_terms(parser, str(exc), SPEC_OPTIONS)}", file=sys.stderr)
-        return EXIT_BAD_INPUT
-    if spec.scheduler:
-        try:
-            _import_distributed()  # lazily: the cluster extra is optional
-        except SweepError as exc:
-            print(f"minmpc sweep: {exc}", file=sys.stderr)
-            return 2
-    try:
-        result = run_sweep(spec, progress=not args.quiet)
-    except SweepError as exc:
-        print(f"minmpc sweep: {exc}", file=sys.stderr)
-        return 1
-    _print_table(result)
-    return 0 if result.ok else 1
-
-
-if __name__ == "__main__":
-    sys.exit(main())
