@@ -6351,6 +6351,7 @@ MAVLINK_MSG_ID_MINMPC_BLEND = 52501
 MAVLINK_MSG_ID_MINMPC_COLLISION = 52502
 MAVLINK_MSG_ID_MINMPC_SOLVER = 52503
 MAVLINK_MSG_ID_MINMPC_SIM_STATUS = 52504
+MAVLINK_MSG_ID_MINMPC_ROTOR_PLAN = 52505
 MAVLINK_MSG_ID_SYS_STATUS = 1
 MAVLINK_MSG_ID_SYSTEM_TIME = 2
 MAVLINK_MSG_ID_PING = 4
@@ -6775,6 +6776,52 @@ class MAVLink_minmpc_sim_status_message(MAVLink_message):
 # Define name on the class for backwards compatibility (it is now msgname).
 # Done with setattr to hide the class variable from mypy.
 setattr(MAVLink_minmpc_sim_status_message, "name", mavlink_msg_deprecated_name_property())
+
+
+class MAVLink_minmpc_rotor_plan_message(MAVLink_message):
+    """
+    The next stages of the controller's plan, sent right after a
+    HIL_ACTUATOR_CONTROLS (real time only): a simulator that gets no
+    newer command flies these, one per period, instead of holding the
+    last command (a controller slower than its period sends a command
+    every other period).  Superseded by the next
+    HIL_ACTUATOR_CONTROLS; after the last stage with no newer command
+    the simulator flies its failsafe.
+    """
+
+    id = MAVLINK_MSG_ID_MINMPC_ROTOR_PLAN
+    msgname = "MINMPC_ROTOR_PLAN"
+    fieldnames = ["time_usec", "stages", "controls"]
+    ordered_fieldnames = ["time_usec", "controls", "stages"]
+    fieldtypes = ["uint64_t", "uint8_t", "float"]
+    fielddisplays_by_name: Dict[str, str] = {}
+    fieldenums_by_name: Dict[str, str] = {}
+    fieldunits_by_name: Dict[str, str] = {"time_usec": "us"}
+    native_format = bytearray(b"<QfB")
+    orders = [0, 2, 1]
+    lengths = [1, 16, 1]
+    array_lengths = [0, 16, 0]
+    crc_extra = 240
+    unpacker = struct.Struct("<Q16fB")
+    instance_field = None
+    instance_offset = -1
+
+    def __init__(self, time_usec: int, stages: int, controls: Sequence[float]):
+        MAVLink_message.__init__(self, MAVLink_minmpc_rotor_plan_message.id, MAVLink_minmpc_rotor_plan_message.msgname)
+        self._fieldnames = MAVLink_minmpc_rotor_plan_message.fieldnames
+        self._instance_field = MAVLink_minmpc_rotor_plan_message.instance_field
+        self._instance_offset = MAVLink_minmpc_rotor_plan_message.instance_offset
+        self.time_usec = time_usec
+        self.stages = stages
+        self.controls = controls
+
+    def pack(self, mav: "MAVLink", force_mavlink1: bool = False) -> bytes:
+        return self._pack(mav, self.crc_extra, self.unpacker.pack(self.time_usec, self.controls[0], self.controls[1], self.controls[2], self.controls[3], self.controls[4], self.controls[5], self.controls[6], self.controls[7], self.controls[8], self.controls[9], self.controls[10], self.controls[11], self.controls[12], self.controls[13], self.controls[14], self.controls[15], self.stages), force_mavlink1=force_mavlink1)
+
+
+# Define name on the class for backwards compatibility (it is now msgname).
+# Done with setattr to hide the class variable from mypy.
+setattr(MAVLink_minmpc_rotor_plan_message, "name", mavlink_msg_deprecated_name_property())
 
 
 class MAVLink_sys_status_message(MAVLink_message):
@@ -16855,6 +16902,7 @@ mavlink_map: Dict[int, Type[MAVLink_message]] = {
     MAVLINK_MSG_ID_MINMPC_COLLISION: MAVLink_minmpc_collision_message,
     MAVLINK_MSG_ID_MINMPC_SOLVER: MAVLink_minmpc_solver_message,
     MAVLINK_MSG_ID_MINMPC_SIM_STATUS: MAVLink_minmpc_sim_status_message,
+    MAVLINK_MSG_ID_MINMPC_ROTOR_PLAN: MAVLink_minmpc_rotor_plan_message,
     MAVLINK_MSG_ID_SYS_STATUS: MAVLink_sys_status_message,
     MAVLINK_MSG_ID_SYSTEM_TIME: MAVLink_system_time_message,
     MAVLINK_MSG_ID_PING: MAVLink_ping_message,
@@ -17598,6 +17646,40 @@ class MAVLink(object):
 
         """
         self.send(self.minmpc_sim_status_encode(time_usec, step, state), force_mavlink1=force_mavlink1)
+
+    def minmpc_rotor_plan_encode(self, time_usec: int, stages: int, controls: Sequence[float]) -> MAVLink_minmpc_rotor_plan_message:
+        """
+        The next stages of the controller's plan, sent right after a
+        HIL_ACTUATOR_CONTROLS (real time only): a simulator that gets
+        no newer command flies these, one per period, instead of
+        holding the last command (a controller slower than its period
+        sends a command every other period).  Superseded by the next
+        HIL_ACTUATOR_CONTROLS; after the last stage with no newer
+        command the simulator flies its failsafe.
+
+        time_usec                 : Simulation time at which stage 1 starts (one period after the period the preceding command was computed for). [us] (type:uint64_t)
+        stages                    : Stages given, 1..4. (type:uint8_t)
+        controls                  : Stage s, rotor i at index 4 s + i: tau / tau_max in [-1, 1], rotors as in HIL_ACTUATOR_CONTROLS. (type:float)
+
+        """
+        return MAVLink_minmpc_rotor_plan_message(time_usec, stages, controls)
+
+    def minmpc_rotor_plan_send(self, time_usec: int, stages: int, controls: Sequence[float], force_mavlink1: bool = False) -> None:
+        """
+        The next stages of the controller's plan, sent right after a
+        HIL_ACTUATOR_CONTROLS (real time only): a simulator that gets
+        no newer command flies these, one per period, instead of
+        holding the last command (a controller slower than its period
+        sends a command every other period).  Superseded by the next
+        HIL_ACTUATOR_CONTROLS; after the last stage with no newer
+        command the simulator flies its failsafe.
+
+        time_usec                 : Simulation time at which stage 1 starts (one period after the period the preceding command was computed for). [us] (type:uint64_t)
+        stages                    : Stages given, 1..4. (type:uint8_t)
+        controls                  : Stage s, rotor i at index 4 s + i: tau / tau_max in [-1, 1], rotors as in HIL_ACTUATOR_CONTROLS. (type:float)
+
+        """
+        self.send(self.minmpc_rotor_plan_encode(time_usec, stages, controls), force_mavlink1=force_mavlink1)
 
     def sys_status_encode(self, onboard_control_sensors_present: int, onboard_control_sensors_enabled: int, onboard_control_sensors_health: int, load: int, voltage_battery: int, current_battery: int, battery_remaining: int, drop_rate_comm: int, errors_comm: int, errors_count1: int, errors_count2: int, errors_count3: int, errors_count4: int, onboard_control_sensors_present_extended: int = 0, onboard_control_sensors_enabled_extended: int = 0, onboard_control_sensors_health_extended: int = 0) -> MAVLink_sys_status_message:
         """

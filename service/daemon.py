@@ -101,7 +101,7 @@ from minmpc.service.blender import PhBlender
 from minmpc.service.controller import MiSettings, MixedInitiativeController
 from minmpc.service.gcs import (POLL_BUDGET_S, PILOT_STATE_STREAMS, ArmEvent, GroundStationLink, ManualInputEvent,
                                 ParamChangedEvent)
-from minmpc.service.latency import TorqueSegment, held_torques
+from minmpc.service.latency import SentCommand, TorqueSegment, effective_latency_s, held_torques
 from minmpc.service.linkloss import SIM_STALE_S, PilotAuthority, SimLinkWatch
 from minmpc.service.mistep import BlendMode, MiStep
 from minmpc.service.params import BLENDER_PARAMS, ParamTable
@@ -171,6 +171,10 @@ class ServiceSettings:
             raise ValueError("ServiceSettings.sim_timeout_s must be positive")
         if not (math.isfinite(self.sim_stale_s) and self.sim_stale_s > 0):
             raise ValueError("ServiceSettings.sim_stale_s must be positive")
+
+
+PLAN_STAGES = 4
+"""Stages a MINMPC_ROTOR_PLAN carries (its 16 controls = 4 stages × 4 rotors)."""
 
 
 class _StateAssembler:
@@ -262,7 +266,8 @@ class ControlService:
         self.stale_commands = 0
         self.skipped_states = 0  # real time: complete states passed over for a newer one already waiting
         self._pending_state: tuple[int, np.ndarray] | None = None  # real time: the newest state, not yet flown
-        self._sent: deque[tuple[float, np.ndarray]] = deque(maxlen=8)  # the last commands: (monotonic s, τ N·m)
+        self._sent: deque[SentCommand] = deque(maxlen=8)  # the last commands sent (latency compensation)
+        self._expected_eff_s = 0.0  # real time: when this step's command is expected to take effect, s after its state
         self._skip_warned_at = -math.inf
         self._restart_log: str | None = None  # the simulator link's restore, logged at the restart it causes
         self._prepared_for_s = 0.0  # the sample time the controller's last preparation was for, s
@@ -441,7 +446,7 @@ class ControlService:
         fields = (t_us, controls, mode, flags)
         self._last_cmd = (t_us, fields)
         _COMMAND.send(self.sim.mav, *fields)
-        self._sent.append((time.monotonic(), np.array(tau_nm, float)))  # (latency compensation's history)
+        self._sent.append(SentCommand(time.monotonic(), np.array(tau_nm, float)))  # (latency compensation's)
 
     def _on_state(self, t_us: int, xi: np.ndarray) -> None:
         self._t_last_s = t_us * 1e-6
@@ -480,6 +485,8 @@ class ControlService:
             event = self.takeover.update(tau)
         t0 = time.perf_counter()
         self._send_command(t_us, tau)
+        if not lockstep:
+            self._send_plan(t_us, res)
         self._split_s["mavlink"] += time.perf_counter() - t0
         # The command is out: the bookkeeping and the next preparation run while the simulator steps.
         if event is not None:
@@ -498,12 +505,31 @@ class ControlService:
         effect (:func:`minmpc.service.latency.held_torques`): the state's age now, read off the simulator
         clock's offset, plus the expected feedback time."""
         applied = self._assembler.applied_tau_nm
+        self._expected_eff_s = 0.0
         if applied is None:
             return []
         now = time.monotonic()
         age = max(self.sim_watch.lateness_s(t_s, now), 0.0)
         latency = age + self.stepper.latency.estimate.expected_s
-        return held_torques(list(self._sent), now - age, applied, latency, self.stepper.dt_s)
+        self._expected_eff_s = effective_latency_s(latency, self.stepper.dt_s)
+        return held_torques(list(self._sent), now - age, t_s, applied, latency, self.stepper.dt_s)
+
+    def _send_plan(self, t_us: int, res) -> None:
+        """Real time, after the command: the plan's next stages (MINMPC_ROTOR_PLAN), for the periods after the
+        one the command is expected to take effect in, which the vehicle flies if no newer command comes (a
+        step slower than Δt sends a command every other period)."""
+        j = int(res.plan_stage)
+        stages = np.asarray(res.u_pred[j + 1: j + 1 + PLAN_STAGES], float)
+        if stages.shape[0] == 0 or not self.armed:
+            return
+        tmax = self.model.params.tau_max_nm
+        stages = np.clip(stages, -tmax, tmax)
+        period_us = int(round(self.stepper.dt_s * 1e6))
+        start_us = t_us + int(round(self._expected_eff_s * 1e6)) + period_us
+        controls = np.zeros(PLAN_STAGES * 4)
+        controls[: stages.size] = (stages / tmax).ravel()
+        self.sim.send(self.sim.mav.minmpc_rotor_plan_encode(start_us, stages.shape[0], controls.tolist()))
+        self._sent[-1] = dataclasses.replace(self._sent[-1], plan_start_s=start_us * 1e-6, plan_nm=stages)
 
     def _on_state_disarmed(self, t_us: int, xi: np.ndarray) -> None:
         """Disarmed: no rotor commands at all, the state published.  In real time the simulator then flies its

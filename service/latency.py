@@ -27,6 +27,13 @@ be when its stage 0 takes effect, and :meth:`minmpc.ocp.RtiOcp.feedback`
 picks the stage from the time beyond the prediction
 (``latency_compensated_s``), not from the whole step.
 
+A step slower than Δt also costs rate: the service sends a command every other
+period, and the vehicle would hold each one two periods while the plan assumed
+one.  So with each command the service sends the plan's next stages
+(MINMPC_ROTOR_PLAN, :class:`SentCommand`), which the simulator flies, one per
+period, until a newer command arrives; the prediction above follows them too
+(:meth:`SentCommand.torque_for`).
+
 What it does not do: predict the pilot (νʳ is the latest input), or correct
 the model's mismatch with the vehicle over L.  A lockstep run has no latency
 (the simulator waits for the command) and compensates nothing.
@@ -44,8 +51,8 @@ from minmpc.layout import StateIndex
 from minmpc.model import QuadrotorModel
 from minmpc.sim.plant import TorqueSegment
 
-__all__ = ["LatencyCompensator", "LatencyEstimate", "LatencySettings", "TorqueSegment", "effective_latency_s",
-           "held_torques"]
+__all__ = ["LatencyCompensator", "LatencyEstimate", "LatencySettings", "SentCommand", "TorqueSegment",
+           "effective_latency_s", "held_torques"]
 
 
 @dataclass(frozen=True)
@@ -80,24 +87,53 @@ def effective_latency_s(latency_s: float, period_s: float) -> float:
     return math.floor(latency_s / period_s + 1e-9) * period_s
 
 
-def held_torques(sent: list[tuple[float, np.ndarray]], taken_at_s: float, applied_tau_nm: np.ndarray,
+@dataclass(frozen=True)
+class SentCommand:
+    """A command as sent: at ``sent_at_s`` (the sender's clock, s) torque ``tau_nm`` (4,) N·m, and the plan's
+    next stages sent with it (MINMPC_ROTOR_PLAN): ``plan_nm`` (S, 4) N·m from sim time ``plan_start_s`` on,
+    one per period (None: no plan)."""
+
+    sent_at_s: float
+    tau_nm: np.ndarray
+    plan_start_s: float | None = None
+    plan_nm: np.ndarray | None = None
+
+    def torque_for(self, arrived_period: int, period: int, period_start_s: float, period_s: float) -> np.ndarray:
+        """What the vehicle flies in ``period`` (relative index, starting at sim time ``period_start_s``) when
+        this is the last command it has, which arrived in ``arrived_period``: the command in its own period,
+        after it the plan's stage for the period (its last one held), else the command."""
+        if period > arrived_period and self.plan_nm is not None and self.plan_start_s is not None:
+            j = round((period_start_s - self.plan_start_s) / period_s)
+            if j >= 0:
+                return self.plan_nm[min(j, len(self.plan_nm) - 1)]
+        return self.tau_nm
+
+
+def held_torques(sent: list[SentCommand], taken_at_s: float, t_state_s: float, applied_tau_nm: np.ndarray,
                  latency_s: float, period_s: float) -> list[TorqueSegment]:
     """The torques a discrete-time vehicle flies from a state's instant until a command sent ``latency_s``
-    later takes effect: period p (from ``taken_at_s`` + p·Δt) flies the last of ``sent`` ((clock s, τ (4,)
-    N·m), oldest first, the sender's own clock) sent before the period ends, else ``applied_tau_nm`` (4,), the
-    torque the vehicle reported with the state.  Empty when the command takes effect at once."""
+    later takes effect.  The state of sim time ``t_state_s`` was taken at ``taken_at_s`` (the sender's clock);
+    period p (from there + p·Δt) flies the last of ``sent`` (oldest first) sent before the period ends — its
+    torque in the period it arrived in, its plan's stage in later ones (:meth:`SentCommand.torque_for`) —
+    else ``applied_tau_nm`` (4,), the torque the vehicle reported with the state.  Empty when the command
+    takes effect at once."""
     n = int(round(effective_latency_s(latency_s, period_s) / period_s))
     out: list[TorqueSegment] = []
     for p in range(n):
         end = taken_at_s + (p + 1) * period_s
-        tau = applied_tau_nm
-        for at, t in sent:
-            if at < end:
-                tau = t
+        last = None
+        for c in sent:
+            if c.sent_at_s < end:
+                last = c
+        if last is None:
+            tau = np.asarray(applied_tau_nm, float)
+        else:
+            arrived = math.floor((last.sent_at_s - taken_at_s) / period_s + 1e-9)
+            tau = np.asarray(last.torque_for(arrived, p, t_state_s + p * period_s, period_s), float)
         if out and np.array_equal(out[-1].tau_nm, tau):
             out[-1] = TorqueSegment(out[-1].duration_s + period_s, tau)
         else:
-            out.append(TorqueSegment(period_s, np.asarray(tau, float)))
+            out.append(TorqueSegment(period_s, tau))
     return out
 
 

@@ -39,6 +39,17 @@ Received:
   first armed command the vehicle rests, see "Clock modes").  **Armed** with any of ``controls[0..3]`` non-finite
   or ``|c| > 1``: the command is rejected (counted by reason in
   :class:`SimCounters`) and the previously applied torque is kept.
+* ``MINMPC_ROTOR_PLAN`` (real time): the next stages of the plan the last
+  command came from, ``stages`` × 4 controls (τ/τ_max) of which stage 1 starts
+  at ``time_usec``.  A period in which no newer command arrived flies the plan's
+  stage for that period instead of the held command, and once the plan has run
+  out with still no command, the FAILSAFE below (the controller said how long
+  its word holds): a controller slower than the period sends a command every other
+  period, and its plan, not its first input, says what the vehicle should do
+  between (``plans``, ``plan_periods`` counted; an invalid plan is rejected by
+  reason and the held command stays).  A newer command supersedes the plan;
+  the FAILSAFE timeout counts from the last command, not the last plan.  In
+  lockstep it is ignored (every period has its command).
 * anything else (HEARTBEAT, ...) only serves to learn the peer.
 
 Sent (once a peer is known):
@@ -283,7 +294,8 @@ class SimCounters:
     current sim time; ignored), ``non_finite`` and ``out_of_range`` (armed
     controls[0..3] NaN/inf or |c| > 1; previous torque kept).  ``rest_states``: real time, state 0
     re-published while at rest (clock held until the first armed command); ``commands_disarmed``
-    includes the disarmed commands ignored at rest.
+    includes the disarmed commands ignored at rest; ``plan_*`` reasons: an invalid MINMPC_ROTOR_PLAN
+    (its stage count, a non-finite or out-of-range control; the held command stays).
     """
 
     steps: int = 0
@@ -297,6 +309,8 @@ class SimCounters:
     heartbeats_sent: int = 0
     failsafe_entries: int = 0
     late_ticks: int = 0
+    plans: int = 0  # real time: MINMPC_ROTOR_PLANs accepted
+    plan_periods: int = 0  # real time: periods flown on a plan's stage (no newer command had come)
     rest_states: int = 0
 
     def as_dict(self) -> dict[str, object]:
@@ -693,6 +707,9 @@ class Simulator:
                 msg = self.link.recv(min(tick - now, POLL_S))
             if msg is None:
                 continue
+            if msg.get_type() == "MINMPC_ROTOR_PLAN":
+                self._accept_plan(msg, clk)
+                continue
             if msg.get_type() != "HIL_ACTUATOR_CONTROLS":
                 self._handle_other(msg)
                 continue
@@ -709,29 +726,77 @@ class Simulator:
                 log.info("real time: first armed command after %.3f s at rest (%d disarmed commands "
                          "ignored meanwhile): the clock starts, t = 0 is now", clk.t0 - clk.rest_since,
                          self.counters.commands_disarmed)
-            clk.held = decision.tau_nm
-            clk.last_cmd_us = self.time_usec  # (sim time: the vehicle's own clock decides its failsafe)
-            self._had_command = True
+            self._hold_command(clk, decision.tau_nm)
+
+    def _hold_command(self, clk: "_RealtimeClock", tau_nm: np.ndarray) -> None:
+        """Real time: a valid command (4,) N·m is the one held from this period on; it supersedes any plan."""
+        clk.held = tau_nm
+        clk.plan = None  # (a plan belongs to the command before it)
+        clk.last_cmd_us = self.time_usec  # (sim time: the vehicle's own clock decides its failsafe)
+        self._had_command = True
+
+    def plan_stages(self, msg: mavlink.MAVLink_minmpc_rotor_plan_message) -> np.ndarray | None:
+        """A MINMPC_ROTOR_PLAN's stages as torques (S, 4) N·m, or None if invalid (counted, logged once)."""
+        n = int(msg.stages)
+        c = np.asarray(list(msg.controls), float)
+        if not 1 <= n <= c.size // NU:
+            reason = "plan_stages"
+        elif not np.all(np.isfinite(c[: n * NU])):
+            reason = "plan_non_finite"
+        elif np.any(np.abs(c[: n * NU]) > 1.0):
+            reason = "plan_out_of_range"
+        else:
+            return c[: n * NU].reshape(n, NU) * self.tau_max_nm
+        self.counters.rejected[reason] += 1
+        self._warn_once(reason, "rejected rotor plan at t=%d us (%s, %d stages); the held command stays",
+                        msg.time_usec, reason, n)
+        return None
+
+    def _accept_plan(self, msg: mavlink.MAVLink_minmpc_rotor_plan_message, clk: "_RealtimeClock") -> None:
+        """Real time: the held command's next stages (MINMPC_ROTOR_PLAN), flown if no newer command comes."""
+        if clk.resting or not self._had_command:
+            self.counters.other_messages += 1  # (no command to continue yet)
+            return
+        stages = self.plan_stages(msg)
+        if stages is not None:
+            clk.plan = (int(msg.time_usec), stages)
+            self.counters.plans += 1
 
     def _realtime_torque(self, clk: "_RealtimeClock") -> np.ndarray:
-        """The torque of this period: the last valid command (zero-order hold), or in FAILSAFE, once no valid
-        command came for ``command_timeout_s``, the failsafe's (``SimSettings.failsafe``)."""
+        """The torque of this period: the last valid command (zero-order hold), or its plan's stage for the
+        period (MINMPC_ROTOR_PLAN); in FAILSAFE, once no valid command came for ``command_timeout_s`` or the
+        plan has run out, the failsafe's (``SimSettings.failsafe``)."""
         s = self.settings
         quiet_s = (self.time_usec - clk.last_cmd_us) * 1e-6  # of sim time, as the states the service sees
-        if quiet_s > s.command_timeout_s:
+        stage: np.ndarray | None = None
+        expired = False
+        if clk.plan is not None:
+            start_us, stages = clk.plan
+            j = (self.time_usec - start_us) // s.period_us
+            expired = j >= len(stages)
+            stage = stages[j] if 0 <= j < len(stages) else None
+        if quiet_s > s.command_timeout_s or expired:
+            # (a plan is the controller's own word on how long its commands hold: beyond its last stage the
+            # controller is silent, and holding that stage's torque on, as a held command is, flipped a vehicle
+            # in a 180 ms stall: the service's last command was full torque on two rotors, negative on two)
             if not clk.failsafe:
                 clk.failsafe = True
                 self.counters.failsafe_entries += 1
                 what = ("level hold (attitude level, velocity damped)" if self._hold is not None
                         else f"holding hover torque {self.tau_hover_nm[0]:.4f} N·m")
-                log.warning("real time: no valid rotor command for %.3f s (--command-timeout-s %g) at t=%.3f s: "
-                            "FAILSAFE, %s", quiet_s, s.command_timeout_s, self.time_usec * 1e-6, what)
+                why = ("its plan ran out" if expired and quiet_s <= s.command_timeout_s else
+                       f"--command-timeout-s {s.command_timeout_s:g}")
+                log.warning("real time: no valid rotor command for %.3f s (%s) at t=%.3f s: FAILSAFE, %s", quiet_s,
+                            why, self.time_usec * 1e-6, what)
             self.sim_state = mavlink.MINMPC_SIM_STATE_FAILSAFE
             return self.tau_hover_nm if self._hold is None else self._hold.torque_nm(self.plant.state)
         if clk.failsafe:
             clk.failsafe = False
             log.info("real time: commands resumed at t=%.3f s, leaving FAILSAFE", self.time_usec * 1e-6)
         self.sim_state = mavlink.MINMPC_SIM_STATE_RUNNING
+        if stage is not None:  # no newer command this period: the plan's stage for it
+            self.counters.plan_periods += 1
+            return stage
         return clk.held
 
 
@@ -747,6 +812,7 @@ class _RealtimeClock:
     last_cmd_us: int
     resting: bool = True
     failsafe: bool = False
+    plan: tuple[int, np.ndarray] | None = None  # the held command's MINMPC_ROTOR_PLAN: (stage 1's µs, (S, 4) N·m)
 
 
 # ---------------------------------------------------------------------- command line

@@ -15,8 +15,8 @@ import pytest
 
 from minmpc.inproc import RunOptions, run_scenario_inproc
 from minmpc.model import QuadrotorModel, hover_state
-from minmpc.service.latency import (LatencyCompensator, LatencyEstimate, LatencySettings, effective_latency_s,
-                                    held_torques)
+from minmpc.service.latency import (LatencyCompensator, LatencyEstimate, LatencySettings, SentCommand,
+                                    effective_latency_s, held_torques)
 from minmpc.service.linkloss import SimLinkWatch
 from minmpc.sim.plant import QuadrotorPlant, TorqueSegment, TransportDelay
 from minmpc.sim.scenario import open_scenario
@@ -39,16 +39,39 @@ def test_a_command_takes_effect_at_the_start_of_the_period_it_arrives_in():
 
 def test_held_torques_take_each_period_from_the_last_command_sent_before_its_end():
     a, b, c = HOVER * 0.9, HOVER * 1.1, HOVER * 1.2
-    # state taken at 10.000 s; b sent 4 ms after it, c 20 ms after it; this step's command leaves at +32 ms
-    segs = held_torques([(9.990, a), (10.004, b), (10.020, c)], 10.0, HOVER * 0.5, 0.032, DT)
+    sent = [SentCommand(9.990, a), SentCommand(10.004, b), SentCommand(10.020, c)]
+    # state of sim time 3.0 s taken at 10.000 s; b sent 4 ms after it, c 20 ms after; this step's command +32 ms
+    segs = held_torques(sent, 10.0, 3.0, HOVER * 0.5, 0.032, DT)
     assert [round(s.duration_s, 6) for s in segs] == [0.015, 0.015]
     np.testing.assert_array_equal(segs[0].tau_nm, b)  # period [0, 15) ms: b arrived before its end
     np.testing.assert_array_equal(segs[1].tau_nm, c)  # period [15, 30) ms: c
-    # nothing sent since: the torque the vehicle reported with the state, merged into one segment
-    segs = held_torques([(9.990, a)], 10.0, a, 0.046, DT)
+    # nothing sent since: the last command before the state, merged into one segment
+    segs = held_torques([SentCommand(9.990, a)], 10.0, 3.0, HOVER, 0.046, DT)
     assert len(segs) == 1 and segs[0].duration_s == pytest.approx(0.045)
+    np.testing.assert_array_equal(segs[0].tau_nm, a)
+    # nothing sent at all: the torque the vehicle reported with the state
+    np.testing.assert_array_equal(held_torques([], 10.0, 3.0, c, 0.02, DT)[0].tau_nm, c)
     # on time: nothing to predict over
-    assert held_torques([(9.990, a)], 10.0, a, 0.010, DT) == []
+    assert held_torques([SentCommand(9.990, a)], 10.0, 3.0, a, 0.010, DT) == []
+
+
+def test_held_torques_follow_the_plan_the_vehicle_flies_between_commands():
+    """A command with its plan (MINMPC_ROTOR_PLAN): in the period it arrived in, the command; in the periods
+    after, the plan's stage for each (the last one held), until a newer command arrives."""
+    a = HOVER * 0.9
+    plan = np.array([HOVER * 1.01, HOVER * 1.02])
+    # sent 4 ms after the state (period 0); its plan's stage 1 starts one period later, at sim 3.015 s
+    sent = [SentCommand(10.004, a, plan_start_s=3.015, plan_nm=plan)]
+    segs = held_torques(sent, 10.0, 3.0, HOVER, 0.062, DT)  # 4 periods
+    got = [(round(s.duration_s, 6), s.tau_nm) for s in segs]
+    assert [d for d, _ in got] == [0.015, 0.015, 0.030]
+    for (_, tau), want in zip(got, (a, plan[0], plan[1])):
+        np.testing.assert_array_equal(tau, want)
+    # a newer command (sent in period 2) supersedes the plan from its own period on
+    b = HOVER * 1.3
+    segs = held_torques([*sent, SentCommand(10.031, b)], 10.0, 3.0, HOVER, 0.062, DT)
+    np.testing.assert_array_equal(segs[-1].tau_nm, b)
+    assert [round(s.duration_s, 6) for s in segs] == [0.015, 0.015, 0.030]
 
 
 def test_latency_estimate_is_the_running_median_of_measured_feedback_times():

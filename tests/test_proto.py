@@ -5,7 +5,7 @@
 * every message the system sends or receives survives a MAVLink 2 encode /
   parse round trip through two independent ``MAVLink`` instances (floats are
   float32 on the wire, so they compare after float32 rounding);
-* the custom MINMPC_* messages have the ids 52500..52504 and CRC extras that
+* the custom MINMPC_* messages have the ids 52500..52505 and CRC extras that
   agree with the MAVLink specification's definition, computed here from the
   XML independently of mavgen;
 * :class:`minmpc.proto.link.MavlinkUdp` talks over loopback in both
@@ -83,7 +83,7 @@ COMMON_USED = [
 ]
 CUSTOM_IDS = {
     "MINMPC_ROTOR_SPEED": 52500, "MINMPC_BLEND": 52501, "MINMPC_COLLISION": 52502,
-    "MINMPC_SOLVER": 52503, "MINMPC_SIM_STATUS": 52504,
+    "MINMPC_SOLVER": 52503, "MINMPC_SIM_STATUS": 52504, "MINMPC_ROTOR_PLAN": 52505,
 }
 
 

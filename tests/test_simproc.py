@@ -596,3 +596,47 @@ def test_parser_documents_units_and_defaults():
     text = build_parser().format_help()
     for needle in ("0.015", "0.001", "0.25", "30", "0.5", "compid 200", "N·m", "disarmed", "FAILSAFE"):
         assert needle in text, needle
+
+
+def test_a_rotor_plan_is_flown_between_commands_and_a_newer_command_supersedes_it(scenario):
+    """MINMPC_ROTOR_PLAN (real time): in a period with no newer command the vehicle flies the plan's stage for
+    that period, not the held command, and once the plan has run out its failsafe; a newer command supersedes
+    the plan (and ends the failsafe); an invalid plan is rejected by reason and the held command stays."""
+    from minmpc.sim.simproc import _RealtimeClock
+
+    sim = Simulator(scenario)
+    mav = mavlink.MAVLink(None, 255, 190)
+    held = np.full(4, 0.07)
+    clk = _RealtimeClock(t0=0.0, rest_since=0.0, next_rest_pub=0.0, held=held, last_cmd_us=0, resting=False)
+    sim._had_command = True
+    stages = np.array([[0.5, 0.5, 0.5, 0.5], [0.6, 0.6, 0.6, 0.6]])
+    start_us = 2 * PERIOD_US  # stage 1 of the plan flies the period from t = 30 ms
+    sim._accept_plan(mav.minmpc_rotor_plan_encode(start_us, 2, [*stages.ravel(), *[0.0] * 8]), clk)
+    assert sim.counters.plans == 1
+    flown, states = [], []
+    for _ in range(5):  # periods starting at 0, 15, 30, 45, 60 ms
+        states.append(sim.state)
+        flown.append(sim._realtime_torque(clk).copy())
+        sim.step_once(flown[-1])
+    np.testing.assert_array_equal(flown[0], held)  # before the plan's start: the held command
+    np.testing.assert_array_equal(flown[1], held)
+    np.testing.assert_allclose(flown[2], 0.5 * TAU_MAX, rtol=1e-7)  # float32 on the wire
+    np.testing.assert_allclose(flown[3], 0.6 * TAU_MAX, rtol=1e-7)  # (its last stage)
+    # the plan has run out and no command came: the failsafe (level hold), not the last stage held on
+    assert sim.counters.failsafe_entries == 1 and sim.sim_state == mavlink.MINMPC_SIM_STATE_FAILSAFE
+    np.testing.assert_array_equal(flown[4], sim._hold.torque_nm(states[4]))
+    assert sim.counters.plan_periods == 2
+    # invalid plans: rejected, counted by reason, the held command (and the plan before) stay
+    for n, controls, reason in ((0, [0.1] * 16, "plan_stages"), (5, [0.1] * 16, "plan_stages"),
+                                (2, [math.nan] + [0.1] * 15, "plan_non_finite"),
+                                (1, [1.5] + [0.1] * 15, "plan_out_of_range")):
+        sim._accept_plan(mav.minmpc_rotor_plan_encode(start_us, n, controls), clk)
+        assert sim.counters.rejected[reason] >= 1
+    assert sim.counters.plans == 1
+    # a newer command supersedes the plan: it is flown, and so from then on
+    newer = np.full(4, 0.08)
+    sim._hold_command(clk, newer)
+    for _ in range(3):
+        np.testing.assert_array_equal(sim._realtime_torque(clk), newer)
+        sim.step_once(newer)
+    assert sim.sim_state == mavlink.MINMPC_SIM_STATE_RUNNING and sim.counters.plan_periods == 2
