@@ -6785,8 +6785,8 @@ class MAVLink_minmpc_rotor_plan_message(MAVLink_message):
     newer command flies these, one per period, instead of holding the
     last command (a controller slower than its period sends a command
     every other period).  Superseded by the next
-    HIL_ACTUATOR_CONTROLS; after the last stage with no newer command
-    the simulator flies its failsafe.
+    HIL_ACTUATOR_CONTROLS; after the last stage the last one is held
+    (until the command timeout's failsafe).
     """
 
     id = MAVLINK_MSG_ID_MINMPC_ROTOR_PLAN
@@ -17654,8 +17654,8 @@ class MAVLink(object):
         no newer command flies these, one per period, instead of
         holding the last command (a controller slower than its period
         sends a command every other period).  Superseded by the next
-        HIL_ACTUATOR_CONTROLS; after the last stage with no newer
-        command the simulator flies its failsafe.
+        HIL_ACTUATOR_CONTROLS; after the last stage the last one is
+        held (until the command timeout's failsafe).
 
         time_usec                 : Simulation time at which stage 1 starts (one period after the period the preceding command was computed for). [us] (type:uint64_t)
         stages                    : Stages given, 1..4. (type:uint8_t)
@@ -17671,8 +17671,8 @@ class MAVLink(object):
         no newer command flies these, one per period, instead of
         holding the last command (a controller slower than its period
         sends a command every other period).  Superseded by the next
-        HIL_ACTUATOR_CONTROLS; after the last stage with no newer
-        command the simulator flies its failsafe.
+        HIL_ACTUATOR_CONTROLS; after the last stage the last one is
+        held (until the command timeout's failsafe).
 
         time_usec                 : Simulation time at which stage 1 starts (one period after the period the preceding command was computed for). [us] (type:uint64_t)
         stages                    : Stages given, 1..4. (type:uint8_t)

@@ -159,6 +159,7 @@ class ServiceSettings:
     signing_key_file: Path | None = None  # MAVLink 2 signing on the GCS link (service/signing.py); the path only
     recorder_in_process: bool = False  # the recorder's work in the loop's own process (tests stepping the loop)
     inject_solver_delay_s: float = 0.0  # fault injection: every RTI feedback this much slower (OcpSettings)
+    latency_compensation: bool = False  # real time: solve a slow step from the predicted state, send its plan
 
     def __post_init__(self) -> None:
         if not (1 <= self.sysid <= 255):
@@ -475,7 +476,7 @@ class ControlService:
         sticks = neutral_sticks(self.gcs.hover_thrust) if self.authority.input_lost else self.gcs.sticks()
         nu = self.mapping.to_command(sticks).nu_ref()
         c0 = time.thread_time()
-        latency = None if lockstep else self._held_until_command(t_s)
+        latency = self._held_until_command(t_s) if self.settings.latency_compensation and not lockstep else None
         res = self.stepper.command(xi, nu, lam_cap=cap, tau_box_nm=self.takeover.box(), latency=latency)
         cpu_rti += time.thread_time() - c0
         tau = res.tau_nm
@@ -485,7 +486,7 @@ class ControlService:
             event = self.takeover.update(tau)
         t0 = time.perf_counter()
         self._send_command(t_us, tau)
-        if not lockstep:
+        if self.settings.latency_compensation and not lockstep:
             self._send_plan(t_us, res)
         self._split_s["mavlink"] += time.perf_counter() - t0
         # The command is out: the bookkeeping and the next preparation run while the simulator steps.
@@ -508,9 +509,17 @@ class ControlService:
         self._expected_eff_s = 0.0
         if applied is None:
             return []
+        feedback_s = self.stepper.latency.estimate.expected_s
+        if feedback_s < self.stepper.dt_s:
+            # A feedback phase shorter than Δt may or may not make the simulator's next tick, by a state age of
+            # a few ms: predicting a whole period then is as often wrong as right, and a period's error each
+            # time is worse than none (measured: a slow CI machine, steps of 5-15 ms, every step predicted a
+            # period ahead, and the vehicle sank into the floor in 1.5 s).  A solver slower than Δt misses it
+            # for sure: only then is the latency compensated.
+            return []
         now = time.monotonic()
         age = max(self.sim_watch.lateness_s(t_s, now), 0.0)
-        latency = age + self.stepper.latency.estimate.expected_s
+        latency = age + feedback_s
         self._expected_eff_s = effective_latency_s(latency, self.stepper.dt_s)
         return held_torques(list(self._sent), now - age, t_s, applied, latency, self.stepper.dt_s)
 
@@ -994,6 +1003,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="MAVLink 2 signing on the ground-station link: PATH holds the 32-byte key as 64 hex "
                         "characters; everything sent is signed, unsigned input (except HEARTBEAT, RADIO_STATUS) "
                         "is rejected (docs/sitl.md, Message signing)")
+    p.add_argument("--latency-compensation", action="store_true",
+                   help="real time: when the solver is slower than the 15 ms period, solve each step from the state "
+                        "predicted for the instant its command takes effect and send the plan's next four stages "
+                        "with it (MINMPC_ROTOR_PLAN), which the simulator flies between commands (docs/controller.md, "
+                        "'Latency compensation'; default off: measured to help a solver slowed past the period, and "
+                        "not yet to be safe on a loaded machine)")
     p.add_argument("--inject-solver-delay-ms", type=delay_ms, default=0.0, metavar="MS",
                    help="fault injection for tests and demonstrations: make every RTI feedback phase this much "
                         "slower, ms (default 0). Steps then overrun the deadline (MI_DEADLINE_MS) and the "
@@ -1027,7 +1042,8 @@ def main(argv: list[str] | None = None) -> int:
                                    zenoh_allow_remote=args.zenoh_allow_remote,
                                    zenoh_allow_multicast=args.zenoh_allow_multicast,
                                    signing_key_file=Path(args.signing_key_file) if args.signing_key_file else None,
-                                   inject_solver_delay_s=args.inject_solver_delay_ms / 1000.0)
+                                   inject_solver_delay_s=args.inject_solver_delay_ms / 1000.0,
+                                   latency_compensation=args.latency_compensation)
         service = ControlService(scenario, settings)
         if args.no_blend:
             service.params.set("MI_NO_BLEND", 1)

@@ -18,9 +18,11 @@ So the feedback phase is given ξ̂ at the instant the command takes effect:
 in real time): at the end of each period it flies that period under the last
 command it received, so a command sent L after its state takes effect from
 the start of the period it arrived in, floor(L/Δt)·Δt after the state
-(:func:`effective_latency_s`; 0 for a step on time, which is therefore never
-predicted over), and each period before that flies the last command sent
-before its end (:func:`held_torques`).  L is the state's measured age plus the
+(:func:`effective_latency_s`), and each period before that flies the last
+command sent before its end (:func:`held_torques`).  The service compensates
+only a solver slower than the period (the running median of its feedback
+phases at or over Δt): a shorter one makes the next tick or not by a few ms of
+the state's age, and predicting a whole period then is as often wrong as right.  L is the state's measured age plus the
 expected feedback time (:class:`LatencyEstimate`, a running median of the
 feedback phases just measured).  The plan then starts where the vehicle will
 be when its stage 0 takes effect, and :meth:`minmpc.ocp.RtiOcp.feedback`

@@ -42,9 +42,8 @@ Received:
 * ``MINMPC_ROTOR_PLAN`` (real time): the next stages of the plan the last
   command came from, ``stages`` × 4 controls (τ/τ_max) of which stage 1 starts
   at ``time_usec``.  A period in which no newer command arrived flies the plan's
-  stage for that period instead of the held command, and once the plan has run
-  out with still no command, the FAILSAFE below (the controller said how long
-  its word holds): a controller slower than the period sends a command every other
+  stage for that period (its last stage held after it) instead of the held
+  command: a controller slower than the period sends a command every other
   period, and its plan, not its first input, says what the vehicle should do
   between (``plans``, ``plan_periods`` counted; an invalid plan is rejected by
   reason and the held command stays).  A newer command supersedes the plan;
@@ -764,30 +763,23 @@ class Simulator:
 
     def _realtime_torque(self, clk: "_RealtimeClock") -> np.ndarray:
         """The torque of this period: the last valid command (zero-order hold), or its plan's stage for the
-        period (MINMPC_ROTOR_PLAN); in FAILSAFE, once no valid command came for ``command_timeout_s`` or the
-        plan has run out, the failsafe's (``SimSettings.failsafe``)."""
+        period (MINMPC_ROTOR_PLAN; its last stage held after it); in FAILSAFE, once no valid command came for
+        ``command_timeout_s``, the failsafe's (``SimSettings.failsafe``)."""
         s = self.settings
         quiet_s = (self.time_usec - clk.last_cmd_us) * 1e-6  # of sim time, as the states the service sees
         stage: np.ndarray | None = None
-        expired = False
         if clk.plan is not None:
             start_us, stages = clk.plan
             j = (self.time_usec - start_us) // s.period_us
-            expired = j >= len(stages)
-            stage = stages[j] if 0 <= j < len(stages) else None
-        if quiet_s > s.command_timeout_s or expired:
-            # (a plan is the controller's own word on how long its commands hold: beyond its last stage the
-            # controller is silent, and holding that stage's torque on, as a held command is, flipped a vehicle
-            # in a 180 ms stall: the service's last command was full torque on two rotors, negative on two)
+            stage = stages[min(j, len(stages) - 1)] if j >= 0 else None  # (its last stage held after it)
+        if quiet_s > s.command_timeout_s:
             if not clk.failsafe:
                 clk.failsafe = True
                 self.counters.failsafe_entries += 1
                 what = ("level hold (attitude level, velocity damped)" if self._hold is not None
                         else f"holding hover torque {self.tau_hover_nm[0]:.4f} N·m")
-                why = ("its plan ran out" if expired and quiet_s <= s.command_timeout_s else
-                       f"--command-timeout-s {s.command_timeout_s:g}")
-                log.warning("real time: no valid rotor command for %.3f s (%s) at t=%.3f s: FAILSAFE, %s", quiet_s,
-                            why, self.time_usec * 1e-6, what)
+                log.warning("real time: no valid rotor command for %.3f s (--command-timeout-s %g) at t=%.3f s: "
+                            "FAILSAFE, %s", quiet_s, s.command_timeout_s, self.time_usec * 1e-6, what)
             self.sim_state = mavlink.MINMPC_SIM_STATE_FAILSAFE
             return self.tau_hover_nm if self._hold is None else self._hold.torque_nm(self.plant.state)
         if clk.failsafe:

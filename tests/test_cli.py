@@ -66,14 +66,15 @@ def test_bad_fault_injection_is_one_line_and_exit_2(tmp_path):
 
 def test_fault_injection_reaches_a_real_time_sitl_service(tmp_path):
     """``--inject-solver-delay-ms`` with ``--sitl --realtime`` slows the service's solver: 20 ms against the
-    15 ms deadline makes every step flown an overrun, counted in the summary, and every command take effect a
-    period after its state: those steps are solved from the predicted state (``latency_compensated``)."""
+    15 ms deadline makes every step flown an overrun, counted in the summary with the late stage flown; with
+    ``--latency-compensation`` those steps are solved from the predicted state instead (``latency_compensated``)."""
     out = tmp_path / "rt"
     p = _minmpc("scenario", "run", "helix-experienced", "--sitl", "--realtime", "--steps", "120", "--json",
                 "--no-report", "--inject-solver-delay-ms", "20", "--out", str(out), cwd=tmp_path)
     assert p.returncode in (0, 3), p.stderr[-3000:]  # completed, or collided (exit 3, as minmpc sim)
     s = json.loads(p.stdout)
-    assert s["steps"] > 0 and s["overruns"] >= s["steps"] and s["latency_compensated"] >= s["steps"] - 1, s
+    assert s["steps"] > 0 and s["overruns"] >= s["steps"] and s["late_stage_max"] >= 1, s
+    assert s["latency_compensated"] == 0  # (off by default)
     assert "against the 15.0 ms deadline: its plan flies from stage" in (out / "service.log").read_text()
 
 

@@ -2,9 +2,9 @@
 gracefully"): ``minmpc scenario run bounds-stick-steps --sitl --realtime --inject-solver-delay-ms MS``.
 
 Every RTI feedback phase of the service sleeps MS more (``OcpSettings.inject_delay_s``), so every step is
-later than the 15 ms deadline, its command takes effect a period or more after its state, and it is solved
-from the state predicted for that instant (``latency_compensated``, service/latency.py); the states the slow
-service cannot keep up with are passed over for the newest (``skipped_states``).  The scenario replays full-stick
+later than the 15 ms deadline and flies its late plan at stage ⌈t/Δt⌉ − 1 (latency compensation, off by
+default, is not asked for); the states the slow service cannot keep up with are passed over for the newest
+(``skipped_states``).  The scenario replays full-stick
 steps and reversals, so the rotor-speed and torque bounds bind as well.  What must hold, idle and on one
 core beside a CPU hog (the ``machine`` fixture): the run ends with its summary whatever happens, and the
 degradation is said — the overrun warning in the service's log, ``overruns`` / ``latency_compensated`` /
@@ -54,10 +54,11 @@ def _says_so(summary: dict, health: list[dict], svc_log: str, delay_ms: float) -
     # last recorded step are then larger than the steps recorded)
     assert summary["overruns"] + summary["solver_failures"] >= steps
     assert summary["overruns"] >= 0.9 * steps
-    # every command takes effect at least a period after its state (t ≥ delay > Δt), so every step after the
-    # first is solved from the state predicted for that instant (service/latency.py); the plan then flies
-    # from stage 0 unless the step took longer than expected (late_stage_max, reported as before)
-    assert summary["latency_compensated"] >= 0.9 * (steps - 1), summary["latency_compensated"]
+    # stage ⌈t/Δt⌉ − 1 with t ≥ delay: at least ⌈delay/Δt⌉ − 1; a loaded core only makes t longer (latency
+    # compensation is off by default: minmpc service --latency-compensation)
+    least = max(1, -(-int(delay_ms) // int(1e3 * DT_S)) - 1)
+    assert summary["late_stage_max"] >= least, summary["late_stage_max"]
+    assert summary["latency_compensated"] == 0
     assert summary["skipped_states"] > 0  # the service could not keep up with one state per 15 ms
     assert "ms deadline: its plan flies from stage" in svc_log, svc_log[-3000:]
     # Zenoh health: the counts while flying (1 Hz of the wall clock), and the final ones equal the summary's

@@ -600,8 +600,8 @@ def test_parser_documents_units_and_defaults():
 
 def test_a_rotor_plan_is_flown_between_commands_and_a_newer_command_supersedes_it(scenario):
     """MINMPC_ROTOR_PLAN (real time): in a period with no newer command the vehicle flies the plan's stage for
-    that period, not the held command, and once the plan has run out its failsafe; a newer command supersedes
-    the plan (and ends the failsafe); an invalid plan is rejected by reason and the held command stays."""
+    that period, not the held command (the last stage held after the plan); a newer command supersedes the
+    plan; an invalid plan is rejected by reason and the held command stays."""
     from minmpc.sim.simproc import _RealtimeClock
 
     sim = Simulator(scenario)
@@ -613,19 +613,16 @@ def test_a_rotor_plan_is_flown_between_commands_and_a_newer_command_supersedes_i
     start_us = 2 * PERIOD_US  # stage 1 of the plan flies the period from t = 30 ms
     sim._accept_plan(mav.minmpc_rotor_plan_encode(start_us, 2, [*stages.ravel(), *[0.0] * 8]), clk)
     assert sim.counters.plans == 1
-    flown, states = [], []
+    flown = []
     for _ in range(5):  # periods starting at 0, 15, 30, 45, 60 ms
-        states.append(sim.state)
         flown.append(sim._realtime_torque(clk).copy())
         sim.step_once(flown[-1])
     np.testing.assert_array_equal(flown[0], held)  # before the plan's start: the held command
     np.testing.assert_array_equal(flown[1], held)
     np.testing.assert_allclose(flown[2], 0.5 * TAU_MAX, rtol=1e-7)  # float32 on the wire
     np.testing.assert_allclose(flown[3], 0.6 * TAU_MAX, rtol=1e-7)  # (its last stage)
-    # the plan has run out and no command came: the failsafe (level hold), not the last stage held on
-    assert sim.counters.failsafe_entries == 1 and sim.sim_state == mavlink.MINMPC_SIM_STATE_FAILSAFE
-    np.testing.assert_array_equal(flown[4], sim._hold.torque_nm(states[4]))
-    assert sim.counters.plan_periods == 2
+    np.testing.assert_allclose(flown[4], 0.6 * TAU_MAX, rtol=1e-7)  # the last stage held after the plan
+    assert sim.counters.plan_periods == 3 and sim.counters.failsafe_entries == 0
     # invalid plans: rejected, counted by reason, the held command (and the plan before) stay
     for n, controls, reason in ((0, [0.1] * 16, "plan_stages"), (5, [0.1] * 16, "plan_stages"),
                                 (2, [math.nan] + [0.1] * 15, "plan_non_finite"),
@@ -639,4 +636,4 @@ def test_a_rotor_plan_is_flown_between_commands_and_a_newer_command_supersedes_i
     for _ in range(3):
         np.testing.assert_array_equal(sim._realtime_torque(clk), newer)
         sim.step_once(newer)
-    assert sim.sim_state == mavlink.MINMPC_SIM_STATE_RUNNING and sim.counters.plan_periods == 2
+    assert sim.sim_state == mavlink.MINMPC_SIM_STATE_RUNNING and sim.counters.plan_periods == 3

@@ -79,7 +79,7 @@
       <field type="uint8_t" name="state" enum="MINMPC_SIM_STATE">Simulator state.</field>
     </message>
     <message id="52505" name="MINMPC_ROTOR_PLAN">
-      <description>The next stages of the controller's plan, sent right after a HIL_ACTUATOR_CONTROLS (real time only): a simulator that gets no newer command flies these, one per period, instead of holding the last command (a controller slower than its period sends a command every other period).  Superseded by the next HIL_ACTUATOR_CONTROLS; after the last stage with no newer command the simulator flies its failsafe.</description>
+      <description>The next stages of the controller's plan, sent right after a HIL_ACTUATOR_CONTROLS (real time only): a simulator that gets no newer command flies these, one per period, instead of holding the last command (a controller slower than its period sends a command every other period).  Superseded by the next HIL_ACTUATOR_CONTROLS; after the last stage the last one is held (until the command timeout's failsafe).</description>
       <field type="uint64_t" name="time_usec" units="us">Simulation time at which stage 1 starts (one period after the period the preceding command was computed for).</field>
       <field type="uint8_t" name="stages">Stages given, 1..4.</field>
       <field type="float[16]" name="controls">Stage s, rotor i at index 4 s + i: tau / tau_max in [-1, 1], rotors as in HIL_ACTUATOR_CONTROLS.</field>

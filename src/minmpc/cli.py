@@ -56,6 +56,7 @@ def _cmd_scenario_run(args: argparse.Namespace) -> int:
         try:
             opts_sitl = SitlOptions(realtime=args.realtime, blend=not args.no_blend, steps=args.steps,
                                     rotor_factor=args.rotor_factor, safety_mode=args.safety_mode,
+                                    latency_compensation=args.latency_compensation,
                                     inject_solver_delay_s=args.inject_solver_delay_ms / 1000.0)
         except ValueError as exc:
             print(f"minmpc: {in_option_terms(args.parser, str(exc), RUN_OPTIONS)}", file=sys.stderr)
@@ -245,6 +246,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--no-report", action="store_true",
                      help="do not draw the figures and report at the end (default: as 'minmpc report DIR')")
     add_rotor_factor_option(run)
+    run.add_argument("--latency-compensation", action="store_true",
+                     help="with --sitl --realtime: the service's --latency-compensation (a solver slower than the "
+                          "period solved from the predicted state, its plan sent with each command; default off)")
     add_safety_mode_option(run)
     run.add_argument("--inject-solver-delay-ms", type=delay_ms, default=0.0, metavar="MS",
                      help="fault injection: make every RTI feedback phase this much slower, ms (default 0); "

@@ -60,6 +60,7 @@ class SitlOptions:
     port before the pilot starts, returns the port the pilot sends to (a relay in between, for loss tests);
     ``rotor_factor``: ``--rotor-factor`` for all three processes ("jm" | "paper-literal"; None: the scenario's);
     ``safety_mode``: ``--safety-mode`` of the service (None: the scenario's ``[safety]``);
+    ``latency_compensation``: ``--latency-compensation`` of the service (real time);
     ``inject_solver_delay_s``: fault injection, the service's every RTI feedback this much slower (s, in
     [0, 1]; ``--inject-solver-delay-ms`` of ``minmpc service``); real time only, since a lockstep service has
     no deadline and a slower solver would change nothing but the wall time."""
@@ -77,6 +78,7 @@ class SitlOptions:
     rotor_factor: str | None = None
     inject_solver_delay_s: float = 0.0
     safety_mode: str | None = None
+    latency_compensation: bool = False
 
     def __post_init__(self) -> None:
         from minmpc.ocp import OcpSettings
@@ -191,6 +193,8 @@ def _child_args(scenario: Path, out_dir: Path, options: SitlOptions) -> tuple[li
     if options.rotor_factor is not None:  # one model for all three: each builds it from the scenario and this
         for args in (sim_args, svc_args, pilot_args):
             args += ["--rotor-factor", options.rotor_factor]
+    if options.latency_compensation and options.realtime:
+        svc_args.append("--latency-compensation")
     if options.safety_mode is not None:  # the controller's alone: simulator and pilot build no controller of it
         svc_args += ["--safety-mode", options.safety_mode]
     return sim_args, svc_args, pilot_args

@@ -149,7 +149,8 @@ class SweepSpec:
     * ``workers``: local process-pool size (ignored with ``scheduler``; capped at the number of points);
     * ``scheduler``: Dask scheduler address (``tcp://127.0.0.1:8786``) or None for the local pool;
       only loopback hosts unless ``allow_remote``;
-    * ``rotor_factor``: "jm" | "paper-literal" for every run (None: the scenario's ``[model]``).
+    * ``rotor_factor``: "jm" | "paper-literal" for every run (None: the scenario's ``[model]``);
+    * ``latency_compensation``: the real-time SITL points' service with ``--latency-compensation``.
     """
 
     scenario: Path
@@ -166,6 +167,7 @@ class SweepSpec:
     delays_ms: tuple[float, ...] = (0.0,)
     sitl_pilots: tuple[str, ...] = ()
     safety_modes: tuple[str, ...] = ()
+    latency_compensation: bool = False
 
     def __post_init__(self) -> None:
         # normalize sequences/paths so that a spec built from lists is still hashable and comparable
@@ -276,7 +278,8 @@ class SweepSpec:
                                 scenario_path=str(arena.resolve()), pilot=p, nb=nb, steps=self.steps,
                                 deadline=self.deadline or mode != "inproc",
                                 out_dir=str((self.out_dir / label).resolve()), rotor_factor=self.rotor_factor,
-                                arena=arena.stem, delay_ms=d, mode=mode, label=label, safety_mode=sm))
+                                arena=arena.stem, delay_ms=d, mode=mode, label=label, safety_mode=sm,
+                                latency_compensation=self.latency_compensation))
         return tuple(out)
 
 
@@ -394,6 +397,7 @@ class PointTask:
     mode: str = "inproc"
     label: str = ""
     safety_mode: str | None = None
+    latency_compensation: bool = False
 
     def __post_init__(self) -> None:
         if self.mode not in POINT_MODES:
@@ -525,7 +529,8 @@ def run_point(task: PointTask) -> PointResult:
             path.write_text(variant_toml(Path(task.scenario_path), task.pilot, task.nb, task.safety_mode))
             summary = run_scenario_sitl(path, out, SitlOptions(realtime=True, steps=task.steps,
                                                                rotor_factor=task.rotor_factor,
-                                                               inject_solver_delay_s=task.delay_ms / 1000.0))
+                                                               inject_solver_delay_s=task.delay_ms / 1000.0,
+                                                               latency_compensation=task.latency_compensation))
             outcome = summary["outcome"]
             times = np.array([m["solver"]["total_ms"] for m in read_steps(out / "log.mcap")], dtype=np.float64)
         np.save(out / "solve_times_ms.npy", times)

@@ -123,6 +123,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sitl-pilots", type=_pilot_list, default=(),
                    help="pilots (from --pilots) whose points also run as real-time SITL, one at a "
                         "time after the in-process points (default none)")
+    p.add_argument("--latency-compensation", action="store_true",
+                   help="the real-time SITL points' service with --latency-compensation (see minmpc service "
+                        "--help; default off)")
     p.add_argument("--safety-modes", type=_str_list, default=(),
                    help=f"safety layers to fly every point with, comma-separated, from {','.join(SAFETY_MODES)} "
                         "(blend-only = the paper's blending alone; default: each scenario's [safety], itself "
@@ -214,7 +217,7 @@ def main(argv: list[str] | None = None) -> int:
                          pilots=args.pilots, steps=args.steps, deadline=not args.no_deadline,
                          workers=args.workers, scheduler=args.scheduler, allow_remote=args.allow_remote,
                          rotor_factor=args.rotor_factor, delays_ms=args.delays_ms, sitl_pilots=args.sitl_pilots,
-                         safety_modes=args.safety_modes)
+                         safety_modes=args.safety_modes, latency_compensation=args.latency_compensation)
     except ValueError as exc:
         print(f"minmpc sweep: {in_option_terms(parser, str(exc), SPEC_OPTIONS)}", file=sys.stderr)
         return EXIT_BAD_INPUT
