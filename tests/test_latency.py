@@ -169,3 +169,22 @@ def test_commands_three_periods_late_collide_without_compensation_and_stay_in_th
     assert late["outcome"] == "collision"
     assert comp["outcome"] == "completed" and comp["max_deviation_m"] <= 1.1 * comp["tube_radius_m"]
     assert comp["fraction_outside_tube"] == 0.0
+
+
+def test_latency_compensation_is_opt_in_and_reaches_only_the_real_time_service(tmp_path):
+    """Off by default (docs/controller.md says why); ``--latency-compensation`` of scenario run and sweep reaches
+    the real-time service only: a lockstep service has no latency, the simulator and the pilot predict nothing."""
+    from minmpc.service.daemon import ServiceSettings
+    from minmpc.sim.scenario import builtin_scenario
+    from minmpc.sitl import SitlOptions, _child_args
+    from minmpc.sweep import SweepSpec
+
+    assert ServiceSettings().latency_compensation is False and SitlOptions().latency_compensation is False
+    sc = builtin_scenario("helix-novice")
+    sim, svc, pilot = _child_args(sc, tmp_path, SitlOptions(realtime=True, latency_compensation=True, zenoh=False))
+    assert "--latency-compensation" in svc and "--latency-compensation" not in sim + pilot
+    _, svc, _ = _child_args(sc, tmp_path, SitlOptions(realtime=False, latency_compensation=True, zenoh=False))
+    assert "--latency-compensation" not in svc
+    spec = SweepSpec(scenario=sc, out_dir=tmp_path, nb=(10,), pilots=("input-loss",), sitl_pilots=("input-loss",),
+                     latency_compensation=True, workers=1)
+    assert {t.mode: t.latency_compensation for t in spec.tasks()} == {"inproc": True, "sitl-realtime": True}
