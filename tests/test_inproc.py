@@ -203,22 +203,31 @@ def test_run_options_are_validated():
 
 
 @pytest.mark.slow
-def test_a_solver_slower_than_dt_flies_its_late_plans_and_stays_inside_the_tube(caplog):
+@pytest.mark.parametrize("compensate", [True, False])
+def test_a_solver_slower_than_dt_flies_its_late_plans_and_stays_inside_the_tube(caplog, compensate):
     """Fault injection: every RTI feedback 20 ms slower (1.4 Δt), the default 15 ms deadline, so every
-    step overruns.  The overrun rule flies each late plan from the stage its step ends in (stage 1) and
-    keeps it as the next guess: the experienced pilot's flight stays inside B (measured 0.120 m, λ mean
-    0.62), where the old rule applied the previous plan's stage 1 again and again and re-initialized
-    the guess every third step.  With 40 ms (stage 2) it degrades, and says so."""
+    step overruns, and in process its command takes effect a period after its state (sim.plant.TransportDelay).
+    Uncompensated, the overrun rule flies each late plan from the stage its step ends in (stage 1) and keeps
+    it as the next guess: the experienced pilot stays inside B (measured 0.118 m, λ mean 0.62).  With latency
+    compensation (the in-process default, service/latency.py) the plan starts from the state predicted for
+    the instant it takes effect and flies from stage 0: measured 0.034 m, λ mean 0.995, as without any delay
+    (0.031 m, 0.999).  Either way no re-initialization, and the log says the steps overran."""
     import logging
+
+    from minmpc.service.latency import LatencySettings
 
     sc = load_scenario(builtin_scenario("helix-experienced"))
     with caplog.at_level(logging.WARNING, logger="minmpc.ocp"):
-        loop = ClosedLoop(sc, RunOptions(steps=300, write_log=False, inject_solver_delay_s=0.020))
+        loop = ClosedLoop(sc, RunOptions(steps=300, write_log=False, inject_solver_delay_s=0.020,
+                                         latency=LatencySettings(compensate=compensate)))
         run = loop.run(None)
     s = run.summary
     c = loop.controller.ocp.counters
-    print(f"20 ms slower solver: {s['overruns']} overruns of {s['steps']}, max deviation "
+    print(f"20 ms slower solver, compensated {compensate}: {s['overruns']} overruns of {s['steps']}, max deviation "
           f"{s['max_deviation_m']:.3f} m, lambda mean {s['lambda_mean']:.3f}, late stage max {c.late_stage_max}")
-    assert s["overruns"] == s["steps"] == 300 and c.reinitializations == 0 and c.late_stage_max >= 1
+    assert s["overruns"] == s["steps"] == 300 and c.reinitializations == 0
+    assert c.late_stage_max == (0 if compensate else 1)
     assert not s["collided"] and s["max_deviation_m"] <= sc.tube_radius_m and s["fraction_outside_tube"] == 0.0
+    if compensate:  # (as close as the flight without a delay: 0.031 m; 2x is far below the uncompensated 0.118 m)
+        assert s["max_deviation_m"] < 0.062 and s["lambda_mean"] > 0.95
     assert any("its plan flies from stage" in r.getMessage() for r in caplog.records)  # it says so
