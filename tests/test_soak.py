@@ -1,9 +1,10 @@
 """``minmpc soak``'s leak check: the RSS slope it reports (src/minmpc/soak.py), bounded.
 
-A short lockstep run (90 simulated seconds, 6000 steps, ~25 s of wall time on 2 cores) with RSS sampled
-every 0.25 s.  Start-up growth (allocator arenas, the recorder's first chunks) settles within the first
-half; a leak of anything kept per control step does not, so the bound is on the second half's slope,
-as growth per step.
+A short lockstep run (90 simulated seconds, 6000 steps, 7-25 s of wall time on 2 cores, by the hour) with
+RSS sampled every 0.05 s: reading /proc costs microseconds, and a fast hour still leaves well over the 20
+samples a slope needs (0.25 s apart left 18 on a 7.5 s run).  Start-up growth (allocator arenas, the
+recorder's first chunks) settles within the first half; a leak of anything kept per control step does
+not, so the bound is on the second half's slope, as growth per step.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ import pytest
 from minmpc.service.runlog import read_steps
 from minmpc.soak import STEPS_PER_SIMULATED_H, _rss_report, run_soak
 
-SIM_S, SAMPLE_S = 90.0, 0.25
+SIM_S, SAMPLE_S = 90.0, 0.05
 
 
 def test_rss_report_slope_per_step_from_a_known_line():
@@ -58,7 +59,7 @@ def test_soak_memory_does_not_grow_per_step(tmp_path):
               f"{m['growth_kib_per_step_second_half']:.4f} ± {m['growth_stderr_kib_per_step_second_half']:.4f} "
               f"KiB/step over the second half (bound {bound_kib:.3f}: one step's log message, "
               f"{step_bytes} bytes)")
-        assert m["samples"] >= 20, m  # enough for a slope (0.25 s apart over the run)
+        assert m["samples"] >= 20, m  # enough for a slope (module docstring)
         # (the recorder's MCAP chunk index is ~0.01 KiB a step in an hour's run, docs/performance.md)
         assert m["growth_kib_per_step_second_half"] < bound_kib, m
     assert r["rss_mib"]["peak"] < 300  # docs/performance.md: service peak RSS < 300 MB
