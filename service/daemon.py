@@ -726,6 +726,7 @@ class ControlService:
                 "takeovers": int(self.takeover.takeovers),
                 "solver_failures": int(c.solver_failures), "overruns": int(c.overruns),
                 "late_stage_max": int(c.late_stage_max),
+                "guess_resimulations": int(c.resimulations),
                 "gcs_poll_max_ms": 1e3 * self._gcs_poll_max_s,
                 "gcs_poll_cpu_max_ms": 1e3 * self._gcs_poll_cpu_max_s}
 

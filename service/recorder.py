@@ -333,10 +333,10 @@ def open_recorder(settings: RecorderSettings, scenario, config_provider: Callabl
     return holder[0]
 
 
-HEALTH_IN_SUMMARY = ("late_stage_max", "skipped_states", "latency_compensated")
-"""The service's deadline counts that the step records do not carry (``overruns`` they do): the latest stage
-of a late plan flown, the states passed over for a newer one, and the steps solved from a predicted state
-(proto/schemas/telemetry.schema.json)."""
+HEALTH_IN_SUMMARY = ("late_stage_max", "skipped_states", "latency_compensated", "guess_resimulations")
+"""The service's counts that the step records do not carry (``overruns`` they do): the latest stage of a late
+plan flown, the states passed over for a newer one, the steps solved from a predicted state, and the guesses
+re-simulated because they were no trajectory (proto/schemas/telemetry.schema.json)."""
 
 
 class Recorder:

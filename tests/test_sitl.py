@@ -168,7 +168,10 @@ def test_zenoh_telemetry_seen_by_an_independent_subscriber(tmp_path):
         assert f"minmpc/sitlq/telemetry/{topic}" in keys
     log = {m["step"]: m for m in read_steps(out / "log.mcap")}
     blends = [x["payload"] for x in lines if x["key"].endswith("/blend")]
-    assert len(blends) >= 390  # DROP congestion control may lose a few under load, never most
+    # Zenoh's DROP congestion control drops what a subscriber falling behind cannot take: a lockstep run
+    # publishes several times faster than real time (measured 324-400 of 400 delivered, by the machine's
+    # hour).  What holds whatever the hour: most arrive, and every one that does is the step the log holds.
+    assert len(blends) > 400 // 2
     for b in blends:
         assert b["lambda"] == log[b["step"]]["blend"]["lambda"]
     states = [x["payload"] for x in lines if x["key"].endswith("/state")]

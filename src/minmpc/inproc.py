@@ -210,6 +210,7 @@ class ClosedLoop:
                             omega_min_khz=self.model.params.omega_min_khz,
                             omega_max_khz=self.model.params.omega_max_khz, tau_max_nm=self.model.params.tau_max_nm)
         summary["outcome"] = outcome.value
+        summary["guess_resimulations"] = int(self.controller.ocp.counters.resimulations)
         if writer is not None:
             writer.write_summary(summary)
             writer.close()

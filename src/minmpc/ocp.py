@@ -24,7 +24,10 @@ Transcription (paper IV.A.5 and IV.B.1)
   settle, an interior point (``OcpSettings.qp_solver = "ipm"``,
   :mod:`minmpc.riccati`, csrc/rti_ipm.c), or by HPIPM through CasADi's
   ``conic`` plugin with the OCP structure (``"hpipm"``, the reference); the QP
-  is posed in absolute variables, so its primal solution is the next iterate.
+  is posed in absolute variables, so its primal solution is the next iterate;
+* a guess that no longer describes a trajectory of the model (its largest
+  shooting defect above ``OcpSettings.resimulate_defect``, as after a tumble)
+  is re-simulated before it is used (:meth:`RtiOcp.prepare`).
 """
 
 from __future__ import annotations
@@ -154,6 +157,13 @@ class OcpSettings:
     never the same stale stage-1 input again and again;
     ``max_consecutive_failures`` solver failures (QP failed, NaN; an overrun is
     no failure of the solution) in a row re-initialize the guess;
+    ``resimulate_defect`` (scaled units, > 0; ``math.inf`` never): when the
+    guess' largest shooting defect max_i ‖F̃(x̂_i, û_i) − x̂_{i+1}‖∞ exceeds it,
+    the preparation re-simulates the guess (:meth:`RtiOcp.prepare`).  Default
+    2.0: measured at most 0.83 in the adversarial flights (a thrust cut; median
+    0.005-0.06), 1.1 to 3e3 every step on a vehicle tumbling at 6-10 rad/s,
+    whose QPs then failed two steps in three (docs/controller.md, "A guess that
+    is no trajectory");
     ``inject_delay_s`` (fault injection, tests and demonstrations only; default
     0) makes every feedback phase this much slower, as a slow machine would;
     ``safety`` the safety layer (:class:`minmpc.safety.SafetySettings`; default
@@ -174,6 +184,7 @@ class OcpSettings:
     ipm: IpmSettings = IpmSettings()
     deadline_s: float = 0.015
     max_consecutive_failures: int = 3
+    resimulate_defect: float = 2.0
     inject_delay_s: float = 0.0
     safety: SafetySettings = SafetySettings()
 
@@ -195,6 +206,10 @@ class OcpSettings:
             raise ValueError(f"OcpSettings.qp_tol must be positive, got {self.qp_tol!r}")
         if not (self.deadline_s > 0):
             raise ValueError(f"OcpSettings.deadline_s must be positive (math.inf disables), got {self.deadline_s!r}")
+        rd = self.resimulate_defect
+        if isinstance(rd, bool) or not isinstance(rd, (int, float)) or not (rd > 0):  # (NaN fails rd > 0)
+            raise ValueError(f"OcpSettings.resimulate_defect must be a positive number (math.inf: never), "
+                             f"got {rd!r}")
         if not (isinstance(self.inject_delay_s, (int, float)) and math.isfinite(self.inject_delay_s)
                 and 0.0 <= self.inject_delay_s <= 1.0):
             raise ValueError(f"OcpSettings.inject_delay_s must be in [0, 1] s, got {self.inject_delay_s!r}")
@@ -277,6 +292,7 @@ class FailureCounters:
     nan_solutions: int = 0
     overruns: int = 0
     reinitializations: int = 0
+    resimulations: int = 0  # preparations whose guess was re-simulated (OcpSettings.resimulate_defect)
     consecutive: int = 0
     fast_path_fallbacks: int = 0  # steps the Riccati fast path handed over (a bound active, or it failed)
     active_set_solves: int = 0  # steps with a bound active solved by the compiled active-set method (ACTIVE_SET)
@@ -457,6 +473,12 @@ class RtiOcp:
             lbw[self._iu[i]] = -1.0
             ubw[self._iu[i]] = 1.0
         self._lbw, self._ubw = lbw, ubw
+        # the guess' re-simulation (prepare): x̂_{i+1} = F̃(x̂_i, û_i), the rotor speeds held to their bounds (the
+        # model is not valid below Ω = 0, where the drag term would run away), over the horizon in one call
+        x_lo, x_hi = ca.DM(lbw[self._ix[1]]), ca.DM(ubw[self._ix[1]])
+        roll_step = ca.Function("rti_roll_step", [xt, ut], [ca.fmin(ca.fmax(Ft(xt, ut), x_lo), x_hi)])
+        self._roll_fn = roll_step.mapaccum("rti_roll", N)
+        self._resim_warned_at = -math.inf  # re-simulations are logged once a second
 
         self._w = np.zeros(self._nw)
         self._w_fast = np.zeros(self._nw)  # the fast path's solution buffer
@@ -594,12 +616,50 @@ class RtiOcp:
         self._tube = None  # a step's tube rows are set for it after this linearization (set_tube_rows)
         if self._fast is not None:
             self._fast.linearize(self._w)
+            if self.settings.resimulate_defect < math.inf:
+                self._resimulate_if_inconsistent(self._fast)
             self._A = None  # CasADi's QP data are built only when the fast path hands over to HPIPM
         else:
             # cast: a Function of two outputs called positionally returns a tuple, the stubs say one DM
             self._A, self._lba = cast("tuple[ca.DM, ca.DM]", self._prep_fn(self._w))
         self._prepared = True
         return time.perf_counter() - t0
+
+    def guess_defect(self) -> float:
+        """The linearized guess' largest shooting defect max_i ‖F̃(x̂_i, û_i) − x̂_{i+1}‖∞, scaled units (0 for a
+        guess that is a trajectory of the model); from the compiled path's A_i, B_i, c_i (after :meth:`prepare`)."""
+        fs = self._fast_solver()
+        X, U = self._w[self._ix], self._w[self._iu]
+        d = np.einsum("ijk,ik->ij", fs.A, X[:-1]) + np.einsum("ijk,ik->ij", fs.B, U) + fs.c - X[1:]
+        return float(np.abs(d).max())
+
+    def _resimulate_if_inconsistent(self, fs: RiccatiSolver) -> None:
+        """Re-simulate a guess whose defects exceed ``settings.resimulate_defect``, and linearize it again.
+
+        Why: RTI takes the QP's solution as the next guess whole.  Far from any solution (a vehicle
+        tumbling after a stall, restarted from that state) the QPs' plans reach tens of radians and
+        the next linearization, at those states, has defects of 10³ and more: the QPs it poses are
+        solved by neither interior point (MAX_ITER, residuals 1e5-1e17), every failed step costs a
+        whole period, and the vehicle is never caught (docs/controller.md, "A guess that is no
+        trajectory").  Rolled out from its own stage 0 with its own inputs, the guess is a trajectory
+        of the model again (defects only where a rotor speed was held to its bound); the inputs, the
+        plan the QP chose, are kept.
+        """
+        d = self.guess_defect()
+        if d <= self.settings.resimulate_defect:
+            return
+        N = self.horizon_steps
+        X = np.asarray(self._roll_fn(self._w[self._ix[0]], self._w[self._iu].T))
+        if not np.all(np.isfinite(X)):  # (cannot happen with the speeds held to their bounds: kept as it was)
+            return
+        self._w[self._ix[1:N + 1].ravel()] = X.T.ravel()
+        fs.linearize(self._w)
+        self.counters.resimulations += 1
+        now = time.monotonic()
+        if now - self._resim_warned_at >= 1.0:
+            self._resim_warned_at = now
+            log.warning("the guess was no trajectory of the model (largest defect %.3g, scaled): re-simulated "
+                        "from its stage 0 (%d times so far)", d, self.counters.resimulations)
 
     @property
     def tube_rows_enabled(self) -> bool:
