@@ -4,7 +4,8 @@ Cost (eq 2a) with the convex combination driven by λ_k:
 
 * task variables η = p (3): weight (1 − λ) Q_η, reference ηʳ over the horizon;
 * human-input variables ν = (φ, θ, Ω₁..Ω₄) (6): weight λ Q_ν, reference νʳ held
-  constant over the horizon (Assumption 1);
+  constant over the horizon (Assumption 1), or one per stage (``[safety] pilot_lookahead``,
+  :mod:`minmpc.service.lookahead`);
 * additional outputs h = (ψ, v_b, ω) (7, eq 14): weight (1 − λ) Q_e, eʳ = 0 (eq 15);
 * inputs: weight (1 − λ) R on ``ũ − ũ_hov`` (see docs/controller.md: the paper
   writes ``uᵀ R u``; penalizing torques around the hover torque instead keeps
@@ -188,23 +189,25 @@ class MixedInitiativeController:
         return stage, term
 
     def references(self, eta_ref_m: np.ndarray, nu_ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Scaled references: ``eta_ref_m`` (N+1, 3) m, ``nu_ref`` (6,) = (φ, θ rad, Ω kHz ×4)."""
+        """Scaled references: ``eta_ref_m`` (N+1, 3) m; ``nu_ref`` = (φ, θ rad, Ω kHz ×4), (6,) held over
+        the horizon (Assumption 1) or (N+1, 6) one per stage (:mod:`minmpc.service.lookahead`)."""
         N = self.horizon_steps
         eta_ref_m = np.asarray(eta_ref_m, float)
         if eta_ref_m.shape != (N + 1, 3):
             raise ValueError(f"eta_ref_m must have shape {(N + 1, 3)}, got {eta_ref_m.shape}")
         nu = np.asarray(nu_ref, float)
-        if nu.shape != (N_NU,):
-            raise ValueError(f"nu_ref must have shape (6,), got {nu.shape}")
-        nu_scaled = nu.copy()
-        nu_scaled[2:] = nu[2:] / self.model.params.omega_max_khz
+        if nu.shape not in ((N_NU,), (N + 1, N_NU)):
+            raise ValueError(f"nu_ref must have shape (6,) or {(N + 1, N_NU)}, got {nu.shape}")
+        nu_scaled = np.array(nu, float)  # (a copy)
+        nu_scaled[..., 2:] = nu[..., 2:] / self.model.params.omega_max_khz
+        nu_stages = np.broadcast_to(nu_scaled, (N + 1, N_NU))
         yref = np.zeros((N, N_ETA + N_NU + N_H + NU))
         yref[:, SLICE_ETA] = eta_ref_m[:N]
-        yref[:, SLICE_NU] = nu_scaled
+        yref[:, SLICE_NU] = nu_stages[:N]
         yref[:, SLICE_U] = self._u_ref
         yterm = np.zeros(N_ETA + N_NU + N_H)
         yterm[SLICE_ETA] = eta_ref_m[N]
-        yterm[SLICE_NU] = nu_scaled
+        yterm[SLICE_NU] = nu_stages[N]
         return yref, yterm
 
     def feedback(self, xi: np.ndarray, lam: float, eta_ref_m: np.ndarray, nu_ref: np.ndarray,
@@ -214,7 +217,7 @@ class MixedInitiativeController:
         """Feedback phase with the newest state ``xi`` (16,), λ ∈ (0, 1) and references.
 
         ``eta_ref_m`` (N+1, 3) reference positions at t_k .. t_k+N (m, z-up);
-        ``nu_ref`` (6,) the pilot's νʳ (rad, rad, kHz ×4); ``tau_box_nm`` tighter
+        ``nu_ref`` the pilot's νʳ (rad, rad, kHz ×4), (6,) or (N+1, 6) (:meth:`references`); ``tau_box_nm`` tighter
         torque bounds on the first stages (:meth:`minmpc.ocp.RtiOcp.feedback`);
         ``feedback_s`` of the result is timed from ``t_start_s`` (default: this call).
         """

@@ -35,6 +35,7 @@ from minmpc.safety import tube_halfspaces
 from minmpc.service.blender import BlenderSettings, BlendResult, PhBlender, edge_taper
 from minmpc.service.controller import MixedInitiativeController
 from minmpc.service.latency import LatencyCompensator, LatencySettings, TorqueSegment
+from minmpc.service.lookahead import PilotInputLookahead
 from minmpc.sim.reference import Reference
 from minmpc.sim.world import World
 from minmpc.summary import StepRecord
@@ -63,6 +64,10 @@ class MiStep:
                  latency: LatencySettings = LatencySettings()) -> None:
         self.controller = controller
         self.latency = LatencyCompensator(controller.model, controller.settings.ocp.dt_s, latency)
+        params = controller.model.params
+        self.lookahead = PilotInputLookahead(controller.settings.ocp.safety, controller.horizon_steps,
+                                             controller.settings.ocp.dt_s, controller.settings.attitude_scale_rad,
+                                             (params.omega_min_khz, params.omega_max_khz))
         controller.set_tube_radius(blender.settings.radius_m)  # (one r: the blender's is the cost's scale)
         self.blender = blender
         self.reference = reference
@@ -91,6 +96,7 @@ class MiStep:
         now (the guess' inputs; default hover torque)."""
         self.controller.initialize(xi0, tau_nm)
         self.blender.reset()
+        self.lookahead.reset()
         self._k = k0
         self._since_reset = 0  # k0 > 0 (a restart mid-flight) holds as well: the guess is a hover guess again
         self._blend = None
@@ -176,6 +182,8 @@ class MiStep:
         ``lam_cap`` (in (0, 1), or None for no limit) caps the pilot's weight:
         λ = min(λ, lam_cap) after the blend mode has chosen λ (the service's
         pilot-input-loss authority, :class:`minmpc.service.linkloss.PilotAuthority`).
+        With ``[safety] pilot_lookahead = "extrapolate"`` the QP weighs the plan against νʳ carried on
+        by its recent rate (:mod:`minmpc.service.lookahead`), else νʳ held (the paper).
         ``tau_box_nm`` tightens the torque bounds of the first stages (the service's
         takeover slew limit, :class:`minmpc.service.takeover.TorqueTakeover`).
         The bookkeeping (:meth:`record`) can wait until the command is out.
@@ -195,7 +203,8 @@ class MiStep:
         xi_fb, compensated_s = np.asarray(xi, float), 0.0
         if latency and self.latency.settings.compensate:
             xi_fb, compensated_s = self.latency.predict(xi_fb, latency)
-        res = self.controller.feedback(xi_fb, lam, self._ref_h, nu_ref, prep_s=self._prep_s, one_minus_lam=oml,
+        nu_h = self.lookahead.horizon(nu_ref) if self.lookahead.extrapolates else nu_ref
+        res = self.controller.feedback(xi_fb, lam, self._ref_h, nu_h, prep_s=self._prep_s, one_minus_lam=oml,
                                        tau_box_nm=tau_box_nm, t_start_s=t_start,
                                        latency_compensated_s=compensated_s)
         self.latency.estimate.observe(res.feedback_s)

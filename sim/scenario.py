@@ -67,6 +67,9 @@ Schema (``#`` marks optional keys; everything else is required)::
     taper_start_fraction = 0.6
     radial_fraction = 0.8
     slack_weight = 1e4               # the rows' L1 weight per metre; 0: hard rows, relaxed
+    pilot_lookahead = "hold"         # "hold" (default, the paper's Assumption 1) | "extrapolate"
+    lookahead_rate_filter_s = 0.05   # extrapolate: the input rate's filter time constant, s
+    lookahead_extrapolate_s = 0.3    # extrapolate: how far ahead the rate is carried on, s
 
 Unknown keys are errors (a typo must not be silently ignored).  Every error is a
 :class:`ScenarioError` whose message starts with the file name and names the
@@ -94,7 +97,7 @@ import numpy as np
 from minmpc.adversary import AdversarySpec
 from minmpc.layout import TUBE_RADIUS_DEFAULT_M, TUBE_RADIUS_MAX_M
 from minmpc.model import QuadrotorModel, QuadrotorParams, RotorFactor, ROTOR_FACTORS
-from minmpc.safety import SAFETY_MODES, SafetyMode, SafetySettings
+from minmpc.safety import PILOT_LOOKAHEADS, SAFETY_MODES, SafetyMode, SafetySettings
 
 from .reference import FigureEightReference, HelixReference, Reference
 from .world import Arena, Box, Cylinder, Obstacle, World
@@ -461,11 +464,12 @@ def _parse_safety(t: _Table | None) -> SafetySettings | None:
         return None
     d = SafetySettings()
     mode = t.string("mode", d.mode.value, choices=SAFETY_MODES)
+    lookahead = t.string("pilot_lookahead", d.pilot_lookahead.value, choices=PILOT_LOOKAHEADS)
     # the keys are SafetySettings' fields (one definition: names, defaults and ranges live there)
-    fractions = {f.name: t.number(f.name, getattr(d, f.name)) for f in dataclasses.fields(SafetySettings)
-                 if f.name != "mode"}
+    numbers = {f.name: t.number(f.name, getattr(d, f.name)) for f in dataclasses.fields(SafetySettings)
+               if f.name not in ("mode", "pilot_lookahead")}
     t.finish()
-    return t.build(lambda: SafetySettings(mode=mode, **fractions))
+    return t.build(lambda: SafetySettings(mode=mode, pilot_lookahead=lookahead, **numbers))
 
 
 def _parse_obstacles(top: _Table) -> tuple[Obstacle, ...]:

@@ -13,6 +13,12 @@ selects what is added (``mode``, :class:`SafetyMode`):
   the λ taper of :func:`minmpc.service.blender.edge_taper`;
 * ``taper`` — the λ taper alone (no constraint).
 
+Beside the mode, ``pilot_lookahead`` (:class:`PilotLookahead`) says what the
+NMPC assumes the pilot does over its horizon: ``hold`` (the paper's
+Assumption 1, the default: νʳ held constant) or ``extrapolate`` (the input's
+recent rate carried on, :mod:`minmpc.service.lookahead`), so that eq 5's
+prediction, and with it λ, sees where a moving stick is going.
+
 The linearization: with p̂_i the previous plan's position at stage i
 (shifted, the same prediction eq 5 reads) and pʳ_i the reference, the first
 row is the first-order expansion of ‖p_i − pʳ_i‖ at p̂_i, along
@@ -41,7 +47,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["SAFETY_MODES", "TUBE_ROWS_PER_STAGE", "SafetyMode", "SafetySettings", "TubeRows", "tube_halfspaces"]
+__all__ = ["PILOT_LOOKAHEADS", "SAFETY_MODES", "TUBE_ROWS_PER_STAGE", "PilotLookahead", "SafetyMode", "SafetySettings",
+           "TubeRows", "tube_halfspaces"]
 
 _NO_DIRECTION_M = 1e-9
 """A predicted deviation this small has no direction to linearize along: that stage gets no row, m."""
@@ -68,6 +75,16 @@ class SafetyMode(enum.Enum):
 SAFETY_MODES: tuple[str, ...] = tuple(m.value for m in SafetyMode)
 
 
+class PilotLookahead(enum.Enum):
+    """What the NMPC assumes the pilot's νʳ does over its horizon (module docstring)."""
+
+    HOLD = "hold"
+    EXTRAPOLATE = "extrapolate"
+
+
+PILOT_LOOKAHEADS: tuple[str, ...] = tuple(m.value for m in PilotLookahead)
+
+
 @dataclass(frozen=True)
 class SafetySettings:
     """The safety layer's one setting (``[safety]`` in a scenario; ``OcpSettings.safety``).
@@ -85,7 +102,13 @@ class SafetySettings:
     metre of violation (default 1e4: measured, above a binding row's multiplier
     in the flights of docs/controller.md, so a feasible QP keeps its rows hard);
     0 makes the rows hard and relaxes them to the linearized free response
-    instead (:meth:`minmpc.ocp.RtiOcp.set_tube_rows`).
+    instead (:meth:`minmpc.ocp.RtiOcp.set_tube_rows`);
+    ``pilot_lookahead`` a :class:`PilotLookahead` or its name (``"hold"``
+    default, the paper; ``"extrapolate"``); with ``extrapolate``,
+    ``lookahead_rate_filter_s`` > 0 the time constant of the first-order filter
+    on the input's step-to-step rate (s, default 0.05) and
+    ``lookahead_extrapolate_s`` > 0 how far ahead that rate is carried on,
+    the input held after it (s, default 0.3; :mod:`minmpc.service.lookahead`).
     """
 
     mode: SafetyMode | str = SafetyMode.BLEND_ONLY
@@ -94,6 +117,9 @@ class SafetySettings:
     taper_start_fraction: float = 0.6
     radial_fraction: float = 0.8
     slack_weight: float = 1e4
+    pilot_lookahead: PilotLookahead | str = PilotLookahead.HOLD
+    lookahead_rate_filter_s: float = 0.05
+    lookahead_extrapolate_s: float = 0.3
 
     def __post_init__(self) -> None:
         mode = self.mode
@@ -101,6 +127,16 @@ class SafetySettings:
             object.__setattr__(self, "mode", SafetyMode(mode))
         elif not isinstance(mode, SafetyMode):
             raise ValueError(f"SafetySettings.mode must be one of {', '.join(SAFETY_MODES)}, got {mode!r}")
+        la = self.pilot_lookahead
+        if isinstance(la, str) and la in PILOT_LOOKAHEADS:
+            object.__setattr__(self, "pilot_lookahead", PilotLookahead(la))
+        elif not isinstance(la, PilotLookahead):
+            raise ValueError(f"SafetySettings.pilot_lookahead must be one of {', '.join(PILOT_LOOKAHEADS)}, "
+                             f"got {la!r}")
+        for name in ("lookahead_rate_filter_s", "lookahead_extrapolate_s"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0.0):
+                raise ValueError(f"SafetySettings.{name} must be a positive number of seconds, got {v!r}")
 
         def fraction(name: str, lo_closed: bool, hi: float, hi_closed: bool) -> None:
             v = getattr(self, name)
