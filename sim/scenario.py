@@ -68,8 +68,8 @@ Schema (``#`` marks optional keys; everything else is required)::
     radial_fraction = 0.8
     slack_weight = 1e4               # the rows' L1 weight per metre; 0: hard rows, relaxed
     pilot_lookahead = "hold"         # "hold" (default, the paper's Assumption 1) | "extrapolate"
-    lookahead_rate_filter_s = 0.05   # extrapolate: the input rate's filter time constant, s
-    lookahead_extrapolate_s = 0.3    # extrapolate: how far ahead the rate is carried on, s
+    lookahead_rate_filter_s = 0.5    # extrapolate: the input rate's filter time constant, s
+    lookahead_extrapolate_s = 0.5    # extrapolate: how far ahead the rate is carried on, s
 
 Unknown keys are errors (a typo must not be silently ignored).  Every error is a
 :class:`ScenarioError` whose message starts with the file name and names the

@@ -106,9 +106,11 @@ class SafetySettings:
     ``pilot_lookahead`` a :class:`PilotLookahead` or its name (``"hold"``
     default, the paper; ``"extrapolate"``); with ``extrapolate``,
     ``lookahead_rate_filter_s`` > 0 the time constant of the first-order filter
-    on the input's step-to-step rate (s, default 0.05) and
+    on the input's step-to-step rate (s, default 0.5) and
     ``lookahead_extrapolate_s`` > 0 how far ahead that rate is carried on,
-    the input held after it (s, default 0.3; :mod:`minmpc.service.lookahead`).
+    the input held after it (s, default 0.5; :mod:`minmpc.service.lookahead`).
+    The defaults are the measured setting that took least from the gentle
+    pilots; no setting measured is better than ``hold`` (docs/controller.md).
     """
 
     mode: SafetyMode | str = SafetyMode.BLEND_ONLY
@@ -118,8 +120,8 @@ class SafetySettings:
     radial_fraction: float = 0.8
     slack_weight: float = 1e4
     pilot_lookahead: PilotLookahead | str = PilotLookahead.HOLD
-    lookahead_rate_filter_s: float = 0.05
-    lookahead_extrapolate_s: float = 0.3
+    lookahead_rate_filter_s: float = 0.5
+    lookahead_extrapolate_s: float = 0.5
 
     def __post_init__(self) -> None:
         mode = self.mode
