@@ -159,7 +159,8 @@ class OcpSettings:
     no failure of the solution) in a row re-initialize the guess;
     ``resimulate_defect`` (scaled units, > 0; ``math.inf`` never): when the
     guess' largest shooting defect max_i ‖F̃(x̂_i, û_i) − x̂_{i+1}‖∞ exceeds it,
-    the preparation re-simulates the guess (:meth:`RtiOcp.prepare`).  Default
+    the preparation re-simulates the guess (:meth:`RtiOcp.prepare`; on the
+    compiled path, ``qp_fast_path``, whose linearization it reads).  Default
     2.0: measured at most 0.83 in the adversarial flights (a thrust cut; median
     0.005-0.06), 1.1 to 3e3 every step on a vehicle tumbling at 6-10 rad/s,
     whose QPs then failed two steps in three (docs/controller.md, "A guess that
@@ -650,7 +651,8 @@ class RtiOcp:
             return
         N = self.horizon_steps
         X = np.asarray(self._roll_fn(self._w[self._ix[0]], self._w[self._iu].T))
-        if not np.all(np.isfinite(X)):  # (cannot happen with the speeds held to their bounds: kept as it was)
+        if not np.all(np.isfinite(X)):  # (not seen: the speeds are held to their bounds) the guess stays as it was
+            log.warning("the guess' re-simulation was not finite (largest defect %.3g): the guess is kept", d)
             return
         self._w[self._ix[1:N + 1].ravel()] = X.T.ravel()
         fs.linearize(self._w)
