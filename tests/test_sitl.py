@@ -132,11 +132,14 @@ def test_dead_child_fails_the_run_naming_it(tmp_path):
 
 
 def test_ctrl_c_stops_every_process(tmp_path):
+    """Ctrl-C in the middle of a flight.  In real time (20 s of wall clock) the Ctrl-C lands mid-flight on any
+    machine; a lockstep run of the whole scenario had ended (exit 0) before it on a fast hour."""
     out = tmp_path / "run"
     proc = subprocess.Popen([sys.executable, "-m", "minmpc", "scenario", "run", "helix-novice", "--sitl",
-                             "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                             "--realtime", "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
     try:
-        # fly until the service's log holds at least one flushed chunk (67 steps)
+        # fly until the service's log holds at least one flushed chunk (67 steps, 1 s)
         deadline = time.monotonic() + 120
         while time.monotonic() < deadline:
             if (out / "log.mcap").exists() and next(iter(read_steps(out / "log.mcap")), None) is not None:
