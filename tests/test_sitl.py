@@ -131,13 +131,20 @@ def test_dead_child_fails_the_run_naming_it(tmp_path):
         assert not Path(f"/proc/{pid}").exists() or "zombie" in Path(f"/proc/{pid}/status").read_text().lower()
 
 
-def test_ctrl_c_stops_every_process(tmp_path):
-    """Ctrl-C in the middle of a flight.  In real time (20 s of wall clock) the Ctrl-C lands mid-flight on any
-    machine; a lockstep run of the whole scenario had ended (exit 0) before it on a fast hour."""
+def _ignore_sigint() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+@pytest.mark.parametrize("inherited", ["default", "ignored"])
+def test_ctrl_c_stops_every_process(tmp_path, inherited):
+    """Ctrl-C (SIGINT) in the middle of a real-time flight (20 s of wall clock: it lands mid-flight on any
+    machine), also to a run that inherited SIGINT ignored, as a shell without job control starts a
+    background command: that run had ignored it and flown to its end (exit 0) while its children stopped."""
     out = tmp_path / "run"
     proc = subprocess.Popen([sys.executable, "-m", "minmpc", "scenario", "run", "helix-novice", "--sitl",
                              "--realtime", "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True)
+                            text=True, preexec_fn=_ignore_sigint if inherited == "ignored" else None)
+    t_sent = t_stopped = None
     try:
         # fly until the service's log holds at least one flushed chunk (67 steps, 1 s)
         deadline = time.monotonic() + 120
@@ -145,12 +152,15 @@ def test_ctrl_c_stops_every_process(tmp_path):
             if (out / "log.mcap").exists() and next(iter(read_steps(out / "log.mcap")), None) is not None:
                 break
             time.sleep(0.25)
+        t_sent = time.monotonic()
         proc.send_signal(signal.SIGINT)
         rc = proc.wait(30)
+        t_stopped = time.monotonic()
     finally:
         if proc.poll() is None:
             proc.kill()
     assert rc != 0
+    assert t_sent is not None and t_stopped - t_sent < 15  # stopped, not flown on to the end of its 20 s
     pids = json.loads((out / "sitl-pids.json").read_text())
     time.sleep(0.5)
     alive = [n for n, pid in pids.items() if Path(f"/proc/{pid}").exists()

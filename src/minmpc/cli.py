@@ -19,6 +19,7 @@ import sys
 from pathlib import Path
 
 from minmpc import __version__
+from minmpc.signals import interruptible
 from minmpc.cliconv import (EXIT_BAD_INPUT, EXIT_COLLIDED, EXIT_OK, EXIT_RUN_FAILED, OutputPathError,
                             add_common_options, add_scenario_arguments, configure_logging, delay_ms,
                             exit_codes_epilog, in_option_terms, output_dir, output_file, scenario_argument)
@@ -337,7 +338,8 @@ def main(argv: list[str] | None = None) -> int:
     if getattr(args, "steps", None) is not None and args.steps < 1:
         parser.error("--steps must be >= 1")
     try:
-        return int(args.func(args))
+        with interruptible():  # (Ctrl-C / kill -INT stop a run also where SIGINT was inherited ignored)
+            return int(args.func(args))
     except KeyboardInterrupt:
         print("minmpc: interrupted", file=sys.stderr)
         return EXIT_RUN_FAILED

@@ -20,3 +20,23 @@ def stop_on_signals(stop: threading.Event) -> Iterator[None]:
     finally:
         for s, h in old.items():
             signal.signal(s, h)
+
+
+@contextlib.contextmanager
+def interruptible() -> Iterator[None]:
+    """SIGINT raises KeyboardInterrupt inside, even when this process inherited SIGINT ignored.
+
+    A shell without job control starts its background commands (``cmd &`` in a script, ``nohup``
+    wrappers of CI jobs) with SIGINT ignored, and Python then installs no KeyboardInterrupt handler:
+    ``kill -INT`` of a ``minmpc scenario run`` did nothing and the run went on to its end, while the
+    service, simulator and pilot it had started stop on SIGINT whatever they inherited (their own
+    handlers).  The previous handler comes back afterwards; outside the main thread nothing changes.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, old)
