@@ -405,6 +405,11 @@ class Recorder:
                 summary = self.summary.result(pilot=self._pilot, scenario=self._scenario_name, mode="sitl",
                                               blend=blend, wall_s=wall_s)
                 summary["outcome"] = outcome
+                if outcome == "collision":
+                    # The simulator's report is the collision: its 1 ms plant can touch an obstacle between two
+                    # of the states the service flew (or in one it passed over), and a summary that said
+                    # collided: false beside outcome collision let a sweep point count as meeting the targets
+                    summary["collided"] = True
                 summary["service_overhead_ms"] = self.overhead.stats_ms()
                 summary["service_overhead_cpu_ms"] = self.overhead_cpu.stats_ms()
                 summary["service_overhead_split_ms"] = {part: st.stats_ms() for part, st in self.split.items()}

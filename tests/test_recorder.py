@@ -152,6 +152,25 @@ def test_serve_records_steps_checks_collisions_and_writes_the_summary(tmp_path):
         R.SPLIT_PARTS)
 
 
+def test_a_collision_the_simulator_reports_is_a_collision_of_the_summary(tmp_path):
+    """No flown state touched an obstacle (the records fly 1 mm steps in free space), but the simulator
+    reported a collision (outcome "collision": its 1 ms plant, between two flown states): the summary says
+    collided, as the sweep's targets read it."""
+    rec_obj = _recorder(tmp_path)
+    wire = R.StepWire(N)
+    r, w = os.pipe()
+    for k in range(5):
+        os.write(w, R.frame(R.KIND_STEP, wire.pack(k, _flying_record(k), _extras(np.random.default_rng(k)))))
+    os.write(w, R.frame(R.KIND_FINAL, json.dumps({"outcome": "collision", "wall_s": 0.1, "blend": True}).encode()))
+    os.close(w)
+    summary = R.serve(r, rec_obj, wire, poll_s=0.001)
+    os.close(r)
+    steps = list(read_steps(tmp_path / "log.mcap"))
+    assert not any(st["collided"] for st in steps)  # no flown state collided
+    assert summary["outcome"] == "collision" and summary["collided"] is True
+    assert json.loads((tmp_path / "summary.json").read_text())["collided"] is True
+
+
 def test_a_pipe_closed_without_an_outcome_is_recorded_as_interrupted_and_bad_frames_are_counted(tmp_path, caplog):
     rec_obj = _recorder(tmp_path)
     wire = R.StepWire(N)

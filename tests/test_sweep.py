@@ -372,8 +372,9 @@ def test_a_killed_worker_costs_no_point(tmp_path, caplog):
 
 def test_a_collision_outcome_counts_even_when_the_step_records_missed_it():
     """Real-time SITL with a slowed solver: the simulator reported a collision at a state the service skipped,
-    so the service's summary says collided = false while the run's outcome is "collision" (measured in the
-    adversarial grid, docs/scenarios.md).  The sweep's row and targets go by either."""
+    and the service's summary said collided = false while the run's outcome was "collision" (measured in the
+    adversarial grid, docs/scenarios.md; the recorder now takes the outcome's word, test_recorder.py).  The
+    sweep's row and targets go by either, whatever wrote the summary."""
     summary = {"steps": 178, "max_deviation_m": 0.119, "fraction_outside_tube": 0.0, "lambda_mean": 0.33,
                "min_obstacle_clearance_m": 0.265, "collided": False, "rti_ms": {}}
     hit = PointResult("input-loss", 10, PointOutcome.COLLISION, summary, np.ones(3), 1.0, tube_radius_m=0.175)
