@@ -628,11 +628,9 @@ class RtiOcp:
 
     def guess_defect(self) -> float:
         """The linearized guess' largest shooting defect max_i ‖F̃(x̂_i, û_i) − x̂_{i+1}‖∞, scaled units (0 for a
-        guess that is a trajectory of the model); from the compiled path's A_i, B_i, c_i (after :meth:`prepare`)."""
-        fs = self._fast_solver()
-        X, U = self._w[self._ix], self._w[self._iu]
-        d = np.einsum("ijk,ik->ij", fs.A, X[:-1]) + np.einsum("ijk,ik->ij", fs.B, U) + fs.c - X[1:]
-        return float(np.abs(d).max())
+        guess that is a trajectory of the model); the compiled path's linearization computes it (after
+        :meth:`prepare`)."""
+        return self._fast_solver().defect
 
     def _resimulate_if_inconsistent(self, fs: RiccatiSolver) -> None:
         """Re-simulate a guess whose defects exceed ``settings.resimulate_defect``, and linearize it again.

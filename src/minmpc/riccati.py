@@ -190,7 +190,7 @@ class RiccatiSolver:
         # Buffers go in as plain addresses (c_void_p from ndarray.ctypes.data): ctypes converts an int in
         # ~0.1 us where a POINTER(c_double) from data_as costs ~1.5 us, and a call takes up to 24 of them.
         vp = ctypes.c_void_p
-        self._lib.mpc_lin.argtypes = [ctypes.c_int] + [vp] * 6
+        self._lib.mpc_lin.argtypes = [ctypes.c_int] + [vp] * 7
         self._lib.mpc_factor.argtypes = [ctypes.c_int] + [vp] * 10
         self._lib.mpc_solve.argtypes = [ctypes.c_int] + [vp] * 15
         self._lib.mpc_ipm_work.argtypes = [ctypes.c_int, ctypes.c_int, lp, lp]
@@ -243,7 +243,8 @@ class RiccatiSolver:
             return a.ctypes.data
 
         self._ptr = ptr
-        self._p_lin = (ptr(self.A), ptr(self.B), ptr(self.c), ptr(self._iw), ptr(self._work))
+        self._defect = np.zeros(1)  # mpc_lin's largest shooting defect of the last linearization
+        self._p_lin = (ptr(self.A), ptr(self.B), ptr(self.c), ptr(self._iw), ptr(self._work), ptr(self._defect))
         self._p_fac_lin = (ptr(self.A), ptr(self.B))
         self._p_fac_out = (ptr(self.P), ptr(self.L), ptr(self.Hux), ptr(self.K))
         self._p_sol = (ptr(self.A), ptr(self.B), ptr(self.c), ptr(self.P), ptr(self.L), ptr(self.Hux),
@@ -253,7 +254,7 @@ class RiccatiSolver:
 
     def linearize(self, w: np.ndarray) -> None:
         """Preparation: A_i, B_i, c_i at the iterate ``w`` (N (nx+nu) + nx,) scaled; fills :attr:`A`,
-        :attr:`B`, :attr:`c`."""
+        :attr:`B`, :attr:`c` and :attr:`defect`."""
         w = np.ascontiguousarray(w, dtype=float)
         self._factorized = False  # the factors belong to the previous linearization
         self._held = 0
@@ -261,6 +262,14 @@ class RiccatiSolver:
             self._linearized = False
             raise RuntimeError("rti_lin failed")
         self._linearized = True
+
+    @property
+    def defect(self) -> float:
+        """The last linearized iterate's largest shooting defect max_i ‖F(x̄_i, ū_i) − x̄_{i+1}‖∞, scaled units
+        (0 for an iterate that is a trajectory of the model), computed where F is, in the linearization."""
+        if not self._linearized:
+            raise RuntimeError("RiccatiSolver.defect before linearize()")
+        return float(self._defect[0])
 
     @property
     def factorized(self) -> bool:

@@ -37,9 +37,11 @@ int mpc_lin_work(long long *sz_iw, long long *sz_w) {
     return 0;
 }
 
-/* Linearize every stage at the iterate w: A_i, B_i and c_i = F(x̄_i, ū_i) − A_i x̄_i − B_i ū_i. */
-int mpc_lin(int N, const double *w, double *A, double *B, double *c, casadi_int *iw, double *work) {
+/* Linearize every stage at the iterate w: A_i, B_i and c_i = F(x̄_i, ū_i) − A_i x̄_i − B_i ū_i; and *defect, the
+   iterate's largest shooting defect max_i |F(x̄_i, ū_i) − x̄_{i+1}|∞ (F is at hand here). */
+int mpc_lin(int N, const double *w, double *A, double *B, double *c, casadi_int *iw, double *work, double *defect) {
     double F[NX], J[NX * NZ];
+    double dmax = 0.0;
     const casadi_real *arg[2];
     casadi_real *res[2];
     for (int i = 0; i < N; ++i) {
@@ -50,7 +52,10 @@ int mpc_lin(int N, const double *w, double *A, double *B, double *c, casadi_int 
         res[1] = J;
         if (rti_lin(arg, res, iw, work, 0)) return 1;
         double *Ai = A + i * NX * NX, *Bi = B + i * NX * NU, *ci = c + i * NX;
+        const double *xnext = w + (i + 1) * NZ;
         for (int r = 0; r < NX; ++r) {
+            double d = fabs(F[r] - xnext[r]);
+            if (d > dmax || d != d) dmax = d; /* (a NaN, once in, stays: there is no guess to trust) */
             double acc = F[r];
             for (int k = 0; k < NX; ++k) { /* J is column-major: J[r + NX * col] */
                 Ai[r * NX + k] = J[r + NX * k];
@@ -63,6 +68,7 @@ int mpc_lin(int N, const double *w, double *A, double *B, double *c, casadi_int 
             ci[r] = acc;
         }
     }
+    *defect = dmax;
     return 0;
 }
 
