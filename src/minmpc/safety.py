@@ -124,17 +124,13 @@ class SafetySettings:
     lookahead_extrapolate_s: float = 0.5
 
     def __post_init__(self) -> None:
-        mode = self.mode
-        if isinstance(mode, str) and mode in SAFETY_MODES:
-            object.__setattr__(self, "mode", SafetyMode(mode))
-        elif not isinstance(mode, SafetyMode):
-            raise ValueError(f"SafetySettings.mode must be one of {', '.join(SAFETY_MODES)}, got {mode!r}")
-        la = self.pilot_lookahead
-        if isinstance(la, str) and la in PILOT_LOOKAHEADS:
-            object.__setattr__(self, "pilot_lookahead", PilotLookahead(la))
-        elif not isinstance(la, PilotLookahead):
-            raise ValueError(f"SafetySettings.pilot_lookahead must be one of {', '.join(PILOT_LOOKAHEADS)}, "
-                             f"got {la!r}")
+        for name, kind in (("mode", SafetyMode), ("pilot_lookahead", PilotLookahead)):
+            v = getattr(self, name)  # the enum, or its name
+            names = tuple(m.value for m in kind)
+            if isinstance(v, str) and v in names:
+                object.__setattr__(self, name, kind(v))
+            elif not isinstance(v, kind):
+                raise ValueError(f"SafetySettings.{name} must be one of {', '.join(names)}, got {v!r}")
         for name in ("lookahead_rate_filter_s", "lookahead_extrapolate_s"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0.0):

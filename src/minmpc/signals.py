@@ -5,21 +5,30 @@ from __future__ import annotations
 import contextlib
 import signal
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
+from typing import Any
 
 
 @contextlib.contextmanager
-def stop_on_signals(stop: threading.Event) -> Iterator[None]:
-    """SIGINT/SIGTERM set ``stop`` (main thread only); the previous handlers come back afterwards."""
+def _handlers(handlers: dict[signal.Signals, Callable[..., Any]]) -> Iterator[None]:
+    """``handlers`` installed inside (main thread only: elsewhere nothing changes); the previous ones come
+    back afterwards."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-    old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+    old = {s: signal.signal(s, h) for s, h in handlers.items()}
     try:
         yield
     finally:
         for s, h in old.items():
             signal.signal(s, h)
+
+
+@contextlib.contextmanager
+def stop_on_signals(stop: threading.Event) -> Iterator[None]:
+    """SIGINT/SIGTERM set ``stop`` (main thread only); the previous handlers come back afterwards."""
+    with _handlers({s: lambda *_: stop.set() for s in (signal.SIGINT, signal.SIGTERM)}):
+        yield
 
 
 @contextlib.contextmanager
@@ -32,11 +41,5 @@ def interruptible() -> Iterator[None]:
     service, simulator and pilot it had started stop on SIGINT whatever they inherited (their own
     handlers).  The previous handler comes back afterwards; outside the main thread nothing changes.
     """
-    if threading.current_thread() is not threading.main_thread():
+    with _handlers({signal.SIGINT: signal.default_int_handler}):
         yield
-        return
-    old = signal.signal(signal.SIGINT, signal.default_int_handler)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGINT, old)
