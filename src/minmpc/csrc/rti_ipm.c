@@ -63,47 +63,81 @@ int mpc_ipm_work(int N, int ng, long long *nd, long long *ni) {
     /* sig G rd gh dz (nw each), e ((N+1) NX), pi (N NX), k (N NU), 15 arrays of m rows, Hd */
     *nd = 5 * nw + (long long)(N + 1) * NX + (long long)N * NX + (long long)N * NU + 15 * m
           + (ng ? (long long)(N + 1) * NZ * NZ : 0);
-    *ni = m;
+    *ni = m + 2 * (long long)(N + 1) * ng; /* row indices, then each general row's support (row_support) */
     return 0;
 }
+
+/* fmax / fmin without the library call (gcc keeps the call at -O2 for their NaN rule): the same rule, a
+ * NaN argument gives the other one, so that the residuals' NaN checks see what they saw before. */
+static inline double dmax(double a, double b) { return (a >= b || b != b) ? a : b; }
+static inline double dmin(double a, double b) { return (a <= b || b != b) ? a : b; }
 
 /*
  * Rows.  Row k is a box row when idx[k] = j >= 0 (d = e_j) and a general row when idx[k] = −1 − r,
  * r = i ng + g the g-th row of stage i: d = [Cg_r, Dg_r] over z_i = [x_i; u_i] (stage N: Cg_r over
- * x_N).  Cg is (N+1) x ng x NX, Dg (N+1) x ng x NU (stage N's ignored).  The three ways a row enters:
+ * x_N).  Cg is (N+1) x ng x NX, Dg (N+1) x ng x NU (stage N's ignored).  sup[2r], sup[2r+1]: the range
+ * [lo, hi) of z_i outside which d is zero (row_support), so that a row on a few states (the tube's, on
+ * the position) costs those entries: its d d' is 9 products, not 400.  Skipping zeros changes no sum.
+ * The three ways a row enters:
  */
+static void row_support(int N, int ng, const double *Cg, const double *Dg, int *sup) {
+    for (int r = 0; r < (N + 1) * ng; ++r) {
+        const int n = r / ng < N ? NZ : NX;
+        int lo = n, hi = 0;
+        for (int a = 0; a < n; ++a) {
+            const double v = a < NX ? Cg[r * NX + a] : Dg[r * NU + a - NX];
+            if (v != 0.0) {
+                if (lo > a) lo = a;
+                hi = a + 1;
+            }
+        }
+        sup[2 * r] = lo < hi ? lo : 0;
+        sup[2 * r + 1] = hi;
+    }
+}
+
 static inline double row_dot(const int *idx, int k, int N, int ng, const double *Cg, const double *Dg,
-                             const double *v) { /* d'v */
+                             const int *sup, const double *v) { /* d'v */
     if (idx[k] >= 0) return v[idx[k]];
-    const int r = -idx[k] - 1, i = r / ng;
+    const int r = -idx[k] - 1, i = r / ng, lo = sup[2 * r], hi = sup[2 * r + 1];
     const double *x = v + i * NZ, *c = Cg + r * NX;
     double t = 0.0;
-    for (int a = 0; a < NX; ++a) t += c[a] * x[a];
+    for (int a = lo; a < hi && a < NX; ++a) t += c[a] * x[a];
     if (i < N)
-        for (int a = 0; a < NU; ++a) t += Dg[r * NU + a] * x[NX + a];
+        for (int a = lo > NX ? lo : NX; a < hi; ++a) t += Dg[r * NU + a - NX] * x[a];
     return t;
 }
 
 static inline void row_axpy(const int *idx, int k, int N, int ng, const double *Cg, const double *Dg,
-                            double coef, double *v) { /* v += coef d */
+                            const int *sup, double coef, double *v) { /* v += coef d */
     if (idx[k] >= 0) { v[idx[k]] += coef; return; }
-    const int r = -idx[k] - 1, i = r / ng;
+    const int r = -idx[k] - 1, i = r / ng, lo = sup[2 * r], hi = sup[2 * r + 1];
     double *x = v + i * NZ;
-    for (int a = 0; a < NX; ++a) x[a] += coef * Cg[r * NX + a];
+    for (int a = lo; a < hi && a < NX; ++a) x[a] += coef * Cg[r * NX + a];
     if (i < N)
-        for (int a = 0; a < NU; ++a) x[NX + a] += coef * Dg[r * NU + a];
+        for (int a = lo > NX ? lo : NX; a < hi; ++a) x[a] += coef * Dg[r * NU + a - NX];
 }
 
 static inline void row_hess(const int *idx, int k, int N, int ng, const double *Cg, const double *Dg,
-                            double coef, double *sig, double *Hd) { /* the Hessian += coef d d' */
+                            const int *sup, double coef, double *sig, double *Hd) { /* the Hessian += coef d d' */
     if (idx[k] >= 0) { sig[idx[k]] += coef; return; }
-    const int r = -idx[k] - 1, i = r / ng, n = i < N ? NZ : NX;
+    const int r = -idx[k] - 1, i = r / ng, lo = sup[2 * r], hi = sup[2 * r + 1];
     double d[NZ];
     memcpy(d, Cg + r * NX, NX * sizeof(double));
     if (i < N) memcpy(d + NX, Dg + r * NU, NU * sizeof(double));
     double *H = Hd + i * NZ * NZ;
-    for (int a = 0; a < n; ++a)
-        for (int b = 0; b < n; ++b) H[a * NZ + b] += coef * d[a] * d[b];
+    for (int a = lo; a < hi; ++a)
+        for (int b = lo; b < hi; ++b) H[a * NZ + b] += coef * d[a] * d[b];
+}
+
+/* Zero the blocks of Hd the general rows write (their supports' squares): the rest stays zero. */
+static void hess_rows_clear(int N, int ng, const int *sup, double *Hd) {
+    for (int r = 0; r < (N + 1) * ng; ++r) {
+        const int lo = sup[2 * r], hi = sup[2 * r + 1];
+        double *H = Hd + (r / ng) * NZ * NZ;
+        for (int a = lo; a < hi; ++a)
+            for (int b = lo; b < hi; ++b) H[a * NZ + b] = 0.0;
+    }
 }
 
 /* Where row k's multiplier is kept in lam: boxes at [0, nw) lower, [nw, 2 nw) upper; general rows at
@@ -153,7 +187,7 @@ static double dyn_residual(int N, const double *A, const double *B, const double
     double mx = 0.0;
     for (int a = 0; a < NX; ++a) {
         e[a] = x0[a] - z[a];
-        mx = fmax(mx, fabs(e[a]));
+        mx = dmax(mx, fabs(e[a]));
     }
     for (int i = 0; i < N; ++i) {
         const double *x = z + i * NZ, *u = x + NX, *xn = z + (i + 1) * NZ;
@@ -161,7 +195,7 @@ static double dyn_residual(int N, const double *A, const double *B, const double
         for (int a = 0; a < NX; ++a) ei[a] = c[i * NX + a] - xn[a];
         mv_acc(A + i * NX * NX, NX, NX, NX, x, ei);
         mv_acc(B + i * NX * NU, NX, NU, NU, u, ei);
-        for (int a = 0; a < NX; ++a) mx = fmax(mx, fabs(ei[a]));
+        for (int a = 0; a < NX; ++a) mx = dmax(mx, fabs(ei[a]));
     }
     return mx;
 }
@@ -174,7 +208,7 @@ static double stat_residual(int N, const double *A, const double *B, const doubl
         const double *pii = pi + i * NX;
         memcpy(hu, rd + i * NZ + NX, sizeof hu);
         mtv_acc(B + i * NX * NU, NX, NU, NU, pii, hu);
-        for (int a = 0; a < NU; ++a) mx = fmax(mx, fabs(hu[a]));
+        for (int a = 0; a < NU; ++a) mx = dmax(mx, fabs(hu[a]));
         if (i > 0) {
             double *pn = pi + (i - 1) * NX;
             memcpy(pn, rd + i * NZ, NX * sizeof(double));
@@ -187,7 +221,7 @@ static double stat_residual(int N, const double *A, const double *B, const doubl
 /* Largest α ≤ 1 keeping v + α dv ≥ (1 − IPM_TAU) v on every row. */
 static double max_step(int m, const double *v, const double *dv, double alpha) {
     for (int k = 0; k < m; ++k)
-        if (dv[k] < 0.0) alpha = fmin(alpha, -IPM_TAU * v[k] / dv[k]);
+        if (dv[k] < 0.0) alpha = dmin(alpha, -IPM_TAU * v[k] / dv[k]);
     return alpha;
 }
 
@@ -247,7 +281,9 @@ int mpc_ipm(int N, const double *A, const double *B, const double *c, const doub
     /* the soft sides' weight (0: hard), slack ξ, multiplier ν, their steps and residuals */
     double *wt = rc + mmax, *xi = wt + mmax, *nu = xi + mmax, *dxi = nu + mmax, *dnu = dxi + mmax;
     double *rxi = dnu + mmax, *rcx = rxi + mmax, *Hd = rcx + mmax;
-    int *idx = iwork;
+    int *idx = iwork, *sup = iwork + mmax;
+    row_support(N, ng, Cg, Dg, sup);
+    if (ng) memset(Hd, 0, (size_t)(N + 1) * NZ * NZ * sizeof(double)); /* (then only the rows' blocks change) */
 
     /* the rows: every finite bound past x0 (lower rows first at each index, then upper), then every
      * finite side of the general rows */
@@ -265,19 +301,19 @@ int mpc_ipm(int N, const double *A, const double *B, const double *c, const doub
     int nsoft = 0;
     memcpy(w, x0, NX * sizeof(double));
     for (int k = 0; k < m; ++k) {
-        const double v = sg[k] * (row_dot(idx, k, N, ng, Cg, Dg, w) - bb[k]);
+        const double v = sg[k] * (row_dot(idx, k, N, ng, Cg, Dg, sup, w) - bb[k]);
         const double lw = warm_dual ? lam[row_lam(idx, k, sg[k], nw, ngt)] : 0.0;
         xi[k] = nu[k] = dxi[k] = dnu[k] = rxi[k] = rcx[k] = 0.0;
         if (wt[k] > 0.0) {
             /* a soft side starts with its slack ξ absorbing the guess' violation, λ and ν inside (0, ρ) */
             ++nsoft;
-            xi[k] = fmax(-v, 0.0) + s_floor;
+            xi[k] = dmax(-v, 0.0) + s_floor;
             s[k] = v + xi[k];
-            l[k] = fmin(fmax(lw, mu0 / s[k]), 0.5 * wt[k]);
-            nu[k] = fmax(wt[k] - l[k], mu0 / xi[k]);
+            l[k] = dmin(dmax(lw, mu0 / s[k]), 0.5 * wt[k]);
+            nu[k] = dmax(wt[k] - l[k], mu0 / xi[k]);
         } else {
-            s[k] = fmax(v, s_floor);
-            l[k] = fmax(lw, mu0 / s[k]);
+            s[k] = dmax(v, s_floor);
+            l[k] = dmax(lw, mu0 / s[k]);
         }
     }
     const int mpairs = m + nsoft;
@@ -291,30 +327,31 @@ int mpc_ipm(int N, const double *A, const double *B, const double *c, const doub
         res_in = 0.0, res_cp = 0.0, mu = 0.0;
         double res_xi = 0.0;
         for (int k = 0; k < m; ++k) {
-            row_axpy(idx, k, N, ng, Cg, Dg, -sg[k] * l[k], rd);
-            rs[k] = sg[k] * (row_dot(idx, k, N, ng, Cg, Dg, w) - bb[k]) + xi[k] - s[k];
-            res_in = fmax(res_in, fabs(rs[k]));
-            res_cp = fmax(res_cp, s[k] * l[k]);
+            row_axpy(idx, k, N, ng, Cg, Dg, sup, -sg[k] * l[k], rd);
+            rs[k] = sg[k] * (row_dot(idx, k, N, ng, Cg, Dg, sup, w) - bb[k]) + xi[k] - s[k];
+            res_in = dmax(res_in, fabs(rs[k]));
+            res_cp = dmax(res_cp, s[k] * l[k]);
             mu += s[k] * l[k];
             if (wt[k] > 0.0) {
                 rxi[k] = wt[k] - l[k] - nu[k];
-                res_xi = fmax(res_xi, fabs(rxi[k]));
-                res_cp = fmax(res_cp, xi[k] * nu[k]);
+                res_xi = dmax(res_xi, fabs(rxi[k]));
+                res_cp = dmax(res_cp, xi[k] * nu[k]);
                 mu += xi[k] * nu[k];
             }
         }
         mu = mpairs > 0 ? mu / mpairs : 0.0;
         res_eq = dyn_residual(N, A, B, c, x0, w, e);
-        res_st = fmax(stat_residual(N, A, B, rd, pi), res_xi);
+        res_st = dmax(stat_residual(N, A, B, rd, pi), res_xi);
         if (!(isfinite(res_st) && isfinite(res_eq) && isfinite(res_in) && isfinite(res_cp))) { code = 3; break; }
         if (res_st <= tol && res_eq <= tol && res_in <= tol && res_cp <= tol) { code = 0; break; }
         if (it >= max_iter) { code = 1; break; }
 
         /* the Newton system's Hessian: one factorization for both solves */
         memset(sig, 0, nw * sizeof(double));
-        if (ng) memset(Hd, 0, (size_t)(N + 1) * NZ * NZ * sizeof(double));
+        if (ng) hess_rows_clear(N, ng, sup, Hd);
         for (int k = 0; k < m; ++k)
-            row_hess(idx, k, N, ng, Cg, Dg, wt[k] > 0.0 ? l[k] / (s[k] + l[k] * xi[k] / nu[k]) : l[k] / s[k], sig, Hd);
+            row_hess(idx, k, N, ng, Cg, Dg, sup, wt[k] > 0.0 ? l[k] / (s[k] + l[k] * xi[k] / nu[k]) : l[k] / s[k],
+                     sig, Hd);
         if (factor_core(N, N, A, B, Q, S, R, QN, sig, ng ? Hd : NULL, P, Lst, Huxst, K)) { code = 2; break; }
 
         /* predictor (affine scaling): target s λ = 0 */
@@ -348,12 +385,12 @@ int mpc_ipm(int N, const double *A, const double *B, const double *c, const doub
                 } else {
                     cst = (rc[k] - l[k] * rs[k]) / s[k];
                 }
-                row_axpy(idx, k, N, ng, Cg, Dg, -sg[k] * cst, gh);
+                row_axpy(idx, k, N, ng, Cg, Dg, sup, -sg[k] * cst, gh);
             }
             /* LQ in Δz: affine terms e_{i+1} and Δx_0 = e_0 */
             lq_solve(N, A, B, e + NX, P, Lst, Huxst, K, gh, NZ, gh + NX, NZ, gh + N * NZ, e, kk, dz);
             for (int k = 0; k < m; ++k) {
-                const double dd = sg[k] * row_dot(idx, k, N, ng, Cg, Dg, dz);
+                const double dd = sg[k] * row_dot(idx, k, N, ng, Cg, Dg, sup, dz);
                 if (wt[k] > 0.0) {
                     const double D = nu[k] / xi[k], ek = rcx[k] / xi[k] - rxi[k], den = s[k] + l[k] / D;
                     dl[k] = (rc[k] - l[k] * rs[k] - l[k] * ek / D) / den - l[k] / den * dd;
@@ -379,7 +416,7 @@ int mpc_ipm(int N, const double *A, const double *B, const double *c, const doub
     }
     double xi_max = 0.0;
     for (int k = 0; k < m; ++k)
-        if (wt[k] > 0.0) xi_max = fmax(xi_max, xi[k]);
+        if (wt[k] > 0.0) xi_max = dmax(xi_max, xi[k]);
     memset(lam, 0, (2 * nw + 2 * ngt) * sizeof(double));
     for (int k = 0; k < m; ++k) lam[row_lam(idx, k, sg[k], nw, ngt)] = l[k];
     put_stats(stats, it, res_st, res_eq, res_in, res_cp, mu, xi_max);
@@ -530,14 +567,16 @@ int mpc_pdas_prepare(int N, const double *A, const double *B, const double *Q, c
 
 /* General row r's value d_r'v (stage i = r / ng: d = [Cg_r, Dg_r] over z_i), its d into v (coef d_r), its
  * coef d_r d_r' into Hd: the interior point's row functions for the row alone. */
-static inline double grow_dot(int r, int N, int ng, const double *Cg, const double *Dg, const double *v) {
+static inline double grow_dot(int r, int N, int ng, const double *Cg, const double *Dg, const int *sup,
+                              const double *v) {
     const int id = -1 - r;
-    return row_dot(&id, 0, N, ng, Cg, Dg, v);
+    return row_dot(&id, 0, N, ng, Cg, Dg, sup, v);
 }
 
-static inline void grow_axpy(int r, int N, int ng, const double *Cg, const double *Dg, double coef, double *v) {
+static inline void grow_axpy(int r, int N, int ng, const double *Cg, const double *Dg, const int *sup, double coef,
+                             double *v) {
     const int id = -1 - r;
-    row_axpy(&id, 0, N, ng, Cg, Dg, coef, v);
+    row_axpy(&id, 0, N, ng, Cg, Dg, sup, coef, v);
 }
 
 static inline int grow_lam(int r, double sg, int nw, int ngt) { /* where row r's side sg keeps its multiplier */
@@ -561,6 +600,8 @@ int mpc_pdas(int N, const double *A, const double *B, const double *c, const dou
     double *Hd = kk + N * NU + 15 * mmax;      /* (where mpc_ipm keeps it: the held rows' ρ d d') */
     int *act = iwork; /* per entry of w: 0 free, +1 lower bound held, -1 upper bound held */
     int *actg = iwork + nw; /* per general row: 0 free, ±1 the lower / upper side held, ±2 priced (soft, violated) */
+    int *sup = iwork + mmax; /* the general rows' supports (row_support), where mpc_ipm keeps them */
+    row_support(N, ng, Cg, Dg, sup);
     int code = 1, nfact = 0, nsolve = 0;
     int consistent = 0; /* the last working set's equality QP was solved: its multipliers mean something */
     double res_st = 0, res_eq = 0, res_in = 0, res_cp = 0, xi_max = 0;
@@ -578,7 +619,7 @@ int mpc_pdas(int N, const double *A, const double *B, const double *c, const dou
             actg[g] = 0;
             mug[g] = 0.0;
             const double ll = lam[grow_lam(g, 1.0, nw, ngt)], lu = lam[grow_lam(g, -1.0, nw, ngt)];
-            const double v = (isfinite(lg[g]) || isfinite(ug[g])) ? grow_dot(g, N, ng, Cg, Dg, w) : 0.0;
+            const double v = (isfinite(lg[g]) || isfinite(ug[g])) ? grow_dot(g, N, ng, Cg, Dg, sup, w) : 0.0;
             int a = 0;
             double m0 = 0.0;
             if (isfinite(lg[g]) && (ll > 0.0 || v < lg[g] - tol)) { a = 1; m0 = ll; }
@@ -598,7 +639,7 @@ int mpc_pdas(int N, const double *A, const double *B, const double *c, const dou
                 for (int g = 0; g < ngt; ++g)
                     if (actg[g] == 1 || actg[g] == -1) {
                         const int id = -1 - g;
-                        row_hess(&id, 0, N, ng, Cg, Dg, rho, sig, Hd);
+                        row_hess(&id, 0, N, ng, Cg, Dg, sup, rho, sig, Hd);
                     }
             }
             if (factor_core(N, top, A, B, Q, S, R, QN, sig, ng ? Hd : NULL, P, Lst, Huxst, K)) { code = 2; break; }
@@ -618,8 +659,8 @@ int mpc_pdas(int N, const double *A, const double *B, const double *c, const dou
                 if (act[j]) gh[j] += -act[j] * mu[j] - rho * (act[j] > 0 ? lbw[j] : ubw[j]);
             for (int g = 0; g < ngt; ++g) {
                 const int a = actg[g];
-                if (a == 1 || a == -1) grow_axpy(g, N, ng, Cg, Dg, -GSIGN(a) * mug[g] - rho * GSIDE_B(g, a), gh);
-                else if (a) grow_axpy(g, N, ng, Cg, Dg, -GSIGN(a) * mug[g], gh);
+                if (a == 1 || a == -1) grow_axpy(g, N, ng, Cg, Dg, sup, -GSIGN(a) * mug[g] - rho * GSIDE_B(g, a), gh);
+                else if (a) grow_axpy(g, N, ng, Cg, Dg, sup, -GSIGN(a) * mug[g], gh);
             }
             lq_solve(N, A, B, c, P, Lst, Huxst, K, gh, NZ, gh + NX, NZ, gh + N * NZ, x0, kk, w);
             ++nsolve;
@@ -628,15 +669,15 @@ int mpc_pdas(int N, const double *A, const double *B, const double *c, const dou
                 if (act[j]) {
                     const double d = w[j] - (act[j] > 0 ? lbw[j] : ubw[j]);
                     mu[j] -= act[j] * rho * d;
-                    viol = fmax(viol, fabs(d));
-                    cp = fmax(cp, fabs(mu[j] * d));
+                    viol = dmax(viol, fabs(d));
+                    cp = dmax(cp, fabs(mu[j] * d));
                 }
             for (int g = 0; g < ngt; ++g)
                 if (actg[g] == 1 || actg[g] == -1) {
-                    const double d = grow_dot(g, N, ng, Cg, Dg, w) - GSIDE_B(g, actg[g]);
+                    const double d = grow_dot(g, N, ng, Cg, Dg, sup, w) - GSIDE_B(g, actg[g]);
                     mug[g] -= GSIGN(actg[g]) * rho * d;
-                    viol = fmax(viol, fabs(d));
-                    cp = fmax(cp, fabs(mug[g] * d));
+                    viol = dmax(viol, fabs(d));
+                    cp = dmax(cp, fabs(mug[g] * d));
                 }
             if (!isfinite(viol) || !isfinite(cp)) break;
             if (viol <= tol && cp <= tol) break;
@@ -666,7 +707,7 @@ int mpc_pdas(int N, const double *A, const double *B, const double *c, const dou
              * side) above its weight; priced → held once met (its weight is then more than it needs) */
             const int was = actg[g];
             if (!(isfinite(lg[g]) || isfinite(ug[g]))) continue;
-            const double v = grow_dot(g, N, ng, Cg, Dg, w);
+            const double v = grow_dot(g, N, ng, Cg, Dg, sup, w);
             if (was == 1 || was == -1) {
                 const double wt = GSIDE_W(g, was);
                 if (mug[g] < -tol) { actg[g] = 0; mug[g] = 0.0; }
@@ -695,22 +736,22 @@ int mpc_pdas(int N, const double *A, const double *B, const double *c, const dou
             if (act[j]) {
                 rd[j] -= act[j] * mu[j];
                 const double d = fabs(w[j] - (act[j] > 0 ? lbw[j] : ubw[j]));
-                res_cp = fmax(res_cp, fabs(mu[j]) * d);
+                res_cp = dmax(res_cp, fabs(mu[j]) * d);
             }
-            if (isfinite(lbw[j])) res_in = fmax(res_in, lbw[j] - w[j]);
-            if (isfinite(ubw[j])) res_in = fmax(res_in, w[j] - ubw[j]);
+            if (isfinite(lbw[j])) res_in = dmax(res_in, lbw[j] - w[j]);
+            if (isfinite(ubw[j])) res_in = dmax(res_in, w[j] - ubw[j]);
         }
         for (int g = 0; g < ngt; ++g) {
             const int a = actg[g];
             if (!(isfinite(lg[g]) || isfinite(ug[g]))) continue;
-            const double v = grow_dot(g, N, ng, Cg, Dg, w);
-            if (a) grow_axpy(g, N, ng, Cg, Dg, -GSIGN(a) * mug[g], rd);
-            if (a == 1 || a == -1) res_cp = fmax(res_cp, fabs(mug[g] * (v - GSIDE_B(g, a))));
+            const double v = grow_dot(g, N, ng, Cg, Dg, sup, w);
+            if (a) grow_axpy(g, N, ng, Cg, Dg, sup, -GSIGN(a) * mug[g], rd);
+            if (a == 1 || a == -1) res_cp = dmax(res_cp, fabs(mug[g] * (v - GSIDE_B(g, a))));
             if (a == 2 || a == -2) {
-                xi_max = fmax(xi_max, -GSIGN(a) * (v - GSIDE_B(g, a / 2))); /* the slack: priced, not a residual */
+                xi_max = dmax(xi_max, -GSIGN(a) * (v - GSIDE_B(g, a / 2))); /* the slack: priced, not a residual */
             } else {
-                if (isfinite(lg[g])) res_in = fmax(res_in, lg[g] - v);
-                if (isfinite(ug[g])) res_in = fmax(res_in, v - ug[g]);
+                if (isfinite(lg[g])) res_in = dmax(res_in, lg[g] - v);
+                if (isfinite(ug[g])) res_in = dmax(res_in, v - ug[g]);
             }
         }
         res_eq = dyn_residual(N, A, B, c, x0, w, e);
@@ -723,9 +764,9 @@ int mpc_pdas(int N, const double *A, const double *B, const double *c, const dou
          * multipliers are the augmented Lagrangian's runaway estimates: lam keeps its input instead) */
         memset(lam, 0, (size_t)mmax * sizeof(double));
         for (int j = NX; j < nw; ++j)
-            if (act[j]) lam[(act[j] > 0 ? 0 : nw) + j] = fmax(mu[j], 0.0);
+            if (act[j]) lam[(act[j] > 0 ? 0 : nw) + j] = dmax(mu[j], 0.0);
         for (int g = 0; g < ngt; ++g)
-            if (actg[g]) lam[grow_lam(g, GSIGN(actg[g]), nw, ngt)] = fmax(mug[g], 0.0);
+            if (actg[g]) lam[grow_lam(g, GSIGN(actg[g]), nw, ngt)] = dmax(mug[g], 0.0);
     }
 #undef GSIDE_B
 #undef GSIDE_W
