@@ -67,6 +67,7 @@ Schema (``#`` marks optional keys; everything else is required)::
     taper_start_fraction = 0.6
     radial_fraction = 0.8
     slack_weight = 1e4               # the rows' L1 weight per metre; 0: hard rows, relaxed
+    tube_qp_tol = 1e-6               # the KKT tolerance of a QP with rows (scaled)
     pilot_lookahead = "hold"         # "hold" (default, the paper's Assumption 1) | "extrapolate"
     lookahead_rate_filter_s = 0.5    # extrapolate: the input rate's filter time constant, s
     lookahead_extrapolate_s = 0.5    # extrapolate: how far ahead the rate is carried on, s

@@ -516,3 +516,26 @@ def test_the_active_set_method_takes_general_rows_as_the_interior_point_does(rec
     assert np.max(np.abs(gs.lam[2 * nw:] - lam_ipm)) < 1e-6 * max(1.0, lam_max)
     vals = np.array([n @ w[i * NZ:i * NZ + 3] for i in range(N + 1)])
     assert res.max_slack == pytest.approx(max(float((vals[1:] - b).max()), 0.0), abs=1e-7)
+
+
+def test_a_second_solver_takes_the_first_ones_linearization_exactly(recorded):
+    """linearize_like (the rows solver of a tube step, after the fast path's prepare()) gives the A, B, c and
+    the defect linearize computes itself on the same iterate, bit for bit (a copy of the same code's output);
+    an unlinearized source or a solver of other sizes is refused."""
+    from minmpc.riccati import RiccatiSolver
+
+    solver, qps = recorded
+    fast = solver.ocp._fast
+    d = qps[len(qps) // 2]
+    gs, own = _general_solver(solver, 3), _general_solver(solver, 3)
+    with pytest.raises(RuntimeError, match=r"linearize_like\(\): the other solver is not linearized"):
+        gs.linearize_like(own)
+    fast.linearize(d["guess"])
+    own.linearize(d["guess"])
+    gs.linearize_like(fast)
+    for name in ("A", "B", "c"):
+        assert np.array_equal(getattr(gs, name), getattr(own, name)), name
+    assert gs.defect == own.defect and gs.defect > 0.0  # (a shifted guess is no trajectory: a real check)
+    short = RiccatiSolver(solver.ocp._lin_sx, N - 1, NX, NU)
+    with pytest.raises(ValueError, match=r"other dynamics or sizes"):
+        short.linearize_like(fast)

@@ -585,8 +585,9 @@ def test_qp_sizes_match_the_paper(ctrl):
 # ----------------------------------------------------------------------------- the tube's rows (minmpc.safety)
 
 
+@pytest.mark.parametrize("tube_qp_tol", [1e-8, 1e-6])
 @pytest.mark.parametrize("slack_weight", [0.0, 1e4])
-def test_tube_rows_qp_matches_ipopt_on_the_same_qp(slack_weight):
+def test_tube_rows_qp_matches_ipopt_on_the_same_qp(slack_weight, tube_qp_tol):
     """The QP with the tube's rows, hard (slack_weight 0) or with the solver's exact L1 penalty (1e4 per m)
     (OcpSettings.safety mode "tube", RtiOcp.set_tube_rows) against IPOPT on the same QP, built here from the
     OCP's ingredients: the dynamics' linearization at the prepared iterate (rti_prep), the cost's Hessian
@@ -594,10 +595,11 @@ def test_tube_rows_qp_matches_ipopt_on_the_same_qp(slack_weight):
     phase used.  A strong pilot tilt (0.35 rad, λ = 0.9) pulls the
     plan 0.03 m sideways from a reference held at the start, against rows of r_c = 0.01 m, so they bind
     (and at the L1 weight 1e4 the pull is worth more than keeping them: the soft rows give way).  For the
-    soft rows IPOPT gets explicit slacks σ ≥ 0 on both sides, priced at the same weight."""
+    soft rows IPOPT gets explicit slacks σ ≥ 0 on both sides, priced at the same weight.  At the box-only
+    QPs' tolerance (1e-8) and at the rows' default (SafetySettings.tube_qp_tol, 1e-6)."""
     from minmpc.safety import SafetySettings, TubeRows
 
-    c = make_controller(safety=SafetySettings(mode="tube", slack_weight=slack_weight))
+    c = make_controller(safety=SafetySettings(mode="tube", slack_weight=slack_weight, tube_qp_tol=tube_qp_tol))
     ocp = c.ocp
     assert ocp.tube_rows_enabled
     xi = hover_state(P, pos_m=np.zeros(3))
@@ -643,16 +645,19 @@ def test_tube_rows_qp_matches_ipopt_on_the_same_qp(slack_weight):
                             ubx=np.r_[ubw, np.full(2 * m, s_hi)], lbg=lbg, ubg=ubg)["x"]).ravel()[:ocp._nw]
     assert solver.stats()["success"]
     diff = float(np.abs(w - ref).max())
-    print(f"tube-row QP vs IPOPT: max |dw| = {diff:.2e} (scaled); rows met {r.tube_active}")
-    # both stop at KKT residuals of ~1e-8 (ours) and 1e-12 (IPOPT's) in scaled units; the solution of a
-    # well-conditioned convex QP moves by about the residual times the inverse Hessian's norm: 1e-5 leaves
-    # room for the latter while a row dropped or misplaced moves the plan by its 0.02 m (0.02 scaled)
-    assert diff < 1e-5
+    print(f"tube-row QP vs IPOPT at tol {tube_qp_tol:g}: max |dw| = {diff:.2e} (scaled); rows met {r.tube_active}")
+    # both stop at KKT residuals of tube_qp_tol (ours) and 1e-12 (IPOPT's) in scaled units; the solution of a
+    # well-conditioned convex QP moves by about the residual times the inverse Hessian's norm: 1e3 x the
+    # tolerance leaves room for the latter (measured 2e-6 at 1e-6) while a row dropped or misplaced moves the
+    # plan by its 0.02 m (0.02 scaled), 20x more than the bound at 1e-6
+    assert diff < 1e3 * tube_qp_tol
     dev = rows.deviation_m(ocp.predicted_states()[:, 0:3])
     if slack_weight == 0.0:
         # the rows hold in the plan (to the interior point's tolerance), and the binding one is met
-        assert np.all(np.abs(dev) <= rows.half_width_m + 1e-7) and r.tube_slack_m < 1e-7
-        assert float(dev[:, 0].max()) == pytest.approx(0.8 * 0.01, abs=1e-7)
+        # (met to the slack residual: the tolerance, or 1e-7 m, what the flights' books count as met)
+        met = max(10 * tube_qp_tol, 1e-7)
+        assert np.all(np.abs(dev) <= rows.half_width_m + met) and r.tube_slack_m < met
+        assert float(dev[:, 0].max()) == pytest.approx(0.8 * 0.01, abs=met)
     else:
         # soft: the pull is worth more than the weight, the plan breaks its rows, and says by how much
         assert r.tube_slack_m == pytest.approx(float((np.abs(dev) - rows.half_width_m).max()), rel=1e-12)

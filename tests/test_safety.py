@@ -48,6 +48,9 @@ def random_plan(rng: np.random.Generator, scale_m: float) -> tuple[np.ndarray, n
     ("radial_fraction", True, r"SafetySettings\.radial_fraction"),
     ("slack_weight", -1.0, r"SafetySettings\.slack_weight must be a finite number >= 0, got -1\.0"),
     ("slack_weight", math.inf, r"SafetySettings\.slack_weight must be a finite number >= 0"),
+    ("tube_qp_tol", 0.0, r"SafetySettings\.tube_qp_tol must lie in \(0, 1e-3\], got 0\.0"),
+    ("tube_qp_tol", 0.01, r"SafetySettings\.tube_qp_tol must lie in \(0, 1e-3\]"),
+    ("tube_qp_tol", math.nan, r"SafetySettings\.tube_qp_tol"),
 ])
 def test_bad_settings_are_refused_naming_the_field(field, value, match):
     with pytest.raises(ValueError, match=match):

@@ -392,6 +392,7 @@ class RtiOcp:
         ng = TUBE_ROWS_PER_STAGE
         self._rows_solver = (RiccatiSolver(lin_sx, N, nx, nu, general_rows=ng) if _safety_mode(s.safety).tube_rows
                              else None)
+        self._tube_ipm = dataclasses.replace(s.ipm, tol=s.safety.tube_qp_tol)  # (the rows' QP: SafetySettings)
         self._tube: TubeRows | None = None
         self._Cg = np.zeros((N + 1, ng, nx))
         self._Dg = np.zeros((N + 1, ng, nu))
@@ -670,9 +671,10 @@ class RtiOcp:
         """Preparation: the tube half-spaces of this step (:func:`minmpc.safety.tube_halfspaces`), or None.
 
         Rows n_i'(p_i − pʳ_i) ≤ r_c on ``rows.stages``; they hold for the next :meth:`feedback` only
-        (every :meth:`prepare` clears them).  A step with rows linearizes the rows solver at the same
-        iterate (preparation time, returned in seconds).  The rows are soft with the solver's exact L1
-        penalty (``SafetySettings.slack_weight`` > 0, the default): the QP stays feasible, and a row is
+        (every :meth:`prepare` clears them).  A step with rows gives the rows solver the fast path's
+        linearization of the same iterate (preparation time, returned in seconds).  The rows are soft
+        with the solver's exact L1 penalty (``SafetySettings.slack_weight`` > 0, the default): the QP
+        stays feasible, and a row is
         broken only where keeping it costs more than the weight; with weight 0 they are hard and the
         feedback phase relaxes them to the linearized free response (:meth:`_tube_bounds`).  Either
         way ``RtiResult.tube_slack_m`` is the most the plan exceeds its rows.
@@ -694,7 +696,8 @@ class RtiOcp:
             self.counters.tube_skipped_late += 1
             self._tube = None
         if self._tube is not None:
-            self._rows_solver.linearize(self._w)
+            # the same iterate the fast path linearized in prepare() (after any re-simulation): its A, B, c
+            self._rows_solver.linearize_like(self._fast_solver())
             st = self._tube.stages
             self._Cg[:] = 0.0
             self._Cg[st, :, 0:3] = self._tube.frame[st] * self.scaling.x[StateIndex.POS]
@@ -1005,7 +1008,7 @@ class RtiOcp:
             if self.settings.safety.slack_weight > 0.0:
                 rows = (*rows, self._zl, self._zl)
             return self._tube_solver().solve_bounded(*hess, q, r, qN, x0, lbw, ubw, self._w_ipm,
-                                                     self.settings.ipm, lam_in=lam, rows=rows)
+                                                     self._tube_ipm, lam_in=lam, rows=rows)
         return self._fast_solver().solve_bounded(*hess, q, r, qN, x0, lbw, ubw, self._w_ipm,
                                                  self.settings.ipm, lam_in=self._lam,
                                                  w_free=None if held else self._w_fast, prepared=held)

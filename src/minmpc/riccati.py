@@ -182,6 +182,7 @@ class RiccatiSolver:
         self.N, self.nx, self.nu = int(horizon_steps), int(nx), int(nu)
         self.ng = general_rows
         path = compiled_library("rti_riccati", _source(lin, nx, nu), FLAGS)
+        self._lib_path = str(path)  # (the code's identity: the cache names a library by its source's hash)
         # PyDLL keeps the GIL during the calls (0.05-0.3 ms): with CDLL a telemetry thread took the GIL
         # meanwhile and each call waited for it back (measured in the service: linearization 0.06 -> 0.22 ms)
         self._lib = ctypes.PyDLL(str(path))
@@ -261,6 +262,25 @@ class RiccatiSolver:
         if self._lib.mpc_lin(self.N, self._ptr(w), *self._p_lin) != 0:
             self._linearized = False
             raise RuntimeError("rti_lin failed")
+        self._linearized = True
+
+    def linearize_like(self, other: "RiccatiSolver") -> None:
+        """Preparation: take ``other``'s linearization (A_i, B_i, c_i and the defect) instead of computing it
+        again: the same iterate through the same dynamics (two solvers of one OCP, the box-only one and the
+        one with general rows, linearize one guess; copying is ~15 µs where :meth:`linearize` is ~140 µs).
+        ``other`` must be linearized and built from the same code (the same compiled library)."""
+        if other is self:
+            return
+        if not other._linearized:
+            raise RuntimeError("RiccatiSolver.linearize_like(): the other solver is not linearized")
+        if other._lib_path != self._lib_path or (other.N, other.nx, other.nu) != (self.N, self.nx, self.nu):
+            raise ValueError("RiccatiSolver.linearize_like(): the other solver has other dynamics or sizes")
+        self._factorized = False  # the factors belong to the previous linearization
+        self._held = 0
+        np.copyto(self.A, other.A)
+        np.copyto(self.B, other.B)
+        np.copyto(self.c, other.c)
+        self._defect[0] = other._defect[0]
         self._linearized = True
 
     @property

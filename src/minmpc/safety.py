@@ -102,7 +102,12 @@ class SafetySettings:
     metre of violation (default 1e4: measured, above a binding row's multiplier
     in the flights of docs/controller.md, so a feasible QP keeps its rows hard);
     0 makes the rows hard and relaxes them to the linearized free response
-    instead (:meth:`minmpc.ocp.RtiOcp.set_tube_rows`);
+    instead (:meth:`minmpc.ocp.RtiOcp.set_tube_rows`); ``tube_qp_tol`` in
+    (0, 1e-3]: the KKT tolerance the compiled interior point solves a QP with
+    rows to, scaled units as :attr:`minmpc.riccati.IpmSettings.tol` (which the
+    box-only QPs keep; default 1e-6: measured on bounds-stick-steps, 8.9
+    iterations and 15 of 971 QPs ending in a breakdown against 9.8 and 112 at
+    1e-8, the flight the same to 1 mm, docs/controller.md);
     ``pilot_lookahead`` a :class:`PilotLookahead` or its name (``"hold"``
     default, the paper; ``"extrapolate"``); with ``extrapolate``,
     ``lookahead_rate_filter_s`` > 0 the time constant of the first-order filter
@@ -119,6 +124,7 @@ class SafetySettings:
     taper_start_fraction: float = 0.6
     radial_fraction: float = 0.8
     slack_weight: float = 1e4
+    tube_qp_tol: float = 1e-6
     pilot_lookahead: PilotLookahead | str = PilotLookahead.HOLD
     lookahead_rate_filter_s: float = 0.5
     lookahead_extrapolate_s: float = 0.5
@@ -151,6 +157,9 @@ class SafetySettings:
         w = self.slack_weight
         if isinstance(w, bool) or not isinstance(w, (int, float)) or not (math.isfinite(w) and w >= 0.0):
             raise ValueError(f"SafetySettings.slack_weight must be a finite number >= 0, got {w!r}")
+        t = self.tube_qp_tol
+        if isinstance(t, bool) or not isinstance(t, (int, float)) or not (math.isfinite(t) and 0.0 < t <= 1e-3):
+            raise ValueError(f"SafetySettings.tube_qp_tol must lie in (0, 1e-3], got {t!r}")
         if self.activation_fraction >= self.tube_radius_fraction:
             raise ValueError(f"SafetySettings.activation_fraction ({self.activation_fraction!r}) must be below "
                              f"tube_radius_fraction ({self.tube_radius_fraction!r}): a row must be posed before "

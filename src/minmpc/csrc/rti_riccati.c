@@ -108,11 +108,26 @@ static int chol(double *L) {
     return 0;
 }
 
-/* Solve (L L') X = Bm for the NU x m matrix Bm (row-major, overwritten by X): the substitutions run over
- * whole rows, contiguous in the m columns (the gains' 16 columns vectorize; column by column, each scalar
- * substitution waited on the one before: 9 % of the interior point's time), each entry's terms in the
- * order they had. */
+/* Solve (L L') X = Bm for the NU x m matrix Bm (row-major, overwritten by X).  A vector (m = 1, the vector
+ * recursion's k_i) by scalar substitution; the gains' m = NX columns over whole rows, contiguous in the
+ * columns so that they vectorize (column by column each scalar substitution waits on the one before),
+ * each entry's terms in the same order either way. */
 static void chol_solve(const double *L, double *Bm, int m) {
+    if (m == 1) {
+        double y[NU];
+        for (int i = 0; i < NU; ++i) {
+            double s = Bm[i];
+            for (int k = 0; k < i; ++k) s -= L[i * NU + k] * y[k];
+            y[i] = s / L[i * NU + i];
+        }
+        for (int i = NU - 1; i >= 0; --i) {
+            double s = y[i];
+            for (int k = i + 1; k < NU; ++k) s -= L[k * NU + i] * Bm[k];
+            y[i] = s / L[i * NU + i];
+            Bm[i] = y[i];
+        }
+        return;
+    }
     for (int i = 0; i < NU; ++i) { /* forward: L Y = Bm */
         double *yi = Bm + i * m;
         for (int k = 0; k < i; ++k) {
