@@ -6,11 +6,13 @@ plan's positions N_b stages ahead: a stick moving toward the tube's edge is seen
 where it is going, and λ falls only once the stick got there.  ``extrapolate``
 (:class:`minmpc.safety.PilotLookahead`) carries the input's recent rate on instead:
 
-    ν̇_k = ν̇_{k−1} + α ((νʳ_k − νʳ_{k−1}) / Δt − ν̇_{k−1}),   α = Δt / (T_f + Δt)
+    ν̇_k = ν̇_{k−1} + α ((νʳ_k − νʳ_{k−1}) / h_k − ν̇_{k−1}),   α = h_k / (T_f + h_k)
     νʳ_{k,i} = clip(νʳ_k + ν̇_k · min(i Δt, T_e)),            i = 0 .. N
 
-T_f = ``lookahead_rate_filter_s`` filters the step-to-step rate (a stick's quantization and a
-bang-bang switch are steps, whose raw rate is one sample long), T_e =
+h_k is the time since the previous input (Δt, or more where a real-time service passed over states:
+:meth:`PilotInputLookahead.horizon`'s ``elapsed_s``).  T_f = ``lookahead_rate_filter_s`` filters the
+step-to-step rate (a stick's quantization and a bang-bang switch are steps, whose raw rate is one
+sample long), T_e =
 ``lookahead_extrapolate_s`` limits how far the trend is believed, and the clip keeps every stage
 inside what a pilot can command: |φ|, |θ| ≤ the full stick tilt (the cost's attitude scale,
 ``MiSettings.attitude_scale_rad``), Ω in [Ω_min, Ω_max], or the input itself where it is beyond.
@@ -52,7 +54,6 @@ class PilotInputLookahead:
         self.dt_s = float(dt_s)
         self._lo = np.array([-max_tilt_rad, -max_tilt_rad, lo, lo, lo, lo])
         self._hi = np.array([max_tilt_rad, max_tilt_rad, hi, hi, hi, hi])
-        self._alpha = self.dt_s / (settings.lookahead_rate_filter_s + self.dt_s)
         ahead = np.minimum(np.arange(self.horizon_steps + 1) * self.dt_s, settings.lookahead_extrapolate_s)
         self._ahead_s = ahead[:, None]  # (N+1, 1): how far each stage carries the rate, s
         self._last: np.ndarray | None = None
@@ -68,18 +69,26 @@ class PilotInputLookahead:
         self._last = None
         self.rate[:] = 0.0
 
-    def horizon(self, nu_ref: np.ndarray) -> np.ndarray:
+    def horizon(self, nu_ref: np.ndarray, elapsed_s: float | None = None) -> np.ndarray:
         """νʳ at stages 0..N for the latest input ``nu_ref`` (6,): (N+1, 6), rad and kHz.
 
         ``hold``: the input at every stage.  ``extrapolate``: the filtered rate carried on (module
-        docstring); the filter steps once per call, so call it once per control step."""
+        docstring); the filter steps once per call, so call it once per control step.  ``elapsed_s``
+        the time since the previous call's input (s, > 0; default Δt, one control step): a real-time
+        service that passed over states gives its samples' difference, or the rate would come out
+        that many times too steep."""
         nu = np.asarray(nu_ref, float)
         if nu.shape != (N_NU,) or not np.all(np.isfinite(nu)):
             raise ValueError(f"PilotInputLookahead.horizon: nu_ref must be 6 finite numbers, got {nu_ref!r}")
+        h = self.dt_s if elapsed_s is None else elapsed_s
+        if isinstance(h, bool) or not (isinstance(h, (int, float)) and math.isfinite(h) and h > 0.0):
+            raise ValueError(f"PilotInputLookahead.horizon: elapsed_s must be a positive number of seconds, "
+                             f"got {elapsed_s!r}")
         if not self.extrapolates:
             return np.broadcast_to(nu, (self.horizon_steps + 1, N_NU))
         if self._last is not None:
-            self.rate += self._alpha * ((nu - self._last) / self.dt_s - self.rate)
+            alpha = h / (self.settings.lookahead_rate_filter_s + h)  # (Δt: the constructor's α, bit for bit)
+            self.rate += alpha * ((nu - self._last) / h - self.rate)
         self._last = nu.copy()
         # (an input outside the clip, a scenario whose full stick tilts further, stays what it is)
         return np.clip(nu + self._ahead_s * self.rate, np.minimum(self._lo, nu), np.maximum(self._hi, nu))

@@ -59,6 +59,27 @@ def test_a_ramps_rate_is_the_filters_closed_form_carried_on_then_held():
     assert np.all(h[20:] == h[20])  # held after T_e = 0.3 s = 20 stages
 
 
+def test_a_ramp_sampled_with_states_passed_over_has_the_ramps_rate():
+    """A real-time service that passes over states gives horizon() the time since the last input: the
+    finite difference is then the ramp's rate, not that many times it.  Known answer: a steady ramp whose
+    inputs arrive every third period, from rate 0, reaches ρ (1 − (1 − α₃)^k) after k updates with the
+    filter of a 3Δt step, α₃ = 3Δt / (T_f + 3Δt); counting one Δt a step gave 3× that."""
+    tf = 0.05
+    la = _lookahead("extrapolate", tf, 0.3)
+    rho = np.array([0.2, -0.1, 0.01, 0.0, -0.01, 0.02])
+    for k in range(6):
+        la.horizon(NU0 + rho * 3 * k * DT, elapsed_s=3 * DT)
+    a3 = 3 * DT / (tf + 3 * DT)
+    # 1e-12: the recursion's rounding, as in the ramp test above
+    np.testing.assert_allclose(la.rate, rho * (1.0 - (1.0 - a3) ** 5), rtol=0, atol=1e-12)
+    la.reset()
+    la.horizon(NU0)
+    la.horizon(NU0 + rho * DT)  # the default: one period
+    np.testing.assert_allclose(la.rate, rho * DT / (tf + DT), rtol=0, atol=1e-12)
+    with pytest.raises(ValueError, match=r"elapsed_s must be a positive number of seconds, got 0\.0"):
+        la.horizon(NU0, elapsed_s=0.0)
+
+
 def test_extrapolation_stays_inside_what_a_pilot_can_command():
     la = _lookahead("extrapolate")
     la.horizon(np.array([0.0, 0.0, 0.05, 0.05, 0.05, 0.05]))
@@ -142,3 +163,31 @@ def test_mistep_hands_the_qp_the_extrapolated_horizon_only_when_asked(mode):
         assert all(s.shape == (N + 1, 6) for s in seen)
         assert np.all(seen[0] == seen[0][0])  # the first input has no rate yet
         assert seen[2][5, 0] > seen[2][0, 0]  # a roll stick moving right: predicted further right
+
+
+def test_mistep_gives_the_lookahead_the_time_its_samples_are_apart():
+    """A service step flown after states were passed over (the daemon prepares the missed samples, then
+    commands the newest: MiStep sees a later t_s) feeds the look-ahead that sample time's difference: the
+    roll rate of a ramp commanded on every third sample is the ramp's, as on every sample."""
+    sc = load_scenario(builtin_scenario("helix-novice")).with_safety_mode("blend-only")
+    sc = dataclasses.replace(sc, safety=dataclasses.replace(sc.safety, pilot_lookahead="extrapolate"))
+    rates = {}
+    for every in (1, 3):
+        cl = ClosedLoop(sc, RunOptions(deadline_s=math.inf))
+        xi = hover_state(cl.model.params, np.array(sc.start_pos_m))
+        cl.stepper.reset(xi)
+        for k in range(0, 9, every):
+            for skipped in range(k - every + 1, k):  # the daemon's catch-up: prepare and shift, no command
+                if skipped >= 0:
+                    cl.stepper.prepare(skipped * DT)
+                    cl.stepper.advance()
+            cl.stepper.prepare(k * DT)
+            cl.stepper.command(xi, NU0 + np.array([0.2, 0, 0, 0, 0, 0]) * k * DT)  # 0.2 rad/s of roll
+            cl.stepper.advance()
+        rates[every] = cl.stepper.lookahead.rate[0]
+    tf = sc.safety.lookahead_rate_filter_s
+    a1, a3 = DT / (tf + DT), 3 * DT / (tf + 3 * DT)
+    # the filter's closed forms after 8 and 2 updates (1e-12: rounding); without the elapsed time the
+    # every-third case would have read 3 x 0.2 rad/s as its finite difference
+    assert rates[1] == pytest.approx(0.2 * (1 - (1 - a1) ** 8), abs=1e-12)
+    assert rates[3] == pytest.approx(0.2 * (1 - (1 - a3) ** 2), abs=1e-12)
