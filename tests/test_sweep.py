@@ -322,12 +322,25 @@ def test_failing_point_is_reported_and_the_others_still_run(tmp_path, capsys):
     assert rc == 1
     captured = capsys.readouterr()
     assert "failed: pilot=experienced N_b=1: experienced-nb1:" in captured.out
+    # the verdict counts only the points that ran, and says the other did not (it said "met by every point")
+    assert "met by the 1 points that ran; 1 of 2 points did not run" in captured.out
+    assert "met by every point" not in captured.out
     doc = json.loads((out / "sweep.json").read_text())
     by = {(r["pilot"], r["nb"]): r for r in doc["points"]}
     assert by[("novice", 1)]["outcome"] == "completed" and by[("novice", 1)]["steps"] == 3
     assert by[("experienced", 1)]["outcome"] == "failed" and by[("experienced", 1)]["max_deviation_m"] is None
     assert "experienced-nb1" in by[("experienced", 1)]["error"]
     assert (out / "fig7_solve_times.png").is_file()  # drawn from the points that ran
+
+
+def test_a_grid_whose_points_all_failed_meets_no_target(tmp_path, capsys):
+    out = tmp_path / "allfail"
+    out.mkdir()
+    for name in ("novice-nb1", "experienced-nb1"):
+        (out / name).write_text("in the way")
+    assert main(["--nb", "1", "--steps", "3", "--no-deadline", "--workers", "1", "--quiet", "--out", str(out)]) == 1
+    text = capsys.readouterr().out
+    assert "% outside B): no point ran (2 did not)" in text and "met by" not in text
 
 
 def _pool_workers() -> list[int]:

@@ -187,12 +187,23 @@ def _print_table(result: SweepResult) -> None:
     console.print(table)
     for p in result.failed:
         console.print(f"failed: pilot={p.pilot} N_b={p.nb}: {p.error}", markup=False, highlight=False)
+    console.print(_targets_line(result), markup=False, highlight=False)
+
+
+def _targets_line(result: SweepResult) -> str:
+    """The grid's verdict in one line: met by every point, missed by some (named), and how many points did
+    not run (failed, interrupted: no verdict of theirs; a grid whose points all failed met nothing)."""
     misses = result.misses
-    console.print(f"targets (0 collisions, max deviation <= {TARGET_DEVIATION_OVER_R} r, <= "
-                  f"{100 * TARGET_FRACTION_OUTSIDE:g} % outside B): "
-                  + ("met by every point" if not misses else f"missed by {len(misses)} of "
-                     f"{sum(1 for p in result.points if p.summary)}: " + ", ".join(p.label for p in misses)),
-                  markup=False, highlight=False)
+    ran = sum(1 for p in result.points if p.summary)
+    head = (f"targets (0 collisions, max deviation <= {TARGET_DEVIATION_OVER_R} r, <= "
+            f"{100 * TARGET_FRACTION_OUTSIDE:g} % outside B): ")
+    not_ran = len(result.points) - ran
+    if not ran:
+        return head + f"no point ran ({not_ran} did not)"
+    tail = f"; {not_ran} of {len(result.points)} points did not run" if not_ran else ""
+    if misses:
+        return head + f"missed by {len(misses)} of {ran}: " + ", ".join(p.label for p in misses) + tail
+    return head + ("met by every point" if not not_ran else f"met by the {ran} points that ran") + tail
 
 
 SPEC_OPTIONS = {"arenas": "--scenario", "out_dir": "--out", "deadline": "--no-deadline"}
