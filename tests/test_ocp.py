@@ -585,9 +585,9 @@ def test_qp_sizes_match_the_paper(ctrl):
 # ----------------------------------------------------------------------------- the tube's rows (minmpc.safety)
 
 
-@pytest.mark.parametrize("tube_qp_tol", [1e-8, 1e-6])
+@pytest.mark.parametrize("stride, tube_qp_tol", [(1, 1e-8), (1, 1e-6), (10, 1e-6)])
 @pytest.mark.parametrize("slack_weight", [0.0, 1e4])
-def test_tube_rows_qp_matches_ipopt_on_the_same_qp(slack_weight, tube_qp_tol):
+def test_tube_rows_qp_matches_ipopt_on_the_same_qp(slack_weight, stride, tube_qp_tol):
     """The QP with the tube's rows, hard (slack_weight 0) or with the solver's exact L1 penalty (1e4 per m)
     (OcpSettings.safety mode "tube", RtiOcp.set_tube_rows) against IPOPT on the same QP, built here from the
     OCP's ingredients: the dynamics' linearization at the prepared iterate (rti_prep), the cost's Hessian
@@ -596,10 +596,17 @@ def test_tube_rows_qp_matches_ipopt_on_the_same_qp(slack_weight, tube_qp_tol):
     plan 0.03 m sideways from a reference held at the start, against rows of r_c = 0.01 m, so they bind
     (and at the L1 weight 1e4 the pull is worth more than keeping them: the soft rows give way).  For the
     soft rows IPOPT gets explicit slacks σ ≥ 0 on both sides, priced at the same weight.  At the box-only
-    QPs' tolerance (1e-8) and at the rows' default (SafetySettings.tube_qp_tol, 1e-6)."""
+    QPs' tolerance (1e-8) and at the rows' default (SafetySettings.tube_qp_tol, 1e-6); on every stage (the
+    interior point takes those) and on every 10th (SafetySettings.row_stride's default: the active-set
+    method settles them, the path compared here)."""
+    from minmpc.riccati import IpmSettings
     from minmpc.safety import SafetySettings, TubeRows
 
-    c = make_controller(safety=SafetySettings(mode="tube", slack_weight=slack_weight, tube_qp_tol=tube_qp_tol))
+    # (a first step, cold: on the strided rows the active-set method is given the factorizations a warm start
+    # saves it, so that its solution is the one compared)
+    ipm = IpmSettings() if stride == 1 else IpmSettings(active_set_factorizations=30, active_set_solves=50)
+    c = make_controller(safety=SafetySettings(mode="tube", slack_weight=slack_weight, tube_qp_tol=tube_qp_tol),
+                        ipm=ipm)
     ocp = c.ocp
     assert ocp.tube_rows_enabled
     xi = hover_state(P, pos_m=np.zeros(3))
@@ -610,11 +617,15 @@ def test_tube_rows_qp_matches_ipopt_on_the_same_qp(slack_weight, tube_qp_tol):
     w_lin = ocp._w.copy()
     frame = np.zeros((N + 1, 3, 3))
     frame[1:] = np.eye(3)[[1, 0, 2]] * np.array([1.0, 1.0, -1.0])[:, None]  # n = +y, e1 = +x, e2 = -z (right-handed)
-    rows = TubeRows(frame=frame, ref_pos_m=eta, stages=np.arange(1, N + 1), radius_m=0.01, radial_fraction=0.8)
+    stages = np.unique(np.r_[np.arange(stride, N + 1, stride), N])
+    rows = TubeRows(frame=frame, ref_pos_m=eta, stages=stages, radius_m=0.01, radial_fraction=0.8)
     ocp.set_tube_rows(rows)
     r = c.feedback(xi, 0.9, eta, nu)
-    assert r.status is SolveStatus.OK and r.qp_path.value == "ipm"
-    assert r.tube_rows == N and r.tube_active > 0
+    # every stage: the interior point; every 10th, hard: the active-set method; soft and pulled 3 r_c past
+    # them, its priced rows do not settle in 30 factorizations and the interior point takes it (both compared)
+    want = "active-set" if stride > 1 and slack_weight == 0.0 else "ipm"
+    assert r.status is SolveStatus.OK and r.qp_path.value == want
+    assert r.tube_rows == stages.size and r.tube_active > 0
     w = ocp._w.copy()
     # the reference QP
     yref, yN = c.references(eta, nu)
@@ -624,10 +635,10 @@ def test_tube_rows_qp_matches_ipopt_on_the_same_qp(slack_weight, tube_qp_tol):
     lbw, ubw = ocp._lbw.copy(), ocp._ubw.copy()
     x0 = xi / ocp.scaling.x
     lbw[ocp._ix[0]] = ubw[ocp._ix[0]] = x0
-    G = np.zeros((N * 3, ocp._nw))
-    for k, i in enumerate(range(1, N + 1)):
+    G = np.zeros((stages.size * 3, ocp._nw))
+    for k, i in enumerate(stages):
         G[3 * k:3 * k + 3, ocp._ix[i][0:3]] = ocp._Cg[i, :, 0:3]
-    lg, ug = ocp._lg[1:].ravel(), ocp._ug[1:].ravel()
+    lg, ug = ocp._lg[stages].ravel(), ocp._ug[stages].ravel()
     m = len(lg)
     x = ca.SX.sym("x", ocp._nw)  # sparse matrices throughout: IPOPT then takes well under a second
     sl, su = ca.SX.sym("sl", m), ca.SX.sym("su", m)  # the soft rows' slacks (fixed at 0 for hard rows)
@@ -698,10 +709,10 @@ def test_no_tube_rows_on_the_step_after_an_overrun():
     c.initialize(xi)
     c.prepare()
     rows = tube_halfspaces(c.predicted_positions(), helix_arc(), 0.175, c.settings.ocp.safety)
-    assert rows.active  # (the plan sits 0.1 m off the arc: rows on every stage)
+    assert rows.active  # (the plan sits 0.1 m off the arc: rows on every 10th stage)
     c.ocp.set_tube_rows(rows)
     r = c.feedback(xi, 0.5, helix_arc(), pilot_nu())
-    assert r.status is SolveStatus.OVERRUN and r.tube_rows == N  # a deadline of 1 ns: every step is late
+    assert r.status is SolveStatus.OVERRUN and r.tube_rows == N // 10  # a deadline of 1 ns: every step is late
     c.shift()
     c.prepare()
     c.ocp.set_tube_rows(tube_halfspaces(c.predicted_positions(), helix_arc(), 0.175, c.settings.ocp.safety))

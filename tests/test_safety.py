@@ -51,6 +51,8 @@ def random_plan(rng: np.random.Generator, scale_m: float) -> tuple[np.ndarray, n
     ("tube_qp_tol", 0.0, r"SafetySettings\.tube_qp_tol must lie in \(0, 1e-3\], got 0\.0"),
     ("tube_qp_tol", 0.01, r"SafetySettings\.tube_qp_tol must lie in \(0, 1e-3\]"),
     ("tube_qp_tol", math.nan, r"SafetySettings\.tube_qp_tol"),
+    ("row_stride", 0, r"SafetySettings\.row_stride must be an integer >= 1, got 0"),
+    ("row_stride", 2.0, r"SafetySettings\.row_stride must be an integer >= 1, got 2\.0"),
 ])
 def test_bad_settings_are_refused_naming_the_field(field, value, match):
     with pytest.raises(ValueError, match=match):
@@ -111,7 +113,7 @@ def test_row_direction_is_the_gradient_of_the_distance_by_finite_differences():
     rounding ε‖d‖/h ≈ 1e-10; 1e-8 leaves room for both."""
     rng = np.random.default_rng(1)
     pred, ref = random_plan(rng, 0.2)
-    rows = tube_halfspaces(pred, ref, R, SafetySettings(activation_fraction=0.0))
+    rows = tube_halfspaces(pred, ref, R, SafetySettings(activation_fraction=0.0, row_stride=1))
     h = 1e-6
     for i in rows.stages:
         g = np.array([(np.linalg.norm(pred[i] + h * e - ref[i]) - np.linalg.norm(pred[i] - h * e - ref[i])) / (2 * h)
@@ -131,7 +133,7 @@ def test_rows_admit_only_points_inside_the_exact_ball_and_are_tight_at_the_corne
     and their corners lie on its sphere (so the approximation gives away no more than it must)."""
     rng = np.random.default_rng(2)
     pred, ref = random_plan(rng, 0.2)
-    s = SafetySettings(activation_fraction=0.0, tube_radius_fraction=0.9, radial_fraction=0.8)
+    s = SafetySettings(activation_fraction=0.0, tube_radius_fraction=0.9, radial_fraction=0.8, row_stride=1)
     rows = tube_halfspaces(pred, ref, R, s)
     rc = 0.9 * R
     assert rows.radius_m == pytest.approx(rc, rel=1e-15)
@@ -150,7 +152,7 @@ def test_rows_admit_only_points_inside_the_exact_ball_and_are_tight_at_the_corne
     assert np.linalg.norm(pts[admitted], axis=1).max() <= rc * (1 + 1e-12)
 
 
-def test_rows_are_posed_only_near_the_boundary_and_then_on_every_stage_but_the_first():
+def test_rows_are_posed_only_near_the_boundary_and_then_on_every_strideth_stage_and_the_last():
     rng = np.random.default_rng(3)
     ref = rng.normal(size=(N + 1, 3))
     far = SafetySettings(activation_fraction=0.6)
@@ -159,7 +161,13 @@ def test_rows_are_posed_only_near_the_boundary_and_then_on_every_stage_but_the_f
     assert tube_halfspaces(pred, ref, R, far).stages.size == 0
     pred[30] = ref[30] + [0.0, 0.61 * R, 0.0]
     rows = tube_halfspaces(pred, ref, R, far)
-    np.testing.assert_array_equal(rows.stages, np.arange(1, N + 1))
+    np.testing.assert_array_equal(rows.stages, [10, 20, 30, 40, 50])  # the default stride, 10
+    every = tube_halfspaces(pred, ref, R, SafetySettings(activation_fraction=0.6, row_stride=1))
+    np.testing.assert_array_equal(every.stages, np.arange(1, N + 1))
+    seven = tube_halfspaces(pred, ref, R, SafetySettings(activation_fraction=0.6, row_stride=7))
+    np.testing.assert_array_equal(seven.stages, [7, 14, 21, 28, 35, 42, 49, 50])  # and the last, always
+    np.testing.assert_array_equal(rows.frame[rows.stages], every.frame[rows.stages])  # the same rows there
+    assert not rows.frame[[1, 9, 11, 49]].any()  # none between
     with pytest.raises(ValueError, match=r"tube_halfspaces: pred_pos_m and ref_pos_m must both be \(N\+1, 3\)"):
         tube_halfspaces(pred[:, :2], ref, R, far)
     pred[3, 1] = np.nan

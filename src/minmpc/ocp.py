@@ -489,7 +489,7 @@ class RtiOcp:
         # the iterate: the interior point's warm start
         self._lam = np.zeros(2 * self._nw)
         self._lam_rows_in = np.zeros(2 * self._nw + 2 * (N + 1) * ng)  # the rows solver's warm start
-        self._lam_rows = np.zeros((2, N + 1, ng))  # the last tube solve's row multipliers, shifted with the iterate
+        self._lam_rows = np.zeros((2, N + 1, ng))  # the last tube solve's row multipliers (lower, upper sides)
         self._hess: CostHessian | None = None  # Q, S, R, QN of the current factorization
         self._fact_w: tuple[np.ndarray, np.ndarray] | None = None  # weights of the current factorization
         self.late_factorizations = 0  # feedback phases that had to factorize (weights unknown at preparation)
@@ -604,8 +604,9 @@ class RtiOcp:
             L = half[: N * nz].reshape(N, nz)
             L[:-1] = L[1:].copy()
             L[-1, :NX] = half[N * nz:]
-        R = self._lam_rows  # (the rows' multipliers too: the next step's rows are close to these, a stage on)
-        R[:, :-1] = R[:, 1:].copy()
+        # (the rows' multipliers stay with their stages: rows go on fixed stages, SafetySettings.row_stride,
+        # and a plan at the tube's edge meets it at the same stages step after step, the horizon's end first;
+        # shifted, the last stage's moved to a stage without a row and the active-set method started wrong)
         self._prepared = False
 
     # ----------------------------------------------------------------- phases
@@ -943,6 +944,15 @@ class RtiOcp:
         nw = self._nw
         self._lam[:nw][w_new - lbw > ACTIVE_BOUND_TOL] = 0.0
         self._lam[nw:][ubw - w_new > ACTIVE_BOUND_TOL] = 0.0
+        tube = self._tube
+        if tube is None:
+            self._lam_rows[:] = 0.0  # (a step without rows: nothing to start the next rows from)
+            return
+        st, dev = tube.stages, self._tube_plan_deviation(w_new)  # (the same rule for the tube's rows)
+        at = np.zeros(self._lam_rows.shape, bool)
+        at[0][st] = dev <= self._tube_lb_m[st] + TUBE_ACTIVE_TOL_M
+        at[1][st] = dev >= self._tube_ub_m[st] - TUBE_ACTIVE_TOL_M
+        self._lam_rows[~at] = 0.0
 
     def _command_of(self, status: SolveStatus, w_new: np.ndarray, step_s: float, fallback_u: np.ndarray,
                     xi: np.ndarray, compensated_s: float = 0.0) -> tuple[np.ndarray, int]:
@@ -990,7 +1000,8 @@ class RtiOcp:
         (a :class:`minmpc.riccati.BoundedQpResult`).
 
         Warm start: the active set from the shifted previous multipliers, factorized in the
-        preparation (``held``), else with the fast path's violations; for the interior point,
+        preparation (``held``), else with the fast path's violations (with the tube's rows: the
+        boxes' shifted multipliers, the rows' of their stages and the guess' violations); for the interior point,
         the active-set method's last iterate (or the shifted previous solution, the guess) and
         the shifted multipliers (``settings.ipm.warm_dual``).
         """
@@ -999,8 +1010,9 @@ class RtiOcp:
             raise RuntimeError("RtiOcp: the bounded QP solved before the cost's Hessian was factorized")
         self._w_ipm[:] = self._w
         if self._tube is not None:
-            # the tube's rows: the interior point of the rows solver (its active-set method takes boxes only),
-            # warm-started by the boxes' and the rows' shifted multipliers (the rows turn a little each step)
+            # the tube's rows: the rows solver's active-set method from the boxes' shifted multipliers, the
+            # rows' of the same stages and the guess' violations, then if it does not settle the interior
+            # point (the rows turn a little each step)
             lam = self._lam_rows_in
             lam[: 2 * self._nw] = self._lam
             lam[2 * self._nw:] = self._lam_rows.ravel()
@@ -1008,7 +1020,7 @@ class RtiOcp:
             if self.settings.safety.slack_weight > 0.0:
                 rows = (*rows, self._zl, self._zl)
             return self._tube_solver().solve_bounded(*hess, q, r, qN, x0, lbw, ubw, self._w_ipm,
-                                                     self._tube_ipm, lam_in=lam, rows=rows)
+                                                     self._tube_ipm, lam_in=lam, rows=rows, w_free=self._w_ipm)
         return self._fast_solver().solve_bounded(*hess, q, r, qN, x0, lbw, ubw, self._w_ipm,
                                                  self.settings.ipm, lam_in=self._lam,
                                                  w_free=None if held else self._w_fast, prepared=held)

@@ -34,9 +34,13 @@ r_c = ``tube_radius_fraction`` · r.  The box's corners lie on the sphere of
 radius r_c: every point the rows admit is inside that ball (an inner
 approximation).  The rows are posed only on steps where some stage's
 predicted deviation exceeds ``activation_fraction`` · r (steps far from the
-boundary stay on the Riccati fast path), and then on every stage 1..N
-(stage 0 is the measured state).  docs/controller.md has the softening and
-what is guaranteed.
+boundary stay on the Riccati fast path), and then on every ``row_stride``-th
+stage and the last (stage 0 is the measured state): rows on consecutive stages
+are state constraints of high relative degree (torque → rotor speed → attitude
+→ position) whose multipliers alternate in sign along an active arc, which the
+active-set method cannot settle; ten stages (0.15 s) apart they are nearly
+independent.  docs/controller.md has the softening, the stride and what is
+guaranteed.
 """
 
 from __future__ import annotations
@@ -107,7 +111,9 @@ class SafetySettings:
     rows to, scaled units as :attr:`minmpc.riccati.IpmSettings.tol` (which the
     box-only QPs keep; default 1e-6: measured on bounds-stick-steps, 8.9
     iterations and 15 of 971 QPs ending in a breakdown against 9.8 and 112 at
-    1e-8, the flight the same to 1 mm, docs/controller.md);
+    1e-8, the flight the same to 1 mm, docs/controller.md); ``row_stride`` an
+    integer >= 1: the rows go on stages row_stride, 2 row_stride, ... and N
+    (default 10, measured: docs/controller.md; 1 is every stage);
     ``pilot_lookahead`` a :class:`PilotLookahead` or its name (``"hold"``
     default, the paper; ``"extrapolate"``); with ``extrapolate``,
     ``lookahead_rate_filter_s`` > 0 the time constant of the first-order filter
@@ -125,6 +131,7 @@ class SafetySettings:
     radial_fraction: float = 0.8
     slack_weight: float = 1e4
     tube_qp_tol: float = 1e-6
+    row_stride: int = 10
     pilot_lookahead: PilotLookahead | str = PilotLookahead.HOLD
     lookahead_rate_filter_s: float = 0.5
     lookahead_extrapolate_s: float = 0.5
@@ -157,6 +164,9 @@ class SafetySettings:
         w = self.slack_weight
         if isinstance(w, bool) or not isinstance(w, (int, float)) or not (math.isfinite(w) and w >= 0.0):
             raise ValueError(f"SafetySettings.slack_weight must be a finite number >= 0, got {w!r}")
+        k = self.row_stride
+        if isinstance(k, bool) or not isinstance(k, int) or k < 1:
+            raise ValueError(f"SafetySettings.row_stride must be an integer >= 1, got {k!r}")
         t = self.tube_qp_tol
         if isinstance(t, bool) or not isinstance(t, (int, float)) or not (math.isfinite(t) and 0.0 < t <= 1e-3):
             raise ValueError(f"SafetySettings.tube_qp_tol must lie in (0, 1e-3], got {t!r}")
@@ -211,41 +221,49 @@ class TubeRows:
         return np.einsum("ijk,ik->ij", self.frame[s], np.asarray(pos_m, float)[s] - self.ref_pos_m[s])
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise a × b of (M, 3) arrays (np.cross's axis handling costs ~15 µs a call at this size)."""
+    return np.stack([a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1], a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
+                     a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]], axis=1)
+
+
 def tube_halfspaces(pred_pos_m: np.ndarray, ref_pos_m: np.ndarray, radius_m: float,
                     settings: SafetySettings) -> TubeRows:
     """The linearized tube rows (module docstring) from the previous plan's positions.
 
     ``pred_pos_m`` (N+1, 3) p̂_i, the shifted previous solution (row i at t_{k+i}); ``ref_pos_m``
-    (N+1, 3) pʳ_i; ``radius_m`` r of the blender (m, > 0).  Rows on stages i ≥ 1 with
-    ‖p̂_i − pʳ_i‖ > ``settings.activation_fraction`` · r, asking for ``settings.tube_radius_fraction`` · r.
+    (N+1, 3) pʳ_i; ``radius_m`` r of the blender (m, > 0).  When some stage i ≥ 1 has
+    ‖p̂_i − pʳ_i‖ > ``settings.activation_fraction`` · r, rows on the stages ``settings.row_stride``,
+    2 ``row_stride``, ... and N, asking for ``settings.tube_radius_fraction`` · r.
     """
     pred = np.asarray(pred_pos_m, float)
     ref = np.asarray(ref_pos_m, float)
     if pred.ndim != 2 or pred.shape[1] != 3 or pred.shape != ref.shape:
         raise ValueError(f"tube_halfspaces: pred_pos_m and ref_pos_m must both be (N+1, 3), got {pred.shape} "
                          f"and {ref.shape}")
-    if not (np.all(np.isfinite(pred)) and np.all(np.isfinite(ref))):
+    dev = pred - ref
+    dist = np.sqrt(np.einsum("ij,ij->i", dev, dev))  # (a step's prep: einsum, not linalg.norm, at 51 rows)
+    if not math.isfinite(float(dist.sum())):  # (a NaN or Inf anywhere in either, at one reduction's cost)
         raise ValueError("tube_halfspaces: positions must be finite")
     if not (math.isfinite(radius_m) and radius_m > 0):
         raise ValueError(f"tube_halfspaces: radius_m must be > 0, got {radius_m!r}")
-    dev = pred - ref
-    dist = np.linalg.norm(dev, axis=1)
-    if np.any(dist[1:] > settings.activation_fraction * radius_m):
-        # every stage then: rows only where the previous plan came near would leave the others free to
-        # swing out in this plan (and the next step would find them out, beyond help)
-        on = dist > _NO_DIRECTION_M
-    else:
-        on = np.zeros(dist.shape, bool)
+    on = np.zeros(dist.shape, bool)
+    if float(dist[1:].max()) > settings.activation_fraction * radius_m:
+        # along the whole horizon then: rows only where the previous plan came near would leave the
+        # others free to swing out in this plan (and the next step would find them out, beyond help)
+        on[settings.row_stride::settings.row_stride] = True
+        on[-1] = True
+        on &= dist > _NO_DIRECTION_M
     on[0] = False  # stage 0 is the measured state: nothing left to constrain
     stages = np.flatnonzero(on)
     frame = np.zeros((dev.shape[0], 3, 3))
     n = dev[stages] / dist[stages, None]
     # e1 ⟂ n from the axis n is least aligned with (never parallel), e2 = n × e1
     axis = np.eye(3)[np.argmin(np.abs(n), axis=1)]
-    e1 = np.cross(n, axis)
-    e1 /= np.linalg.norm(e1, axis=1)[:, None]
+    e1 = _cross(n, axis)
+    e1 /= np.sqrt(np.einsum("ij,ij->i", e1, e1))[:, None]
     frame[stages, 0] = n
     frame[stages, 1] = e1
-    frame[stages, 2] = np.cross(n, e1)
+    frame[stages, 2] = _cross(n, e1)
     return TubeRows(frame=frame, ref_pos_m=ref.copy(), stages=stages,
                     radius_m=settings.tube_radius_fraction * radius_m, radial_fraction=settings.radial_fraction)
