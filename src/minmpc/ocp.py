@@ -168,10 +168,11 @@ class OcpSettings:
     ``inject_delay_s`` (fault injection, tests and demonstrations only; default
     0) makes every feedback phase this much slower, as a slow machine would;
     ``safety`` the safety layer (:class:`minmpc.safety.SafetySettings`; default
-    ``blend-only``, the paper): with ``mode = "tube"`` the OCP is built with one
-    general row per stage for the tube's half-spaces (:meth:`RtiOcp.set_tube_rows`),
-    which go through the compiled interior point, so it needs ``qp_fast_path``
-    and ``qp_solver = "ipm"``.
+    ``blend-only``, the paper): with ``mode = "tube"`` the OCP is built with
+    room for the tube's three rows on any stage (:meth:`RtiOcp.set_tube_rows`; posed
+    on every ``row_stride``-th and the last), which go through the compiled
+    active-set method and interior point, so it needs ``qp_fast_path`` and
+    ``qp_solver = "ipm"``.
     """
 
     horizon_steps: int = 50
@@ -277,7 +278,7 @@ class RtiResult:
     qp_s: float = 0.0  # of feedback_s: inside the QP solver calls (Riccati C code, and HPIPM if it ran)
     factor_s: float = 0.0  # of prep_s: the Riccati factorization done in the preparation phase
     active_bounds: int = 0  # bounds the QP solution meets (within ACTIVE_BOUND_TOL, scaled); 0 on the fast path
-    tube_rows: int = 0  # tube half-spaces posed this step (OcpSettings.safety, RtiOcp.set_tube_rows)
+    tube_rows: int = 0  # stages with the tube's rows this step (OcpSettings.safety, RtiOcp.set_tube_rows)
     tube_active: int = 0  # of those, met by the solution (within TUBE_ACTIVE_TOL_M)
     tube_slack_m: float = 0.0  # the most the solution's plan exceeds r_c on a row stage (the softening used), m
     plan_stage: int = 0  # the stage of the plan applied: 0 on time, j ≥ 1 a late plan flown from stage j
@@ -387,7 +388,7 @@ class RtiOcp:
         self._F_lin = lin
         self._lin_sx = lin_sx  # (a RiccatiSolver with general rows is built from it: tests/test_boxqp.py)
         self._fast = RiccatiSolver(lin_sx, N, nx, nu) if s.qp_fast_path else None
-        # the tube's half-spaces: one general row per stage, in a solver of their own (the box-only one keeps
+        # the tube's rows: three general rows per stage, in a solver of their own (the box-only one keeps
         # the active-set method and its prepared factors for the steps without a row posed)
         ng = TUBE_ROWS_PER_STAGE
         self._rows_solver = (RiccatiSolver(lin_sx, N, nx, nu, general_rows=ng) if _safety_mode(s.safety).tube_rows

@@ -120,7 +120,7 @@ class StepRecord:
     collided: bool
     lam_held: bool = False    # λ was the initial hold (λ_initial, no residual read), not the blender's
     safety_mode: str = "blend-only"  # minmpc.safety.SafetyMode of the controller
-    tube_rows: int = 0        # tube half-spaces posed this step (RtiResult.tube_rows)
+    tube_rows: int = 0        # stages with the tube's rows this step (RtiResult.tube_rows)
     tube_active: int = 0      # of those, met by the plan
     tube_slack_m: float = 0.0  # the most the plan exceeds r_c on a row stage (the softening used), m
 
