@@ -87,7 +87,7 @@ class PilotInputLookahead:
         if not self.extrapolates:
             return np.broadcast_to(nu, (self.horizon_steps + 1, N_NU))
         if self._last is not None:
-            alpha = h / (self.settings.lookahead_rate_filter_s + h)  # (Δt: the constructor's α, bit for bit)
+            alpha = h / (self.settings.lookahead_rate_filter_s + h)
             self.rate += alpha * ((nu - self._last) / h - self.rate)
         self._last = nu.copy()
         # (an input outside the clip, a scenario whose full stick tilts further, stays what it is)

@@ -75,8 +75,7 @@ class MiStep:
         self.mode = mode
         self._k = 0
         self._prep_s = 0.0
-        self._t_s = 0.0  # the prepared sample's time, s (prepare)
-        self._lookahead_t_s: float | None = None  # the sample time of the look-ahead's last input, s
+        self._lookahead_k: int | None = None  # the step of the look-ahead's last input
         self._blend: BlendResult | None = None
         self._ref_h: np.ndarray | None = None
         self._lam_used: float | None = None  # the λ of the last command (for its record)
@@ -99,7 +98,7 @@ class MiStep:
         self.controller.initialize(xi0, tau_nm)
         self.blender.reset()
         self.lookahead.reset()
-        self._lookahead_t_s = None
+        self._lookahead_k = None
         self._k = k0
         self._since_reset = 0  # k0 > 0 (a restart mid-flight) holds as well: the guess is a hover guess again
         self._blend = None
@@ -119,7 +118,6 @@ class MiStep:
         linearization, the reference horizon, the blender and the factorization (the reference and the
         blender, ~0.3-0.8 ms, had run between two timed calls and were reported as nobody's time)."""
         self._prep_s = self.controller.prepare()
-        self._t_s = t_s
         t_rest = time.perf_counter()
         self._ref_h = self.reference.horizon(t_s, self.horizon_steps + 1, self.dt_s)
         # the first steps after a reset: λ = λ_initial (Table II text), no residual read from the warm start
@@ -209,9 +207,10 @@ class MiStep:
             xi_fb, compensated_s = self.latency.predict(xi_fb, latency)
         nu_h = nu_ref
         if self.lookahead.extrapolates:
-            # (the input's previous sample may be more than Δt ago: a real-time service passes over states)
-            last, self._lookahead_t_s = self._lookahead_t_s, self._t_s
-            periods = 1 if last is None else max(1, round((self._t_s - last) / self.dt_s))
+            # (the input's previous step may be more than one ago: a real-time service passes over states,
+            # preparing and advancing through each, so the step count is the samples' distance)
+            last, self._lookahead_k = self._lookahead_k, self._k
+            periods = 1 if last is None else max(1, self._k - last)
             nu_h = self.lookahead.horizon(nu_ref, periods * self.dt_s)
         res = self.controller.feedback(xi_fb, lam, self._ref_h, nu_h, prep_s=self._prep_s, one_minus_lam=oml,
                                        tau_box_nm=tau_box_nm, t_start_s=t_start,

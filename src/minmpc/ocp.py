@@ -821,12 +821,12 @@ class RtiOcp:
         if qp.path is not QpPath.RICCATI and qp.status is SolveStatus.OK:
             v = w_new[NX:]
             n_active = int(np.count_nonzero((v - lbw[NX:] <= ACTIVE_BOUND_TOL) | (ubw[NX:] - v <= ACTIVE_BOUND_TOL)))
-        tube_active, tube_slack = self._tube_activity(qp, w_new)
+        tube_active, tube_slack, rows_at = self._tube_activity(qp, w_new)
         status = qp.status
         if status is SolveStatus.OK and prep_s + fb_s > self.deadline_s:
             status = SolveStatus.OVERRUN
         if status is SolveStatus.OK or status is SolveStatus.OVERRUN:
-            self._keep_multipliers(lam_new, w_new, lbw, ubw)
+            self._keep_multipliers(lam_new, w_new, lbw, ubw, rows_at)
         u_apply, stage = self._command_of(status, w_new, prep_s + fb_s, fallback_u, xi,
                                           compensated_s=latency_compensated_s)
         tau = np.clip(u_apply * self.scaling.u, -self.model.params.tau_max_nm, self.model.params.tau_max_nm)
@@ -916,11 +916,13 @@ class RtiOcp:
         qp.seconds += time.perf_counter() - t_qp
         return w_new, None
 
-    def _tube_activity(self, qp: "_QpStep", w_new: np.ndarray) -> tuple[int, float]:
-        """The tube rows' books of the step (counters) and (stages with a row active, the largest slack, m)."""
+    def _tube_activity(self, qp: "_QpStep", w_new: np.ndarray) -> tuple[int, float, np.ndarray | None]:
+        """The tube rows' books of the step (counters) and (stages with a row active, the largest slack, m,
+        which sides the solution meets: (2, M) bool, lower and upper sides of the row stages; None without
+        rows or a solution)."""
         tube = self._tube
         if tube is None or qp.status is not SolveStatus.OK:
-            return 0, 0.0
+            return 0, 0.0, None
         c = self.counters
         c.tube_steps += 1
         c.tube_relaxed_steps += qp.tube_relaxed
@@ -928,14 +930,15 @@ class RtiOcp:
             c.tube_dropped += 1  # (the interior point failed: HPIPM's solution knows no rows)
         dev = self._tube_plan_deviation(w_new)
         st = tube.stages
-        tube_active = int(np.count_nonzero((dev >= self._tube_ub_m[st] - TUBE_ACTIVE_TOL_M)
-                                           | (dev <= self._tube_lb_m[st] + TUBE_ACTIVE_TOL_M)))
+        at = np.stack([dev <= self._tube_lb_m[st] + TUBE_ACTIVE_TOL_M, dev >= self._tube_ub_m[st] - TUBE_ACTIVE_TOL_M])
+        tube_active = int(np.count_nonzero(at[0] | at[1]))
         c.tube_active_steps += tube_active > 0
-        return tube_active, max(0.0, float((np.abs(dev) - tube.half_width_m).max()))
+        return tube_active, max(0.0, float((np.abs(dev) - tube.half_width_m).max())), at
 
     def _keep_multipliers(self, lam_new: np.ndarray | None, w_new: np.ndarray, lbw: np.ndarray,
-                          ubw: np.ndarray) -> None:
-        """The warm start's multipliers: those of the bounds the solution meets (zero without any)."""
+                          ubw: np.ndarray, rows_at: np.ndarray | None = None) -> None:
+        """The warm start's multipliers: those of the bounds the solution meets (zero without any), and of
+        the tube rows' sides it meets (``rows_at``, :meth:`_tube_activity`'s; None: no rows this step)."""
         if lam_new is None:
             self._lam[:] = 0.0
             self._lam_rows[:] = 0.0
@@ -945,14 +948,11 @@ class RtiOcp:
         nw = self._nw
         self._lam[:nw][w_new - lbw > ACTIVE_BOUND_TOL] = 0.0
         self._lam[nw:][ubw - w_new > ACTIVE_BOUND_TOL] = 0.0
-        tube = self._tube
-        if tube is None:
+        if rows_at is None:
             self._lam_rows[:] = 0.0  # (a step without rows: nothing to start the next rows from)
             return
-        st, dev = tube.stages, self._tube_plan_deviation(w_new)  # (the same rule for the tube's rows)
         at = np.zeros(self._lam_rows.shape, bool)
-        at[0][st] = dev <= self._tube_lb_m[st] + TUBE_ACTIVE_TOL_M
-        at[1][st] = dev >= self._tube_ub_m[st] - TUBE_ACTIVE_TOL_M
+        at[:, self._posed_tube().stages] = rows_at  # (the same rule for the tube's rows)
         self._lam_rows[~at] = 0.0
 
     def _command_of(self, status: SolveStatus, w_new: np.ndarray, step_s: float, fallback_u: np.ndarray,
