@@ -539,3 +539,39 @@ def test_a_second_solver_takes_the_first_ones_linearization_exactly(recorded):
     short = RiccatiSolver(solver.ocp._lin_sx, N - 1, NX, NU)
     with pytest.raises(ValueError, match=r"other dynamics or sizes"):
         short.linearize_like(fast)
+
+
+@pytest.mark.parametrize("weight", [None, 10.0], ids=["hard", "soft-above-multiplier"])
+def test_the_prepared_active_set_with_rows_gives_the_cold_solution(recorded, weight):
+    """The preparation phase's factorization for the previous active set, the tube-like row held in it, is
+    only a warm start: the feedback phase then needs no factorization and finds the cold solution.  The rows
+    must be the arrays the factors hold."""
+    gs, d, n, b, rows, hard, w_hard, lam_max, nw = _hard_row(recorded, 0.01)
+    if weight is not None:
+        rows = (*rows, np.zeros((N + 1, 1)), np.full((N + 1, 1), weight * lam_max))
+    gs.A[:], gs.B[:], gs.c[:] = d["lin"]
+    w_cold = d["guess"].copy()
+    cold = gs.solve_bounded(*d["hess"], *d["grads"], d["x0"], d["lbw"], d["ubw"], w_cold,
+                            IpmSettings(active_set_factorizations=8), w_free=d["w_free"], rows=rows)
+    assert cold.status is IpmStatus.SOLVED and cold.method == "active-set", cold
+    lam = gs.lam.copy()
+    assert lam[2 * nw:].max() > 1e-3  # the row is in the active set the preparation starts from
+    lam[:nw][w_cold - d["lbw"] > 1e-6] = 0.0  # as RtiOcp keeps them for the warm start
+    lam[nw:2 * nw][d["ubw"] - w_cold > 1e-6] = 0.0
+    assert gs.prepare_active_set(*d["hess"], d["lbw"], d["ubw"], lam, IpmSettings(), rows=rows) > 0
+    w = d["guess"].copy()
+    res = gs.solve_bounded(*d["hess"], *d["grads"], d["x0"], d["lbw"], d["ubw"], w, IpmSettings(),
+                           lam_in=lam, prepared=True, rows=rows)
+    print(f"\nprepared with the row: {res.method}, {res.iterations} factorizations in the feedback, "
+          f"max |w - w_cold| = {np.max(np.abs(w - w_cold)):.1e}")
+    assert res.status is IpmStatus.SOLVED and res.method == "active-set" and res.iterations == 0
+    # one working set's equality QP solved twice to the tolerance 1e-8 on the rows (scaled): the solutions
+    # agree to a few times that
+    assert float(np.max(np.abs(w - w_cold))) < 1e-7
+    assert gs.prepare_active_set(*d["hess"], d["lbw"], d["ubw"], lam, IpmSettings(), rows=rows) > 0
+    copies = tuple(a.copy() for a in rows)
+    with pytest.raises(ValueError, match="not the arrays prepare_active_set factorized for"):
+        gs.solve_bounded(*d["hess"], *d["grads"], d["x0"], d["lbw"], d["ubw"], w, IpmSettings(),
+                         lam_in=lam, prepared=True, rows=copies)
+    with pytest.raises(ValueError, match=r"lam must have shape \(2134,\)"):
+        gs.prepare_active_set(*d["hess"], d["lbw"], d["ubw"], lam[:2 * nw], IpmSettings(), rows=rows)

@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 
 from minmpc.model import NU, NX, QuadrotorModel, StateIndex, hover_state
-from minmpc.ocp import FailureCounters, OcpSettings, RtiOcp, SettingsLocked, SolveStatus
+from minmpc.ocp import FailureCounters, OcpSettings, QpPath, RtiOcp, SettingsLocked, SolveStatus
 from minmpc.service.controller import MiSettings, MixedInitiativeController, mi_cost
 
 MODEL = QuadrotorModel()
@@ -673,6 +673,46 @@ def test_tube_rows_qp_matches_ipopt_on_the_same_qp(slack_weight, stride, tube_qp
         # soft: the pull is worth more than the weight, the plan breaks its rows, and says by how much
         assert r.tube_slack_m == pytest.approx(float((np.abs(dev) - rows.half_width_m).max()), rel=1e-12)
         assert r.tube_slack_m > 1e-3
+
+
+def test_a_tube_step_after_one_that_met_its_rows_is_factorized_in_the_preparation():
+    """The rows solver's active set (the boxes' shifted multipliers and the rows' of their stages) is
+    factorized in the preparation when the previous step met a row: a step whose active set stays then
+    costs the feedback phase no factorization, and commands what the same step factorized in its feedback
+    does (rows set after prepare_weights, so that nothing could be prepared for them)."""
+    from minmpc.safety import SafetySettings, TubeRows
+
+    xi = hover_state(P, pos_m=np.zeros(3))
+    eta = np.zeros((N + 1, 3))
+    nu = np.array([0.1, 0.0, *([OMEGA_HOV] * 4)])  # a pilot tilt that pulls the plan past rows of r_c = 0.03 m
+    frame = np.zeros((N + 1, 3, 3))
+    frame[1:] = np.eye(3)[[1, 0, 2]] * np.array([1.0, 1.0, -1.0])[:, None]  # n = +y, e1 = +x, e2 = -z
+    rows = TubeRows(frame=frame, ref_pos_m=eta, stages=np.arange(10, N + 1, 10), radius_m=0.03,
+                    radial_fraction=0.8)
+    runs = {}
+    for prepared in (True, False):
+        c = make_controller(safety=SafetySettings(mode="tube", slack_weight=1e4))
+        c.initialize(xi)
+        runs[prepared] = []
+        for k in range(4):
+            c.prepare()
+            if prepared:
+                c.ocp.set_tube_rows(rows)
+                c.prepare_weights(0.9)
+            else:
+                c.prepare_weights(0.9)
+                c.ocp.set_tube_rows(rows)
+            runs[prepared].append(c.feedback(xi, 0.9, eta, nu))
+            c.shift()
+    for k, (a, b) in enumerate(zip(runs[True], runs[False])):
+        print(f"step {k}: prepared {a.qp_path.value} {a.qp_iter} factorizations, {a.tube_active} rows met; "
+              f"in the feedback {b.qp_path.value} {b.qp_iter}; max |dtau| {np.abs(a.tau_nm - b.tau_nm).max():.1e}")
+        assert a.status is SolveStatus.OK and b.status is SolveStatus.OK and a.tube_active > 0
+        # one working set's equality QP, factorized in either phase: the same solution to rounding
+        np.testing.assert_allclose(a.tau_nm, b.tau_nm, rtol=0, atol=1e-9 * TAU_MAX)
+    # the first step met its rows cold; the next ones kept its active set and were factorized ahead
+    assert all(r.qp_path is QpPath.ACTIVE_SET and r.qp_iter == 0 for r in runs[True][1:])
+    assert all(r.qp_path is QpPath.ACTIVE_SET and r.qp_iter >= 1 for r in runs[False][1:])
 
 
 def test_a_step_without_rows_in_tube_mode_is_the_paper_step_bit_for_bit():

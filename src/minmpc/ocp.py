@@ -399,9 +399,16 @@ class RtiOcp:
         self._Dg = np.zeros((N + 1, ng, nu))
         self._lg = np.full((N + 1, ng), -np.inf)
         self._ug = np.full((N + 1, ng), np.inf)
-        self._tube_lb_m = np.zeros((N + 1, ng))  # the rows' bounds as deviations lb <= e_ij'(p_i - pr_i) <= ub, m
-        self._tube_ub_m = np.zeros((N + 1, ng))
         self._zl = np.zeros((N + 1, ng))  # the rows' L1 weights (SafetySettings.slack_weight; both sides alike)
+        # the posed rows' stages alone, set by set_tube_rows (M stages): e_ij' scaled to act on w's positions,
+        # the entries of w they read, e_ij'pr_i (m), the bounds of the deviations (m; relaxed when hard)
+        self._tube_map = np.zeros((0, ng, 3))
+        self._tube_pos_idx = np.zeros((0, 3), dtype=np.intp)
+        self._tube_ref_c = np.zeros((0, ng))
+        self._tube_lo_m = np.zeros((0, ng))
+        self._tube_hi_m = np.zeros((0, ng))
+        self._tube_hw_m = np.zeros(ng)
+        self._rows_prepared = False  # the rows solver holds this step's factors for its active set (_factorize)
         lin_map = lin.map(N, "serial")
 
         # A sparsity: dense A_i, B_i blocks and −I on x_{i+1}
@@ -618,6 +625,7 @@ class RtiOcp:
             raise RuntimeError("initialize() the OCP before the first prepare()")
         t0 = time.perf_counter()
         self._tube = None  # a step's tube rows are set for it after this linearization (set_tube_rows)
+        self._rows_prepared = False
         if self._fast is not None:
             self._fast.linearize(self._w)
             if self.settings.resimulate_defect < math.inf:
@@ -690,6 +698,7 @@ class RtiOcp:
             raise ValueError(f"set_tube_rows: rows for N = {rows.normal.shape[0] - 1}, this OCP has "
                              f"N = {self.horizon_steps}")
         self._tube = rows if rows is not None and rows.active else None
+        self._rows_prepared = False  # (factors prepared before these rows were set hold others)
         if self._tube is not None and self._last_late:
             # the last step overran: its late plan flies from a later stage than the one it planned to
             # start at, and a plan held at the rows' bound then leaves by that timing error, which the
@@ -700,38 +709,42 @@ class RtiOcp:
         if self._tube is not None:
             # the same iterate the fast path linearized in prepare() (after any re-simulation): its A, B, c
             self._rows_solver.linearize_like(self._fast_solver())
-            st = self._tube.stages
+            tube = self._tube
+            st = tube.stages
+            frame = tube.frame[st]  # (M, 3, 3)
+            self._tube_map = frame * self.scaling.x[StateIndex.POS]
+            self._tube_pos_idx = self._ix[st][:, StateIndex.POS]
+            self._tube_ref_c = np.einsum("ijk,ik->ij", frame, tube.ref_pos_m[st])  # e_ij'pr_i
+            hw = self._tube_hw_m = tube.half_width_m
             self._Cg[:] = 0.0
-            self._Cg[st, :, 0:3] = self._tube.frame[st] * self.scaling.x[StateIndex.POS]
+            self._Cg[st, :, 0:3] = self._tube_map
+            # the rows' bounds as deviations, ±hw about the reference: with the exact L1 penalty (the
+            # default) they stay so; hard rows are relaxed in the feedback phase, from the measured state
+            self._tube_lo_m = np.broadcast_to(-hw, (st.size, hw.size))
+            self._tube_hi_m = np.broadcast_to(hw, (st.size, hw.size))
             self._lg[:] = -np.inf
             self._ug[:] = np.inf
+            self._lg[st] = self._tube_ref_c - hw
+            self._ug[st] = self._tube_ref_c + hw
+            self._zl[:] = 0.0
+            self._zl[st] = self.settings.safety.slack_weight
         return time.perf_counter() - t0
 
     def _tube_bounds(self, x0: np.ndarray) -> bool:
-        """The rows' bounds for the measured scaled state ``x0`` into ``_lg``/``_ug`` (and in metres
-        ``_tube_lb_m``/``_tube_ub_m``); True if relaxed.
+        """Hard rows (``SafetySettings.slack_weight`` = 0): their bounds for the measured scaled state ``x0``
+        into ``_lg``/``_ug`` (as deviations, m, ``_tube_lo_m``/``_tube_hi_m``); True if relaxed.  Soft rows
+        keep :meth:`set_tube_rows`' bounds (the exact L1 penalty keeps the QP feasible): False.
 
         The linearized free response — x_{i+1} = A_i x_i + B_i û_i + c_i from x0 with the previous plan's
         inputs û — satisfies the QP's dynamics; on stages 1..TUBE_RELAX_STAGES a row that point breaks is
         relaxed to it (the vehicle already outside, or heading out faster than the rotors can turn it
         within 0.6 s), after them by no more than the stage before.  Not a guarantee of feasibility: a QP that
         has none goes to HPIPM without the rows (``FailureCounters.tube_dropped``)."""
+        if self.settings.safety.slack_weight > 0.0:
+            return False
         tube, rs = self._posed_tube(), self._tube_solver()
         st = tube.stages
-        hw = tube.half_width_m
-        ref_c = np.einsum("ijk,ik->ij", tube.frame[st], tube.ref_pos_m[st])  # e_ij'pr_i
-        weight = self.settings.safety.slack_weight
-        if weight > 0.0:
-            # the solver's exact L1 penalty keeps the QP feasible: the rows stay at r_c, soft
-            self._zl[:] = 0.0
-            self._zl[st] = weight
-            self._tube_lb_m[:] = -np.inf
-            self._tube_ub_m[:] = np.inf
-            self._tube_lb_m[st] = -hw
-            self._tube_ub_m[st] = hw
-            self._lg[st] = ref_c - hw
-            self._ug[st] = ref_c + hw
-            return False
+        hw = self._tube_hw_m
         last = int(st[-1])
         xs_pos = self.scaling.x[StateIndex.POS]
         p_free = np.zeros((self.horizon_steps + 1, 3))
@@ -752,26 +765,20 @@ class RtiOcp:
             for ex in (excess, excess_lo):
                 head = ex[k - 1] if k > 0 else np.zeros(ex.shape[1])
                 ex[k:] = np.minimum.accumulate(np.vstack([head, ex[k:]]), axis=0)[1:]
-        lo = -hw - excess_lo
-        hi = hw + excess
-        self._tube_lb_m[:] = -np.inf
-        self._tube_ub_m[:] = np.inf
-        self._tube_lb_m[st] = lo
-        self._tube_ub_m[st] = hi
-        self._lg[st] = lo + ref_c
-        self._ug[st] = hi + ref_c
+        lo = self._tube_lo_m = -hw - excess_lo
+        hi = self._tube_hi_m = hw + excess
+        self._lg[st] = lo + self._tube_ref_c
+        self._ug[st] = hi + self._tube_ref_c
         return bool(np.any(excess > 0.0) or np.any(excess_lo > 0.0))
 
     def _tube_violated(self, dev: np.ndarray) -> bool:
         """A row broken by the plan deviations ``dev`` (M, 3) m (beyond TUBE_ACTIVE_TOL_M)."""
-        st = self._posed_tube().stages
-        return bool(np.any(dev > self._tube_ub_m[st] + TUBE_ACTIVE_TOL_M)
-                    or np.any(dev < self._tube_lb_m[st] - TUBE_ACTIVE_TOL_M))
+        return bool(((dev - self._tube_hi_m) > TUBE_ACTIVE_TOL_M).any()
+                    or ((self._tube_lo_m - dev) > TUBE_ACTIVE_TOL_M).any())
 
     def _tube_plan_deviation(self, w: np.ndarray) -> np.ndarray:
-        """e_ij'(p_i − pʳ_i) of iterate ``w`` on the row stages, (M, 3) m."""
-        pos = w[self._ix][:, StateIndex.POS] * self.scaling.x[StateIndex.POS]
-        return self._posed_tube().deviation_m(pos)
+        """e_ij'(p_i − pʳ_i) of iterate ``w`` (scaled) on the posed rows' stages, (M, 3) m."""
+        return np.einsum("ijk,ik->ij", self._tube_map, w[self._tube_pos_idx]) - self._tube_ref_c
 
     def feedback(self, xi: np.ndarray, yref: np.ndarray, yref_terminal: np.ndarray,
                  weights: np.ndarray, weights_terminal: np.ndarray, prep_s: float = 0.0,
@@ -857,7 +864,7 @@ class RtiOcp:
         if not self._factorized_for(W, WN):  # λ changed since the preparation (or it did not factorize)
             self.late_factorizations += 1
             fast = self._factorize(W, WN)
-        held = fast is None and fs.active_set_prepared > 0
+        held = fast is None and (self._rows_prepared or fs.active_set_prepared > 0)
         if held:
             # the factors hold the previous active set: the bounded solver goes first, no plain solve
             fast = RiccatiStatus.BOUND_VIOLATED
@@ -929,11 +936,10 @@ class RtiOcp:
         if qp.path is QpPath.HPIPM:
             c.tube_dropped += 1  # (the interior point failed: HPIPM's solution knows no rows)
         dev = self._tube_plan_deviation(w_new)
-        st = tube.stages
-        at = np.stack([dev <= self._tube_lb_m[st] + TUBE_ACTIVE_TOL_M, dev >= self._tube_ub_m[st] - TUBE_ACTIVE_TOL_M])
-        tube_active = int(np.count_nonzero(at[0] | at[1]))
+        at = np.stack([dev <= self._tube_lo_m + TUBE_ACTIVE_TOL_M, dev >= self._tube_hi_m - TUBE_ACTIVE_TOL_M])
+        tube_active = int(np.count_nonzero(at.any(axis=0)))
         c.tube_active_steps += tube_active > 0
-        return tube_active, max(0.0, float((np.abs(dev) - tube.half_width_m).max())), at
+        return tube_active, max(0.0, float((np.abs(dev) - self._tube_hw_m).max())), at
 
     def _keep_multipliers(self, lam_new: np.ndarray | None, w_new: np.ndarray, lbw: np.ndarray,
                           ubw: np.ndarray, rows_at: np.ndarray | None = None) -> None:
@@ -951,9 +957,10 @@ class RtiOcp:
         if rows_at is None:
             self._lam_rows[:] = 0.0  # (a step without rows: nothing to start the next rows from)
             return
-        at = np.zeros(self._lam_rows.shape, bool)
-        at[:, self._posed_tube().stages] = rows_at  # (the same rule for the tube's rows)
-        self._lam_rows[~at] = 0.0
+        st = self._posed_tube().stages  # (the same rule for the tube's rows; off their stages none is posed)
+        kept = self._lam_rows[:, st] * rows_at
+        self._lam_rows[:] = 0.0
+        self._lam_rows[:, st] = kept
 
     def _command_of(self, status: SolveStatus, w_new: np.ndarray, step_s: float, fallback_u: np.ndarray,
                     xi: np.ndarray, compensated_s: float = 0.0) -> tuple[np.ndarray, int]:
@@ -1011,20 +1018,29 @@ class RtiOcp:
             raise RuntimeError("RtiOcp: the bounded QP solved before the cost's Hessian was factorized")
         self._w_ipm[:] = self._w
         if self._tube is not None:
-            # the tube's rows: the rows solver's active-set method from the boxes' shifted multipliers, the
-            # rows' of the same stages and the guess' violations, then if it does not settle the interior
-            # point (the rows turn a little each step)
-            lam = self._lam_rows_in
-            lam[: 2 * self._nw] = self._lam
-            lam[2 * self._nw:] = self._lam_rows.ravel()
-            rows: tuple[np.ndarray, ...] = (self._Cg, self._Dg, self._lg, self._ug)
-            if self.settings.safety.slack_weight > 0.0:
-                rows = (*rows, self._zl, self._zl)
+            # the tube's rows: the rows solver's active-set method from the boxes' shifted multipliers and
+            # the rows' of the same stages (factorized in the preparation when any was active), else also
+            # the guess' violations; then if it does not settle the interior point
+            held = self._rows_prepared
+            lam = self._lam_rows_in if held else self._tube_lam_in()
             return self._tube_solver().solve_bounded(*hess, q, r, qN, x0, lbw, ubw, self._w_ipm,
-                                                     self._tube_ipm, lam_in=lam, rows=rows, w_free=self._w_ipm)
+                                                     self._tube_ipm, lam_in=lam, rows=self._tube_row_arrays(),
+                                                     w_free=None if held else self._w_ipm, prepared=held)
         return self._fast_solver().solve_bounded(*hess, q, r, qN, x0, lbw, ubw, self._w_ipm,
                                                  self.settings.ipm, lam_in=self._lam,
                                                  w_free=None if held else self._w_fast, prepared=held)
+
+    def _tube_lam_in(self) -> np.ndarray:
+        """The rows solver's warm start: the boxes' shifted multipliers, then the rows' (2 nw + 2 (N+1) ng,)."""
+        lam = self._lam_rows_in
+        lam[: 2 * self._nw] = self._lam
+        lam[2 * self._nw:] = self._lam_rows.ravel()
+        return lam
+
+    def _tube_row_arrays(self) -> tuple[np.ndarray, ...]:
+        """The tube's rows as the rows solver takes them: always these arrays, so that its prepared factors
+        can be checked to be theirs (Cg, Dg, lg, ug, and the L1 weights of both sides: zero for hard rows)."""
+        return (self._Cg, self._Dg, self._lg, self._ug, self._zl, self._zl)
 
     def _solve_hpipm(self, yref: np.ndarray, yref_terminal: np.ndarray, weights: np.ndarray,
                      weights_terminal: np.ndarray, lbw: np.ndarray,
@@ -1069,6 +1085,16 @@ class RtiOcp:
         """Factorize for weights W, WN; None on success, else the failed status (the step goes to HPIPM)."""
         fs = self._fast_solver()
         hess = self._hess = self._cost_hessian(W, WN)
+        self._rows_prepared = False
+        if self.settings.qp_solver == "ipm" and self._tube is not None and (self._lam.any() or self._lam_rows.any()):
+            # tube rows posed and the previous sample met some row or bound: the rows solver will take the step
+            # (the fast path's plan broke a row on all but ~1 % of such steps), so its active set is what to
+            # factorize, rows and all, and the fast path's factorization and solve are skipped
+            if self._tube_solver().prepare_active_set(*hess, self._lbw, self._ubw, self._tube_lam_in(),
+                                                      self._tube_ipm, rows=self._tube_row_arrays()):
+                self._rows_prepared = True
+                self._fact_w = (W.copy(), WN.copy())
+                return None
         if self.settings.qp_solver == "ipm" and self._lam.any():
             # the previous sample had a bound active: factorize for its active set, shifted, so that a
             # sample whose active set stays needs only vector solves in the feedback phase
@@ -1084,7 +1110,7 @@ class RtiOcp:
 
     def _factorized_for(self, W: np.ndarray, WN: np.ndarray) -> bool:
         f, fs = self._fact_w, self._fast_solver()
-        return ((fs.factorized or fs.active_set_prepared > 0) and f is not None
+        return ((fs.factorized or fs.active_set_prepared > 0 or self._rows_prepared) and f is not None
                 and np.array_equal(f[0], W)
                 and np.array_equal(f[1], WN))
 

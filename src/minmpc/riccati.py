@@ -197,7 +197,7 @@ class RiccatiSolver:
         self._lib.mpc_ipm_work.argtypes = [ctypes.c_int, ctypes.c_int, lp, lp]
         self._lib.mpc_ipm.argtypes = [ctypes.c_int] + [vp] * 13 + [ctypes.c_int] + [vp] * 16
         self._lib.mpc_pdas.argtypes = [ctypes.c_int] + [vp] * 13 + [ctypes.c_int] + [vp] * 16
-        self._lib.mpc_pdas_prepare.argtypes = [ctypes.c_int] + [vp] * 16
+        self._lib.mpc_pdas_prepare.argtypes = [ctypes.c_int] + [vp] * 9 + [ctypes.c_int] + [vp] * 13
         for f in (self._lib.mpc_lin_work, self._lib.mpc_lin, self._lib.mpc_factor, self._lib.mpc_solve,
                   self._lib.mpc_ipm_work, self._lib.mpc_ipm, self._lib.mpc_pdas,
                   self._lib.mpc_pdas_prepare):
@@ -231,7 +231,7 @@ class RiccatiSolver:
         self._ipm_opt = np.zeros(5)
         self._w_as = np.zeros(N * (nx + nu) + nx)
         self._held = 0  # rows of the active set factorized by prepare_active_set for this linearization
-        n_lam = 2 * (N * (nx + nu) + nx) + 2 * (N + 1) * self.ng
+        n_lam = self._n_lam = 2 * (N * (nx + nu) + nx) + 2 * (N + 1) * self.ng
         self._lam_warm = np.zeros(n_lam)
         self.lam = np.zeros(n_lam)
         """The last :meth:`solve_bounded`'s multipliers: lower bounds of w at [0, nw), upper at [nw, 2 nw),
@@ -239,6 +239,8 @@ class RiccatiSolver:
         self._no_rows = np.zeros(1)  # stands in for the general rows' arrays when there are none
         self._zero_weights = np.zeros((N + 1, self.ng))  # every general row hard
         self._rows_in: tuple[np.ndarray, ...] = ()  # the last call's rows, alive while the C code reads them
+        self._rows_ptr: tuple[int, ...] = ()  # their addresses
+        self._held_rows: tuple[np.ndarray, ...] | None = None  # the rows prepare_active_set factorized for
 
         def ptr(a: np.ndarray) -> int:
             return a.ctypes.data
@@ -343,47 +345,68 @@ class RiccatiSolver:
         return self._held
 
     def prepare_active_set(self, Q: np.ndarray, S: np.ndarray, R: np.ndarray, QN: np.ndarray, lbw: np.ndarray,
-                           ubw: np.ndarray, lam: np.ndarray, settings: IpmSettings = IpmSettings()) -> int:
-        """Preparation: factorize for the active set of the multipliers ``lam`` (2 nw,), held by the
+                           ubw: np.ndarray, lam: np.ndarray, settings: IpmSettings = IpmSettings(),
+                           rows: tuple[np.ndarray, ...] | None = None) -> int:
+        """Preparation: factorize for the active set of the multipliers ``lam``, held by the
         active-set method's penalty (``settings.active_set_rho``).
 
-        Returns its size; 0 (``lam`` has no active row, or a reduced Hessian was not positive
-        definite) means nothing was prepared and the plain :meth:`factorize` applies.
-        :meth:`solve_bounded` with ``prepared=True`` then starts from these factors.
+        ``lam`` (2 nw,) without general rows, (2 nw + 2 (N+1) ng,) with them (:attr:`lam`'s layout);
+        ``rows`` as for :meth:`solve_bounded`, required when the solver has general rows: the rows
+        with a positive multiplier join the set (held, or priced at their weight).  Returns its size;
+        0 (``lam`` has no active row, or a reduced Hessian was not positive definite) means nothing
+        was prepared and the plain :meth:`factorize` applies.  :meth:`solve_bounded` with
+        ``prepared=True`` then starts from these factors; with rows it must get the very arrays
+        given here (their matrices and weights unchanged: the factors hold them; the bounds may
+        move, on the same sides).
         """
         if not self._linearized:
             raise RuntimeError("RiccatiSolver.prepare_active_set() before linearize()")
+        if lam.shape != (self._n_lam,):
+            raise ValueError(f"prepare_active_set: lam must have shape ({self._n_lam},), got {lam.shape}")
+        p_rows = self._row_pointers(rows, "prepare_active_set")
         st = settings
         self._ipm_opt[:] = (st.tol, st.active_set_factorizations, st.active_set_rho, st.active_set_solves, 1.0)
-        arrs = [np.ascontiguousarray(a, dtype=float) for a in (Q, S, R, QN, lbw, ubw, lam)]
+        self._lam_warm[:] = lam
+        arrs = [np.ascontiguousarray(a, dtype=float) for a in (Q, S, R, QN, lbw, ubw)]
         n = self._lib.mpc_pdas_prepare(self.N, self._ptr(self.A), self._ptr(self.B), *(self._ptr(a) for a in arrs),
-                                       self._ptr(self._ipm_opt), *self._p_ipm_fac[:6])
+                                       self._ptr(self._lam_warm), self.ng, *p_rows, self._ptr(self._ipm_opt),
+                                       *self._p_ipm_fac[:6])
         self._held = max(int(n), 0)
+        self._held_rows = self._rows_in if self._held and self.ng else None
         return self._held
 
-    def _row_pointers(self, rows: tuple[np.ndarray, ...] | None) -> tuple[tuple[int, ...], bool]:
-        """The general rows of :meth:`solve_bounded` checked and made contiguous: (the six addresses for
-        the C solvers, whether any side is finite).  The arrays are kept alive in ``self._rows_in``."""
+    def _row_pointers(self, rows: tuple[np.ndarray, ...] | None,
+                      caller: str = "solve_bounded") -> tuple[int, ...]:
+        """The general rows checked and made contiguous: the six addresses for the C solvers.  The arrays are
+        kept alive in ``self._rows_in``; the same arrays as the last call's (a caller's own buffers, step after
+        step) skip the conversions and the shape checks."""
         ng = self.ng
         if not ng:
             if rows is not None:
-                raise ValueError("solve_bounded: rows given to a solver built without general rows")
-            return (self._ptr(self._no_rows),) * 6, False
+                raise ValueError(f"{caller}: rows given to a solver built without general rows")
+            return (self._ptr(self._no_rows),) * 6
         if rows is None or len(rows) not in (4, 6):
-            raise ValueError(f"solve_bounded: this solver has {ng} general rows per stage; pass "
+            raise ValueError(f"{caller}: this solver has {ng} general rows per stage; pass "
                              "rows=(Cg, Dg, lg, ug) or (Cg, Dg, lg, ug, zl, zu)")
         if len(rows) == 4:
             rows = (*rows, self._zero_weights, self._zero_weights)
-        shapes = ((self.N + 1, ng, self.nx), (self.N + 1, ng, self.nu)) + ((self.N + 1, ng),) * 4
-        rows = tuple(np.ascontiguousarray(a, dtype=float) for a in rows)
-        for name, a, shp in zip(("Cg", "Dg", "lg", "ug", "zl", "zu"), rows, shapes):
-            if a.shape != shp:
-                raise ValueError(f"solve_bounded: {name} must have shape {shp}, got {a.shape}")
+        prev = self._rows_in
+        if not (len(prev) == 6 and all(a is b for a, b in zip(rows, prev))):
+            shapes = ((self.N + 1, ng, self.nx), (self.N + 1, ng, self.nu)) + ((self.N + 1, ng),) * 4
+            rows = tuple(np.ascontiguousarray(a, dtype=float) for a in rows)
+            for name, a, shp in zip(("Cg", "Dg", "lg", "ug", "zl", "zu"), rows, shapes):
+                if a.shape != shp:
+                    raise ValueError(f"{caller}: {name} must have shape {shp}, got {a.shape}")
+            self._rows_in = rows
+            self._rows_ptr = tuple(self._ptr(a) for a in rows)
+        rows = self._rows_in
         for name, a in zip(("zl", "zu"), rows[4:]):
-            if not (np.all(np.isfinite(a)) and np.all(a >= 0.0)):
-                raise ValueError(f"solve_bounded: the L1 weights {name} must be finite and >= 0")
-        self._rows_in = rows
-        return tuple(self._ptr(a) for a in rows), bool(np.isfinite(rows[2]).any() or np.isfinite(rows[3]).any())
+            # (min >= 0 and max < inf: false for a NaN too; two reductions, the weights change step by step)
+            if not (float(a.min()) >= 0.0 and float(a.max()) < math.inf):
+                raise ValueError(f"{caller}: the L1 weights {name} must be finite and >= 0")
+            if rows[5] is rows[4]:
+                break
+        return self._rows_ptr
 
     def solve_bounded(self, Q: np.ndarray, S: np.ndarray, R: np.ndarray, QN: np.ndarray, q: np.ndarray,
                       r: np.ndarray, qN: np.ndarray, x0: np.ndarray, lbw: np.ndarray, ubw: np.ndarray,
@@ -411,9 +434,9 @@ class RiccatiSolver:
         price, so the QP stays feasible, and where the hard QP is feasible and the weight exceeds
         its multiplier the solution is the hard one (an exact penalty); ``max_slack`` of the
         result reports the largest violation.  Both solvers take the rows (the active-set method
-        holds a row by ρ d d' and prices a soft side whose multiplier reaches its weight).  The
-        prepared factors hold the boxes alone: with a finite row, ``prepared=True`` starts the
-        active set afresh from ``lam_in`` and the violations of ``w_free`` (default: the guess).
+        holds a row by ρ d d' and prices a soft side whose multiplier reaches its weight).  With
+        ``prepared=True`` the rows must be the arrays :meth:`prepare_active_set` was given (its
+        factors hold their ρ d d'; a ValueError otherwise).
         """
         if not self._linearized:
             raise RuntimeError("RiccatiSolver.solve_bounded() before linearize()")
@@ -421,13 +444,10 @@ class RiccatiSolver:
             raise ValueError("solve_bounded: w_io must be a contiguous float64 array")
         st = settings
         ng = self.ng
-        p_rows, rows_finite = self._row_pointers(rows)
-        if prepared and rows_finite:
-            # the prepared factors hold the boxes alone: start the active set afresh from lam_in, with the
-            # guess standing in for the unconstrained solution whose violations join it
-            prepared = False
-            if w_free is None:
-                w_free = w_io.copy()
+        p_rows = self._row_pointers(rows)
+        if prepared and ng and self._held and self._held_rows is not self._rows_in:
+            raise ValueError("solve_bounded(prepared=True): the rows are not the arrays prepare_active_set "
+                             "factorized for")
         if lam_in is None:
             self._lam_warm[:] = 0.0
         else:

@@ -469,7 +469,11 @@ int mpc_ipm(int N, const double *A, const double *B, const double *c, const doub
  * That first W is known before the state arrives when it is the previous
  * active set alone: mpc_pdas_prepare then factorizes for it in the
  * preparation phase, and a sample whose active set did not change costs the
- * feedback phase only vector solves, as an unbounded one does.
+ * feedback phase only vector solves, as an unbounded one does.  With general
+ * rows the same holds when their matrices and weights are known in the
+ * preparation (the tube's are: they are linearized at the previous plan):
+ * mpc_pdas_prepare takes them, and its W holds the rows with a positive
+ * multiplier too.
  *
  * General rows (lg ≤ d'z ≤ ug, as for mpc_ipm) join W as boxes do, held by ρ d d' in the factorization
  * (factor_core's Hd); a soft side (weight ρ_w > 0 in zl, zu) whose multiplier would exceed ρ_w is
@@ -545,26 +549,6 @@ static int chain_rule(int N, const int *pair, const double *B, const double *lbw
     return top;
 }
 
-/* Factors for W = act, stages top..0 (top = N: all). */
-static int pdas_factor(int N, int top, const double *A, const double *B, const double *Q, const double *S,
-                       const double *R, const double *QN, double rho, const int *act, double *sig, double *P,
-                       double *Lst, double *Huxst, double *K) {
-    for (int j = 0; j < N * NZ + NX; ++j) sig[j] = act[j] ? rho : 0.0;
-    return factor_core(N, top, A, B, Q, S, R, QN, sig, NULL, P, Lst, Huxst, K);
-}
-
-/* Preparation: W = the rows with a positive multiplier in lam, and the factors for it (opt as for
- * mpc_pdas).  Returns the size of W (0: nothing factorized), or −2 if not positive definite. */
-int mpc_pdas_prepare(int N, const double *A, const double *B, const double *Q, const double *S, const double *R,
-                     const double *QN, const double *lbw, const double *ubw, const double *lam, const double *opt,
-                     double *P, double *Lst, double *Huxst, double *K, double *work, int *iwork) {
-    const int nw = N * NZ + NX;
-    double *sig = work, *mu = work + 4 * nw;
-    const int n = pdas_init(nw, lbw, ubw, lam, NULL, iwork, mu);
-    if (n == 0) return 0;
-    return pdas_factor(N, N, A, B, Q, S, R, QN, opt[2], iwork, sig, P, Lst, Huxst, K) ? -2 : n;
-}
-
 /* General row r's value d_r'v (stage i = r / ng: d = [Cg_r, Dg_r] over z_i), its d into v (coef d_r), its
  * coef d_r d_r' into Hd: the interior point's row functions for the row alone. */
 static inline double grow_dot(int r, int N, int ng, const double *Cg, const double *Dg, const int *sup,
@@ -584,6 +568,89 @@ static inline int grow_lam(int r, double sg, int nw, int ngt) { /* where row r's
     return row_lam(&id, 0, sg, nw, ngt);
 }
 
+/* Where mpc_pdas keeps its working set between the preparation and the feedback (in mpc_ipm's work). */
+typedef struct {
+    double *sig, *mu, *mug, *Hd;
+    int *act, *actg, *sup;
+} PdasWork;
+
+static PdasWork pdas_work(int N, int ng, double *work, int *iwork) {
+    const int nw = N * NZ + NX, mmax = 2 * nw + 2 * (N + 1) * ng;
+    PdasWork p;
+    p.sig = work;
+    p.mu = work + 4 * nw;
+    double *kk = p.mu + nw + (N + 1) * NX + N * NX; /* (after mpc_pdas' e and pi) */
+    p.mug = kk + N * NU;                /* the general rows' multipliers (>= 0 for the side held) */
+    p.Hd = kk + N * NU + 15 * mmax;     /* (where mpc_ipm keeps it: the held rows' rho d d') */
+    p.act = iwork;                      /* per entry of w: 0 free, +1 lower bound held, -1 upper bound held */
+    p.actg = iwork + nw;                /* per general row: 0 free, +-1 a side held, +-2 priced (soft, violated) */
+    p.sup = iwork + mmax;               /* the general rows' supports (row_support), where mpc_ipm keeps them */
+    return p;
+}
+
+/* W's general rows from the multipliers lam (held, or priced at their weight) and the rows w violates
+ * (w NULL: none). */
+static void pdas_rows_init(int N, int ng, const double *Cg, const double *Dg, const double *lg, const double *ug,
+                           const double *zl, const double *zu, const double *lam, const double *w, double tol,
+                           const PdasWork *p) {
+    const int nw = N * NZ + NX, ngt = (N + 1) * ng;
+    for (int g = 0; g < ngt; ++g) {
+        p->actg[g] = 0;
+        p->mug[g] = 0.0;
+        if (!(isfinite(lg[g]) || isfinite(ug[g]))) continue;
+        const double ll = lam[grow_lam(g, 1.0, nw, ngt)], lu = lam[grow_lam(g, -1.0, nw, ngt)];
+        const double v = w ? grow_dot(g, N, ng, Cg, Dg, p->sup, w) : 0.0;
+        int a = 0;
+        double m0 = 0.0;
+        if (isfinite(lg[g]) && (ll > 0.0 || (w && v < lg[g] - tol))) { a = 1; m0 = ll; }
+        else if (isfinite(ug[g]) && (lu > 0.0 || (w && v > ug[g] + tol))) { a = -1; m0 = lu; }
+        const double wt = a > 0 ? zl[g] : zu[g];
+        if (a && wt > 0.0 && m0 >= wt) { a *= 2; m0 = wt; }
+        p->actg[g] = a;
+        p->mug[g] = m0;
+    }
+}
+
+/* Factors for W (act, actg), stages top..0 (top = N: all); the held general rows' rho d d' into Hd, whose
+ * other entries are zero (cleared whole when first, else the rows' supports). */
+static int pdas_factor(int N, int top, int ng, const double *A, const double *B, const double *Q, const double *S,
+                       const double *R, const double *QN, const double *Cg, const double *Dg, double rho, int first,
+                       const PdasWork *p, double *P, double *Lst, double *Huxst, double *K) {
+    for (int j = 0; j < N * NZ + NX; ++j) p->sig[j] = p->act[j] ? rho : 0.0;
+    if (ng) {
+        if (first) memset(p->Hd, 0, (size_t)(N + 1) * NZ * NZ * sizeof(double));
+        else hess_rows_clear(N, ng, p->sup, p->Hd);
+        for (int g = 0; g < (N + 1) * ng; ++g)
+            if (p->actg[g] == 1 || p->actg[g] == -1) {
+                const int id = -1 - g;
+                row_hess(&id, 0, N, ng, Cg, Dg, p->sup, rho, p->sig, p->Hd);
+            }
+    }
+    return factor_core(N, top, A, B, Q, S, R, QN, p->sig, ng ? p->Hd : NULL, P, Lst, Huxst, K);
+}
+
+/* Preparation: W = the rows with a positive multiplier in lam (boxes, and the general rows of Cg, Dg with
+ * their bounds lg, ug and weights zl, zu as mpc_pdas takes them; ng = 0: none), and the factors for it
+ * (opt as for mpc_pdas).  mpc_pdas with opt[4] = 1 must then get the same general rows' matrices and
+ * weights, and bounds finite on the same sides.  Returns the size of W (0: nothing factorized), or −2 if not
+ * positive definite. */
+int mpc_pdas_prepare(int N, const double *A, const double *B, const double *Q, const double *S, const double *R,
+                     const double *QN, const double *lbw, const double *ubw, const double *lam, int ng,
+                     const double *Cg, const double *Dg, const double *lg, const double *ug, const double *zl,
+                     const double *zu, const double *opt, double *P, double *Lst, double *Huxst, double *K,
+                     double *work, int *iwork) {
+    const int nw = N * NZ + NX;
+    const PdasWork p = pdas_work(N, ng, work, iwork);
+    int n = pdas_init(nw, lbw, ubw, lam, NULL, p.act, p.mu);
+    if (ng) {
+        row_support(N, ng, Cg, Dg, p.sup);
+        pdas_rows_init(N, ng, Cg, Dg, lg, ug, zl, zu, lam, NULL, opt[0], &p);
+        for (int g = 0; g < (N + 1) * ng; ++g) n += p.actg[g] != 0;
+    }
+    if (n == 0) return 0;
+    return pdas_factor(N, N, ng, A, B, Q, S, R, QN, Cg, Dg, opt[2], 1, &p, P, Lst, Huxst, K) ? -2 : n;
+}
+
 int mpc_pdas(int N, const double *A, const double *B, const double *c, const double *Q, const double *S,
              const double *R, const double *QN, const double *q, const double *r, const double *qN,
              const double *x0, const double *lbw, const double *ubw, int ng, const double *Cg, const double *Dg,
@@ -594,13 +661,11 @@ int mpc_pdas(int N, const double *A, const double *B, const double *c, const dou
     const double tol = opt[0], rho = opt[2];
     const int max_fact = (int)opt[1], max_solves = (int)opt[3];
     int factored = opt[4] != 0.0;
-    double *sig = work, *G = sig + nw, *rd = G + nw, *gh = rd + nw, *mu = gh + nw;
+    const PdasWork pw = pdas_work(N, ng, work, iwork);
+    double *G = work + nw, *rd = G + nw, *gh = rd + nw, *mu = pw.mu;
     double *e = mu + nw, *pi = e + (N + 1) * NX, *kk = pi + N * NX;
-    double *mug = kk + N * NU;                 /* the general rows' multipliers (≥ 0 for the side held) */
-    double *Hd = kk + N * NU + 15 * mmax;      /* (where mpc_ipm keeps it: the held rows' ρ d d') */
-    int *act = iwork; /* per entry of w: 0 free, +1 lower bound held, -1 upper bound held */
-    int *actg = iwork + nw; /* per general row: 0 free, ±1 the lower / upper side held, ±2 priced (soft, violated) */
-    int *sup = iwork + mmax; /* the general rows' supports (row_support), where mpc_ipm keeps them */
+    double *mug = pw.mug;
+    int *act = pw.act, *actg = pw.actg, *sup = pw.sup;
     row_support(N, ng, Cg, Dg, sup);
     int code = 1, nfact = 0, nsolve = 0;
     int consistent = 0; /* the last working set's equality QP was solved: its multipliers mean something */
@@ -614,35 +679,19 @@ int mpc_pdas(int N, const double *A, const double *B, const double *c, const dou
     if (!factored) {
         pdas_init(nw, lbw, ubw, lam, w, act, mu);
         chain_rule(N, pair, B, lbw, ubw, w, act, mu);
-        for (int g = 0; g < ngt; ++g) {
-            /* W's general rows: the previous solution's (priced if at their weight), and the violated ones */
-            actg[g] = 0;
-            mug[g] = 0.0;
-            const double ll = lam[grow_lam(g, 1.0, nw, ngt)], lu = lam[grow_lam(g, -1.0, nw, ngt)];
-            const double v = (isfinite(lg[g]) || isfinite(ug[g])) ? grow_dot(g, N, ng, Cg, Dg, sup, w) : 0.0;
-            int a = 0;
-            double m0 = 0.0;
-            if (isfinite(lg[g]) && (ll > 0.0 || v < lg[g] - tol)) { a = 1; m0 = ll; }
-            else if (isfinite(ug[g]) && (lu > 0.0 || v > ug[g] + tol)) { a = -1; m0 = lu; }
-            if (a && GSIDE_W(g, a) > 0.0 && m0 >= GSIDE_W(g, a)) { a *= 2; m0 = GSIDE_W(g, a); }
-            actg[g] = a;
-            mug[g] = m0;
-        }
+        /* W's general rows: the previous solution's (priced if at their weight), and the violated ones */
+        pdas_rows_init(N, ng, Cg, Dg, lg, ug, zl, zu, lam, w, tol, &pw);
     }
+    int first = !factored; /* (Hd is cleared whole before its first use in this call, then the rows' blocks) */
     int top = N; /* the highest stage whose rows changed since the factors were computed */
     for (;;) {
         if (!factored) {
             if (nfact >= max_fact) break;
-            for (int j = 0; j < nw; ++j) sig[j] = act[j] ? rho : 0.0;
-            if (ng) {
-                memset(Hd, 0, (size_t)(N + 1) * NZ * NZ * sizeof(double));
-                for (int g = 0; g < ngt; ++g)
-                    if (actg[g] == 1 || actg[g] == -1) {
-                        const int id = -1 - g;
-                        row_hess(&id, 0, N, ng, Cg, Dg, sup, rho, sig, Hd);
-                    }
+            if (pdas_factor(N, top, ng, A, B, Q, S, R, QN, Cg, Dg, rho, first, &pw, P, Lst, Huxst, K)) {
+                code = 2;
+                break;
             }
-            if (factor_core(N, top, A, B, Q, S, R, QN, sig, ng ? Hd : NULL, P, Lst, Huxst, K)) { code = 2; break; }
+            first = 0;
             ++nfact;
         }
         factored = 0;
