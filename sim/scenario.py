@@ -68,6 +68,7 @@ Schema (``#`` marks optional keys; everything else is required)::
     radial_fraction = 0.8
     slack_weight = 1e4               # the rows' L1 weight per metre; 0: hard rows, relaxed
     tube_qp_tol = 1e-6               # the KKT tolerance of a QP with rows (scaled)
+    tube_rows_rho = 1e8              # the active-set method's penalty on a held row (scaled)
     row_stride = 10                  # rows on every 10th stage and the last; 1: every stage
     pilot_lookahead = "hold"         # "hold" (default, the paper's Assumption 1) | "extrapolate"
     lookahead_rate_filter_s = 0.5    # extrapolate: the input rate's filter time constant, s

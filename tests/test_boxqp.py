@@ -219,7 +219,8 @@ def test_settings_are_validated_and_locked():
     with pytest.raises(ValueError, match="OcpSettings.ipm"):
         OcpSettings(ipm={"tol": 1e-8})
     for field, bad in (("tol", 0.0), ("max_iter", 0), ("warm_dual", 1), ("mu0", -1.0), ("s_floor", math.nan),
-                       ("active_set_factorizations", -1), ("active_set_rho", 0.0), ("active_set_solves", 0)):
+                       ("active_set_factorizations", -1), ("active_set_rho", 0.0), ("active_set_solves", 0),
+                       ("active_set_rho_rows", math.inf)):
         with pytest.raises(ValueError, match=f"IpmSettings.{field}"):
             IpmSettings(**{field: bad})
     c = MixedInitiativeController(QuadrotorModel(), MiSettings(ocp=OcpSettings(deadline_s=math.inf))).build()

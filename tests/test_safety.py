@@ -51,6 +51,8 @@ def random_plan(rng: np.random.Generator, scale_m: float) -> tuple[np.ndarray, n
     ("tube_qp_tol", 0.0, r"SafetySettings\.tube_qp_tol must lie in \(0, 1e-3\], got 0\.0"),
     ("tube_qp_tol", 0.01, r"SafetySettings\.tube_qp_tol must lie in \(0, 1e-3\]"),
     ("tube_qp_tol", math.nan, r"SafetySettings\.tube_qp_tol"),
+    ("tube_rows_rho", 0.0, r"SafetySettings\.tube_rows_rho must be a finite number > 0, got 0\.0"),
+    ("tube_rows_rho", math.inf, r"SafetySettings\.tube_rows_rho must be a finite number > 0, got inf"),
     ("row_stride", 0, r"SafetySettings\.row_stride must be an integer >= 1, got 0"),
     ("row_stride", 2.0, r"SafetySettings\.row_stride must be an integer >= 1, got 2\.0"),
 ])

@@ -367,6 +367,7 @@ class RtiOcp:
         # index arrays of x_i and u_i inside w
         self._ix = np.array([[i * (nx + nu) + j for j in range(nx)] for i in range(N + 1)])
         self._iu = np.array([[i * (nx + nu) + nx + j for j in range(nu)] for i in range(N)])
+        self._pos_ix = np.ascontiguousarray(self._ix[:, StateIndex.POS])  # (N+1, 3) the positions' entries
 
         # scaled discrete dynamics x̃+ = F̃(x̃, ũ)
         F = self.model.discrete(s.dt_s, 1)
@@ -393,7 +394,8 @@ class RtiOcp:
         ng = TUBE_ROWS_PER_STAGE
         self._rows_solver = (RiccatiSolver(lin_sx, N, nx, nu, general_rows=ng) if _safety_mode(s.safety).tube_rows
                              else None)
-        self._tube_ipm = dataclasses.replace(s.ipm, tol=s.safety.tube_qp_tol)  # (the rows' QP: SafetySettings)
+        self._tube_ipm = dataclasses.replace(s.ipm, tol=s.safety.tube_qp_tol,  # (the rows' QP: SafetySettings)
+                                             active_set_rho_rows=s.safety.tube_rows_rho)
         self._tube: TubeRows | None = None
         self._Cg = np.zeros((N + 1, ng, nx))
         self._Dg = np.zeros((N + 1, ng, nu))
@@ -405,8 +407,8 @@ class RtiOcp:
         self._tube_map = np.zeros((0, ng, 3))
         self._tube_pos_idx = np.zeros((0, 3), dtype=np.intp)
         self._tube_ref_c = np.zeros((0, ng))
-        self._tube_lo_m = np.zeros((0, ng))
-        self._tube_hi_m = np.zeros((0, ng))
+        self._tube_lo_m = np.zeros(ng)  # (ng,) or (M, ng): broadcast over the stages
+        self._tube_hi_m = np.zeros(ng)
         self._tube_hw_m = np.zeros(ng)
         self._rows_prepared = False  # the rows solver holds this step's factors for its active set (_factorize)
         lin_map = lin.map(N, "serial")
@@ -713,20 +715,20 @@ class RtiOcp:
             st = tube.stages
             frame = tube.frame[st]  # (M, 3, 3)
             self._tube_map = frame * self.scaling.x[StateIndex.POS]
-            self._tube_pos_idx = self._ix[st][:, StateIndex.POS]
-            self._tube_ref_c = np.einsum("ijk,ik->ij", frame, tube.ref_pos_m[st])  # e_ij'pr_i
+            self._tube_pos_idx = self._pos_ix[st]
+            ref_c = self._tube_ref_c = np.einsum("ijk,ik->ij", frame, tube.ref_pos_m[st])  # e_ij'pr_i
             hw = self._tube_hw_m = tube.half_width_m
-            self._Cg[:] = 0.0
+            self._Cg.fill(0.0)
             self._Cg[st, :, 0:3] = self._tube_map
-            # the rows' bounds as deviations, ±hw about the reference: with the exact L1 penalty (the
-            # default) they stay so; hard rows are relaxed in the feedback phase, from the measured state
-            self._tube_lo_m = np.broadcast_to(-hw, (st.size, hw.size))
-            self._tube_hi_m = np.broadcast_to(hw, (st.size, hw.size))
-            self._lg[:] = -np.inf
-            self._ug[:] = np.inf
-            self._lg[st] = self._tube_ref_c - hw
-            self._ug[st] = self._tube_ref_c + hw
-            self._zl[:] = 0.0
+            # the rows' bounds as deviations, ±hw about the reference ((3,): the same on every row stage): with
+            # the exact L1 penalty (the default) they stay so; hard rows are relaxed in the feedback phase
+            self._tube_lo_m = -hw
+            self._tube_hi_m = hw
+            self._lg.fill(-np.inf)
+            self._ug.fill(np.inf)
+            self._lg[st] = ref_c - hw
+            self._ug[st] = ref_c + hw
+            self._zl.fill(0.0)
             self._zl[st] = self.settings.safety.slack_weight
         return time.perf_counter() - t0
 
@@ -1072,14 +1074,16 @@ class RtiOcp:
         """Hessian blocks Q (nx, nx), S (nx, nu), R (nu, nu), QN (nx, nx) of the LLS cost (scaled)."""
         H = self._C.T @ (W[:, None] * self._C)
         QN = self._cxN.T @ (WN[:, None] * self._cxN)
-        return H[:NX, :NX], H[:NX, NX:], H[NX:, NX:], QN
+        # (contiguous blocks: each compiled solver's call would copy the views again)
+        return (np.ascontiguousarray(H[:NX, :NX]), np.ascontiguousarray(H[:NX, NX:]),
+                np.ascontiguousarray(H[NX:, NX:]), QN)
 
     def _cost_gradients(self, yref: np.ndarray, yref_terminal: np.ndarray, W: np.ndarray,
                         WN: np.ndarray) -> tuple[np.ndarray, ...]:
         """Gradients q (N, nx), r (N, nu), qN (nx,) of the LLS cost (scaled) for the references."""
         G = -(np.asarray(yref, float).reshape(self.horizon_steps, self.cost.ny) * W) @ self._C  # (N, nx + nu)
         qN = -self._cxN.T @ (WN * np.asarray(yref_terminal, float))
-        return G[:, :NX], G[:, NX:], qN
+        return np.ascontiguousarray(G[:, :NX]), np.ascontiguousarray(G[:, NX:]), qN
 
     def _factorize(self, W: np.ndarray, WN: np.ndarray) -> RiccatiStatus | None:
         """Factorize for weights W, WN; None on success, else the failed status (the step goes to HPIPM)."""

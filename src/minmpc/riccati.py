@@ -117,6 +117,7 @@ class IpmSettings:
     active_set_factorizations: int = 4
     active_set_rho: float = 1e6
     active_set_solves: int = 12
+    active_set_rho_rows: float = 1e6
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.tol) and self.tol > 0):
@@ -135,8 +136,10 @@ class IpmSettings:
                 raise ValueError(f"IpmSettings.{name} must be an integer >= 0, got {v!r}")
         if self.active_set_solves < 1:
             raise ValueError(f"IpmSettings.active_set_solves must be >= 1, got {self.active_set_solves!r}")
-        if not (math.isfinite(self.active_set_rho) and self.active_set_rho > 0):
-            raise ValueError(f"IpmSettings.active_set_rho must be positive, got {self.active_set_rho!r}")
+        for name in ("active_set_rho", "active_set_rho_rows"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"IpmSettings.{name} must be positive, got {v!r}")
 
 
 @dataclass(frozen=True)
@@ -228,7 +231,7 @@ class RiccatiSolver:
         self._ipm_work = np.zeros(int(nd.value))
         self._ipm_iwork = np.zeros(int(ni.value), dtype=np.intc)
         self._ipm_stats = np.zeros(7)
-        self._ipm_opt = np.zeros(5)
+        self._ipm_opt = np.zeros(6)  # (mpc_ipm reads the first five)
         self._w_as = np.zeros(N * (nx + nu) + nx)
         self._held = 0  # rows of the active set factorized by prepare_active_set for this linearization
         n_lam = self._n_lam = 2 * (N * (nx + nu) + nx) + 2 * (N + 1) * self.ng
@@ -365,7 +368,8 @@ class RiccatiSolver:
             raise ValueError(f"prepare_active_set: lam must have shape ({self._n_lam},), got {lam.shape}")
         p_rows = self._row_pointers(rows, "prepare_active_set")
         st = settings
-        self._ipm_opt[:] = (st.tol, st.active_set_factorizations, st.active_set_rho, st.active_set_solves, 1.0)
+        self._ipm_opt[:] = (st.tol, st.active_set_factorizations, st.active_set_rho, st.active_set_solves, 1.0,
+                            st.active_set_rho_rows)
         self._lam_warm[:] = lam
         arrs = [np.ascontiguousarray(a, dtype=float) for a in (Q, S, R, QN, lbw, ubw)]
         n = self._lib.mpc_pdas_prepare(self.N, self._ptr(self.A), self._ptr(self.B), *(self._ptr(a) for a in arrs),
@@ -461,7 +465,7 @@ class RiccatiSolver:
             raise RuntimeError("solve_bounded(prepared=True) without a prepared active set")
         if prepared or (w_free is not None and st.active_set_factorizations > 0):
             self._ipm_opt[:] = (st.tol, st.active_set_factorizations, st.active_set_rho, st.active_set_solves,
-                                1.0 if prepared else 0.0)
+                                1.0 if prepared else 0.0, st.active_set_rho_rows)
             self.lam[:] = self._lam_warm
             w_as = self._w_as
             if not prepared:
@@ -474,7 +478,7 @@ class RiccatiSolver:
                 w_io[:] = w_as
                 return BoundedQpResult(IpmStatus.SOLVED, n_as, float(s[1]), float(s[2]), float(s[3]),
                                        float(s[4]), "active-set", n_as, float(s[6]))
-        self._ipm_opt[:] = (st.tol, st.max_iter, 1.0 if st.warm_dual else 0.0, st.mu0, st.s_floor)
+        self._ipm_opt[:] = (st.tol, st.max_iter, 1.0 if st.warm_dual else 0.0, st.mu0, st.s_floor, 0.0)
         if code == 1:
             # the active-set method ran out of factorizations: its last iterate (the solution for its last
             # working set) and that set's multipliers (left in self.lam when its rows were met, else the

@@ -111,7 +111,14 @@ class SafetySettings:
     rows to, scaled units as :attr:`minmpc.riccati.IpmSettings.tol` (which the
     box-only QPs keep; default 1e-6: measured on bounds-stick-steps, 8.9
     iterations and 15 of 971 QPs ending in a breakdown against 9.8 and 112 at
-    1e-8, the flight the same to 1 mm, docs/controller.md); ``row_stride`` an
+    1e-8, the flight the same to 1 mm, docs/controller.md); ``tube_rows_rho`` > 0
+    the penalty by which the compiled active-set method holds a tube row it
+    has in its working set (scaled units, as
+    :attr:`minmpc.riccati.IpmSettings.active_set_rho`, which the boxes keep at
+    1e6; default 1e8: each of its vector solves meets a held row about 100x
+    closer than at 1e6, and its rounding floor, ~1e-8, lies under
+    ``tube_qp_tol``; measured on bounds-stick-steps, docs/performance.md);
+    ``row_stride`` an
     integer >= 1: the rows go on stages row_stride, 2 row_stride, ... and N
     (default 10, measured: docs/controller.md; 1 is every stage);
     ``pilot_lookahead`` a :class:`PilotLookahead` or its name (``"hold"``
@@ -131,6 +138,7 @@ class SafetySettings:
     radial_fraction: float = 0.8
     slack_weight: float = 1e4
     tube_qp_tol: float = 1e-6
+    tube_rows_rho: float = 1e8
     row_stride: int = 10
     pilot_lookahead: PilotLookahead | str = PilotLookahead.HOLD
     lookahead_rate_filter_s: float = 0.5
@@ -148,22 +156,12 @@ class SafetySettings:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0.0):
                 raise ValueError(f"SafetySettings.{name} must be a positive number of seconds, got {v!r}")
-
-        def fraction(name: str, lo_closed: bool, hi: float, hi_closed: bool) -> None:
-            v = getattr(self, name)
-            ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-            ok = ok and (v >= 0.0 if lo_closed else v > 0.0) and (v <= hi if hi_closed else v < hi)
-            if not ok:
-                rng = f"{'[' if lo_closed else '('}0, {hi:g}{']' if hi_closed else ')'}"
-                raise ValueError(f"SafetySettings.{name} must lie in {rng}, got {v!r}")
-
-        fraction("tube_radius_fraction", False, 1.0, True)
-        fraction("activation_fraction", True, 1.0, False)
-        fraction("taper_start_fraction", True, 1.0, False)
-        fraction("radial_fraction", False, 1.0, False)
-        w = self.slack_weight
-        if isinstance(w, bool) or not isinstance(w, (int, float)) or not (math.isfinite(w) and w >= 0.0):
-            raise ValueError(f"SafetySettings.slack_weight must be a finite number >= 0, got {w!r}")
+        _check_fraction(self, "tube_radius_fraction", False, 1.0, True)
+        _check_fraction(self, "activation_fraction", True, 1.0, False)
+        _check_fraction(self, "taper_start_fraction", True, 1.0, False)
+        _check_fraction(self, "radial_fraction", False, 1.0, False)
+        _check_finite(self, "slack_weight", True)
+        _check_finite(self, "tube_rows_rho", False)
         k = self.row_stride
         if isinstance(k, bool) or not isinstance(k, int) or k < 1:
             raise ValueError(f"SafetySettings.row_stride must be an integer >= 1, got {k!r}")
@@ -174,6 +172,24 @@ class SafetySettings:
             raise ValueError(f"SafetySettings.activation_fraction ({self.activation_fraction!r}) must be below "
                              f"tube_radius_fraction ({self.tube_radius_fraction!r}): a row must be posed before "
                              f"the prediction reaches the radius it asks for")
+
+
+def _check_fraction(s: SafetySettings, name: str, lo_closed: bool, hi: float, hi_closed: bool) -> None:
+    """A ValueError naming ``name`` unless the field is a number in the interval from 0 to ``hi``."""
+    v = getattr(s, name)
+    ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+    ok = ok and (v >= 0.0 if lo_closed else v > 0.0) and (v <= hi if hi_closed else v < hi)
+    if not ok:
+        rng = f"{'[' if lo_closed else '('}0, {hi:g}{']' if hi_closed else ')'}"
+        raise ValueError(f"SafetySettings.{name} must lie in {rng}, got {v!r}")
+
+
+def _check_finite(s: SafetySettings, name: str, zero_ok: bool) -> None:
+    """A ValueError naming ``name`` unless the field is a finite number >= 0 (``zero_ok``) or > 0."""
+    v = getattr(s, name)
+    ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+    if not (ok and (v >= 0.0 if zero_ok else v > 0.0)):
+        raise ValueError(f"SafetySettings.{name} must be a finite number {'>=' if zero_ok else '>'} 0, got {v!r}")
 
 
 TUBE_ROWS_PER_STAGE = 3

@@ -480,7 +480,7 @@ int mpc_ipm(int N, const double *A, const double *B, const double *c, const doub
  * "priced" instead: violated, its multiplier fixed at ρ_w (its L1 cost's gradient), with no term in the
  * factors, until it is met again.  The chain rule and the input-first update concern boxes only.
  *
- * opt:   [tol, max_factorizations, rho, max_solves_per_factorization, prefactored]
+ * opt:   [tol, max_factorizations, rho, max_solves_per_factorization, prefactored, rho of the general rows]
  *        prefactored = 1: W, its multipliers and the factors are mpc_pdas_prepare's (w in is unused)
  * w:     in, the unconstrained (fast-path) solution; out, the solution when 0 is returned.
  * lam:   in, the shifted multipliers (layout of mpc_ipm); out, the solution's when 0 is returned, the last
@@ -614,8 +614,8 @@ static void pdas_rows_init(int N, int ng, const double *Cg, const double *Dg, co
 /* Factors for W (act, actg), stages top..0 (top = N: all); the held general rows' rho d d' into Hd, whose
  * other entries are zero (cleared whole when first, else the rows' supports). */
 static int pdas_factor(int N, int top, int ng, const double *A, const double *B, const double *Q, const double *S,
-                       const double *R, const double *QN, const double *Cg, const double *Dg, double rho, int first,
-                       const PdasWork *p, double *P, double *Lst, double *Huxst, double *K) {
+                       const double *R, const double *QN, const double *Cg, const double *Dg, double rho,
+                       double rho_g, int first, const PdasWork *p, double *P, double *Lst, double *Huxst, double *K) {
     for (int j = 0; j < N * NZ + NX; ++j) p->sig[j] = p->act[j] ? rho : 0.0;
     if (ng) {
         if (first) memset(p->Hd, 0, (size_t)(N + 1) * NZ * NZ * sizeof(double));
@@ -623,7 +623,7 @@ static int pdas_factor(int N, int top, int ng, const double *A, const double *B,
         for (int g = 0; g < (N + 1) * ng; ++g)
             if (p->actg[g] == 1 || p->actg[g] == -1) {
                 const int id = -1 - g;
-                row_hess(&id, 0, N, ng, Cg, Dg, p->sup, rho, p->sig, p->Hd);
+                row_hess(&id, 0, N, ng, Cg, Dg, p->sup, rho_g, p->sig, p->Hd);
             }
     }
     return factor_core(N, top, A, B, Q, S, R, QN, p->sig, ng ? p->Hd : NULL, P, Lst, Huxst, K);
@@ -648,7 +648,7 @@ int mpc_pdas_prepare(int N, const double *A, const double *B, const double *Q, c
         for (int g = 0; g < (N + 1) * ng; ++g) n += p.actg[g] != 0;
     }
     if (n == 0) return 0;
-    return pdas_factor(N, N, ng, A, B, Q, S, R, QN, Cg, Dg, opt[2], 1, &p, P, Lst, Huxst, K) ? -2 : n;
+    return pdas_factor(N, N, ng, A, B, Q, S, R, QN, Cg, Dg, opt[2], opt[5], 1, &p, P, Lst, Huxst, K) ? -2 : n;
 }
 
 int mpc_pdas(int N, const double *A, const double *B, const double *c, const double *Q, const double *S,
@@ -658,7 +658,7 @@ int mpc_pdas(int N, const double *A, const double *B, const double *c, const dou
              double *lam, double *P, double *Lst, double *Huxst, double *K, double *work, int *iwork,
              double *stats) {
     const int nw = N * NZ + NX, ngt = (N + 1) * ng, mmax = 2 * nw + 2 * ngt;
-    const double tol = opt[0], rho = opt[2];
+    const double tol = opt[0], rho = opt[2], rho_g = opt[5];
     const int max_fact = (int)opt[1], max_solves = (int)opt[3];
     int factored = opt[4] != 0.0;
     const PdasWork pw = pdas_work(N, ng, work, iwork);
@@ -687,7 +687,7 @@ int mpc_pdas(int N, const double *A, const double *B, const double *c, const dou
     for (;;) {
         if (!factored) {
             if (nfact >= max_fact) break;
-            if (pdas_factor(N, top, ng, A, B, Q, S, R, QN, Cg, Dg, rho, first, &pw, P, Lst, Huxst, K)) {
+            if (pdas_factor(N, top, ng, A, B, Q, S, R, QN, Cg, Dg, rho, rho_g, first, &pw, P, Lst, Huxst, K)) {
                 code = 2;
                 break;
             }
@@ -708,7 +708,7 @@ int mpc_pdas(int N, const double *A, const double *B, const double *c, const dou
                 if (act[j]) gh[j] += -act[j] * mu[j] - rho * (act[j] > 0 ? lbw[j] : ubw[j]);
             for (int g = 0; g < ngt; ++g) {
                 const int a = actg[g];
-                if (a == 1 || a == -1) grow_axpy(g, N, ng, Cg, Dg, sup, -GSIGN(a) * mug[g] - rho * GSIDE_B(g, a), gh);
+                if (a == 1 || a == -1) grow_axpy(g, N, ng, Cg, Dg, sup, -GSIGN(a) * mug[g] - rho_g * GSIDE_B(g, a), gh);
                 else if (a) grow_axpy(g, N, ng, Cg, Dg, sup, -GSIGN(a) * mug[g], gh);
             }
             lq_solve(N, A, B, c, P, Lst, Huxst, K, gh, NZ, gh + NX, NZ, gh + N * NZ, x0, kk, w);
@@ -724,7 +724,7 @@ int mpc_pdas(int N, const double *A, const double *B, const double *c, const dou
             for (int g = 0; g < ngt; ++g)
                 if (actg[g] == 1 || actg[g] == -1) {
                     const double d = grow_dot(g, N, ng, Cg, Dg, sup, w) - GSIDE_B(g, actg[g]);
-                    mug[g] -= GSIGN(actg[g]) * rho * d;
+                    mug[g] -= GSIGN(actg[g]) * rho_g * d;
                     viol = dmax(viol, fabs(d));
                     cp = dmax(cp, fabs(mug[g] * d));
                 }
