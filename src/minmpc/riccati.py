@@ -367,9 +367,7 @@ class RiccatiSolver:
         if lam.shape != (self._n_lam,):
             raise ValueError(f"prepare_active_set: lam must have shape ({self._n_lam},), got {lam.shape}")
         p_rows = self._row_pointers(rows, "prepare_active_set")
-        st = settings
-        self._ipm_opt[:] = (st.tol, st.active_set_factorizations, st.active_set_rho, st.active_set_solves, 1.0,
-                            st.active_set_rho_rows)
+        self._set_pdas_opt(settings, prefactored=True)
         self._lam_warm[:] = lam
         arrs = [np.ascontiguousarray(a, dtype=float) for a in (Q, S, R, QN, lbw, ubw)]
         n = self._lib.mpc_pdas_prepare(self.N, self._ptr(self.A), self._ptr(self.B), *(self._ptr(a) for a in arrs),
@@ -378,6 +376,11 @@ class RiccatiSolver:
         self._held = max(int(n), 0)
         self._held_rows = self._rows_in if self._held and self.ng else None
         return self._held
+
+    def _set_pdas_opt(self, st: IpmSettings, prefactored: bool) -> None:
+        """The active-set method's options for the C code (csrc/rti_ipm.c, mpc_pdas' ``opt``)."""
+        self._ipm_opt[:] = (st.tol, st.active_set_factorizations, st.active_set_rho, st.active_set_solves,
+                            1.0 if prefactored else 0.0, st.active_set_rho_rows)
 
     def _row_pointers(self, rows: tuple[np.ndarray, ...] | None,
                       caller: str = "solve_bounded") -> tuple[int, ...]:
@@ -422,8 +425,9 @@ class RiccatiSolver:
         Cost and dynamics as for :meth:`solve`; ``lbw``/``ubw`` (nw,) the bounds of every entry of w
         (±inf: none; those of x0 are ignored, x0 is fixed).  ``w_io`` (nw,): in, the interior
         point's primal guess (any point: the slacks absorb a violated bound); out, the solution
-        (or the last iterate if not SOLVED).  ``lam_in`` (2 nw,) the multipliers of the previous
-        solution, shifted (lower bounds at [0, nw), upper at [nw, 2 nw)): the active set to start
+        (or the last iterate if not SOLVED).  ``lam_in`` the multipliers of the previous solution, shifted
+        (:attr:`lam`'s layout: lower bounds at [0, nw), upper at [nw, 2 nw), then with general rows
+        their lower and upper sides): the active set to start
         from, and the interior point's start when ``settings.warm_dual``.  ``w_free`` (nw,) the
         unconstrained solution (the fast path's), whose violations join the starting active set;
         ``prepared`` starts instead from :meth:`prepare_active_set`'s set and factors (its
@@ -464,8 +468,7 @@ class RiccatiSolver:
         if prepared and not self._held:
             raise RuntimeError("solve_bounded(prepared=True) without a prepared active set")
         if prepared or (w_free is not None and st.active_set_factorizations > 0):
-            self._ipm_opt[:] = (st.tol, st.active_set_factorizations, st.active_set_rho, st.active_set_solves,
-                                1.0 if prepared else 0.0, st.active_set_rho_rows)
+            self._set_pdas_opt(st, prefactored=prepared)
             self.lam[:] = self._lam_warm
             w_as = self._w_as
             if not prepared:

@@ -568,9 +568,10 @@ static inline int grow_lam(int r, double sg, int nw, int ngt) { /* where row r's
     return row_lam(&id, 0, sg, nw, ngt);
 }
 
-/* Where mpc_pdas keeps its working set between the preparation and the feedback (in mpc_ipm's work). */
+/* mpc_pdas' arrays in mpc_ipm's work, the working set among them, which mpc_pdas_prepare leaves there for
+ * the feedback phase. */
 typedef struct {
-    double *sig, *mu, *mug, *Hd;
+    double *sig, *G, *rd, *gh, *mu, *e, *pi, *kk, *mug, *Hd;
     int *act, *actg, *sup;
 } PdasWork;
 
@@ -578,10 +579,15 @@ static PdasWork pdas_work(int N, int ng, double *work, int *iwork) {
     const int nw = N * NZ + NX, mmax = 2 * nw + 2 * (N + 1) * ng;
     PdasWork p;
     p.sig = work;
-    p.mu = work + 4 * nw;
-    double *kk = p.mu + nw + (N + 1) * NX + N * NX; /* (after mpc_pdas' e and pi) */
-    p.mug = kk + N * NU;                /* the general rows' multipliers (>= 0 for the side held) */
-    p.Hd = kk + N * NU + 15 * mmax;     /* (where mpc_ipm keeps it: the held rows' rho d d') */
+    p.G = p.sig + nw;
+    p.rd = p.G + nw;
+    p.gh = p.rd + nw;
+    p.mu = p.gh + nw;
+    p.e = p.mu + nw;
+    p.pi = p.e + (N + 1) * NX;
+    p.kk = p.pi + N * NX;
+    p.mug = p.kk + N * NU;              /* the general rows' multipliers (>= 0 for the side held) */
+    p.Hd = p.kk + N * NU + 15 * mmax;   /* (where mpc_ipm keeps it: the held rows' rho d d') */
     p.act = iwork;                      /* per entry of w: 0 free, +1 lower bound held, -1 upper bound held */
     p.actg = iwork + nw;                /* per general row: 0 free, +-1 a side held, +-2 priced (soft, violated) */
     p.sup = iwork + mmax;               /* the general rows' supports (row_support), where mpc_ipm keeps them */
@@ -662,9 +668,7 @@ int mpc_pdas(int N, const double *A, const double *B, const double *c, const dou
     const int max_fact = (int)opt[1], max_solves = (int)opt[3];
     int factored = opt[4] != 0.0;
     const PdasWork pw = pdas_work(N, ng, work, iwork);
-    double *G = work + nw, *rd = G + nw, *gh = rd + nw, *mu = pw.mu;
-    double *e = mu + nw, *pi = e + (N + 1) * NX, *kk = pi + N * NX;
-    double *mug = pw.mug;
+    double *G = pw.G, *rd = pw.rd, *gh = pw.gh, *mu = pw.mu, *e = pw.e, *pi = pw.pi, *kk = pw.kk, *mug = pw.mug;
     int *act = pw.act, *actg = pw.actg, *sup = pw.sup;
     row_support(N, ng, Cg, Dg, sup);
     int code = 1, nfact = 0, nsolve = 0;

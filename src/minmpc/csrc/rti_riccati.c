@@ -41,7 +41,7 @@ int mpc_lin_work(long long *sz_iw, long long *sz_w) {
    iterate's largest shooting defect max_i |F(x̄_i, ū_i) − x̄_{i+1}|∞ (F is at hand here). */
 int mpc_lin(int N, const double *w, double *A, double *B, double *c, casadi_int *iw, double *work, double *defect) {
     double F[NX], J[NX * NZ];
-    double dmax = 0.0;
+    double worst = 0.0;
     const casadi_real *arg[2];
     casadi_real *res[2];
     for (int i = 0; i < N; ++i) {
@@ -55,7 +55,7 @@ int mpc_lin(int N, const double *w, double *A, double *B, double *c, casadi_int 
         const double *xnext = w + (i + 1) * NZ;
         for (int r = 0; r < NX; ++r) {
             double d = fabs(F[r] - xnext[r]);
-            if (d > dmax || d != d) dmax = d; /* (a NaN, once in, stays: there is no guess to trust) */
+            if (d > worst || d != d) worst = d; /* (a NaN, once in, stays: there is no guess to trust) */
             double acc = F[r];
             for (int k = 0; k < NX; ++k) { /* J is column-major: J[r + NX * col] */
                 Ai[r * NX + k] = J[r + NX * k];
@@ -68,7 +68,7 @@ int mpc_lin(int N, const double *w, double *A, double *B, double *c, casadi_int 
             ci[r] = acc;
         }
     }
-    *defect = dmax;
+    *defect = worst;
     return 0;
 }
 
